@@ -1,0 +1,82 @@
+//! matmul benchmark at Qwen2.5-VL-3B text-decoder shapes (k = 2048 hidden; n = 2048 for q/o,
+//! n = 11008 for gate/up), prefill m = 256 and decode m = 1, f32 and bf16 weights.
+//! ftact (`Kernels::detect()`, `ThreadPool` of T threads) is compared with faer 0.24's
+//! `matmul` on the same f32 product in the same run (faer has no bf16 input; the bf16 rows are
+//! compared with faer on the f32 weights, i.e. what using faer would cost).
+//! T = available cores, or env FTACT_BENCH_THREADS. Reported: median of the reps, GFLOP/s.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use ftact_kernels::pool::ThreadPool;
+use ftact_kernels::{Kernels, WMat, WType};
+use std::time::{Duration, Instant};
+
+/// Median time of `reps` runs after one warm-up; `reps` shrinks for slow cases to bound runtime.
+fn time_median(mut f: impl FnMut()) -> Duration {
+    let t0 = Instant::now();
+    f();
+    let once = t0.elapsed();
+    let reps = if once > Duration::from_millis(200) { 3 } else if once > Duration::from_millis(20) { 7 } else { 25 };
+    let mut ts: Vec<Duration> = (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed()
+        })
+        .collect();
+    ts.sort();
+    ts[reps / 2]
+}
+
+fn fill(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn main() {
+    let t = std::env::var("FTACT_BENCH_THREADS")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+        .filter(|&t| t > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let kern = Kernels::detect();
+    let pool = ThreadPool::new(t);
+    let par = if t == 1 { Par::Seq } else { Par::rayon(t) };
+    println!("ftact {} | threads T = {t} | faer 0.24 {:?}", kern.describe(), par);
+    println!("{:>6} {:>6} {:>6} {:>5} | {:>12} {:>12} | {:>7} | {:>9}", "m", "k", "n", "W", "ftact GF/s", "faer GF/s", "ratio", "max|diff|");
+    let k = 2048;
+    for &(m, n) in &[(256usize, 2048usize), (256, 11008), (1, 2048), (1, 11008)] {
+        let x = fill(m * k, 1 + m as u64);
+        let wf = fill(n * k, 7 + n as u64);
+        let mut y_faer = vec![0.0f32; m * n];
+        let faer_t = time_median(|| {
+            let xm = MatRef::from_row_major_slice(&x, m, k);
+            // Wᵀ [k, n] viewed column-major over W's rows: no copy.
+            let wt = MatRef::from_column_major_slice(&wf, k, n);
+            let ym = MatMut::from_row_major_slice_mut(&mut y_faer, m, n);
+            matmul(ym, Accum::Replace, xm, wt, 1.0f32, par);
+        });
+        for wtype in [WType::F32, WType::BF16] {
+            let mut wb = Vec::new();
+            ftact_quant::encode_all(wtype, &wf, &mut wb);
+            let w = WMat { bytes: &wb, wtype, rows: n, cols: k };
+            let mut y = vec![0.0f32; m * n];
+            let ft = time_median(|| kern.matmul(&pool, &x, m, w, &mut y));
+            let diff = y.iter().zip(&y_faer).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            let flop = 2.0 * (m * n * k) as f64;
+            let (gf, gfr) = (flop / ft.as_secs_f64() / 1e9, flop / faer_t.as_secs_f64() / 1e9);
+            println!(
+                "{m:>6} {k:>6} {n:>6} {:>5} | {gf:>12.1} {gfr:>12.1} | {:>7.2} | {diff:>9.2e}",
+                wtype.name(),
+                gf / gfr
+            );
+        }
+    }
+}

@@ -1,0 +1,158 @@
+//! ftact's CPU kernels: a persistent thread pool, matrix multiplication against borrowed
+//! (memory-mapped, unaligned, possibly bf16/f16) weights, and the elementwise / attention ops of
+//! the Qwen2.5-VL decoder.
+//!
+//! Every SIMD path has a scalar twin that is the reference it is tested against. The best
+//! variant for the running CPU is resolved once into [`Kernels`] (a table of function pointers);
+//! no `target-cpu` flag is needed. Dimension-order conventions are in `kernels/README.md`.
+
+pub mod matmul;
+pub mod ops;
+pub mod pool;
+
+pub use ftact_quant::WType;
+
+use matmul::{MatmulFn, Variant};
+use pool::ThreadPool;
+
+/// Borrowed weight matrix, row-major [rows = out features n, cols = in features k];
+/// `bytes.len() == rows * cols * wtype.size()`. The bytes may start at any alignment.
+#[derive(Clone, Copy, Debug)]
+pub struct WMat<'a> {
+    pub bytes: &'a [u8],
+    pub wtype: WType,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+/// Borrowed weight vector (norm weights, biases) of `len` elements, any alignment.
+#[derive(Clone, Copy, Debug)]
+pub struct WVec<'a> {
+    pub bytes: &'a [u8],
+    pub wtype: WType,
+    pub len: usize,
+}
+
+impl WVec<'_> {
+    /// Element `i` widened to f32 (scalar; vectors are small next to the matrices).
+    #[inline]
+    pub fn get(&self, i: usize) -> f32 {
+        self.wtype.get(self.bytes, i)
+    }
+}
+
+impl WMat<'_> {
+    /// Widen row `r` into `out` (f32 [cols]); used for the embedding gather, so only the rows
+    /// actually needed are ever converted.
+    pub fn row_into(&self, r: usize, out: &mut [f32]) {
+        debug_assert!(r < self.rows && out.len() >= self.cols);
+        self.wtype.decode_into(self.bytes, r * self.cols, &mut out[..self.cols]);
+    }
+}
+
+/// Raw pointer that may cross threads. Used where several pool tasks write disjoint parts of
+/// one output buffer; each use site documents why the parts are disjoint.
+#[derive(Clone, Copy)]
+pub(crate) struct SyncPtr<T>(pub(crate) *mut T);
+// SAFETY: only ever dereferenced at disjoint offsets per task (see the use sites), and the
+// pool joins all tasks before the borrowed buffer is released.
+unsafe impl<T> Send for SyncPtr<T> {}
+unsafe impl<T> Sync for SyncPtr<T> {}
+impl<T> SyncPtr<T> {
+    /// Accessor (instead of `.0`) so closures capture the whole Sync wrapper, not the raw field.
+    #[inline]
+    pub(crate) fn get(&self) -> *mut T {
+        self.0
+    }
+}
+
+/// Columns of one matmul task are a multiple of this, so every variant's register tile
+/// (4 or 8 W rows; 3 on AVX2 leaves a short tail) divides most chunks.
+const COL_GRANULE: usize = 8;
+
+/// Table of kernel function pointers, resolved once at start-up.
+#[derive(Clone, Copy, Debug)]
+pub struct Kernels {
+    /// Indexed by [`wtype_index`].
+    mm: [Variant; 3],
+}
+
+#[inline]
+fn wtype_index(w: WType) -> usize {
+    match w {
+        WType::F32 => 0,
+        WType::F16 => 1,
+        WType::BF16 => 2,
+    }
+}
+
+const ALL_WTYPES: [WType; 3] = [WType::F32, WType::F16, WType::BF16];
+
+impl Kernels {
+    /// The best variant available on this CPU for each weight type (the last one listed by
+    /// [`matmul::variants`], which orders them scalar first, widest last).
+    pub fn detect() -> Kernels {
+        Kernels { mm: ALL_WTYPES.map(|w| matmul::variants(w).pop().unwrap_or(matmul::scalar_variant(w))) }
+    }
+
+    /// The scalar reference kernels.
+    pub fn scalar() -> Kernels {
+        Kernels { mm: ALL_WTYPES.map(matmul::scalar_variant) }
+    }
+
+    /// E.g. "matmul f32=avx512 bf16=avx512 f16=avx512".
+    pub fn describe(&self) -> String {
+        let name = |w: WType| self.mm[wtype_index(w)].name;
+        format!("matmul f32={} bf16={} f16={}", name(WType::F32), name(WType::BF16), name(WType::F16))
+    }
+
+    /// The matmul leaf this table uses for weights of type `w`.
+    pub fn matmul_variant(&self, w: WType) -> Variant {
+        self.mm[wtype_index(w)]
+    }
+
+    /// y[m, n] = x[m, k] · Wᵀ with W = `w` [n, k]; y is fully overwritten.
+    /// x: f32 [m, k] (k = w.cols), y: f32 [m, n] (n = w.rows).
+    ///
+    /// Work is split into column chunks of W (each thread streams its own slab of the weights,
+    /// which is what matters for the memory-bound m = 1 decode), and additionally into row
+    /// chunks of x when there are too few columns to keep every thread busy.
+    /// Never panics: shapes are debug-asserted; if a buffer is too short in a release build,
+    /// nothing is computed and y is filled with NaN so the error cannot go unnoticed.
+    pub fn matmul(&self, pool: &ThreadPool, x: &[f32], m: usize, w: WMat, y: &mut [f32]) {
+        let (n, k) = (w.rows, w.cols);
+        let ok = x.len() >= m * k && y.len() >= m * n && w.bytes.len() >= n * k * w.wtype.size();
+        debug_assert!(ok, "matmul shapes: x {} (m={m} k={k}) y {} (n={n}) w {} bytes", x.len(), y.len(), w.bytes.len());
+        if !ok {
+            y.iter_mut().for_each(|v| *v = f32::NAN);
+            return;
+        }
+        if m == 0 || n == 0 {
+            return;
+        }
+        let f: MatmulFn = self.mm[wtype_index(w.wtype)].f;
+        let ws = w.wtype.size();
+        let t = pool.n_threads().max(1);
+        let n_chunks = t.min(n.div_ceil(COL_GRANULE)).max(1);
+        // Rows are split only when columns alone cannot feed all threads; 8 rows keep the
+        // widest register tile (6 rows) mostly full.
+        let m_chunks = (t / n_chunks).min(m.div_ceil(8)).max(1);
+        // Balanced column boundaries rounded to the granule: chunk c is [col(c), col(c+1)).
+        let col = |c: usize| if c == n_chunks { n } else { (n * c / n_chunks) / COL_GRANULE * COL_GRANULE };
+        let row = |c: usize| m * c / m_chunks;
+        let xp = SyncPtr(x.as_ptr() as *mut f32);
+        let wp = SyncPtr(w.bytes.as_ptr() as *mut u8);
+        let yp = SyncPtr(y.as_mut_ptr());
+        let task = |task: usize, _thread: usize| {
+            let (cc, rc) = (task % n_chunks, task / n_chunks);
+            let (j0, j1, i0, i1) = (col(cc), col(cc + 1), row(rc), row(rc + 1));
+            if j1 <= j0 || i1 <= i0 {
+                return;
+            }
+            // SAFETY: lengths were checked above; task (cc, rc) writes only y[i0..i1, j0..j1],
+            // and those rectangles are disjoint across tasks.
+            unsafe { f(xp.get().add(i0 * k), i1 - i0, k, wp.get().add(j0 * k * ws), j1 - j0, yp.get().add(i0 * n + j0), n) }
+        };
+        pool.run(n_chunks * m_chunks, &task);
+    }
+}

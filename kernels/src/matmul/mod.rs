@@ -1,0 +1,197 @@
+//! Matrix multiplication y = x · Wᵀ against borrowed weights (f32 / f16 / bf16 bytes, any
+//! alignment), as PyTorch's `F.linear(x, W)` without bias.
+//!
+//! Design: a dot-product micro-kernel that needs no packing. Both x [m, k] and W [n, k] are
+//! contiguous along k, so a register tile of R rows of x × C rows of W keeps R·C vector
+//! accumulators, streams both operands along k with unaligned loads (W widened to f32 in
+//! registers), and reduces each accumulator horizontally once at the end. For large m the
+//! k dimension is blocked (KC) so the x tile stays in L1, and W rows are blocked (NC) so a
+//! W block stays in L2 while all x row tiles pass over it; partial sums over k blocks are
+//! accumulated in y. For m ≤ R there is no reuse to exploit and W is streamed exactly once.
+//! The scalar variant (`scalar.rs`) is the reference all SIMD variants are tested against.
+
+use crate::WType;
+
+mod scalar;
+#[cfg(target_arch = "x86_64")]
+mod x86;
+#[cfg(target_arch = "aarch64")]
+mod neon;
+
+/// Leaf signature shared by every variant: `y[i*ldy + j] = sum_p x[i*k + p] * W[j, p]` for
+/// i < m, j < n. x: f32 [m, k] (row stride k); w: W bytes [n, k] of the variant's weight type,
+/// row stride k elements, any alignment; y: f32 rows of stride `ldy >= n`, only columns < n are
+/// written.
+///
+/// # Safety
+/// The pointers must be valid for those extents; the caller must run the variant only on a
+/// CPU that [`variants`] listed it for.
+pub type MatmulFn = unsafe fn(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize);
+
+/// One implementation of [`MatmulFn`] for one weight type.
+#[derive(Clone, Copy, Debug)]
+pub struct Variant {
+    pub name: &'static str,
+    pub wtype: WType,
+    pub f: MatmulFn,
+}
+
+/// The scalar reference for `wtype`.
+pub fn scalar_variant(wtype: WType) -> Variant {
+    let f: MatmulFn = match wtype {
+        WType::F32 => scalar::matmul_f32,
+        WType::F16 => scalar::matmul_f16,
+        WType::BF16 => scalar::matmul_bf16,
+    };
+    Variant { name: "scalar", wtype, f }
+}
+
+/// All variants this CPU can run for `wtype`, scalar first, widest last.
+pub fn variants(wtype: WType) -> Vec<Variant> {
+    let mut v = vec![scalar_variant(wtype)];
+    #[cfg(target_arch = "x86_64")]
+    x86::push_variants(wtype, &mut v);
+    #[cfg(target_arch = "aarch64")]
+    neon::push_variants(wtype, &mut v);
+    v
+}
+
+/// Weight type as a const-generic tag (const generics cannot take an enum on stable).
+pub(crate) const WT_F32: u8 = 0;
+pub(crate) const WT_F16: u8 = 1;
+pub(crate) const WT_BF16: u8 = 2;
+
+/// Scalar decode of element `i` of a raw weight pointer, for the k tails of the SIMD tiles.
+///
+/// # Safety
+/// `w` must be valid for element `i`.
+#[inline(always)]
+pub(crate) unsafe fn wscalar<const WT: u8>(w: *const u8, i: usize) -> f32 {
+    match WT {
+        WT_F32 => f32::from_bits(u32::from_le(std::ptr::read_unaligned(w.add(4 * i) as *const u32))),
+        WT_F16 => half::f16::from_bits(u16::from_le(std::ptr::read_unaligned(w.add(2 * i) as *const u16))).to_f32(),
+        _ => f32::from_bits((u16::from_le(std::ptr::read_unaligned(w.add(2 * i) as *const u16)) as u32) << 16),
+    }
+}
+
+/// Bytes per weight element of the tag.
+#[inline(always)]
+pub(crate) const fn wsize(wt: u8) -> usize {
+    if wt == WT_F32 {
+        4
+    } else {
+        2
+    }
+}
+
+/// Budget (bytes) of the W block kept in L2 while the x row tiles pass over it.
+pub(crate) const L2_BLOCK: usize = 256 * 1024;
+
+/// Generates, inside an ISA module, the register tile and the blocked driver from the module's
+/// primitives: `V` (vector type), `L` (f32 lanes), `MR`/`NR` (tile rows of x / of W),
+/// `NR1` (W rows of the single-x-row tile used by decode), `KC` (k block for m > MR) and the
+/// `#[target_feature]` functions `zero`, `loadx`, `loadw::<WT>`, `fma`, `hsum`.
+/// Every generated function carries the same `#[target_feature]` so the primitives inline.
+macro_rules! simd_matmul {
+    ($feat:literal) => {
+        /// Register tile: y[i, j] (+)= sum_{p<kc} x[i*ldx + p] * W[j*ldw + p], i < R, j < C.
+        #[target_feature(enable = $feat)]
+        unsafe fn tile<const R: usize, const C: usize, const WT: u8>(
+            x: *const f32, ldx: usize, w: *const u8, ldw: usize, kc: usize, y: *mut f32, ldy: usize, accumulate: bool,
+        ) {
+            let ws = $crate::matmul::wsize(WT);
+            let mut acc = [[zero(); C]; R];
+            let mut p = 0;
+            while p + L <= kc {
+                let mut wv = [zero(); C];
+                for j in 0..C {
+                    wv[j] = loadw::<WT>(w.add((j * ldw + p) * ws));
+                }
+                for i in 0..R {
+                    let xv = loadx(x.add(i * ldx + p));
+                    for j in 0..C {
+                        acc[i][j] = fma(xv, wv[j], acc[i][j]);
+                    }
+                }
+                p += L;
+            }
+            for i in 0..R {
+                for j in 0..C {
+                    let mut s = hsum(acc[i][j]);
+                    // k tail shorter than a vector: scalar, same decode as the reference.
+                    for q in p..kc {
+                        s += *x.add(i * ldx + q) * $crate::matmul::wscalar::<WT>(w, j * ldw + q);
+                    }
+                    let yp = y.add(i * ldy + j);
+                    if accumulate {
+                        *yp += s;
+                    } else {
+                        *yp = s;
+                    }
+                }
+            }
+        }
+
+        /// R rows of x against W rows [j0, j1): full C-wide tiles, then single-row tiles.
+        #[target_feature(enable = $feat)]
+        unsafe fn row_strip<const R: usize, const C: usize, const WT: u8>(
+            x: *const f32, k: usize, w: *const u8, j0: usize, j1: usize, kb: usize, kc: usize,
+            y: *mut f32, ldy: usize, accumulate: bool,
+        ) {
+            let ws = $crate::matmul::wsize(WT);
+            let mut j = j0;
+            while j + C <= j1 {
+                tile::<R, C, WT>(x, k, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
+                j += C;
+            }
+            while j < j1 {
+                tile::<R, 1, WT>(x, k, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
+                j += 1;
+            }
+        }
+
+        /// Blocked driver with the [`MatmulFn`] contract.
+        #[target_feature(enable = $feat)]
+        unsafe fn driver<const WT: u8>(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+            if k == 0 {
+                for i in 0..m {
+                    for j in 0..n {
+                        *y.add(i * ldy + j) = 0.0;
+                    }
+                }
+                return;
+            }
+            let ws = $crate::matmul::wsize(WT);
+            // Few rows: no reuse of W to block for, stream it once with the whole k.
+            let kc_max = if m <= MR { k } else { KC };
+            let mut kb = 0;
+            while kb < k {
+                let kc = kc_max.min(k - kb);
+                let accumulate = kb > 0;
+                let nc = ($crate::matmul::L2_BLOCK / (kc * ws)).max(NR) / NR * NR;
+                let mut jb = 0;
+                while jb < n {
+                    let je = (jb + nc).min(n);
+                    let mut i = 0;
+                    while i < m {
+                        let r = MR.min(m - i);
+                        let xp = x.add(i * k + kb);
+                        let yp = y.add(i * ldy);
+                        match r {
+                            1 => row_strip::<1, NR1, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            2 => row_strip::<2, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            3 => row_strip::<3, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            4 => row_strip::<4, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            5 => row_strip::<5, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            _ => row_strip::<MR, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                        }
+                        i += r;
+                    }
+                    jb = je;
+                }
+                kb += kc;
+            }
+        }
+    };
+}
+pub(crate) use simd_matmul;

@@ -1,0 +1,65 @@
+//! aarch64 NEON matmul variant (4 lanes, 6×4 tile; NEON is part of the aarch64 baseline but
+//! is still detected at run time for uniformity). Same algorithm as the scalar reference, see
+//! `mod.rs`; bf16 widens with `ushll #16`, f16 with `fcvtl` (`vcvt_f32_f16`, stable since
+//! Rust 1.94; the f16→f32 conversion is base ARMv8 and needs no FP16 extension).
+
+use super::{simd_matmul, MatmulFn, Variant, WT_BF16, WT_F16, WT_F32};
+use crate::WType;
+use core::arch::aarch64::*;
+
+pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
+    if std::arch::is_aarch64_feature_detected!("neon") {
+        v.push(Variant { name: "neon", wtype, f: leaf(wtype) });
+    }
+}
+
+type V = float32x4_t;
+const L: usize = 4;
+// 24 accumulators + 4 widened W vectors + 1 x vector of the 32 v registers.
+const MR: usize = 6;
+const NR: usize = 4;
+const NR1: usize = 8;
+const KC: usize = 512;
+
+#[target_feature(enable = "neon")]
+#[inline]
+fn zero() -> V {
+    vdupq_n_f32(0.0)
+}
+#[target_feature(enable = "neon")]
+#[inline]
+unsafe fn loadx(p: *const f32) -> V {
+    // read_unaligned: the pointer is not guaranteed to be 16-byte aligned (ld1 does not care).
+    unsafe { core::ptr::read_unaligned(p as *const float32x4_t) }
+}
+#[target_feature(enable = "neon")]
+#[inline]
+unsafe fn loadw<const WT: u8>(p: *const u8) -> V {
+    unsafe {
+        match WT {
+            WT_F32 => core::ptr::read_unaligned(p as *const float32x4_t),
+            WT_F16 => vcvt_f32_f16(vreinterpret_f16_u16(core::ptr::read_unaligned(p as *const uint16x4_t))),
+            _ => vreinterpretq_f32_u32(vshll_n_u16::<16>(core::ptr::read_unaligned(p as *const uint16x4_t))),
+        }
+    }
+}
+#[target_feature(enable = "neon")]
+#[inline]
+fn fma(a: V, b: V, c: V) -> V {
+    vfmaq_f32(c, a, b)
+}
+#[target_feature(enable = "neon")]
+#[inline]
+fn hsum(v: V) -> f32 {
+    vaddvq_f32(v)
+}
+
+simd_matmul!("neon");
+
+fn leaf(w: WType) -> MatmulFn {
+    match w {
+        WType::F32 => driver::<WT_F32>,
+        WType::F16 => driver::<WT_F16>,
+        WType::BF16 => driver::<WT_BF16>,
+    }
+}

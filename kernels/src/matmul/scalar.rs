@@ -1,0 +1,39 @@
+//! Scalar reference matmul: the plain triple loop, f32 accumulation in k order, weights
+//! decoded with `ftact_quant`'s scalar decoders. Every SIMD variant is tested against it (and
+//! it against an f64 loop). Also the fallback on CPUs without a SIMD variant.
+
+use crate::WType;
+
+/// # Safety
+/// [`super::MatmulFn`] contract.
+unsafe fn matmul_any(wt: WType, x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+    // SAFETY: the caller guarantees these extents.
+    let (x, w) = unsafe { (std::slice::from_raw_parts(x, m * k), std::slice::from_raw_parts(w, n * k * wt.size())) };
+    for i in 0..m {
+        let xr = &x[i * k..(i + 1) * k];
+        for j in 0..n {
+            let mut s = 0.0f32;
+            for (p, &xv) in xr.iter().enumerate() {
+                s += xv * wt.get(w, j * k + p);
+            }
+            // SAFETY: i < m, j < n <= ldy.
+            unsafe { *y.add(i * ldy + j) = s };
+        }
+    }
+}
+
+/// # Safety
+/// [`super::MatmulFn`] contract.
+pub(super) unsafe fn matmul_f32(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+    unsafe { matmul_any(WType::F32, x, m, k, w, n, y, ldy) }
+}
+/// # Safety
+/// [`super::MatmulFn`] contract.
+pub(super) unsafe fn matmul_f16(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+    unsafe { matmul_any(WType::F16, x, m, k, w, n, y, ldy) }
+}
+/// # Safety
+/// [`super::MatmulFn`] contract.
+pub(super) unsafe fn matmul_bf16(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+    unsafe { matmul_any(WType::BF16, x, m, k, w, n, y, ldy) }
+}

@@ -1,0 +1,136 @@
+//! x86-64 matmul variants: AVX2+FMA (8 lanes, 4×3 tile) and AVX-512F (16 lanes, 6×4 tile).
+//! Same algorithm as the scalar reference, see `mod.rs`; bf16 widens by zero-extend + shift
+//! left 16, f16 by F16C `vcvtph2ps`.
+
+use super::{Variant, WT_BF16, WT_F16, WT_F32};
+use crate::WType;
+
+pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
+    // F16C is required for every AVX2 variant (not only f16) because the generated tile code is
+    // shared across weight types; every AVX2 CPU (Intel since Haswell, AMD since Excavator)
+    // has F16C, so nothing is lost.
+    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
+        v.push(Variant { name: "avx2", wtype, f: avx2::leaf(wtype) });
+    }
+    if is_x86_feature_detected!("avx512f") {
+        v.push(Variant { name: "avx512", wtype, f: avx512::leaf(wtype) });
+    }
+}
+
+mod avx2 {
+    use super::super::{simd_matmul, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use crate::WType;
+    use core::arch::x86_64::*;
+
+    type V = __m256;
+    const L: usize = 8;
+    // 12 accumulators + 3 widened W vectors + 1 x vector = the 16 ymm registers.
+    const MR: usize = 4;
+    const NR: usize = 3;
+    const NR1: usize = 8;
+    const KC: usize = 512;
+
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn zero() -> V {
+        _mm256_setzero_ps()
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn loadx(p: *const f32) -> V {
+        unsafe { _mm256_loadu_ps(p) }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn loadw<const WT: u8>(p: *const u8) -> V {
+        unsafe {
+            match WT {
+                WT_F32 => _mm256_loadu_ps(p as *const f32),
+                WT_F16 => _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)),
+                _ => _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(_mm_loadu_si128(p as *const __m128i)))),
+            }
+        }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn fma(a: V, b: V, c: V) -> V {
+        _mm256_fmadd_ps(a, b, c)
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn hsum(v: V) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps::<0b01>(s, s));
+        _mm_cvtss_f32(s)
+    }
+
+    simd_matmul!("avx2,fma,f16c");
+
+    pub(super) fn leaf(w: WType) -> MatmulFn {
+        match w {
+            WType::F32 => driver::<WT_F32>,
+            WType::F16 => driver::<WT_F16>,
+            WType::BF16 => driver::<WT_BF16>,
+        }
+    }
+}
+
+mod avx512 {
+    use super::super::{simd_matmul, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use crate::WType;
+    use core::arch::x86_64::*;
+
+    type V = __m512;
+    const L: usize = 16;
+    // 24 accumulators + 4 widened W vectors + 1 x vector of the 32 zmm registers.
+    const MR: usize = 6;
+    const NR: usize = 4;
+    const NR1: usize = 8;
+    const KC: usize = 1024;
+
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn zero() -> V {
+        _mm512_setzero_ps()
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn loadx(p: *const f32) -> V {
+        unsafe { _mm512_loadu_ps(p) }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn loadw<const WT: u8>(p: *const u8) -> V {
+        unsafe {
+            match WT {
+                WT_F32 => _mm512_loadu_ps(p as *const f32),
+                WT_F16 => _mm512_cvtph_ps(_mm256_loadu_si256(p as *const __m256i)),
+                _ => _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(_mm256_loadu_si256(p as *const __m256i)))),
+            }
+        }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn fma(a: V, b: V, c: V) -> V {
+        _mm512_fmadd_ps(a, b, c)
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn hsum(v: V) -> f32 {
+        _mm512_reduce_add_ps(v)
+    }
+
+    simd_matmul!("avx512f");
+
+    pub(super) fn leaf(w: WType) -> MatmulFn {
+        match w {
+            WType::F32 => driver::<WT_F32>,
+            WType::F16 => driver::<WT_F16>,
+            WType::BF16 => driver::<WT_BF16>,
+        }
+    }
+}
+
+// Silence "unused" on the re-exported tags when a module uses only some of them.
+const _: [u8; 3] = [WT_F32, WT_F16, WT_BF16];

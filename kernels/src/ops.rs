@@ -1,0 +1,289 @@
+//! Elementwise ops, normalization, rotary embedding and attention of the Qwen2.5-VL decoder
+//! (and the activations the ViT and the action model need), following Hugging Face
+//! transformers `qwen2_5_vl` (Qwen2RMSNorm, apply_multimodal_rotary_pos_emb with rotate_half,
+//! eager causal GQA attention) and `activations.py` (GELU erf / tanh).
+//!
+//! Scalar on purpose: these are O(m·d) next to the O(m·d²) matmuls. Loops that matter
+//! (attention dot products) are written with independent partial sums so LLVM vectorizes them
+//! at the baseline ISA. Single-threaded unless noted. Buffers are documented as `dtype [shape]`,
+//! row-major (kernels/README.md).
+
+use crate::pool::ThreadPool;
+use crate::{SyncPtr, WVec};
+
+/// out[r] = x[r] * rsqrt(mean(x[r]^2) + eps) * w for each row of width d = w.len
+/// (HF Qwen2RMSNorm: f32 compute, the weight multiplies the normalized row).
+/// The mean of squares is accumulated in f64: it is one value per row and avoids the
+/// summation-order differences an f32 sum would have against the f64 reference.
+pub fn rmsnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /* f32 [m, d] */) {
+    let d = w.len;
+    if d == 0 {
+        return;
+    }
+    debug_assert!(x.len() % d == 0 && out.len() >= x.len());
+    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+        let ss: f64 = xr.iter().map(|&v| (v as f64) * (v as f64)).sum();
+        let inv = (1.0 / (ss / d as f64 + eps as f64).sqrt()) as f32;
+        for (i, (o, &v)) in or.iter_mut().zip(xr).enumerate() {
+            *o = (v * inv) * w.get(i);
+        }
+    }
+}
+
+/// y[r, :] += b (bias add; rows of width b.len).
+pub fn add_bias(y: &mut [f32] /* f32 [m, n] */, b: WVec) {
+    let n = b.len;
+    if n == 0 {
+        return;
+    }
+    for row in y.chunks_exact_mut(n) {
+        for (i, v) in row.iter_mut().enumerate() {
+            *v += b.get(i);
+        }
+    }
+}
+
+/// inv_freq[i] = 1 / theta^(2i / head_dim), i < head_dim/2, reproducing HF's rounding:
+/// HF builds the exponent in float32 (`torch.arange(0, dim, 2, dtype=torch.int64).float() / dim`)
+/// and keeps inv_freq as a float32 buffer, which the float64 reference later casts to float64.
+/// So: exponent in f32, `1 / theta^e` in f64, rounded to f32, stored widened back to f64.
+pub fn rope_inv_freq(head_dim: usize, theta: f64, inv_freq: &mut [f64] /* f64 [head_dim/2] */) {
+    for (i, f) in inv_freq.iter_mut().take(head_dim / 2).enumerate() {
+        let e = (2 * i) as f32 / head_dim as f32;
+        *f = ((1.0 / theta.powf(e as f64)) as f32) as f64;
+    }
+}
+
+/// Multimodal RoPE (rotate_half convention) in place on x: f32 [m, n_heads, head_dim].
+/// Frequency index i < head_dim/2 belongs to section s (consecutive ranges of lengths
+/// `sections`, summing to head_dim/2) and rotates by pos[s*m + r] (pos: i64 [3, m]) for row r.
+/// This is HF's `apply_multimodal_rotary_pos_emb`: cos/sin of `cat(freqs, freqs)` split by
+/// `mrope_section * 2`, chunk j taken from axis j % 3 — dims i and i + head_dim/2 share a freq.
+/// angle = pos * inv_freq[i] in f64 (the reference precision), cos/sin rounded to f32, and the
+/// rotation itself in f32 as HF does on f32 activations. 1-D RoPE: sections = [head_dim/2, 0, 0].
+pub fn mrope(
+    x: &mut [f32], /* f32 [m, n_heads, head_dim] */
+    m: usize,
+    n_heads: usize,
+    head_dim: usize,
+    pos: &[i64], /* i64 [3, m] */
+    sections: [usize; 3],
+    inv_freq: &[f64], /* f64 [head_dim/2] */
+) {
+    let half = head_dim / 2;
+    debug_assert!(sections.iter().sum::<usize>() == half, "mrope sections {sections:?} must sum to head_dim/2 = {half}");
+    debug_assert!(x.len() >= m * n_heads * head_dim && inv_freq.len() >= half);
+    for r in 0..m {
+        let mut i = 0;
+        for (s, &len) in sections.iter().enumerate() {
+            let p = if len > 0 { pos[s * m + r] as f64 } else { 0.0 };
+            for fi in i..(i + len).min(half) {
+                let a = p * inv_freq[fi];
+                let (sin, cos) = (a.sin() as f32, a.cos() as f32);
+                for h in 0..n_heads {
+                    let base = (r * n_heads + h) * head_dim;
+                    let (x1, x2) = (x[base + fi], x[base + fi + half]);
+                    x[base + fi] = x1 * cos - x2 * sin;
+                    x[base + fi + half] = x2 * cos + x1 * sin;
+                }
+            }
+            i += len;
+        }
+    }
+}
+
+/// gate[i] = silu(gate[i]) * up[i] (SwiGLU; silu(x) = x / (1 + exp(-x))).
+pub fn silu_mul(gate: &mut [f32] /* f32 [len] */, up: &[f32] /* f32 [len] */) {
+    debug_assert!(up.len() >= gate.len());
+    for (g, &u) in gate.iter_mut().zip(up) {
+        *g = *g / (1.0 + (-*g).exp()) * u;
+    }
+}
+
+/// silu(x) = x / (1 + exp(-x)) in place.
+pub fn silu(x: &mut [f32]) {
+    for v in x {
+        *v = *v / (1.0 + (-*v).exp());
+    }
+}
+
+/// sigmoid(x) = 1 / (1 + exp(-x)) in place.
+pub fn sigmoid(x: &mut [f32]) {
+    for v in x {
+        *v = 1.0 / (1.0 + (-*v).exp());
+    }
+}
+
+/// relu(x) = max(x, 0) in place (NaN stays NaN, as torch).
+pub fn relu(x: &mut [f32]) {
+    for v in x {
+        if *v < 0.0 {
+            *v = 0.0;
+        }
+    }
+}
+
+/// GELU, exact form (HF "gelu", torch `approximate='none'`): x·Φ(x) = x/2 · erfc(-x/√2),
+/// computed in f64. Written with erfc so the negative tail keeps its relative accuracy instead
+/// of cancelling in 1 + erf.
+pub fn gelu_erf(x: &mut [f32]) {
+    for v in x {
+        let t = *v as f64;
+        *v = (0.5 * t * erfc(-t * std::f64::consts::FRAC_1_SQRT_2)) as f32;
+    }
+}
+
+/// GELU, tanh approximation (HF "gelu_pytorch_tanh", torch `approximate='tanh'`):
+/// x/2 · (1 + tanh(√(2/π) · (x + 0.044715 x³))), computed in f64.
+pub fn gelu_tanh(x: &mut [f32]) {
+    const C: f64 = 0.797_884_560_802_865_4; // sqrt(2/pi)
+    for v in x {
+        let t = *v as f64;
+        *v = (0.5 * t * (1.0 + (C * (t + 0.044715 * t * t * t)).tanh())) as f32;
+    }
+}
+
+/// erf(x) in f64 (relative error ~1e-15): for |x| < 2.5 the all-positive series
+/// erf(x) = 2/√π · e^{-x²} · Σ 2ⁿ x^{2n+1} / (2n+1)!! (Abramowitz & Stegun 7.1.6; no
+/// cancellation), beyond that 1 − erfc(x) from the continued fraction.
+pub fn erf(x: f64) -> f64 {
+    if x.is_nan() {
+        return x;
+    }
+    let a = x.abs();
+    let r = if a < 2.5 { erf_series(a) } else { 1.0 - erfc_cf(a) };
+    r.copysign(x)
+}
+
+/// erfc(x) = 1 − erf(x) in f64, accurate in relative terms also in the far positive tail.
+pub fn erfc(x: f64) -> f64 {
+    if x.is_nan() {
+        return x;
+    }
+    if x < 0.0 {
+        2.0 - erfc(-x)
+    } else if x < 2.5 {
+        1.0 - erf_series(x)
+    } else {
+        erfc_cf(x)
+    }
+}
+
+/// A&S 7.1.6, x ≥ 0 small: converges in ≤ ~40 terms for x < 2.5.
+fn erf_series(x: f64) -> f64 {
+    let x2 = 2.0 * x * x;
+    let (mut term, mut sum) = (x, x);
+    let mut n = 0.0;
+    while term > 1e-17 * sum {
+        n += 1.0;
+        term *= x2 / (2.0 * n + 1.0);
+        sum += term;
+    }
+    std::f64::consts::FRAC_2_SQRT_PI * (-x * x).exp() * sum
+}
+
+/// Laplace continued fraction erfc(x) = e^{-x²}/√π · 1/(x + (1/2)/(x + 1/(x + (3/2)/(x + …)))),
+/// x ≥ 2.5, evaluated bottom-up; 40 levels give full f64 precision there.
+fn erfc_cf(x: f64) -> f64 {
+    let mut f = x;
+    for n in (1..=40).rev() {
+        f = x + (n as f64 * 0.5) / f;
+    }
+    (-x * x).exp() / (std::f64::consts::PI.sqrt() * f)
+}
+
+/// Numerically stable softmax in place (max-subtracted). An empty slice is left alone.
+pub fn softmax(x: &mut [f32]) {
+    let mx = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0.0f32;
+    for v in x.iter_mut() {
+        *v = (*v - mx).exp();
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    for v in x.iter_mut() {
+        *v *= inv;
+    }
+}
+
+/// Dot product with 8 independent partial sums (vectorizable without fast-math).
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
+}
+
+/// Causal GQA attention of m query rows over one layer's KV cache, parallel over (head, row)
+/// on the pool (HF eager attention: softmax(q·kᵀ·scale) · v, scale = 1/√head_dim, f32).
+/// q: f32 [m, n_heads, head_dim] (already RoPE'd); k_cache, v_cache: f32 [kv_heads, cap, head_dim];
+/// query row r sits at cache position start + r and attends to positions 0..=start+r.
+/// Head h uses kv head h / (n_heads / kv_heads). scores: scratch f32 [pool.n_threads(), cap].
+/// out: f32 [m, n_heads * head_dim].
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    pool: &ThreadPool,
+    q: &[f32],
+    m: usize,
+    n_heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+    k_cache: &[f32],
+    v_cache: &[f32],
+    cap: usize,
+    start: usize,
+    scores: &mut [f32],
+    out: &mut [f32],
+) {
+    if m == 0 || n_heads == 0 {
+        return;
+    }
+    // Hard checks: the tasks below write through raw pointers, so these guard memory safety.
+    assert!(kv_heads > 0 && n_heads % kv_heads == 0, "attention: n_heads {n_heads} not a multiple of kv_heads {kv_heads}");
+    assert!(start + m <= cap, "attention: rows up to position {} exceed cache capacity {cap}", start + m);
+    assert!(q.len() >= m * n_heads * head_dim && out.len() >= m * n_heads * head_dim);
+    assert!(k_cache.len() >= kv_heads * cap * head_dim && v_cache.len() >= kv_heads * cap * head_dim);
+    assert!(scores.len() >= pool.n_threads() * cap, "attention: scores scratch must be [n_threads, cap]");
+    let group = n_heads / kv_heads;
+    let scale = 1.0 / (head_dim as f32).sqrt();
+    let sp = SyncPtr(scores.as_mut_ptr());
+    let op = SyncPtr(out.as_mut_ptr());
+    // Head-major task order: consecutive tasks share a KV head, which stays in cache.
+    let task = |t: usize, thread: usize| {
+        let (h, r) = (t / m, t % m);
+        let kvh = h / group;
+        let len = start + r + 1;
+        // SAFETY: row `thread` of the scratch is used by one thread at a time (a thread runs one
+        // task at a time), and out[r, h, :] belongs to exactly one task; bounds checked above.
+        let (s, o) = unsafe {
+            (
+                std::slice::from_raw_parts_mut(sp.get().add(thread * cap), len),
+                std::slice::from_raw_parts_mut(op.get().add((r * n_heads + h) * head_dim), head_dim),
+            )
+        };
+        let qr = &q[(r * n_heads + h) * head_dim..][..head_dim];
+        let kb = &k_cache[kvh * cap * head_dim..];
+        let vb = &v_cache[kvh * cap * head_dim..];
+        for (p, sv) in s.iter_mut().enumerate() {
+            *sv = dot(qr, &kb[p * head_dim..][..head_dim]) * scale;
+        }
+        softmax(s);
+        o.iter_mut().for_each(|v| *v = 0.0);
+        for (p, &pw) in s.iter().enumerate() {
+            for (ov, &vv) in o.iter_mut().zip(&vb[p * head_dim..][..head_dim]) {
+                *ov += pw * vv;
+            }
+        }
+    };
+    pool.run(n_heads * m, &task);
+}

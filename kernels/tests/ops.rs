@@ -1,0 +1,233 @@
+//! ops against straightforward f64 implementations of the Hugging Face formulas.
+
+mod common;
+use common::Rng;
+use ftact_kernels::ops;
+use ftact_kernels::pool::ThreadPool;
+use ftact_kernels::{WType, WVec};
+use ftact_quant::encode_all;
+
+fn close(got: f32, want: f64, rel: f64, abs: f64) -> bool {
+    got.is_finite() && (got as f64 - want).abs() <= abs + rel * want.abs()
+}
+
+#[test]
+fn rmsnorm_matches_f64() {
+    let mut rng = Rng(3);
+    for wt in [WType::F32, WType::BF16, WType::F16] {
+        let (m, d) = (5usize, 67usize);
+        let x: Vec<f32> = rng.vec(m * d).iter().map(|v| v * 3.0).collect();
+        let wv = rng.vec(d);
+        let mut wb = vec![0u8; 1];
+        encode_all(wt, &wv, &mut wb);
+        let w = WVec { bytes: &wb[1..], wtype: wt, len: d };
+        let eps = 1e-6f32;
+        let mut out = vec![0.0f32; m * d];
+        ops::rmsnorm(&x, w, eps, &mut out);
+        for r in 0..m {
+            let ms: f64 = x[r * d..(r + 1) * d].iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / d as f64;
+            let inv = 1.0 / (ms + eps as f64).sqrt();
+            for i in 0..d {
+                let want = x[r * d + i] as f64 * inv * w.get(i) as f64;
+                assert!(close(out[r * d + i], want, 1e-6, 1e-7), "{wt} [{r},{i}] {} vs {want}", out[r * d + i]);
+            }
+        }
+    }
+}
+
+#[test]
+fn add_bias_and_activations() {
+    let b = [1.0f32, -2.0, 0.5];
+    let mut bb = Vec::new();
+    encode_all(WType::BF16, &b, &mut bb);
+    let mut y = vec![0.0f32, 1.0, 2.0, 3.0, 4.0, 5.0];
+    ops::add_bias(&mut y, WVec { bytes: &bb, wtype: WType::BF16, len: 3 });
+    assert_eq!(y, vec![1.0, -1.0, 2.5, 4.0, 2.0, 5.5]);
+
+    let xs: Vec<f32> = (-40..=40).map(|i| i as f32 * 0.37).collect();
+    let (mut a, mut s, mut r, mut g) = (xs.clone(), xs.clone(), xs.clone(), xs.clone());
+    let up: Vec<f32> = xs.iter().map(|v| 0.5 - v * 0.1).collect();
+    ops::silu(&mut a);
+    ops::sigmoid(&mut s);
+    ops::relu(&mut r);
+    ops::silu_mul(&mut g, &up);
+    for i in 0..xs.len() {
+        let x = xs[i] as f64;
+        let sig = 1.0 / (1.0 + (-x).exp());
+        assert!(close(a[i], x * sig, 1e-6, 1e-7), "silu({x})");
+        assert!(close(s[i], sig, 1e-6, 1e-7), "sigmoid({x})");
+        assert_eq!(r[i], xs[i].max(0.0));
+        assert!(close(g[i], x * sig * up[i] as f64, 1e-6, 1e-7), "silu_mul({x})");
+    }
+}
+
+/// erf by its Maclaurin series (alternating), summed in f64 with enough terms; accurate to
+/// ~1e-14 for |z| <= 3 (the largest term is ~1e3 there).
+fn erf_taylor(z: f64) -> f64 {
+    let mut sum = 0.0;
+    let mut pow = z; // z^(2n+1) / n!
+    for n in 0..200 {
+        let t = pow / (2 * n + 1) as f64;
+        sum += if n % 2 == 0 { t } else { -t };
+        pow *= z * z / (n + 1) as f64;
+    }
+    sum * 2.0 / std::f64::consts::PI.sqrt()
+}
+
+#[test]
+fn erf_and_gelu() {
+    // Documented values (e.g. Abramowitz & Stegun table 7.1; match Python math.erf/erfc).
+    for &(z, e) in &[(0.5, 0.5204998778130465), (1.0, 0.8427007929497149), (2.0, 0.9953222650189527)] {
+        assert!((ops::erf(z) - e).abs() < 1e-15, "erf({z}) = {}", ops::erf(z));
+        assert!((ops::erf(-z) + e).abs() < 1e-15);
+    }
+    for &(z, e) in &[(3.0, 2.2090496998585438e-05), (5.0, 1.5374597944280351e-12)] {
+        assert!(((ops::erfc(z) - e) / e).abs() < 1e-13, "erfc({z}) = {}", ops::erfc(z));
+    }
+    for i in -300..=300 {
+        let z = i as f64 * 0.01;
+        let t = erf_taylor(z);
+        assert!((ops::erf(z) - t).abs() < 1e-13, "erf({z}): {} vs series {t}", ops::erf(z));
+    }
+    // GELU against the erf identity, and the tanh form against its formula.
+    let xs: Vec<f32> = (-120..=120).map(|i| i as f32 * 0.05).collect();
+    let (mut ge, mut gt) = (xs.clone(), xs.clone());
+    ops::gelu_erf(&mut ge);
+    ops::gelu_tanh(&mut gt);
+    for i in 0..xs.len() {
+        let x = xs[i] as f64;
+        let z = x / 2f64.sqrt();
+        let want = if z.abs() <= 3.0 { 0.5 * x * (1.0 + erf_taylor(z)) } else { 0.5 * x * ops::erfc(-z) };
+        assert!(close(ge[i], want, 2e-7, 1e-12), "gelu_erf({x}) = {} want {want}", ge[i]);
+        let c = (2.0 / std::f64::consts::PI).sqrt();
+        let wt = 0.5 * x * (1.0 + (c * (x + 0.044715 * x * x * x)).tanh());
+        assert!(close(gt[i], wt, 2e-7, 1e-12), "gelu_tanh({x})");
+    }
+    let mut v = [0.0f32, 1.0, -1.0];
+    ops::gelu_erf(&mut v);
+    assert!((v[1] - 0.841_344_74).abs() < 1e-7 && (v[2] + 0.158_655_25).abs() < 1e-7, "{v:?}");
+}
+
+#[test]
+fn softmax_stable() {
+    let mut x = vec![1000.0f32, 1001.0, 999.0, -1e30];
+    ops::softmax(&mut x);
+    let e = [(-1.0f64).exp(), 1.0, (-2.0f64).exp(), 0.0];
+    let s: f64 = e.iter().sum();
+    for i in 0..4 {
+        assert!(close(x[i], e[i] / s, 1e-6, 1e-9), "{x:?}");
+    }
+    let mut one = [5.0f32];
+    ops::softmax(&mut one);
+    assert_eq!(one, [1.0]);
+}
+
+#[test]
+fn rope_inv_freq_like_hf() {
+    let mut f = vec![0.0f64; 64];
+    ops::rope_inv_freq(128, 1_000_000.0, &mut f);
+    assert_eq!(f[0], 1.0);
+    for i in 0..64 {
+        let e = (2 * i) as f32 / 128.0;
+        let want = (1.0 / 1_000_000f64.powf(e as f64)) as f32 as f64;
+        assert_eq!(f[i], want);
+        assert_eq!(f[i] as f32 as f64, f[i], "stored value must be an f32");
+    }
+    assert!((f[1] - 1.0 / 1e6f64.powf(1.0 / 64.0)).abs() < 1e-7);
+}
+
+/// HF apply_multimodal_rotary_pos_emb in f64: cos/sin of cat(freqs, freqs), split by
+/// mrope_section * 2, chunk j from axis j % 3; q*cos + rotate_half(q)*sin.
+fn mrope_ref(x: &[f32], m: usize, nh: usize, hd: usize, pos: &[i64], sec: [usize; 3], inv: &[f64]) -> Vec<f64> {
+    let half = hd / 2;
+    let mut axis_of = Vec::new();
+    for rep in 0..2 {
+        let _ = rep;
+        for (s, &len) in sec.iter().enumerate() {
+            axis_of.extend(std::iter::repeat(s).take(len));
+        }
+    }
+    assert_eq!(axis_of.len(), hd);
+    let mut out = vec![0.0; x.len()];
+    for r in 0..m {
+        for h in 0..nh {
+            let b = (r * nh + h) * hd;
+            for d in 0..hd {
+                let a = axis_of[d];
+                let ang = pos[a * m + r] as f64 * inv[d % half];
+                let rot = if d < half { -(x[b + d + half] as f64) } else { x[b + d - half] as f64 };
+                out[b + d] = x[b + d] as f64 * ang.cos() + rot * ang.sin();
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn mrope_matches_hf_formula() {
+    let mut rng = Rng(11);
+    for &(hd, sec) in &[(16usize, [2usize, 3, 3]), (128, [16, 24, 24]), (8, [4, 0, 0]), (12, [0, 6, 0])] {
+        let (m, nh) = (7usize, 3usize);
+        let mut inv = vec![0.0f64; hd / 2];
+        ops::rope_inv_freq(hd, 10000.0, &mut inv);
+        let pos: Vec<i64> = (0..3 * m).map(|i| ((i * 37) % 500) as i64 + (i / m) as i64 * 3).collect();
+        let x = rng.vec(m * nh * hd);
+        let want = mrope_ref(&x, m, nh, hd, &pos, sec, &inv);
+        let mut got = x.clone();
+        ops::mrope(&mut got, m, nh, hd, &pos, sec, &inv);
+        for i in 0..got.len() {
+            assert!((got[i] as f64 - want[i]).abs() < 1e-6, "hd={hd} sec={sec:?} [{i}] {} vs {}", got[i], want[i]);
+        }
+    }
+}
+
+fn attention_ref(q: &[f32], m: usize, nh: usize, kvh: usize, hd: usize, kc: &[f32], vc: &[f32], cap: usize, start: usize) -> Vec<f64> {
+    let g = nh / kvh;
+    let mut out = vec![0.0; m * nh * hd];
+    for r in 0..m {
+        for h in 0..nh {
+            let kv = h / g;
+            let len = start + r + 1;
+            let qr = &q[(r * nh + h) * hd..][..hd];
+            let s: Vec<f64> = (0..len)
+                .map(|p| (0..hd).map(|d| qr[d] as f64 * kc[(kv * cap + p) * hd + d] as f64).sum::<f64>() / (hd as f64).sqrt())
+                .collect();
+            let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = s.iter().map(|v| (v - mx).exp()).collect();
+            let z: f64 = e.iter().sum();
+            for d in 0..hd {
+                out[(r * nh + h) * hd + d] = (0..len).map(|p| e[p] / z * vc[(kv * cap + p) * hd + d] as f64).sum();
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn attention_matches_naive_gqa() {
+    let mut rng = Rng(99);
+    for &(nh, kvh) in &[(4usize, 4usize), (4, 2), (6, 2), (14, 2), (7, 1)] {
+        for &hd in &[16usize, 13] {
+            for &(m, start) in &[(1usize, 0usize), (1, 9), (5, 0), (3, 4), (8, 20)] {
+                let cap = 32;
+                let q: Vec<f32> = rng.vec(m * nh * hd).iter().map(|v| v * 2.0).collect();
+                let kc: Vec<f32> = rng.vec(kvh * cap * hd).iter().map(|v| v * 2.0).collect();
+                let vc = rng.vec(kvh * cap * hd);
+                let want = attention_ref(&q, m, nh, kvh, hd, &kc, &vc, cap, start);
+                for t in [1usize, 3] {
+                    let pool = ThreadPool::new(t);
+                    let mut scores = vec![0.0f32; t * cap];
+                    let mut out = vec![f32::NAN; m * nh * hd];
+                    ops::attention(&pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scores, &mut out);
+                    for i in 0..out.len() {
+                        assert!(
+                            close(out[i], want[i], 1e-5, 1e-6),
+                            "nh={nh} kvh={kvh} hd={hd} m={m} start={start} t={t} [{i}] {} vs {}",
+                            out[i], want[i]
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,676 @@
+//! `Config`: config.json (Hugging Face Qwen2.5-VL, 4.x Hub style or 5.x style) and ftact.json
+//! (DESIGN §2), parsed once when a model opens.
+//!
+//! config.json: text keys come from `text_config` when it exists, else from the top level; a key
+//! present in both places with different values is an error (a checkpoint edited in one place
+//! only would otherwise run with the other). Rope settings come from `rope_parameters` (5.x),
+//! else from `rope_scaling` + `rope_theta` (4.x). ftact.json is strict: every field of the
+//! DESIGN §2 table is read and anything else is refused.
+
+use serde_json::{Map, Value};
+
+use crate::error::{ModelError, Result};
+
+const CFG: &str = "config.json";
+const FT: &str = "ftact.json";
+
+/// The Qwen2.5 text decoder's shape.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TextConfig {
+    pub hidden: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub ffn: usize,
+    pub vocab: usize,
+    pub rms_eps: f32,
+    pub rope_theta: f64,
+    /// frequency-index sections for the t, h, w axes; sums to head_dim / 2
+    pub mrope_section: [usize; 3],
+}
+
+/// The Qwen2.5-VL vision tower's shape.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VisionConfig {
+    pub depth: usize,
+    pub hidden: usize,
+    pub heads: usize,
+    pub ffn: usize,
+    pub in_chans: usize,
+    pub out_hidden: usize,
+    pub patch: usize,
+    pub merge: usize,
+    pub temporal_patch: usize,
+    pub window: usize,
+    pub fullatt_blocks: Vec<usize>,
+    pub tokens_per_second: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SpecialTokens {
+    pub image: i64,
+    pub video: i64,
+    pub vision_start: i64,
+    pub vision_end: i64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    GeluErf,
+    Silu,
+    Relu,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WaypointOutput {
+    Sigmoid,
+    Identity,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlanConfig {
+    pub latent_steps: usize,
+    pub spatial_tokens: usize,
+    pub bridge_token_ids: Vec<i64>,
+    pub waypoint_hidden: usize,
+    pub waypoint_activation: Activation,
+    pub waypoint_output: WaypointOutput,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormKind {
+    Rms,
+    TimmVar,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SamplerKind {
+    DpmSolverPP,
+    Ddim,
+    FlowEuler,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BetaSchedule {
+    SquaredCosCapV2,
+    Linear,
+    ScaledLinear,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Prediction {
+    Sample,
+    Epsilon,
+    Velocity,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SamplerConfig {
+    pub kind: SamplerKind,
+    pub steps: usize,
+    pub train_timesteps: usize,
+    pub beta_schedule: BetaSchedule,
+    pub prediction: Prediction,
+    pub clip_sample: bool,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionConfig {
+    pub hidden: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub norm: NormKind,
+    pub norm_eps: f32,
+    pub ctrl_freq: f32,
+    pub sampler: SamplerConfig,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct QuantConfig {
+    pub format: String,
+    /// every other field of the section, kept for the quant crate to interpret
+    pub rest: Map<String, Value>,
+}
+
+/// ftact.json.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FtactConfig {
+    pub image_height: usize,
+    pub image_width: usize,
+    /// token ids; -1 = an image block, -2 = the instruction
+    pub template: Vec<i64>,
+    pub max_instruction_tokens: usize,
+    pub plan: PlanConfig,
+    pub action: Option<ActionConfig>,
+    pub quant: Option<QuantConfig>,
+}
+
+/// Everything parsed from a model directory's two JSON files.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Config {
+    pub text: TextConfig,
+    pub vision: VisionConfig,
+    pub tokens: SpecialTokens,
+    pub ftact: FtactConfig,
+}
+
+impl Config {
+    pub fn parse(config_json: &str, ftact_json: &str) -> Result<Config> {
+        let cfg: Value = serde_json::from_str(config_json).map_err(|e| ModelError::config(CFG, "(file)", format!("not valid JSON: {e}")))?;
+        let cfg = cfg.as_object().ok_or_else(|| ModelError::config(CFG, "(file)", "not a JSON object"))?;
+        let (text, tokens) = parse_text(cfg)?;
+        let vision = parse_vision(cfg)?;
+        let ft: Value = serde_json::from_str(ftact_json).map_err(|e| ModelError::config(FT, "(file)", format!("not valid JSON: {e}")))?;
+        let ftact = parse_ftact(&ft)?;
+        let c = Config { text, vision, tokens, ftact };
+        c.check()?;
+        Ok(c)
+    }
+
+    /// Rules that span the two files.
+    fn check(&self) -> Result<()> {
+        let t = &self.text;
+        let f = &self.ftact;
+        let vocab = t.vocab as i64;
+        let special = [self.tokens.image, self.tokens.video, self.tokens.vision_start, self.tokens.vision_end];
+        for (i, &id) in f.template.iter().enumerate() {
+            if id >= 0 && (id >= vocab || special.contains(&id)) {
+                return Err(ModelError::config(
+                    FT,
+                    format!("prompt.template[{i}]"),
+                    if id >= vocab {
+                        format!("token id {id} is not below vocab_size {vocab}")
+                    } else {
+                        format!("token id {id} is an image/video/vision_start/vision_end id, which only image blocks (-1) may produce")
+                    },
+                ));
+            }
+        }
+        for (i, &id) in f.plan.bridge_token_ids.iter().enumerate() {
+            if id < 0 || id >= vocab {
+                return Err(ModelError::config(FT, format!("plan.bridge_token_ids[{i}]"), format!("token id {id} is not in [0, {vocab})")));
+            }
+        }
+        if let Some(a) = &f.action {
+            if a.depth > t.layers {
+                return Err(ModelError::config(
+                    FT,
+                    "action.depth",
+                    format!("{} is more than the VLM's {} layers (plan KV comes from VLM layers 0..depth-1)", a.depth, t.layers),
+                ));
+            }
+        }
+        if self.vision.out_hidden != t.hidden {
+            return Err(ModelError::config(
+                CFG,
+                "vision_config.out_hidden_size",
+                format!("expected the text hidden_size {}, found {}", t.hidden, self.vision.out_hidden),
+            ));
+        }
+        let unit = self.vision.patch * self.vision.merge;
+        for (name, v) in [("image.height", f.image_height), ("image.width", f.image_width)] {
+            if v % unit != 0 {
+                return Err(ModelError::config(FT, name, format!("{v} is not a multiple of patch_size x spatial_merge_size = {unit}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Image tokens one frame produces: (H/patch/merge) * (W/patch/merge).
+    pub fn tokens_per_image(&self) -> usize {
+        let u = self.vision.patch * self.vision.merge;
+        (self.ftact.image_height / u) * (self.ftact.image_width / u)
+    }
+
+    /// Number of images one prompt holds (the -1 entries of the template).
+    pub fn n_images(&self) -> usize {
+        self.ftact.template.iter().filter(|&&t| t == -1).count()
+    }
+
+    /// The longest prompt: template text + max instruction + every image block.
+    pub fn max_prompt_len(&self) -> usize {
+        let f = &self.ftact;
+        let text = f.template.iter().filter(|&&t| t >= 0).count();
+        text + f.max_instruction_tokens + self.n_images() * (self.tokens_per_image() + 2)
+    }
+
+    /// Tokens fed after the prompt: the M latent steps, the bridge tokens and the K spatial tokens.
+    pub fn plan_tokens(&self) -> usize {
+        let p = &self.ftact.plan;
+        p.latent_steps + p.bridge_token_ids.len() + p.spatial_tokens
+    }
+
+    /// KV cache capacity: every position one step can write.
+    pub fn max_seq(&self) -> usize {
+        self.max_prompt_len() + self.plan_tokens()
+    }
+}
+
+// ---- config.json ----------------------------------------------------------------------------
+
+/// Looks a text key up in `text_config` and at the top level, refusing disagreement.
+fn text_key<'a>(cfg: &'a Map<String, Value>, key: &str) -> Result<Option<&'a Value>> {
+    let nested = cfg.get("text_config").and_then(Value::as_object).and_then(|t| t.get(key));
+    let top = cfg.get(key);
+    match (nested, top) {
+        (Some(a), Some(b)) if !json_eq(a, b) => Err(ModelError::config(
+            CFG,
+            key,
+            format!("given twice with different values: text_config.{key} = {a}, top-level {key} = {b}"),
+        )),
+        (Some(a), _) => Ok(Some(a)),
+        (None, b) => Ok(b),
+    }
+}
+
+/// Numbers compare by value (1e6 and 1000000.0 are one value).
+fn json_eq(a: &Value, b: &Value) -> bool {
+    match (a.as_f64(), b.as_f64()) {
+        (Some(x), Some(y)) => x == y,
+        _ => a == b,
+    }
+}
+
+fn want_usize(file: &'static str, field: &str, v: Option<&Value>) -> Result<usize> {
+    let v = v.ok_or_else(|| ModelError::config(file, field, "missing"))?;
+    v.as_u64()
+        .and_then(|x| usize::try_from(x).ok())
+        .ok_or_else(|| ModelError::config(file, field, format!("expected a non-negative integer, found {v}")))
+}
+
+fn want_pos(file: &'static str, field: &str, v: Option<&Value>) -> Result<usize> {
+    let n = want_usize(file, field, v)?;
+    if n == 0 {
+        return Err(ModelError::config(file, field, "expected an integer >= 1, found 0"));
+    }
+    Ok(n)
+}
+
+fn want_f64(file: &'static str, field: &str, v: Option<&Value>) -> Result<f64> {
+    let v = v.ok_or_else(|| ModelError::config(file, field, "missing"))?;
+    v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| ModelError::config(file, field, format!("expected a finite number, found {v}")))
+}
+
+fn want_i64(file: &'static str, field: &str, v: &Value) -> Result<i64> {
+    v.as_i64().ok_or_else(|| ModelError::config(file, field, format!("expected an integer, found {v}")))
+}
+
+#[allow(dead_code)]
+fn want_str<'a>(file: &'static str, field: &str, v: Option<&'a Value>) -> Result<&'a str> {
+    let v = v.ok_or_else(|| ModelError::config(file, field, "missing"))?;
+    v.as_str().ok_or_else(|| ModelError::config(file, field, format!("expected a string, found {v}")))
+}
+
+fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
+    let u = |k: &str| -> Result<usize> { want_pos(CFG, k, text_key(cfg, k)?) };
+    let hidden = u("hidden_size")?;
+    let layers = u("num_hidden_layers")?;
+    let heads = u("num_attention_heads")?;
+    let kv_heads = u("num_key_value_heads")?;
+    let ffn = u("intermediate_size")?;
+    let vocab = u("vocab_size")?;
+    let rms_eps = want_f64(CFG, "rms_norm_eps", text_key(cfg, "rms_norm_eps")?)?;
+    if let Some(act) = text_key(cfg, "hidden_act")? {
+        if act.as_str() != Some("silu") {
+            return Err(ModelError::config(CFG, "hidden_act", format!("only `silu` (Qwen2.5) is supported, found {act}")));
+        }
+    }
+    if hidden % heads != 0 {
+        return Err(ModelError::config(CFG, "num_attention_heads", format!("{heads} does not divide hidden_size {hidden}")));
+    }
+    let head_dim = hidden / heads;
+    if let Some(hd) = text_key(cfg, "head_dim")? {
+        if !hd.is_null() && hd.as_u64() != Some(head_dim as u64) {
+            return Err(ModelError::config(CFG, "head_dim", format!("expected hidden_size / num_attention_heads = {head_dim}, found {hd}")));
+        }
+    }
+    if heads % kv_heads != 0 {
+        return Err(ModelError::config(CFG, "num_key_value_heads", format!("{kv_heads} does not divide num_attention_heads {heads}")));
+    }
+    if head_dim % 2 != 0 {
+        return Err(ModelError::config(CFG, "hidden_size", format!("head_dim {head_dim} must be even for rotary embeddings")));
+    }
+    // Rope: rope_parameters (5.x) else rope_scaling + rope_theta (4.x).
+    let (rope_field, rope) = match text_key(cfg, "rope_parameters")? {
+        Some(r) if !r.is_null() => ("rope_parameters", r),
+        _ => match text_key(cfg, "rope_scaling")? {
+            Some(r) if !r.is_null() => ("rope_scaling", r),
+            _ => return Err(ModelError::config(CFG, "rope_scaling", "missing: neither rope_parameters nor rope_scaling gives mrope_section")),
+        },
+    };
+    let rope = rope.as_object().ok_or_else(|| ModelError::config(CFG, rope_field, "expected an object"))?;
+    for k in ["type", "rope_type"] {
+        if let Some(t) = rope.get(k) {
+            let t = t.as_str().unwrap_or("");
+            if t != "mrope" && t != "default" {
+                return Err(ModelError::config(CFG, format!("{rope_field}.{k}"), format!("only mrope/default rotary embeddings are supported, found `{t}`")));
+            }
+        }
+    }
+    let theta_field = format!("{rope_field}.rope_theta");
+    let rope_theta = match (rope.get("rope_theta"), text_key(cfg, "rope_theta")?) {
+        (Some(a), Some(b)) if !json_eq(a, b) => {
+            return Err(ModelError::config(CFG, "rope_theta", format!("given twice with different values: {rope_field}.rope_theta = {a}, rope_theta = {b}")))
+        }
+        (Some(a), _) => want_f64(CFG, &theta_field, Some(a))?,
+        (None, b) => want_f64(CFG, "rope_theta", b)?,
+    };
+    if rope_theta <= 0.0 {
+        return Err(ModelError::config(CFG, "rope_theta", format!("expected > 0, found {rope_theta}")));
+    }
+    let sec_field = format!("{rope_field}.mrope_section");
+    let sec = rope
+        .get("mrope_section")
+        .and_then(Value::as_array)
+        .ok_or_else(|| ModelError::config(CFG, sec_field.clone(), "missing or not a list"))?;
+    let sec: Vec<usize> = sec.iter().map(|v| v.as_u64().map(|x| x as usize)).collect::<Option<_>>().unwrap_or_default();
+    if sec.len() != 3 || sec.iter().sum::<usize>() != head_dim / 2 {
+        return Err(ModelError::config(CFG, sec_field, format!("expected 3 integers summing to head_dim/2 = {}, found {sec:?}", head_dim / 2)));
+    }
+    let tok = |k: &str| -> Result<i64> {
+        let v = text_key(cfg, k)?.ok_or_else(|| ModelError::config(CFG, k, "missing"))?;
+        want_i64(CFG, k, v)
+    };
+    let tokens = SpecialTokens {
+        image: tok("image_token_id")?,
+        video: tok("video_token_id")?,
+        vision_start: tok("vision_start_token_id")?,
+        vision_end: tok("vision_end_token_id")?,
+    };
+    for (k, id) in [("image_token_id", tokens.image), ("vision_start_token_id", tokens.vision_start), ("vision_end_token_id", tokens.vision_end)] {
+        if id < 0 || id >= vocab as i64 {
+            return Err(ModelError::config(CFG, k, format!("token id {id} is not in [0, vocab_size {vocab})")));
+        }
+    }
+    Ok((
+        TextConfig {
+            hidden,
+            layers,
+            heads,
+            kv_heads,
+            head_dim,
+            ffn,
+            vocab,
+            rms_eps: rms_eps as f32,
+            rope_theta,
+            mrope_section: [sec[0], sec[1], sec[2]],
+        },
+        tokens,
+    ))
+}
+
+fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
+    let v = cfg
+        .get("vision_config")
+        .and_then(Value::as_object)
+        .ok_or_else(|| ModelError::config(CFG, "vision_config", "missing or not an object"))?;
+    let f = |k: &str| format!("vision_config.{k}");
+    let u = |k: &str| -> Result<usize> { want_pos(CFG, &f(k), v.get(k)) };
+    let in_chans = match (v.get("in_chans"), v.get("in_channels")) {
+        (Some(a), _) => want_pos(CFG, &f("in_chans"), Some(a))?,
+        (None, Some(b)) => want_pos(CFG, &f("in_channels"), Some(b))?,
+        (None, None) => 3,
+    };
+    if in_chans != 3 {
+        return Err(ModelError::config(CFG, f("in_chans"), format!("expected 3 (RGB), found {in_chans}")));
+    }
+    if let Some(act) = v.get("hidden_act") {
+        if act.as_str() != Some("silu") {
+            return Err(ModelError::config(CFG, f("hidden_act"), format!("only `silu` is supported, found {act}")));
+        }
+    }
+    let depth = u("depth")?;
+    let full = v
+        .get("fullatt_block_indexes")
+        .and_then(Value::as_array)
+        .ok_or_else(|| ModelError::config(CFG, f("fullatt_block_indexes"), "missing or not a list"))?;
+    let mut fullatt_blocks = Vec::with_capacity(full.len());
+    for (i, b) in full.iter().enumerate() {
+        let b = b.as_u64().map(|x| x as usize).filter(|&x| x < depth).ok_or_else(|| {
+            ModelError::config(CFG, format!("vision_config.fullatt_block_indexes[{i}]"), format!("expected a block index < depth {depth}, found {b}"))
+        })?;
+        fullatt_blocks.push(b);
+    }
+    let hidden = u("hidden_size")?;
+    let heads = u("num_heads")?;
+    if hidden % heads != 0 || (hidden / heads) % 4 != 0 {
+        return Err(ModelError::config(CFG, f("num_heads"), format!("hidden_size {hidden} / num_heads {heads} must be a multiple of 4 (2-D rotary)")));
+    }
+    let patch = u("patch_size")?;
+    if let Some(sp) = v.get("spatial_patch_size") {
+        if sp.as_u64() != Some(patch as u64) {
+            return Err(ModelError::config(CFG, f("spatial_patch_size"), format!("expected patch_size {patch}, found {sp}")));
+        }
+    }
+    let merge = u("spatial_merge_size")?;
+    let window = u("window_size")?;
+    if window % (patch * merge) != 0 {
+        return Err(ModelError::config(CFG, f("window_size"), format!("{window} is not a multiple of patch_size x spatial_merge_size = {}", patch * merge)));
+    }
+    Ok(VisionConfig {
+        depth,
+        hidden,
+        heads,
+        ffn: u("intermediate_size")?,
+        in_chans,
+        out_hidden: u("out_hidden_size")?,
+        patch,
+        merge,
+        temporal_patch: u("temporal_patch_size")?,
+        window,
+        fullatt_blocks,
+        tokens_per_second: v.get("tokens_per_second").and_then(Value::as_f64).unwrap_or(2.0),
+    })
+}
+
+// ---- ftact.json -----------------------------------------------------------------------------
+
+/// A strict view of one JSON object: fields are taken one by one and `finish` refuses leftovers.
+struct Obj<'a> {
+    path: String,
+    map: &'a Map<String, Value>,
+    seen: Vec<&'static str>,
+}
+
+impl<'a> Obj<'a> {
+    fn new(path: &str, v: &'a Value) -> Result<Obj<'a>> {
+        let map = v.as_object().ok_or_else(|| ModelError::config(FT, path_or_file(path), format!("expected an object, found {v}")))?;
+        Ok(Obj { path: path.to_string(), map, seen: Vec::new() })
+    }
+    fn field(&self, k: &str) -> String {
+        if self.path.is_empty() {
+            k.to_string()
+        } else {
+            format!("{}.{k}", self.path)
+        }
+    }
+    fn opt(&mut self, k: &'static str) -> Option<&'a Value> {
+        self.seen.push(k);
+        self.map.get(k)
+    }
+    fn req(&mut self, k: &'static str) -> Result<&'a Value> {
+        let f = self.field(k);
+        self.opt(k).ok_or_else(|| ModelError::config(FT, f, "missing (required)"))
+    }
+    fn int(&mut self, k: &'static str, min: usize) -> Result<usize> {
+        let f = self.field(k);
+        let v = self.req(k)?;
+        let n = v.as_u64().map(|x| x as usize).ok_or_else(|| ModelError::config(FT, f.clone(), format!("expected an integer, found {v}")))?;
+        if n < min {
+            return Err(ModelError::config(FT, f, format!("expected an integer >= {min}, found {n}")));
+        }
+        Ok(n)
+    }
+    fn num(&mut self, k: &'static str) -> Result<f64> {
+        let f = self.field(k);
+        let v = self.req(k)?;
+        v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| ModelError::config(FT, f, format!("expected a number, found {v}")))
+    }
+    fn string(&mut self, k: &'static str) -> Result<&'a str> {
+        let f = self.field(k);
+        let v = self.req(k)?;
+        v.as_str().ok_or_else(|| ModelError::config(FT, f, format!("expected a string, found {v}")))
+    }
+    fn choice<T: Copy>(&mut self, k: &'static str, options: &[(&str, T)]) -> Result<T> {
+        let f = self.field(k);
+        let s = self.string(k)?;
+        options.iter().find(|(n, _)| *n == s).map(|(_, t)| *t).ok_or_else(|| {
+            let names: Vec<&str> = options.iter().map(|(n, _)| *n).collect();
+            ModelError::config(FT, f, format!("expected one of {names:?}, found `{s}`"))
+        })
+    }
+    fn ids(&mut self, k: &'static str) -> Result<Vec<i64>> {
+        let f = self.field(k);
+        let v = self.req(k)?;
+        let a = v.as_array().ok_or_else(|| ModelError::config(FT, f.clone(), format!("expected a list of integers, found {v}")))?;
+        a.iter().enumerate().map(|(i, x)| want_i64(FT, &format!("{f}[{i}]"), x)).collect()
+    }
+    fn finish(self) -> Result<()> {
+        for k in self.map.keys() {
+            if !self.seen.contains(&k.as_str()) {
+                return Err(ModelError::config(FT, self.field(k), "unknown field"));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn path_or_file(p: &str) -> String {
+    if p.is_empty() {
+        "(file)".into()
+    } else {
+        p.into()
+    }
+}
+
+fn parse_ftact(v: &Value) -> Result<FtactConfig> {
+    let mut top = Obj::new("", v)?;
+    let fmt = top.string("format")?;
+    if fmt != "ftact/1" {
+        return Err(ModelError::config(FT, "format", format!("expected \"ftact/1\", found \"{fmt}\"")));
+    }
+    let mut img = Obj::new("image", top.req("image")?)?;
+    let image_height = img.int("height", 1)?;
+    let image_width = img.int("width", 1)?;
+    for (k, n) in [("image.height", image_height), ("image.width", image_width)] {
+        if n % 28 != 0 {
+            return Err(ModelError::config(FT, k, format!("expected a multiple of 28, found {n}")));
+        }
+    }
+    img.finish()?;
+
+    let mut pr = Obj::new("prompt", top.req("prompt")?)?;
+    let template = pr.ids("template")?;
+    let max_instruction_tokens = pr.int("max_instruction_tokens", 1)?;
+    pr.finish()?;
+    let n_instr = template.iter().filter(|&&t| t == -2).count();
+    if n_instr != 1 {
+        return Err(ModelError::config(FT, "prompt.template", format!("expected exactly one -2 (the instruction), found {n_instr}")));
+    }
+    if !template.contains(&-1) {
+        return Err(ModelError::config(FT, "prompt.template", "expected at least one -1 (an image block), found none"));
+    }
+    if let Some((i, t)) = template.iter().enumerate().find(|(_, &t)| t < -2) {
+        return Err(ModelError::config(FT, format!("prompt.template[{i}]"), format!("{t} is neither a token id nor -1 (image) / -2 (instruction)")));
+    }
+
+    let mut pl = Obj::new("plan", top.req("plan")?)?;
+    let latent_steps = pl.int("latent_steps", 1)?;
+    let spatial_tokens = pl.int("spatial_tokens", 1)?;
+    let bridge_token_ids = pl.ids("bridge_token_ids")?;
+    let mut wh = Obj::new("plan.waypoint_head", pl.req("waypoint_head")?)?;
+    let waypoint_hidden = wh.int("hidden", 1)?;
+    let waypoint_activation = wh.choice("activation", &[("gelu", Activation::GeluErf), ("silu", Activation::Silu), ("relu", Activation::Relu)])?;
+    let waypoint_output = wh.choice("output", &[("sigmoid", WaypointOutput::Sigmoid), ("identity", WaypointOutput::Identity)])?;
+    wh.finish()?;
+    pl.finish()?;
+    let plan = PlanConfig { latent_steps, spatial_tokens, bridge_token_ids, waypoint_hidden, waypoint_activation, waypoint_output };
+
+    let action = match top.opt("action") {
+        None => None,
+        Some(a) => Some(parse_action(a)?),
+    };
+    let quant = match top.opt("quant") {
+        None => None,
+        Some(q) => {
+            let map = q.as_object().ok_or_else(|| ModelError::config(FT, "quant", format!("expected an object, found {q}")))?;
+            let format = map
+                .get("format")
+                .and_then(Value::as_str)
+                .ok_or_else(|| ModelError::config(FT, "quant.format", "missing or not a string"))?;
+            if format != "f16" && format != "q8_0" {
+                return Err(ModelError::config(FT, "quant.format", format!("expected one of [\"f16\", \"q8_0\"], found `{format}`")));
+            }
+            let mut rest = map.clone();
+            rest.remove("format");
+            Some(QuantConfig { format: format.to_string(), rest })
+        }
+    };
+    top.finish()?;
+    Ok(FtactConfig { image_height, image_width, template, max_instruction_tokens, plan, action, quant })
+}
+
+fn parse_action(v: &Value) -> Result<ActionConfig> {
+    let mut a = Obj::new("action", v)?;
+    let hidden = a.int("hidden_size", 1)?;
+    let depth = a.int("depth", 1)?;
+    let heads = a.int("num_heads", 1)?;
+    let horizon = a.int("horizon", 1)?;
+    let action_dim = a.int("action_dim", 1)?;
+    if hidden % heads != 0 {
+        return Err(ModelError::config(FT, "action.num_heads", format!("{heads} does not divide action.hidden_size {hidden}")));
+    }
+    let norm = a.choice("norm", &[("rms", NormKind::Rms), ("timm_var", NormKind::TimmVar)])?;
+    let norm_eps = a.num("norm_eps")?;
+    if norm_eps <= 0.0 {
+        return Err(ModelError::config(FT, "action.norm_eps", format!("expected > 0, found {norm_eps}")));
+    }
+    let ctrl_freq = a.num("ctrl_freq")?;
+    if ctrl_freq <= 0.0 {
+        return Err(ModelError::config(FT, "action.ctrl_freq", format!("expected > 0 Hz, found {ctrl_freq}")));
+    }
+    let mut s = Obj::new("action.sampler", a.req("sampler")?)?;
+    let kind = s.choice("kind", &[("dpmsolver++", SamplerKind::DpmSolverPP), ("ddim", SamplerKind::Ddim), ("flow_euler", SamplerKind::FlowEuler)])?;
+    let steps = s.int("steps", 1)?;
+    let train_timesteps = s.int("train_timesteps", 1)?;
+    let beta_schedule = s.choice(
+        "beta_schedule",
+        &[("squaredcos_cap_v2", BetaSchedule::SquaredCosCapV2), ("linear", BetaSchedule::Linear), ("scaled_linear", BetaSchedule::ScaledLinear)],
+    )?;
+    let prediction = s.choice("prediction", &[("sample", Prediction::Sample), ("epsilon", Prediction::Epsilon), ("velocity", Prediction::Velocity)])?;
+    let clip_v = s.req("clip_sample")?;
+    let clip_sample = clip_v.as_bool().ok_or_else(|| ModelError::config(FT, "action.sampler.clip_sample", format!("expected true or false, found {clip_v}")))?;
+    s.finish()?;
+    a.finish()?;
+    let ok_pred = match kind {
+        SamplerKind::FlowEuler => prediction == Prediction::Velocity,
+        _ => prediction != Prediction::Velocity,
+    };
+    if !ok_pred {
+        return Err(ModelError::config(
+            FT,
+            "action.sampler.prediction",
+            format!("{prediction:?} does not go with sampler {kind:?} (dpmsolver++/ddim take sample or epsilon, flow_euler takes velocity)"),
+        ));
+    }
+    if clip_sample && kind != SamplerKind::Ddim {
+        return Err(ModelError::config(FT, "action.sampler.clip_sample", "true only with the ddim sampler"));
+    }
+    if steps > train_timesteps {
+        return Err(ModelError::config(FT, "action.sampler.steps", format!("{steps} steps is more than train_timesteps {train_timesteps}")));
+    }
+    Ok(ActionConfig {
+        hidden,
+        depth,
+        heads,
+        horizon,
+        action_dim,
+        norm,
+        norm_eps: norm_eps as f32,
+        ctrl_freq: ctrl_freq as f32,
+        sampler: SamplerConfig { kind, steps, train_timesteps, beta_schedule, prediction, clip_sample },
+    })
+}

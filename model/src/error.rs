@@ -1,0 +1,58 @@
+//! The model crate's one error type. Every variant names what was being read (file, tensor,
+//! field) and, where it applies, what was expected and what was found, so that a message alone
+//! tells a robot integrator which file to fix.
+
+use std::fmt;
+use std::path::PathBuf;
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum ModelError {
+    /// A file could not be opened, mapped or read.
+    Io { path: PathBuf, what: String },
+    /// A safetensors file is malformed (header, offsets, dtypes).
+    SafeTensors { path: PathBuf, what: String },
+    /// A tensor the model needs is not in any weight file.
+    MissingTensor { name: String },
+    /// A tensor exists but has the wrong shape.
+    Shape { name: String, expected: Vec<usize>, found: Vec<usize> },
+    /// A tensor exists but its dtype is not usable where it is used.
+    DType { name: String, expected: String, found: String },
+    /// config.json or ftact.json: a field is missing, malformed, unknown or out of range.
+    Config { file: &'static str, field: String, what: String },
+    /// An input of a step (ids, image tokens, state) breaks a rule.
+    Input { what: String },
+}
+
+impl ModelError {
+    pub(crate) fn config(file: &'static str, field: impl Into<String>, what: impl Into<String>) -> Self {
+        ModelError::Config { file, field: field.into(), what: what.into() }
+    }
+    pub(crate) fn input(what: impl Into<String>) -> Self {
+        ModelError::Input { what: what.into() }
+    }
+    pub(crate) fn st(path: &std::path::Path, what: impl Into<String>) -> Self {
+        ModelError::SafeTensors { path: path.to_path_buf(), what: what.into() }
+    }
+}
+
+impl fmt::Display for ModelError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ModelError::Io { path, what } => write!(f, "{}: {}", path.display(), what),
+            ModelError::SafeTensors { path, what } => write!(f, "{}: malformed safetensors: {}", path.display(), what),
+            ModelError::MissingTensor { name } => write!(f, "missing tensor `{name}`"),
+            ModelError::Shape { name, expected, found } => {
+                write!(f, "tensor `{name}`: expected shape {expected:?}, found {found:?}")
+            }
+            ModelError::DType { name, expected, found } => {
+                write!(f, "tensor `{name}`: expected dtype {expected}, found {found}")
+            }
+            ModelError::Config { file, field, what } => write!(f, "{file}: `{field}`: {what}"),
+            ModelError::Input { what } => write!(f, "invalid input: {what}"),
+        }
+    }
+}
+
+impl std::error::Error for ModelError {}
+
+pub type Result<T> = std::result::Result<T, ModelError>;

@@ -1,0 +1,84 @@
+//! ftact's model: the parsed configuration, zero-copy weights and the forward passes of the
+//! Fast-ThinkAct pipeline (DESIGN.md): the Qwen2.5-VL vision tower and text decoder, the plan
+//! (latent reasoning, spatial tokens, waypoints, plan KV) and the RDT-style action model.
+//!
+//! Lifetimes: a [`ModelDir`] owns the parsed [`Config`] and the memory-mapped [`store::Store`];
+//! a [`Model`] borrows views into it (nothing is copied); `*State` structs own all scratch and
+//! are allocated once.
+
+pub mod action;
+pub mod config;
+pub mod error;
+pub mod linear;
+pub mod plan;
+pub mod prompt;
+pub mod rng;
+pub mod st_write;
+pub mod store;
+pub mod synth;
+pub mod text;
+pub mod vision;
+
+use std::path::{Path, PathBuf};
+
+pub use config::Config;
+pub use error::{ModelError, Result};
+
+use action::ActionModel;
+use plan::PlanWeights;
+use store::Store;
+use text::TextModel;
+use vision::VisionModel;
+
+/// A model directory, opened: configs parsed, weight files mapped and indexed.
+pub struct ModelDir {
+    pub dir: PathBuf,
+    pub config: Config,
+    pub store: Store,
+}
+
+fn read_json(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| ModelError::Io { path: path.to_path_buf(), what: e.to_string() })
+}
+
+impl ModelDir {
+    pub fn open(dir: &Path) -> Result<ModelDir> {
+        if !dir.is_dir() {
+            return Err(ModelError::Io { path: dir.to_path_buf(), what: "not a directory (the model directory must exist)".into() });
+        }
+        let config = Config::parse(&read_json(&dir.join("config.json"))?, &read_json(&dir.join("ftact.json"))?)?;
+        if let Some(q) = &config.ftact.quant {
+            return Err(ModelError::config(
+                "ftact.json",
+                "quant.format",
+                format!("`{}` weights are not supported by this build yet (f32, f16 and bf16 source weights are)", q.format),
+            ));
+        }
+        let store = store::open_dir(dir)?;
+        Ok(ModelDir { dir: dir.to_path_buf(), config, store })
+    }
+
+    /// Views every weight the model uses; checks names, shapes and dtypes.
+    pub fn model(&self) -> Result<Model<'_>> {
+        let c = &self.config;
+        Ok(Model {
+            cfg: c,
+            vision: VisionModel::load(&self.store, &c.vision)?,
+            text: TextModel::load(&self.store, &c.text)?,
+            plan: PlanWeights::load(&self.store, c)?,
+            action: match &c.ftact.action {
+                Some(a) => Some(ActionModel::load(&self.store, a)?),
+                None => None,
+            },
+        })
+    }
+}
+
+/// Borrowed views of every weight, nested as the tensor names are.
+pub struct Model<'a> {
+    pub cfg: &'a Config,
+    pub vision: VisionModel<'a>,
+    pub text: TextModel<'a>,
+    pub plan: PlanWeights<'a>,
+    pub action: Option<ActionModel<'a>>,
+}

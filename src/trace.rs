@@ -1,0 +1,107 @@
+//! `ftact trace` (DESIGN §3): one step from a safetensors file of inputs, writing every named
+//! intermediate. The parity tests compare its output with the float64 reference.
+
+use std::path::Path;
+
+use ftact_model::linear::Ctx;
+use ftact_model::plan::{self, PlanState, Recorder};
+use ftact_model::prompt::{self, Grid};
+use ftact_model::st_write::{self, Data};
+use ftact_model::{store, ModelDir, ModelError, Result};
+
+struct Rec(Vec<(String, Vec<usize>, Data)>);
+
+impl Recorder for Rec {
+    fn f32(&mut self, name: &str, shape: &[usize], data: &[f32]) {
+        self.0.push((name.to_string(), shape.to_vec(), Data::F32(data.to_vec())));
+    }
+}
+
+fn bad(what: String) -> ModelError {
+    ModelError::Input { what }
+}
+
+fn grids(inp: &store::Store, merge: usize) -> Result<Vec<Grid>> {
+    let (shape, v) = inp.read_i64("image_grid_thw")?.ok_or_else(|| bad("`image_grid_thw` is required with `vision_embeds` or `pixel_values`".into()))?;
+    if shape.len() != 2 || shape[1] != 3 {
+        return Err(bad(format!("`image_grid_thw`: expected shape [n, 3], found {shape:?}")));
+    }
+    let mut g = Vec::with_capacity(shape[0]);
+    for (i, r) in v.chunks_exact(3).enumerate() {
+        if r.iter().any(|&x| x < 1) || r[1] as usize % merge != 0 || r[2] as usize % merge != 0 {
+            return Err(bad(format!("`image_grid_thw`[{i}] = {r:?}: t must be >= 1 and h, w positive multiples of spatial_merge_size {merge}")));
+        }
+        g.push(Grid { t: r[0] as usize, h: r[1] as usize, w: r[2] as usize });
+    }
+    Ok(g)
+}
+
+/// Runs the trace and returns a human-readable summary (tensors written, the waypoints).
+pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Result<String> {
+    let md = ModelDir::open(model_dir)?;
+    let model = md.model()?;
+    let cfg = &md.config;
+    let inp = store::open_file(inputs)?;
+    let d = cfg.text.hidden;
+
+    let sources: Vec<&str> = ["image", "pixel_values", "vision_embeds"].into_iter().filter(|n| inp.info(n).is_some()).collect();
+    if sources.len() != 1 {
+        return Err(bad(format!(
+            "exactly one image source must be given (`image`, `pixel_values` + `image_grid_thw`, or `vision_embeds` + `image_grid_thw`), found {sources:?}"
+        )));
+    }
+    if sources[0] != "vision_embeds" {
+        return Err(bad(format!("`{}` input: the vision encoder is not in this build yet; give `vision_embeds` + `image_grid_thw`", sources[0])));
+    }
+    let grids = grids(&inp, cfg.vision.merge)?;
+    let (vshape, vision_embeds) = inp.read_f32("vision_embeds")?.unwrap_or_default();
+    if vshape.len() != 2 || vshape[1] != d {
+        return Err(bad(format!("`vision_embeds`: expected shape [n_img_tokens, {d}], found {vshape:?}")));
+    }
+
+    let ctx = Ctx::new(threads);
+    let mut st = PlanState::new(cfg, ctx.pool.n_threads());
+    match inp.read_i64("input_ids")? {
+        Some((shape, ids)) => {
+            if shape.len() != 1 {
+                return Err(bad(format!("`input_ids`: expected shape [L], found {shape:?}")));
+            }
+            st.ids.extend_from_slice(&ids);
+        }
+        None => {
+            let (shape, instr) = inp.read_i64("instruction_ids")?.ok_or_else(|| bad("`input_ids` or `instruction_ids` is required".into()))?;
+            if shape.len() != 1 {
+                return Err(bad(format!("`instruction_ids`: expected shape [n], found {shape:?}")));
+            }
+            prompt::build(cfg, &instr, &grids, &mut st.ids)?;
+        }
+    }
+
+    let mut rec = Rec(Vec::new());
+    plan::run(&model.text, &model.plan, cfg, &ctx, &mut st, &grids, &vision_embeds, Some(&mut rec))?;
+
+    let l = st.ids.len();
+    let (pc, t) = (&cfg.ftact.plan, &cfg.text);
+    let mut outs: Vec<(String, Vec<usize>, Data)> = vec![
+        ("input_ids".into(), vec![l], Data::I64(st.ids.clone())),
+        ("position_ids".into(), vec![3, l], Data::I64(st.pos[..3 * l].to_vec())),
+        ("vision_embeds".into(), vshape, Data::F32(vision_embeds)),
+    ];
+    outs.append(&mut rec.0);
+    outs.push(("latents".into(), vec![pc.latent_steps, d], Data::F32(st.latents.clone())));
+    outs.push(("spatial_hidden".into(), vec![pc.spatial_tokens, d], Data::F32(st.spatial.clone())));
+    outs.push(("waypoints".into(), vec![pc.spatial_tokens, 6], Data::F32(st.waypoints.clone())));
+    if let Some(a) = &cfg.ftact.action {
+        outs.push(("plan_kv".into(), vec![a.depth, 2, t.kv_heads, pc.spatial_tokens, t.head_dim], Data::F32(st.plan_kv.clone())));
+    }
+    st_write::write_all(out, &outs)?;
+    let mut s = format!("wrote {} ({} tensors):\n", out.display(), outs.len());
+    for (n, shape, _) in &outs {
+        s += &format!("  {n:16} {shape:?}\n");
+    }
+    s += "waypoints (x, y single arm | x, y left | x, y right):\n";
+    for w in st.waypoints.chunks_exact(6) {
+        s += &format!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}\n", w[0], w[1], w[2], w[3], w[4], w[5]);
+    }
+    Ok(s)
+}

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# All of ftact's tests: the workspace on this machine, then the kernel tests cross-built for
+# aarch64 (the Jetson target) and run under qemu. Under CI=true a missing cross toolchain fails.
+set -euo pipefail
+cd "$(dirname "$0")"
+cargo test --workspace --release
+if command -v aarch64-linux-gnu-gcc >/dev/null && command -v qemu-aarch64-static >/dev/null \
+   && rustup target list --installed 2>/dev/null | grep -q aarch64-unknown-linux-gnu; then
+  kernels/test-aarch64.sh
+elif [ "${CI:-}" = "true" ]; then
+  echo "aarch64 cross toolchain missing (see README: .ci/deps)" >&2; exit 1
+else
+  echo "SKIPPED: aarch64 kernel tests (install with: sudo .ci/deps)" >&2
+fi

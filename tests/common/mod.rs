@@ -1,0 +1,76 @@
+//! Helpers shared by the integration tests: scratch directories, small models, raw safetensors.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use ftact_model::store;
+use ftact_model::Config;
+use ftact_quant::WType;
+
+pub const TINY_CONFIG: &str = include_str!("../../presets/tiny/config.json");
+pub const TINY_FTACT: &str = include_str!("../../presets/tiny/ftact.json");
+
+/// A fresh, empty directory under the target dir (removed by the next run of the same test).
+pub fn scratch(name: &str) -> PathBuf {
+    static N: AtomicUsize = AtomicUsize::new(0);
+    let base = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let d = base.join(format!("{name}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+/// Writes a random `tiny` model (optionally with edited JSON) into a fresh directory.
+pub fn tiny_model(name: &str, wtype: WType) -> PathBuf {
+    let d = scratch(name);
+    let cfg = Config::parse(TINY_CONFIG, TINY_FTACT).expect("tiny preset parses");
+    ftact_model::synth::write_weights(&cfg, &d, 7, wtype, |_, _| {}).expect("synth");
+    std::fs::write(d.join("config.json"), TINY_CONFIG).unwrap();
+    std::fs::write(d.join("ftact.json"), TINY_FTACT).unwrap();
+    d
+}
+
+/// A raw safetensors file from (name, dtype, shape, data_offsets) entries and a data blob.
+pub fn raw_safetensors(path: &Path, entries: &[(&str, &str, Vec<usize>, [usize; 2])], data: &[u8]) {
+    let mut m = serde_json::Map::new();
+    for (n, dt, s, o) in entries {
+        m.insert(n.to_string(), serde_json::json!({"dtype": dt, "shape": s, "data_offsets": o}));
+    }
+    let h = serde_json::to_vec(&serde_json::Value::Object(m)).unwrap();
+    let mut f = (h.len() as u64).to_le_bytes().to_vec();
+    f.extend_from_slice(&h);
+    f.extend_from_slice(data);
+    std::fs::write(path, f).unwrap();
+}
+
+/// Reads every tensor of a safetensors file as f64 (F32 and I64 tensors).
+pub fn read_all(path: &Path) -> std::collections::BTreeMap<String, (Vec<usize>, Vec<f64>)> {
+    let st = store::open_file(path).unwrap_or_else(|e| panic!("{e}"));
+    let mut out = std::collections::BTreeMap::new();
+    let names: Vec<String> = st.names().map(str::to_string).collect();
+    for n in names {
+        if let Ok(Some((s, v))) = st.read_f32(&n) {
+            out.insert(n, (s, v.into_iter().map(f64::from).collect()));
+        } else if let Ok(Some((s, v))) = st.read_i64(&n) {
+            out.insert(n, (s, v.into_iter().map(|x| x as f64).collect()));
+        }
+    }
+    out
+}
+
+/// Relative L2 error ||a − b|| / ||b||.
+pub fn rel_l2(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+    let den: f64 = b.iter().map(|y| y * y).sum();
+    if den == 0.0 {
+        num.sqrt()
+    } else {
+        (num / den).sqrt()
+    }
+}
+
+pub fn ftact_bin() -> &'static str {
+    env!("CARGO_BIN_EXE_ftact")
+}

@@ -1,0 +1,126 @@
+//! Parity of the plan path with the float64 Hugging Face reference (tools/reference/): every
+//! fixture under tests/fixtures, traced through the `ftact` binary both from a full `input_ids`
+//! prompt and from `instruction_ids` through the template, must match `expected.safetensors`
+//! within relative L2 1e-4, for each whole tensor and for every row. Token ids and M-RoPE
+//! positions must match exactly.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::*;
+use ftact_model::st_write::{self, Data};
+use ftact_model::store;
+
+const TOL: f64 = 1e-4;
+const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv"];
+
+fn fixtures() -> Vec<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&root).expect("tests/fixtures").filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("expected.safetensors").exists()).collect();
+    v.sort();
+    assert!(v.len() >= 4, "expected at least 4 fixtures in {}", root.display());
+    v
+}
+
+/// The trace inputs of the template path: image tokens, grid and instruction ids only.
+fn template_inputs(fx: &Path, out: &Path) {
+    let st = store::open_file(&fx.join("inputs.safetensors")).unwrap();
+    let (vs, v) = st.read_f32("vision_embeds").unwrap().unwrap();
+    let (gs, g) = st.read_i64("image_grid_thw").unwrap().unwrap();
+    let (is, i) = st.read_i64("instruction_ids").unwrap().unwrap();
+    st_write::write_all(
+        out,
+        &[("vision_embeds".into(), vs, Data::F32(v)), ("image_grid_thw".into(), gs, Data::I64(g)), ("instruction_ids".into(), is, Data::I64(i))],
+    )
+    .unwrap();
+}
+
+fn trace(model: &Path, inputs: &Path, out: &Path, threads: &str) {
+    let o = std::process::Command::new(ftact_bin())
+        .args(["trace", "--model", model.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--threads", threads])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "trace failed: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn compare(fx: &Path, out: &Path) -> Vec<String> {
+    let exp = read_all(&fx.join("expected.safetensors"));
+    let got = read_all(out);
+    let mut failures = Vec::new();
+    for name in ["input_ids", "position_ids"] {
+        let (es, ev) = &exp[name];
+        let (gs, gv) = got.get(name).unwrap_or_else(|| panic!("{name} missing from trace output"));
+        assert_eq!(es, gs, "{name} shape");
+        if ev != gv {
+            failures.push(format!("{name}: differs from the reference"));
+        }
+    }
+    for name in COMPARED {
+        // prefer the float64 copy of the reference when the generator wrote one
+        let (es, ev) = exp.get(&format!("{name}.f64")).unwrap_or(&exp[*name]);
+        let (gs, gv) = got.get(*name).unwrap_or_else(|| panic!("{name} missing from trace output"));
+        assert_eq!(es, gs, "{name} shape");
+        let whole = rel_l2(gv, ev);
+        let row = *es.last().unwrap();
+        let worst = gv.chunks(row).zip(ev.chunks(row)).map(|(a, b)| rel_l2(a, b)).fold(0.0, f64::max);
+        eprintln!("  {name:15} {es:?}: rel L2 {whole:.2e}, worst row {worst:.2e}");
+        if !(whole <= TOL && worst <= TOL) {
+            failures.push(format!("{name}: rel L2 {whole:.3e}, worst row {worst:.3e} (tolerance {TOL:e})"));
+        }
+    }
+    failures
+}
+
+#[test]
+fn plan_path_matches_the_float64_reference() {
+    let mut all = Vec::new();
+    for fx in fixtures() {
+        let name = fx.file_name().unwrap().to_string_lossy().to_string();
+        let dir = scratch(&format!("parity-{name}"));
+        // full prompt given as input_ids, one thread
+        let out = dir.join("embeds.safetensors");
+        trace(&fx.join("model"), &fx.join("trace_embeds.safetensors"), &out, "1");
+        eprintln!("{name} (input_ids, 1 thread):");
+        all.extend(compare(&fx, &out).into_iter().map(|f| format!("{name} input_ids: {f}")));
+        // template + instruction ids, 3 threads
+        let inp = dir.join("tpl_in.safetensors");
+        template_inputs(&fx, &inp);
+        let out = dir.join("tpl.safetensors");
+        trace(&fx.join("model"), &inp, &out, "3");
+        eprintln!("{name} (template, 3 threads):");
+        all.extend(compare(&fx, &out).into_iter().map(|f| format!("{name} template: {f}")));
+    }
+    assert!(all.is_empty(), "parity failures:\n{}", all.join("\n"));
+}
+
+#[test]
+fn the_comparison_catches_a_wrong_answer() {
+    // Guard against a comparison that cannot fail: perturb one latent row of a real trace.
+    let fx = &fixtures()[0];
+    let dir = scratch("parity-neg");
+    let out = dir.join("o.safetensors");
+    trace(&fx.join("model"), &fx.join("trace_embeds.safetensors"), &out, "1");
+    let st = store::open_file(&out).unwrap();
+    let mut tensors = Vec::new();
+    for n in ["input_ids", "position_ids"] {
+        let (s, v) = st.read_i64(n).unwrap().unwrap();
+        tensors.push((n.to_string(), s, Data::I64(v)));
+    }
+    for n in COMPARED {
+        let (s, mut v) = st.read_f32(n).unwrap().unwrap();
+        if *n == "latents" {
+            let d = s[1];
+            for x in &mut v[2 * d..3 * d] {
+                *x *= 1.001;
+            }
+        }
+        tensors.push((n.to_string(), s, Data::F32(v)));
+    }
+    drop(st);
+    let bad = dir.join("bad.safetensors");
+    st_write::write_all(&bad, &tensors).unwrap();
+    let f = compare(fx, &bad);
+    assert_eq!(f.len(), 1, "{f:?}");
+    assert!(f[0].starts_with("latents"), "{f:?}");
+}

@@ -1,0 +1,689 @@
+#!/usr/bin/env python3
+"""Float64 reference fixtures for ftact (plan path: vision -> prefill -> latents -> spatial -> waypoints -> plan KV).
+
+Regenerate everything (deterministic, fixed seeds):
+
+    python3 tools/reference/gen_fixtures.py            # writes tests/fixtures/<name>/
+
+Requires torch, transformers==5.27.0, pillow, safetensors, numpy (diffusers is not needed yet).
+See tools/reference/README.md for what is written and what was found in transformers 5.27.
+"""
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import shutil
+import sys
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.numpy import save_file as np_save_file
+from safetensors.torch import load_file, save_file
+
+import transformers
+from transformers import DynamicCache
+from transformers.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+from transformers.models.qwen2_5_vl import modeling_qwen2_5_vl as mq
+from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+F64 = torch.float64
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+
+# Special ids remapped inside the small vocab.
+VOCAB = 320
+VISION_START, VISION_END, VISION_PAD, IMAGE_PAD, VIDEO_PAD = 300, 301, 302, 303, 304
+BOS, EOS = 310, 311
+SPECIAL = {VISION_START, VISION_END, VISION_PAD, IMAGE_PAD, VIDEO_PAD}
+
+# ----------------------------------------------------------------------------------------------
+# Fixture set
+# ----------------------------------------------------------------------------------------------
+FIXTURES = [
+    dict(
+        name="f32_hub_cfg4_gqa2_1img",
+        seed=1001, dtype="f32", names="hub", cfg="4x", shards=1, lm_head=False,
+        hidden=64, layers=3, heads=4, kv_heads=2, inter=96, theta=1e6, mrope=[2, 3, 3], rms_eps=1e-6,
+        window=56, image=(56, 84), n_images=1,
+        template=[1, 2, -1, 3, -2, 4], instr_len=7, max_instr=16,
+        M=6, K=5, bridge=[], wp_hidden=32, wp_act="gelu", wp_out="sigmoid",
+        action=dict(hidden_size=32, depth=2, num_heads=4, horizon=6, action_dim=5, norm="rms", norm_eps=1e-6,
+                    ctrl_freq=10.0,
+                    sampler=dict(kind="dpmsolver++", steps=5, train_timesteps=1000,
+                                 beta_schedule="squaredcos_cap_v2", prediction="sample", clip_sample=False)),
+    ),
+    dict(
+        name="bf16_t5_cfg5_gqa4_2img_lmhead_sharded",
+        seed=2002, dtype="bf16", names="t5", cfg="5x", shards=2, lm_head=True,
+        hidden=64, layers=2, heads=4, kv_heads=1, inter=128, theta=100.0, mrope=[2, 3, 3], rms_eps=1e-5,
+        window=112, image=(56, 56), n_images=2,
+        template=[5, -1, 6, -1, 7, -2, 8, 9], instr_len=3, max_instr=8,
+        M=6, K=5, bridge=[250, 251], wp_hidden=24, wp_act="silu", wp_out="identity",
+        action=dict(hidden_size=32, depth=1, num_heads=4, horizon=6, action_dim=5, norm="rms", norm_eps=1e-6,
+                    ctrl_freq=25.0,
+                    sampler=dict(kind="ddim", steps=8, train_timesteps=100,
+                                 beta_schedule="squaredcos_cap_v2", prediction="epsilon", clip_sample=True)),
+    ),
+    dict(
+        name="f32_t5_cfg4_mha_112sq_bridge3",
+        seed=3003, dtype="f32", names="t5", cfg="4x", shards=1, lm_head=False,
+        hidden=64, layers=3, heads=4, kv_heads=4, inter=96, theta=10000.0, mrope=[4, 2, 2], rms_eps=1e-6,
+        window=112, image=(112, 112), n_images=1,
+        template=[-1, -2], instr_len=12, max_instr=12,
+        M=3, K=4, bridge=[252, 253, 254], wp_hidden=16, wp_act="relu", wp_out="sigmoid",
+        action=dict(hidden_size=32, depth=2, num_heads=4, horizon=4, action_dim=3, norm="rms", norm_eps=1e-6,
+                    ctrl_freq=15.0,
+                    sampler=dict(kind="flow_euler", steps=4, train_timesteps=1000,
+                                 beta_schedule="linear", prediction="velocity", clip_sample=False)),
+    ),
+    dict(
+        name="bf16_hub_cfg5_gqa3_2img_timmvar",
+        seed=4004, dtype="bf16", names="hub", cfg="5x", shards=1, lm_head=False,
+        hidden=96, layers=3, heads=6, kv_heads=2, inter=160, theta=500000.0, mrope=[2, 3, 3], rms_eps=1e-6,
+        window=56, image=(84, 56), n_images=2,
+        template=[10, 11, -1, -1, -2, 12], instr_len=16, max_instr=16,
+        M=6, K=5, bridge=[255], wp_hidden=32, wp_act="gelu", wp_out="identity",
+        action=dict(hidden_size=32, depth=2, num_heads=4, horizon=6, action_dim=5, norm="timm_var", norm_eps=1e-6,
+                    ctrl_freq=10.0,
+                    sampler=dict(kind="dpmsolver++", steps=5, train_timesteps=1000,
+                                 beta_schedule="squaredcos_cap_v2", prediction="sample", clip_sample=False)),
+    ),
+]
+
+VISION = dict(depth=2, hidden_size=32, intermediate_size=48, num_heads=2, patch_size=14, spatial_merge_size=2,
+              temporal_patch_size=2, fullatt_block_indexes=[1], tokens_per_second=2)
+
+QK_GAIN = 1.8  # q/k projections scaled up so attention logits have std ~3 (far from uniform)
+
+
+# ----------------------------------------------------------------------------------------------
+# Float64-exact replacements for the places where transformers 5.27 forces float32 internally.
+# (RMSNorm upcasts to float32, eager softmax uses dtype=float32, both rotary embeddings compute
+# inv_freq/cos/sin in float32, the vision rotary application casts q/k to float32.)  Semantics are
+# unchanged; `check_patch_semantics` compares against the unpatched code.
+# ----------------------------------------------------------------------------------------------
+def _rms_forward(self, hidden_states):
+    variance = hidden_states.pow(2).mean(-1, keepdim=True)
+    return self.weight * (hidden_states * torch.rsqrt(variance + self.variance_epsilon))
+
+
+def _eager_attention_forward(module, query, key, value, attention_mask, scaling, dropout=0.0, **kwargs):
+    key_states = mq.repeat_kv(key, module.num_key_value_groups)
+    value_states = mq.repeat_kv(value, module.num_key_value_groups)
+    attn_weights = torch.matmul(query, key_states.transpose(2, 3)) * scaling
+    if attention_mask is not None:
+        attn_weights = attn_weights + attention_mask
+    attn_weights = torch.softmax(attn_weights, dim=-1)
+    attn_output = torch.matmul(attn_weights, value_states).transpose(1, 2).contiguous()
+    return attn_output, attn_weights
+
+
+def _apply_rotary_pos_emb_vision(q, k, cos, sin):
+    cos, sin = cos.unsqueeze(-2), sin.unsqueeze(-2)
+    return (q * cos) + (mq.rotate_half(q) * sin), (k * cos) + (mq.rotate_half(k) * sin)
+
+
+def _vision_rotary_forward(self, x, position_ids):
+    freqs = position_ids[..., None].to(F64) * self.inv_freq.to(F64)
+    return self.recomposition_frequencies(freqs.cos()), self.recomposition_frequencies(freqs.sin())
+
+
+def _text_rotary_forward(self, x, position_ids):
+    position_ids = position_ids.expand(3, -1, -1)
+    freqs = position_ids[..., None].to(F64) * self.inv_freq.to(F64)
+    cos = self.recomposition_frequencies(freqs.cos())
+    sin = self.recomposition_frequencies(freqs.sin())
+    return cos.to(x.dtype), sin.to(x.dtype)
+
+
+_PATCHES = [
+    (mq.Qwen2_5_VLRMSNorm, "forward", _rms_forward),
+    (mq, "eager_attention_forward", _eager_attention_forward),
+    (mq, "apply_rotary_pos_emb_vision", _apply_rotary_pos_emb_vision),
+    (mq.Qwen2_5_VLVisionRotaryEmbedding, "forward", _vision_rotary_forward),
+    (mq.Qwen2_5_VLRotaryEmbedding, "forward", _text_rotary_forward),
+]
+_ORIG = [(obj, attr, getattr(obj, attr)) for obj, attr, _ in _PATCHES]
+
+
+def set_precise(on):
+    for (obj, attr, new), (_, _, old) in zip(_PATCHES, _ORIG):
+        setattr(obj, attr, new if on else old)
+
+
+@contextlib.contextmanager
+def unpatched():
+    set_precise(False)
+    try:
+        yield
+    finally:
+        set_precise(True)
+
+
+def fix_inv_freq(model, fx):
+    """Recompute both rotary inv_freq buffers in float64 (transformers computes them in float32)."""
+    vis = model.model.visual.rotary_emb
+    vdim = VISION["hidden_size"] // VISION["num_heads"]
+    sdim = vdim // 2
+    vtheta = model.config.vision_config.rope_parameters["rope_theta"]
+    vis.inv_freq = 1.0 / (vtheta ** (torch.arange(0, sdim, 2, dtype=F64) / sdim))
+    txt = model.model.language_model.rotary_emb
+    hd = fx["hidden"] // fx["heads"]
+    txt.inv_freq = 1.0 / (fx["theta"] ** (torch.arange(0, hd, 2, dtype=F64) / hd))
+
+
+# ----------------------------------------------------------------------------------------------
+# Model construction and random weights
+# ----------------------------------------------------------------------------------------------
+def make_config(fx):
+    text = dict(vocab_size=VOCAB, hidden_size=fx["hidden"], intermediate_size=fx["inter"],
+                num_hidden_layers=fx["layers"], num_attention_heads=fx["heads"], num_key_value_heads=fx["kv_heads"],
+                hidden_act="silu", rms_norm_eps=fx["rms_eps"], max_position_embeddings=4096,
+                rope_parameters={"rope_type": "default", "rope_theta": float(fx["theta"]),
+                                 "mrope_section": list(fx["mrope"])},
+                bos_token_id=BOS, eos_token_id=EOS, use_sliding_window=False, sliding_window=None,
+                max_window_layers=fx["layers"], attention_dropout=0.0)
+    vision = dict(VISION, hidden_act="silu", in_channels=3, out_hidden_size=fx["hidden"], window_size=fx["window"])
+    cfg = Qwen2_5_VLConfig(text_config=text, vision_config=vision, image_token_id=IMAGE_PAD,
+                           video_token_id=VIDEO_PAD, vision_start_token_id=VISION_START,
+                           vision_end_token_id=VISION_END, vision_token_id=VISION_PAD,
+                           tie_word_embeddings=not fx["lm_head"])
+    cfg._attn_implementation = "eager"
+    cfg.text_config._attn_implementation = "eager"
+    cfg.vision_config._attn_implementation = "eager"
+    return cfg
+
+
+def round_dtype(t, dtype):
+    if dtype == "bf16":
+        return t.to(torch.bfloat16).to(F64)
+    return t.to(torch.float32).to(F64)
+
+
+def draw_param(name, shape, g):
+    shape = tuple(shape)
+    n = torch.randn(shape, generator=g, dtype=F64)
+    leaf = name.split(".")[-2] if name.endswith((".weight", ".bias")) else name
+    if name.endswith(".bias"):
+        return 0.1 * n
+    if "norm" in leaf or leaf == "ln_q":  # every RMSNorm / LayerNorm-like weight
+        return 1.0 + 0.2 * n
+    if name.endswith("embed_tokens.weight") or name.endswith("spatial_tokens") or name.endswith("x_pos_embed"):
+        return n
+    fan_in = int(np.prod(shape[1:]))
+    w = n / math.sqrt(fan_in)
+    if leaf in ("q_proj", "k_proj"):
+        w = w * QK_GAIN
+    if name.endswith("attn.qkv.weight") and name.startswith("model.visual"):
+        d = shape[1]
+        w[: 2 * d] *= QK_GAIN  # rows [q | k | v]
+    return w
+
+
+def plan_action_shapes(fx):
+    d, hd = fx["hidden"], fx["hidden"] // fx["heads"]
+    kvd = fx["kv_heads"] * hd
+    a = fx["action"]
+    D, H, A, nh = a["hidden_size"], a["horizon"], a["action_dim"], a["num_heads"]
+    s = {
+        "plan.spatial_tokens": [fx["K"], d],
+        "plan.waypoint_head.fc1.weight": [fx["wp_hidden"], d], "plan.waypoint_head.fc1.bias": [fx["wp_hidden"]],
+        "plan.waypoint_head.fc2.weight": [6, fx["wp_hidden"]], "plan.waypoint_head.fc2.bias": [6],
+        "plan.kv_proj.k.weight": [D, kvd], "plan.kv_proj.k.bias": [D],
+        "plan.kv_proj.v.weight": [D, kvd], "plan.kv_proj.v.bias": [D],
+    }
+    p = "action.model."
+    for emb in ("t_embedder", "freq_embedder"):
+        s[f"{p}{emb}.mlp.0.weight"] = [D, 256]; s[f"{p}{emb}.mlp.0.bias"] = [D]
+        s[f"{p}{emb}.mlp.2.weight"] = [D, D]; s[f"{p}{emb}.mlp.2.bias"] = [D]
+    s[f"{p}x_pos_embed"] = [1, H + 3, D]
+    for b in range(a["depth"]):
+        q = f"{p}blocks.{b}."
+        for nm in ("norm1", "norm2", "norm3"):
+            s[q + nm + ".weight"] = [D]
+        s[q + "attn.qkv.weight"] = [3 * D, D]; s[q + "attn.qkv.bias"] = [3 * D]
+        s[q + "attn.proj.weight"] = [D, D]; s[q + "attn.proj.bias"] = [D]
+        s[q + "attn.q_norm.weight"] = [D // nh]; s[q + "attn.k_norm.weight"] = [D // nh]
+        s[q + "cross_attn.q.weight"] = [D, D]; s[q + "cross_attn.q.bias"] = [D]
+        s[q + "cross_attn.kv.weight"] = [2 * D, D]; s[q + "cross_attn.kv.bias"] = [2 * D]
+        s[q + "cross_attn.proj.weight"] = [D, D]; s[q + "cross_attn.proj.bias"] = [D]
+        s[q + "cross_attn.q_norm.weight"] = [D // nh]; s[q + "cross_attn.k_norm.weight"] = [D // nh]
+        s[q + "ffn.fc1.weight"] = [D, D]; s[q + "ffn.fc1.bias"] = [D]
+        s[q + "ffn.fc2.weight"] = [D, D]; s[q + "ffn.fc2.bias"] = [D]
+    f = f"{p}final_layer."
+    s[f + "norm_final.weight"] = [D]
+    s[f + "ffn_final.fc1.weight"] = [D, D]; s[f + "ffn_final.fc1.bias"] = [D]
+    s[f + "ffn_final.fc2.weight"] = [A, D]; s[f + "ffn_final.fc2.bias"] = [A]
+    s["action.state_adaptor.0.weight"] = [D, 2 * A]; s["action.state_adaptor.0.bias"] = [D]
+    s["action.state_adaptor.2.weight"] = [D, D]; s["action.state_adaptor.2.bias"] = [D]
+    s["action.state_adaptor.4.weight"] = [D, D]; s["action.state_adaptor.4.bias"] = [D]
+    return s
+
+
+def build_model(fx, g):
+    torch.manual_seed(fx["seed"])  # only affects transformers' own init, which is overwritten below
+    cfg = make_config(fx)
+    model = Qwen2_5_VLForConditionalGeneration(cfg).to(F64).eval()
+    sd = model.state_dict()
+    with torch.no_grad():
+        for name in sorted(sd.keys()):
+            if name == "lm_head.weight":
+                continue
+            p = model.get_parameter(name)
+            p.copy_(round_dtype(draw_param(name, p.shape, g), fx["dtype"]))
+        if fx["lm_head"]:
+            model.lm_head.weight = torch.nn.Parameter(round_dtype(torch.randn(model.lm_head.weight.shape, generator=g,
+                                                                              dtype=F64) / 8.0, fx["dtype"]))
+    extra = {}
+    for name, shape in plan_action_shapes(fx).items():
+        extra[name] = round_dtype(draw_param(name, shape, g), fx["dtype"])
+    fix_inv_freq(model, fx)
+    return model, extra
+
+
+# ----------------------------------------------------------------------------------------------
+# Writers
+# ----------------------------------------------------------------------------------------------
+def storage_dtype(fx):
+    return torch.bfloat16 if fx["dtype"] == "bf16" else torch.float32
+
+
+def checkpoint_tensors(model, extra, fx):
+    out = {}
+    for name, t in model.state_dict().items():
+        if name == "lm_head.weight" and not fx["lm_head"]:
+            continue
+        if fx["names"] == "hub":
+            if name.startswith("model.visual."):
+                name = "visual." + name[len("model.visual."):]
+            elif name.startswith("model.language_model."):
+                name = "model." + name[len("model.language_model."):]
+        out[name] = t
+    out.update(extra)
+    sdt = storage_dtype(fx)
+    return {k: v.detach().to(sdt).contiguous() for k, v in sorted(out.items())}
+
+
+def write_weights(mdir, tensors, shards):
+    if shards == 1:
+        save_file(tensors, os.path.join(mdir, "model.safetensors"), metadata={"format": "pt"})
+        return
+    names = list(tensors.keys())
+    per = math.ceil(len(names) / shards)
+    weight_map, total = {}, 0
+    for i in range(shards):
+        fname = f"model-{i + 1:05d}-of-{shards:05d}.safetensors"
+        part = {k: tensors[k] for k in names[i * per:(i + 1) * per]}
+        save_file(part, os.path.join(mdir, fname), metadata={"format": "pt"})
+        for k, v in part.items():
+            weight_map[k] = fname
+            total += v.numel() * v.element_size()
+    with open(os.path.join(mdir, "model.safetensors.index.json"), "w") as f:
+        json.dump({"metadata": {"total_size": total}, "weight_map": weight_map}, f, indent=2)
+        f.write("\n")
+
+
+def config_4x(fx):
+    """Flat 4.x Hub layout, as /work/shared/reference/Qwen2.5-VL-3B-Instruct.config.json."""
+    return {
+        "architectures": ["Qwen2_5_VLForConditionalGeneration"],
+        "attention_dropout": 0.0,
+        "bos_token_id": BOS,
+        "eos_token_id": EOS,
+        "vision_start_token_id": VISION_START,
+        "vision_end_token_id": VISION_END,
+        "vision_token_id": VISION_PAD,
+        "image_token_id": IMAGE_PAD,
+        "video_token_id": VIDEO_PAD,
+        "hidden_act": "silu",
+        "hidden_size": fx["hidden"],
+        "initializer_range": 0.02,
+        "intermediate_size": fx["inter"],
+        "max_position_embeddings": 4096,
+        "max_window_layers": fx["layers"],
+        "model_type": "qwen2_5_vl",
+        "num_attention_heads": fx["heads"],
+        "num_hidden_layers": fx["layers"],
+        "num_key_value_heads": fx["kv_heads"],
+        "rms_norm_eps": fx["rms_eps"],
+        "rope_theta": float(fx["theta"]),
+        "sliding_window": 32768,
+        "tie_word_embeddings": not fx["lm_head"],
+        "torch_dtype": "bfloat16" if fx["dtype"] == "bf16" else "float32",
+        "transformers_version": "4.49.0",
+        "use_cache": True,
+        "use_sliding_window": False,
+        "vision_config": {
+            "depth": VISION["depth"],
+            "hidden_act": "silu",
+            "hidden_size": VISION["hidden_size"],
+            "intermediate_size": VISION["intermediate_size"],
+            "num_heads": VISION["num_heads"],
+            "in_chans": 3,
+            "out_hidden_size": fx["hidden"],
+            "patch_size": VISION["patch_size"],
+            "spatial_merge_size": VISION["spatial_merge_size"],
+            "spatial_patch_size": VISION["patch_size"],
+            "window_size": fx["window"],
+            "fullatt_block_indexes": list(VISION["fullatt_block_indexes"]),
+            "tokens_per_second": VISION["tokens_per_second"],
+            "temporal_patch_size": VISION["temporal_patch_size"],
+        },
+        "rope_scaling": {"type": "mrope", "mrope_section": list(fx["mrope"])},
+        "vocab_size": VOCAB,
+    }
+
+
+def write_config(mdir, model, fx):
+    if fx["cfg"] == "4x":
+        with open(os.path.join(mdir, "config.json"), "w") as f:
+            json.dump(config_4x(fx), f, indent=2)
+            f.write("\n")
+    else:
+        cfg = Qwen2_5_VLConfig.from_dict(model.config.to_dict())
+        cfg.architectures = ["Qwen2_5_VLForConditionalGeneration"]
+        cfg.dtype = storage_dtype(fx)
+        cfg.text_config.dtype = storage_dtype(fx)
+        cfg.save_pretrained(mdir)  # writes config.json exactly as save_pretrained does
+
+
+def ftact_json(fx):
+    return {
+        "format": "ftact/1",
+        "image": {"height": fx["image"][0], "width": fx["image"][1]},
+        "prompt": {"template": list(fx["template"]), "max_instruction_tokens": fx["max_instr"]},
+        "plan": {"latent_steps": fx["M"], "spatial_tokens": fx["K"], "bridge_token_ids": list(fx["bridge"]),
+                 "waypoint_head": {"hidden": fx["wp_hidden"], "activation": fx["wp_act"], "output": fx["wp_out"]}},
+        "action": fx["action"],
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Reference computation
+# ----------------------------------------------------------------------------------------------
+def preprocess(frames):
+    """Qwen2VLImageProcessorPil on frames already at the model resolution (must not resize)."""
+    h, w = frames[0].shape[:2]
+    proc = Qwen2VLImageProcessorPil(min_pixels=28 * 28, max_pixels=h * w * 4)
+    out = proc(images=list(frames), return_tensors="np")
+    out_nr = Qwen2VLImageProcessorPil(do_resize=False)(images=list(frames), return_tensors="np")
+    pv, grid = out["pixel_values"], out["image_grid_thw"]
+    assert np.array_equal(pv, out_nr["pixel_values"]) and np.array_equal(grid, out_nr["image_grid_thw"])
+    # Independent formula of DESIGN §1.1: LUT f32(v/255) (v/255 correctly rounded), then (x-mean)/std in f32.
+    mean = np.array([0.48145466, 0.4578275, 0.40821073], dtype=np.float32)
+    std = np.array([0.26862954, 0.26130258, 0.27577711], dtype=np.float32)
+    lut = (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)
+    rows = []
+    for fr in frames:
+        x = (lut[fr] - mean) / std  # H, W, C in f32
+        x = x.transpose(2, 0, 1)[None].repeat(2, axis=0)  # T=2, C, H, W
+        gh, gw = h // 14, w // 14
+        x = x.reshape(1, 2, 3, gh // 2, 2, 14, gw // 2, 2, 14).transpose(0, 3, 6, 4, 7, 2, 1, 5, 8)
+        rows.append(x.reshape(gh * gw, 3 * 2 * 14 * 14))
+    manual = np.concatenate(rows, 0)
+    assert manual.dtype == np.float32 and np.array_equal(manual, pv), np.abs(manual - pv).max()
+    # The naive f32 product u8 * f32(1/255) is NOT what transformers does (1 ulp off for 126 of 256 values):
+    naive = sum(int(((np.arange(256, dtype=np.float32) * np.float32(1 / 255)) != lut).sum()) for _ in [0])
+    return pv.astype(np.float32), grid.astype(np.int64), naive
+
+
+def build_input_ids(template, instr, n_tok, n_images):
+    ids, seen = [], 0
+    for t in template:
+        if t == -1:
+            ids += [VISION_START] + [IMAGE_PAD] * n_tok + [VISION_END]
+            seen += 1
+        elif t == -2:
+            ids += list(instr)
+        else:
+            assert 0 <= t < VOCAB and t not in SPECIAL
+            ids.append(t)
+    assert seen == n_images
+    return ids
+
+
+def causal_4d(L, dtype=F64):
+    m = torch.full((L, L), torch.finfo(dtype).min, dtype=dtype).triu(1)
+    return m[None, None]
+
+
+def rel(a, b):
+    a, b = a.to(F64), b.to(F64)
+    return float((a - b).norm() / b.norm().clamp_min(1e-300))
+
+
+def act_fn(name):
+    return {"gelu": lambda x: F.gelu(x, approximate="none"), "silu": F.silu, "relu": F.relu}[name]
+
+
+@torch.no_grad()
+def reference(model, extra, fx, frames, instr, log):
+    vm = model.model
+    lm = vm.language_model
+    d = fx["hidden"]
+
+    pv, grid, naive_mismatch = preprocess(frames)
+    log(f"  processor: pixel_values {pv.shape} grid {grid.tolist()} == DESIGN formula (LUT f32(v/255)); "
+        f"naive f32 u8*(1/255) would differ in {naive_mismatch}/256 values")
+    widx, cuw = mq.get_vision_window_index(torch.from_numpy(grid), spatial_merge_size=2,
+                                           window_size=fx["window"], patch_size=14)
+    log(f"  vision windows (window_size {fx['window']} -> {fx['window'] // 28} merged/side): cu_window_seqlens "
+        f"{cuw.tolist()} (patches), window order of merged tokens {widx.tolist()}")
+    vis = vm.visual(torch.from_numpy(pv).to(F64), grid_thw=torch.from_numpy(grid))
+    vision_embeds64 = vis.pooler_output
+    ve_in = vision_embeds64.to(torch.float32).to(F64)  # what the Rust side will read back from inputs
+
+    n_tok = int(grid[0].prod()) // 4
+    ids = build_input_ids(fx["template"], instr, n_tok, fx["n_images"])
+    input_ids = torch.tensor(ids, dtype=torch.long)
+    L = len(ids)
+    mm = (input_ids == IMAGE_PAD).int()
+    pos, deltas = vm.get_rope_index(input_ids[None], mm_token_type_ids=mm[None], image_grid_thw=torch.from_numpy(grid))
+    assert pos.shape == (3, 1, L)
+    P = int(pos.max())
+
+    emb = lm.embed_tokens(input_ids)
+    emb = emb.clone()
+    emb[input_ids == IMAGE_PAD] = ve_in
+    assert int((input_ids == IMAGE_PAD).sum()) == ve_in.shape[0]
+
+    cache = DynamicCache(config=lm.config)
+    out = lm(inputs_embeds=emb[None], position_ids=pos, cache=cache, use_cache=True, output_hidden_states=True)
+    prefill = out.last_hidden_state[0]
+    rms = [float(h.pow(2).mean().sqrt()) for h in out.hidden_states]
+    log(f"  prefill L={L} P={P} (rope delta {int(deltas)}), hidden RMS per layer: "
+        + " ".join(f"{r:.2f}" for r in rms) + f", final(post-norm) {float(prefill.pow(2).mean().sqrt()):.2f}")
+
+    latents = [prefill[L - 1]]
+    z = prefill[L - 1]
+    for m in range(fx["M"]):
+        p = torch.full((3, 1, 1), P + 1 + m, dtype=torch.long)
+        o = lm(inputs_embeds=z[None, None], position_ids=p, cache=cache, use_cache=True)
+        z = o.last_hidden_state[0, 0]
+        if m + 1 < fx["M"]:
+            latents.append(z)
+    z_last = z
+    latents = torch.stack(latents)
+
+    nb, K = len(fx["bridge"]), fx["K"]
+    tail = torch.cat([lm.embed_tokens(torch.tensor(fx["bridge"], dtype=torch.long)).reshape(nb, d),
+                      extra["plan.spatial_tokens"]], 0)
+    p = (P + 1 + fx["M"] + torch.arange(nb + K)).view(1, 1, -1).expand(3, 1, -1)
+    o = lm(inputs_embeds=tail[None], position_ids=p, cache=cache, use_cache=True)
+    spatial = o.last_hidden_state[0, nb:]
+
+    h = act_fn(fx["wp_act"])(F.linear(spatial, extra["plan.waypoint_head.fc1.weight"],
+                                      extra["plan.waypoint_head.fc1.bias"]))
+    wp = F.linear(h, extra["plan.waypoint_head.fc2.weight"], extra["plan.waypoint_head.fc2.bias"])
+    if fx["wp_out"] == "sigmoid":
+        wp = torch.sigmoid(wp)
+
+    N = fx["action"]["depth"]
+    T = L + fx["M"] + nb + K
+    kv = []
+    for l in range(N):
+        layer = cache.layers[l]
+        assert layer.keys.shape[2] == T
+        kv.append(torch.stack([layer.keys[0, :, -K:], layer.values[0, :, -K:]]))
+    plan_kv = torch.stack(kv)
+
+    # ---- checks -------------------------------------------------------------------------------
+    # (a) the whole chain in ONE forward without cache, explicit 4-D causal mask, 3-row positions
+    full_emb = torch.cat([emb, latents, tail], 0)
+    full_pos = torch.cat([pos[:, 0], (P + 1 + torch.arange(fx["M"] + nb + K)).view(1, -1).expand(3, -1)], 1)
+    o_full = lm(inputs_embeds=full_emb[None], position_ids=full_pos[:, None], attention_mask=causal_4d(T),
+                output_attentions=True)
+    hf = o_full.last_hidden_state[0]
+    e_chain = max(rel(hf[:L], prefill), rel(hf[L:L + fx["M"] - 1], latents[1:]), rel(hf[L + fx["M"] - 1], z_last),
+                  rel(hf[T - K:], spatial))
+    # (b) prefill, no cache, 3-row positions, no mask -> create_causal_mask gives a plain causal mask
+    o_b = lm(inputs_embeds=emb[None], position_ids=pos, use_cache=False)
+    # (c) prefill with cache and a 4-row [arange, t, h, w] tensor
+    o_c = lm(inputs_embeds=emb[None], position_ids=torch.cat([torch.arange(L).view(1, 1, L), pos], 0),
+             cache=DynamicCache(config=lm.config), use_cache=True)
+    # (d) the trap: no cache, 4-row tensor whose first row is the (non-contiguous) t positions
+    o_d = lm(inputs_embeds=emb[None], position_ids=torch.cat([pos[:1], pos], 0), use_cache=False)
+    # (d') same 4-row tensor but with the default use_cache (=True from config): transformers creates a
+    # DynamicCache itself, and with a cache the packed-sequence detection is skipped -> plain causal again
+    o_d2 = lm(inputs_embeds=emb[None], position_ids=torch.cat([pos[:1], pos], 0))
+    e_b, e_c, e_d = rel(o_b.last_hidden_state[0], prefill), rel(o_c.last_hidden_state[0], prefill), \
+        rel(o_d.last_hidden_state[0], prefill)
+    e_d2 = rel(o_d2.last_hidden_state[0], prefill)
+    log(f"  mask checks (rel L2 vs cached prefill): full-chain explicit 4-D causal {e_chain:.1e}; "
+        f"3-row use_cache=False {e_b:.1e}; 4-row [arange,t,h,w]+cache {e_c:.1e}; "
+        f"4-row row0=t use_cache=False (packed-sequence mask!) {e_d:.1e}; same with auto-cache {e_d2:.1e}")
+    assert e_chain < 1e-12 and e_b < 1e-12 and e_c < 1e-12 and e_d2 < 1e-12 and e_d > 1e-3
+    # (e) attention entropy (fraction of the uniform entropy over visible keys), per layer
+    ent = []
+    for a in o_full.attentions:
+        a = a[0]  # heads, T, T
+        H_ = -(a * torch.log(a.clamp_min(1e-300))).sum(-1)
+        Hu = torch.log(torch.arange(1, T + 1, dtype=F64))
+        ent.append(float(H_[:, 1:].sum() / (Hu[1:].sum() * a.shape[0])))
+    log("  text attention entropy / uniform per layer: " + " ".join(f"{e:.2f}" for e in ent))
+    # (f) patched (float64-exact) vs unpatched transformers code: same semantics, f32-level differences only
+    with unpatched():
+        vis_u = vm.visual(torch.from_numpy(pv).to(F64), grid_thw=torch.from_numpy(grid)).pooler_output
+        pre_u = lm(inputs_embeds=emb[None], position_ids=pos, cache=DynamicCache(config=lm.config),
+                   use_cache=True).last_hidden_state[0]
+    e_vu, e_pu = rel(vis_u, vision_embeds64), rel(pre_u, prefill)
+    log(f"  unpatched (transformers' f32 internals) vs float64: vision {e_vu:.1e}, prefill {e_pu:.1e}")
+    assert e_vu < 1e-4 and e_pu < 1e-4
+
+    expected = {
+        "input_ids": input_ids,
+        "position_ids": pos[:, 0].clone(),
+        "pixel_values": torch.from_numpy(pv).to(F64),
+        "vision_embeds": vision_embeds64,
+        "prefill_hidden": prefill,
+        "latents": latents,
+        "spatial_hidden": spatial,
+        "waypoints": wp,
+        "plan_kv": plan_kv,
+    }
+    stats = dict(L=L, P=P, T=T, n_tok=n_tok, ent=ent)
+    return pv, grid, vision_embeds64, input_ids, expected, stats
+
+
+# ----------------------------------------------------------------------------------------------
+def verify_loadable(mdir, model, fx):
+    """The checkpoint loads into transformers 5.27 (both name styles) with the same values."""
+    import logging as _lg
+    transformers.logging.set_verbosity_error()
+    m2 = Qwen2_5_VLForConditionalGeneration.from_pretrained(mdir, dtype=F64, attn_implementation="eager")
+    sd1, sd2 = model.state_dict(), m2.state_dict()
+    keys = [k for k in sd1 if k != "lm_head.weight"]
+    bad = [k for k in keys if not torch.equal(sd1[k], sd2[k])]
+    assert not bad, bad[:5]
+    c = m2.config.text_config
+    assert (c.hidden_size, c.num_hidden_layers, c.num_attention_heads, c.num_key_value_heads) == \
+        (fx["hidden"], fx["layers"], fx["heads"], fx["kv_heads"])
+    assert c.rope_parameters["rope_theta"] == fx["theta"] and list(c.rope_parameters["mrope_section"]) == fx["mrope"]
+    assert m2.config.vision_config.window_size == fx["window"]
+
+
+def gen_one(fx, root, log):
+    g = torch.Generator().manual_seed(fx["seed"])
+    model, extra = build_model(fx, g)
+    rng = np.random.RandomState(fx["seed"])
+    H, W = fx["image"]
+    frames = rng.randint(0, 256, size=(fx["n_images"], H, W, 3)).astype(np.uint8)
+    instr = []
+    while len(instr) < fx["instr_len"]:
+        t = int(rng.randint(0, 300))
+        if t not in SPECIAL:
+            instr.append(t)
+    a = fx["action"]
+    state = rng.uniform(-1, 1, size=(a["action_dim"],)).astype(np.float32)
+    noise = rng.standard_normal(size=(a["horizon"], a["action_dim"])).astype(np.float32)
+    seed = np.array([fx["seed"] * 7919 + 17], dtype=np.int64)
+
+    pv, grid, ve64, input_ids, expected, st = reference(model, extra, fx, frames, instr, log)
+
+    fdir = os.path.join(root, fx["name"])
+    if os.path.isdir(fdir):
+        shutil.rmtree(fdir)
+    mdir = os.path.join(fdir, "model")
+    os.makedirs(mdir)
+    write_config(mdir, model, fx)
+    with open(os.path.join(mdir, "ftact.json"), "w") as f:
+        json.dump(ftact_json(fx), f, indent=2)
+        f.write("\n")
+    write_weights(mdir, checkpoint_tensors(model, extra, fx), fx["shards"])
+    verify_loadable(mdir, model, fx)
+
+    image = frames[0] if fx["n_images"] == 1 else frames
+    ve32 = ve64.to(torch.float32).numpy()
+    ii = np.array(instr, dtype=np.int64)
+    common = {"instruction_ids": ii, "state": state, "seed": seed, "noise": noise}
+    np_save_file({"image": np.ascontiguousarray(image), "pixel_values": pv, "image_grid_thw": grid,
+                  "vision_embeds": ve32, **common}, os.path.join(fdir, "inputs.safetensors"))
+    # Ready-to-use trace inputs with exactly one image source (DESIGN §3).
+    np_save_file({"image": np.ascontiguousarray(image), "instruction_ids": ii, "state": state, "seed": seed},
+                 os.path.join(fdir, "trace_image.safetensors"))
+    np_save_file({"vision_embeds": ve32, "image_grid_thw": grid, "input_ids": input_ids.numpy(), "state": state,
+                  "noise": noise}, os.path.join(fdir, "trace_embeds.safetensors"))
+
+    exp = {}
+    for k, v in expected.items():
+        if v.dtype in (torch.long, torch.int64):
+            exp[k] = v.to(torch.int64).contiguous()
+        else:
+            exp[k] = v.to(torch.float32).contiguous()
+            if k != "pixel_values":  # pixel_values are exact f32 values; no .f64 copy
+                exp[k + ".f64"] = v.to(F64).contiguous()
+    save_file(exp, os.path.join(fdir, "expected.safetensors"), metadata={"generator": (
+        f"tools/reference/gen_fixtures.py (transformers {transformers.__version__}, torch {torch.__version__})")})
+    size = sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(fdir) for f in fs)
+    mags = " ".join(f"{k}={float(v.pow(2).mean().sqrt()):.3g}" for k, v in expected.items()
+                    if v.dtype == F64 and k != "pixel_values")
+    log(f"  => L={st['L']} P={st['P']} cache T={st['T']} img_tokens={st['n_tok']}x{fx['n_images']} "
+        f"RMS: {mags}; wp range [{float(expected['waypoints'].min()):.3f}, {float(expected['waypoints'].max()):.3f}]"
+        f"; {size / 1024:.0f} KiB")
+    return size
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=os.path.join(REPO, "tests", "fixtures"))
+    ap.add_argument("--only", nargs="*", help="fixture names to (re)generate")
+    args = ap.parse_args()
+    if transformers.__version__ != "5.27.0":
+        print(f"warning: transformers {transformers.__version__}, fixtures are defined against 5.27.0",
+              file=sys.stderr)
+    torch.set_grad_enabled(False)
+    set_precise(True)
+    os.makedirs(args.out, exist_ok=True)
+    total = 0
+    for fx in FIXTURES:
+        if args.only and fx["name"] not in args.only:
+            continue
+        print(f"[{fx['name']}]")
+        total += gen_one(fx, args.out, lambda s: print(s, flush=True))
+    print(f"total {total / 1024:.0f} KiB")
+
+
+if __name__ == "__main__":
+    main()
