@@ -9,6 +9,7 @@
 pub mod action;
 pub mod config;
 pub mod error;
+pub mod image;
 pub mod linear;
 pub mod plan;
 pub mod prompt;

@@ -87,7 +87,7 @@ mod avx512 {
     const MR: usize = 6;
     const NR: usize = 4;
     const NR1: usize = 8;
-    const KC: usize = 1024;
+    const KC: usize = 512;
 
     #[target_feature(enable = "avx512f")]
     #[inline]

@@ -1,0 +1,1 @@
+//! Camera-frame preprocessing (placeholder; being written).
