@@ -7,6 +7,7 @@ use ftact_model::linear::Ctx;
 use ftact_model::plan::{self, PlanState, Recorder};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::st_write::{self, Data};
+use ftact_model::vision::VisionState;
 use ftact_model::{store, ModelDir, ModelError, Result};
 
 struct Rec(Vec<(String, Vec<usize>, Data)>);
@@ -50,16 +51,34 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
             "exactly one image source must be given (`image`, `pixel_values` + `image_grid_thw`, or `vision_embeds` + `image_grid_thw`), found {sources:?}"
         )));
     }
-    if sources[0] != "vision_embeds" {
-        return Err(bad(format!("`{}` input: the vision encoder is not in this build yet; give `vision_embeds` + `image_grid_thw`", sources[0])));
-    }
-    let grids = grids(&inp, cfg.vision.merge)?;
-    let (vshape, vision_embeds) = inp.read_f32("vision_embeds")?.unwrap_or_default();
-    if vshape.len() != 2 || vshape[1] != d {
-        return Err(bad(format!("`vision_embeds`: expected shape [n_img_tokens, {d}], found {vshape:?}")));
-    }
-
     let ctx = Ctx::new(threads);
+    let mut outs: Vec<(String, Vec<usize>, Data)> = Vec::new();
+    let (grids, vision_embeds) = match sources[0] {
+        "vision_embeds" => {
+            let grids = grids(&inp, cfg.vision.merge)?;
+            let (vshape, v) = inp.read_f32("vision_embeds")?.unwrap_or_default();
+            if vshape.len() != 2 || vshape[1] != d {
+                return Err(bad(format!("`vision_embeds`: expected shape [n_img_tokens, {d}], found {vshape:?}")));
+            }
+            (grids, v)
+        }
+        "pixel_values" => {
+            let grids = grids(&inp, cfg.vision.merge)?;
+            let (pshape, pv) = inp.read_f32("pixel_values")?.unwrap_or_default();
+            let vc = &cfg.vision;
+            let pdim = vc.in_chans * vc.temporal_patch * vc.patch * vc.patch;
+            if pshape.len() != 2 || pshape[1] != pdim {
+                return Err(bad(format!("`pixel_values`: expected shape [patches, {pdim}], found {pshape:?}")));
+            }
+            let mut vs = VisionState::new(vc, &grids, ctx.pool.n_threads())?;
+            let mut v = vec![0f32; vs.tokens() * d];
+            model.vision.forward(&ctx, vc, &mut vs, &pv, &mut v)?;
+            outs.push(("pixel_values".into(), pshape, Data::F32(pv)));
+            (grids, v)
+        }
+        other => return Err(bad(format!("`{other}` input: raw frames are not supported by this build yet; give `pixel_values` or `vision_embeds` with `image_grid_thw`"))),
+    };
+    let vshape = vec![vision_embeds.len() / d, d];
     let mut st = PlanState::new(cfg, ctx.pool.n_threads());
     match inp.read_i64("input_ids")? {
         Some((shape, ids)) => {
@@ -82,11 +101,9 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
 
     let l = st.ids.len();
     let (pc, t) = (&cfg.ftact.plan, &cfg.text);
-    let mut outs: Vec<(String, Vec<usize>, Data)> = vec![
-        ("input_ids".into(), vec![l], Data::I64(st.ids.clone())),
-        ("position_ids".into(), vec![3, l], Data::I64(st.pos[..3 * l].to_vec())),
-        ("vision_embeds".into(), vshape, Data::F32(vision_embeds)),
-    ];
+    outs.push(("input_ids".into(), vec![l], Data::I64(st.ids.clone())));
+    outs.push(("position_ids".into(), vec![3, l], Data::I64(st.pos[..3 * l].to_vec())));
+    outs.push(("vision_embeds".into(), vshape, Data::F32(vision_embeds)));
     outs.append(&mut rec.0);
     outs.push(("latents".into(), vec![pc.latent_steps, d], Data::F32(st.latents.clone())));
     outs.push(("spatial_hidden".into(), vec![pc.spatial_tokens, d], Data::F32(st.spatial.clone())));

@@ -17,21 +17,22 @@ const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "wayp
 
 fn fixtures() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&root).expect("tests/fixtures").filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("expected.safetensors").exists()).collect();
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&root).expect("tests/fixtures").filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("expected.safetensors").exists() && p.join("model").is_dir()).collect();
     v.sort();
     assert!(v.len() >= 4, "expected at least 4 fixtures in {}", root.display());
     v
 }
 
-/// The trace inputs of the template path: image tokens, grid and instruction ids only.
-fn template_inputs(fx: &Path, out: &Path) {
+/// Trace inputs of the template path: one image source (`vision_embeds` or `pixel_values`) with
+/// its grid, and the instruction ids.
+fn template_inputs(fx: &Path, source: &str, out: &Path) {
     let st = store::open_file(&fx.join("inputs.safetensors")).unwrap();
-    let (vs, v) = st.read_f32("vision_embeds").unwrap().unwrap();
+    let (vs, v) = st.read_f32(source).unwrap().unwrap();
     let (gs, g) = st.read_i64("image_grid_thw").unwrap().unwrap();
     let (is, i) = st.read_i64("instruction_ids").unwrap().unwrap();
     st_write::write_all(
         out,
-        &[("vision_embeds".into(), vs, Data::F32(v)), ("image_grid_thw".into(), gs, Data::I64(g)), ("instruction_ids".into(), is, Data::I64(i))],
+        &[(source.into(), vs, Data::F32(v)), ("image_grid_thw".into(), gs, Data::I64(g)), ("instruction_ids".into(), is, Data::I64(i))],
     )
     .unwrap();
 }
@@ -45,6 +46,10 @@ fn trace(model: &Path, inputs: &Path, out: &Path, threads: &str) {
 }
 
 fn compare(fx: &Path, out: &Path) -> Vec<String> {
+    compare_names(fx, out, COMPARED)
+}
+
+fn compare_names(fx: &Path, out: &Path, compared: &[&str]) -> Vec<String> {
     let exp = read_all(&fx.join("expected.safetensors"));
     let got = read_all(out);
     let mut failures = Vec::new();
@@ -56,7 +61,7 @@ fn compare(fx: &Path, out: &Path) -> Vec<String> {
             failures.push(format!("{name}: differs from the reference"));
         }
     }
-    for name in COMPARED {
+    for name in compared {
         // prefer the float64 copy of the reference when the generator wrote one
         let (es, ev) = exp.get(&format!("{name}.f64")).unwrap_or(&exp[*name]);
         let (gs, gv) = got.get(*name).unwrap_or_else(|| panic!("{name} missing from trace output"));
@@ -85,11 +90,29 @@ fn plan_path_matches_the_float64_reference() {
         all.extend(compare(&fx, &out).into_iter().map(|f| format!("{name} input_ids: {f}")));
         // template + instruction ids, 3 threads
         let inp = dir.join("tpl_in.safetensors");
-        template_inputs(&fx, &inp);
+        template_inputs(&fx, "vision_embeds", &inp);
         let out = dir.join("tpl.safetensors");
         trace(&fx.join("model"), &inp, &out, "3");
         eprintln!("{name} (template, 3 threads):");
         all.extend(compare(&fx, &out).into_iter().map(|f| format!("{name} template: {f}")));
+    }
+    assert!(all.is_empty(), "parity failures:\n{}", all.join("\n"));
+}
+
+#[test]
+fn vision_encoder_matches_the_float64_reference() {
+    let mut all = Vec::new();
+    for fx in fixtures() {
+        let name = fx.file_name().unwrap().to_string_lossy().to_string();
+        let dir = scratch(&format!("vision-{name}"));
+        let inp = dir.join("pv_in.safetensors");
+        template_inputs(&fx, "pixel_values", &inp);
+        let out = dir.join("pv.safetensors");
+        trace(&fx.join("model"), &inp, &out, "2");
+        eprintln!("{name} (pixel_values, 2 threads):");
+        let mut names = vec!["vision_embeds"];
+        names.extend_from_slice(COMPARED);
+        all.extend(compare_names(&fx, &out, &names).into_iter().map(|f| format!("{name} pixel_values: {f}")));
     }
     assert!(all.is_empty(), "parity failures:\n{}", all.join("\n"));
 }

@@ -45,6 +45,8 @@ pub struct VisionConfig {
     pub window: usize,
     pub fullatt_blocks: Vec<usize>,
     pub tokens_per_second: f64,
+    /// 2-D rotary base of the ViT (`vision_config.rope_parameters.rope_theta`, 10000 when absent as in 4.x files)
+    pub rope_theta: f64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -463,6 +465,16 @@ fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
         window,
         fullatt_blocks,
         tokens_per_second: v.get("tokens_per_second").and_then(Value::as_f64).unwrap_or(2.0),
+        rope_theta: match v.get("rope_parameters").and_then(|r| r.get("rope_theta")) {
+            None => 10000.0,
+            Some(t) => {
+                let t = want_f64(CFG, "vision_config.rope_parameters.rope_theta", Some(t))?;
+                if t <= 0.0 {
+                    return Err(ModelError::config(CFG, "vision_config.rope_parameters.rope_theta", format!("expected > 0, found {t}")));
+                }
+                t
+            }
+        },
     })
 }
 

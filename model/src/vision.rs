@@ -1,13 +1,21 @@
 //! The Qwen2.5-VL vision tower's weights (`visual.*`, transformers `Qwen2_5_VisionTransformerPretrainedModel`):
 //! patch embed, RMSNorm blocks with biased qkv/proj and biased SwiGLU, and the PatchMerger.
-//! The forward pass (DESIGN §1.1) arrives with the vision issue; until then image tokens enter
-//! the plan as `vision_embeds`, and opening a model still checks every vision tensor.
+//!
+//! Forward (DESIGN §1.1): patch embed as one matmul over the 1176-wide patch vectors (the frame
+//! is duplicated to both temporal slices, so this equals the matmul with the two temporal kernels
+//! summed, without deriving a summed copy of the weight); tokens reordered into window order by
+//! merge units; blocks `x += attn(norm1(x)); x += mlp(norm2(x))` with 2-D rotary
+//! (cat(freq[row], freq[col]), rotate_half), attention inside each window or, in
+//! `fullatt_block_indexes`, over each whole image, never across images; the PatchMerger; and
+//! the inverse permutation. All buffers live in `VisionState`, sized for the images' grids.
 
-use ftact_kernels::{WMat, WVec};
+use ftact_kernels::pool::ThreadPool;
+use ftact_kernels::{ops, WMat, WVec};
 
 use crate::config::VisionConfig;
-use crate::error::Result;
-use crate::linear::Linear;
+use crate::error::{ModelError, Result};
+use crate::linear::{Ctx, Linear};
+use crate::prompt::Grid;
 use crate::store::Store;
 
 pub struct PatchEmbed<'a> {
@@ -79,5 +87,246 @@ impl<'a> VisionModel<'a> {
             },
         };
         Ok(VisionModel { patch_embed: PatchEmbed { proj }, blocks, merger })
+    }
+}
+
+/// A contiguous run of patch rows (in window order) that attend to each other.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Segment {
+    start: usize,
+    len: usize,
+}
+
+/// Scratch of the vision tower for a fixed list of image grids (the engine's are the model
+/// resolution × the template's image count), with the window permutation precomputed.
+pub struct VisionState {
+    pub grids: Vec<Grid>,
+    pub n: usize,             // patches over all images
+    cell_perm: Vec<usize>,    // [n/4] merged cell (original order) at each window-order slot
+    windows: Vec<Segment>,    // window segments, in window order
+    images: Vec<Segment>,     // one segment per image (full-attention blocks)
+    pos: Vec<i64>,            // i64 [3, n] rotary positions (row, col, 0) in window order
+    inv_freq: Vec<f64>,       // f64 [hd/2] = cat(f, f), f = 1/θ^(2j/(hd/2)), j < hd/4
+    x: Vec<f32>,              // f32 [n, c] residual stream (window order)
+    h: Vec<f32>,              // f32 [n, c]
+    qkv: Vec<f32>,            // f32 [n, 3c]
+    q: Vec<f32>,              // f32 [n, heads, hd]
+    k: Vec<f32>,              // f32 [n, heads, hd]
+    v: Vec<f32>,              // f32 [n, heads, hd]
+    att: Vec<f32>,            // f32 [n, c]
+    gate: Vec<f32>,           // f32 [n, ffn]
+    up: Vec<f32>,             // f32 [n, ffn]
+    m1: Vec<f32>,             // f32 [n/4, 4c]
+    m2: Vec<f32>,             // f32 [n/4, 4c]
+    merged: Vec<f32>,         // f32 [n/4, out] (window order)
+    scores: Vec<f32>,         // f32 [threads, longest segment]
+}
+
+impl VisionState {
+    /// Checks the grids (still images: t = 1, h and w multiples of the merge size) and sizes
+    /// everything for them.
+    pub fn new(c: &VisionConfig, grids: &[Grid], threads: usize) -> Result<VisionState> {
+        let mg = c.merge;
+        let w = c.window / (c.merge * c.patch); // merged cells per window side
+        let mut cell_perm = Vec::new();
+        let mut windows = Vec::new();
+        let mut images = Vec::new();
+        let mut pos_hw: Vec<(i64, i64)> = Vec::new();
+        let mut cell_base = 0usize;
+        for (i, g) in grids.iter().enumerate() {
+            if g.t != 1 || g.h == 0 || g.w == 0 || g.h % mg != 0 || g.w % mg != 0 {
+                return Err(ModelError::input(format!(
+                    "image {i}: grid (t, h, w) = ({}, {}, {}) is not a still image (t = 1) with h, w positive multiples of spatial_merge_size {mg}",
+                    g.t, g.h, g.w
+                )));
+            }
+            let (gh, gw) = (g.h / mg, g.w / mg);
+            images.push(Segment { start: cell_base * mg * mg, len: gh * gw * mg * mg });
+            // pad = w − n mod w (a whole extra window when divisible): padded cells and the
+            // empty windows they make hold no tokens, so they are simply not emitted.
+            let nwh = (gh + (w - gh % w)) / w;
+            let nww = (gw + (w - gw % w)) / w;
+            for wy in 0..nwh {
+                for wx in 0..nww {
+                    let start = cell_perm.len() * mg * mg;
+                    for r in wy * w..((wy + 1) * w).min(gh) {
+                        for cc in wx * w..((wx + 1) * w).min(gw) {
+                            cell_perm.push(cell_base + r * gw + cc);
+                            for ir in 0..mg {
+                                for ic in 0..mg {
+                                    pos_hw.push(((r * mg + ir) as i64, (cc * mg + ic) as i64));
+                                }
+                            }
+                        }
+                    }
+                    let len = cell_perm.len() * mg * mg - start;
+                    if len > 0 {
+                        windows.push(Segment { start, len });
+                    }
+                }
+            }
+            cell_base += gh * gw;
+        }
+        let n = cell_perm.len() * mg * mg;
+        let mut pos = vec![0i64; 3 * n];
+        for (j, &(r, cc)) in pos_hw.iter().enumerate() {
+            pos[j] = r;
+            pos[n + j] = cc;
+        }
+        let hd = c.hidden / c.heads;
+        let mut f = vec![0f64; hd / 4];
+        ops::rope_inv_freq(hd / 2, c.rope_theta, &mut f);
+        let inv_freq = [f.as_slice(), f.as_slice()].concat();
+        let longest = windows.iter().chain(&images).map(|s| s.len).max().unwrap_or(0);
+        let (ch, cells) = (c.hidden, n / (mg * mg));
+        Ok(VisionState {
+            grids: grids.to_vec(),
+            n,
+            cell_perm,
+            windows,
+            images,
+            pos,
+            inv_freq,
+            x: vec![0.0; n * ch],
+            h: vec![0.0; n * ch],
+            qkv: vec![0.0; n * 3 * ch],
+            q: vec![0.0; n * ch],
+            k: vec![0.0; n * ch],
+            v: vec![0.0; n * ch],
+            att: vec![0.0; n * ch],
+            gate: vec![0.0; n * c.ffn],
+            up: vec![0.0; n * c.ffn],
+            m1: vec![0.0; cells * 4 * ch],
+            m2: vec![0.0; cells * 4 * ch],
+            merged: vec![0.0; cells * c.out_hidden],
+            scores: vec![0.0; threads.max(1) * longest],
+        })
+    }
+
+    /// Image tokens produced: n / merge².
+    pub fn tokens(&self) -> usize {
+        self.cell_perm.len()
+    }
+
+    pub fn bytes(&self) -> usize {
+        8 * (self.cell_perm.len() + self.pos.len() + self.inv_freq.len())
+            + 4 * (self.x.len() + self.h.len() + self.qkv.len() + self.q.len() + self.k.len() + self.v.len() + self.att.len()
+                + self.gate.len() + self.up.len() + self.m1.len() + self.m2.len() + self.merged.len() + self.scores.len())
+    }
+}
+
+/// Bidirectional attention inside each segment: q, k, v f32 [n, heads, hd] → out f32 [n, heads*hd].
+fn segment_attention(pool: &ThreadPool, segs: &[Segment], heads: usize, hd: usize, q: &[f32], k: &[f32], v: &[f32], scores: &mut [f32], out: &mut [f32]) {
+    let longest = segs.iter().map(|s| s.len).max().unwrap_or(0);
+    if longest == 0 {
+        return;
+    }
+    let scale = 1.0 / (hd as f32).sqrt();
+    let width = heads * hd;
+    let out_ptr = SendPtr(out.as_mut_ptr());
+    let sc_ptr = SendPtr(scores.as_mut_ptr());
+    let tasks = segs.len() * heads;
+    pool.run(tasks, &|task, thread| {
+        let seg = segs[task / heads];
+        let h = task % heads;
+        // SAFETY: thread `thread` alone uses scores[thread*longest ..][..longest]; task (seg, h)
+        // alone writes the head-h columns of the segment's rows of `out`.
+        let sc = unsafe { std::slice::from_raw_parts_mut(sc_ptr.get().add(thread * longest), seg.len) };
+        for i in seg.start..seg.start + seg.len {
+            let qi = &q[i * width + h * hd..i * width + (h + 1) * hd];
+            for (jj, s) in sc.iter_mut().enumerate() {
+                let j = seg.start + jj;
+                let kj = &k[j * width + h * hd..j * width + (h + 1) * hd];
+                *s = qi.iter().zip(kj).map(|(a, b)| a * b).sum::<f32>() * scale;
+            }
+            ops::softmax(sc);
+            let o = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(i * width + h * hd), hd) };
+            o.fill(0.0);
+            for (jj, &p) in sc.iter().enumerate() {
+                let j = seg.start + jj;
+                let vj = &v[j * width + h * hd..j * width + (h + 1) * hd];
+                for (a, b) in o.iter_mut().zip(vj) {
+                    *a += p * b;
+                }
+            }
+        }
+    });
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: used only to hand disjoint regions of one buffer to pool tasks (see segment_attention).
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+impl VisionModel<'_> {
+    /// pixel_values f32 [n, 3*tp*p*p] (processor order, images concatenated) → image tokens
+    /// f32 [n/4, out_hidden] written to `out`, images in order.
+    pub fn forward(&self, ctx: &Ctx, c: &VisionConfig, st: &mut VisionState, pixel_values: &[f32], out: &mut [f32]) -> Result<()> {
+        let n = st.n;
+        let ch = c.hidden;
+        let pdim = c.in_chans * c.temporal_patch * c.patch * c.patch;
+        if pixel_values.len() != n * pdim {
+            return Err(ModelError::input(format!(
+                "pixel_values: the image grids need {n} patches of {pdim} values, found {} values",
+                pixel_values.len()
+            )));
+        }
+        let unit = c.merge * c.merge;
+        let cells = n / unit;
+        if out.len() != cells * c.out_hidden {
+            return Err(ModelError::input(format!("vision output: expected {} values, found {}", cells * c.out_hidden, out.len())));
+        }
+        let (heads, hd) = (c.heads, ch / c.heads);
+        // Patch embed in processor order into h, then gather into window order in x.
+        ctx.kernels.matmul(&ctx.pool, pixel_values, n, self.patch_embed.proj, &mut st.h[..n * ch]);
+        for (slot, &cell) in st.cell_perm.iter().enumerate() {
+            let (dst, src) = (slot * unit * ch, cell * unit * ch);
+            st.x[dst..dst + unit * ch].copy_from_slice(&st.h[src..src + unit * ch]);
+        }
+        for (b, blk) in self.blocks.iter().enumerate() {
+            ops::rmsnorm(&st.x, blk.norm1, 1e-6, &mut st.h);
+            blk.attn.qkv.forward(ctx, &st.h, n, &mut st.qkv);
+            for r in 0..n {
+                let row = &st.qkv[r * 3 * ch..(r + 1) * 3 * ch];
+                st.q[r * ch..(r + 1) * ch].copy_from_slice(&row[..ch]);
+                st.k[r * ch..(r + 1) * ch].copy_from_slice(&row[ch..2 * ch]);
+                st.v[r * ch..(r + 1) * ch].copy_from_slice(&row[2 * ch..]);
+            }
+            let sections = [hd / 4, hd / 4, 0];
+            ops::mrope(&mut st.q, n, heads, hd, &st.pos, sections, &st.inv_freq);
+            ops::mrope(&mut st.k, n, heads, hd, &st.pos, sections, &st.inv_freq);
+            let segs = if c.fullatt_blocks.contains(&b) { &st.images } else { &st.windows };
+            segment_attention(&ctx.pool, segs, heads, hd, &st.q, &st.k, &st.v, &mut st.scores, &mut st.att);
+            blk.attn.proj.forward(ctx, &st.att, n, &mut st.h);
+            add_into(&mut st.x, &st.h);
+            ops::rmsnorm(&st.x, blk.norm2, 1e-6, &mut st.h);
+            blk.mlp.gate_proj.forward(ctx, &st.h, n, &mut st.gate);
+            blk.mlp.up_proj.forward(ctx, &st.h, n, &mut st.up);
+            ops::silu_mul(&mut st.gate, &st.up);
+            blk.mlp.down_proj.forward(ctx, &st.gate, n, &mut st.h);
+            add_into(&mut st.x, &st.h);
+        }
+        // PatchMerger: RMSNorm per patch, 4 rows of a merge unit concatenated (they are adjacent).
+        ops::rmsnorm(&st.x, self.merger.ln_q, 1e-6, &mut st.m1);
+        self.merger.mlp.l0.forward(ctx, &st.m1, cells, &mut st.m2);
+        ops::gelu_erf(&mut st.m2);
+        self.merger.mlp.l2.forward(ctx, &st.m2, cells, &mut st.merged);
+        let d = c.out_hidden;
+        for (slot, &cell) in st.cell_perm.iter().enumerate() {
+            out[cell * d..(cell + 1) * d].copy_from_slice(&st.merged[slot * d..(slot + 1) * d]);
+        }
+        Ok(())
+    }
+}
+
+fn add_into(x: &mut [f32], y: &[f32]) {
+    for (a, b) in x.iter_mut().zip(y) {
+        *a += b;
     }
 }

@@ -90,7 +90,7 @@ pub(crate) const L2_BLOCK: usize = 256 * 1024;
 /// Generates, inside an ISA module, the register tile and the blocked driver from the module's
 /// primitives: `V` (vector type), `L` (f32 lanes), `MR`/`NR` (tile rows of x / of W),
 /// `NR1` (W rows of the single-x-row tile used by decode), `KC` (k block for m > MR) and the
-/// `#[target_feature]` functions `zero`, `loadx`, `loadw::<WT>`, `fma`, `hsum`.
+/// `#[target_feature]` functions `zero`, `loadx`, `loadw::<WT>`, `fma`, `hsum`, `hsum4`.
 /// Every generated function carries the same `#[target_feature]` so the primitives inline.
 macro_rules! simd_matmul {
     ($feat:literal) => {
@@ -115,19 +115,32 @@ macro_rules! simd_matmul {
                 }
                 p += L;
             }
+            // Constant-bound loops only: they unroll fully, so `acc` lives in registers
+            // (a runtime index anywhere would force the whole array onto the stack).
             for i in 0..R {
-                for j in 0..C {
-                    let mut s = hsum(acc[i][j]);
-                    // k tail shorter than a vector: scalar, same decode as the reference.
-                    for q in p..kc {
-                        s += *x.add(i * ldx + q) * $crate::matmul::wscalar::<WT>(w, j * ldw + q);
+                // Four accumulators at a time through a transpose-style reduction (far fewer
+                // shuffles than four separate horizontal sums), then the rest one by one.
+                for jq in 0..C / 4 {
+                    let j = 4 * jq;
+                    let s4 = hsum4(acc[i][j], acc[i][j + 1], acc[i][j + 2], acc[i][j + 3]);
+                    for jj in 0..4 {
+                        finish::<WT>(s4[jj], x.add(i * ldx), w.add((j + jj) * ldw * ws), p, kc, y.add(i * ldy + j + jj), accumulate);
                     }
-                    let yp = y.add(i * ldy + j);
-                    if accumulate {
-                        *yp += s;
-                    } else {
-                        *yp = s;
-                    }
+                }
+                for j in (C / 4) * 4..C {
+                    finish::<WT>(hsum(acc[i][j]), x.add(i * ldx), w.add(j * ldw * ws), p, kc, y.add(i * ldy + j), accumulate);
+                }
+            }
+            /// Adds the scalar k tail [p, kc) (same decode as the reference) and stores.
+            #[inline(always)]
+            unsafe fn finish<const WT: u8>(mut s: f32, x: *const f32, w: *const u8, p: usize, kc: usize, y: *mut f32, accumulate: bool) {
+                for q in p..kc {
+                    s += *x.add(q) * $crate::matmul::wscalar::<WT>(w, q);
+                }
+                if accumulate {
+                    *y += s;
+                } else {
+                    *y = s;
                 }
             }
         }
@@ -135,17 +148,17 @@ macro_rules! simd_matmul {
         /// R rows of x against W rows [j0, j1): full C-wide tiles, then single-row tiles.
         #[target_feature(enable = $feat)]
         unsafe fn row_strip<const R: usize, const C: usize, const WT: u8>(
-            x: *const f32, k: usize, w: *const u8, j0: usize, j1: usize, kb: usize, kc: usize,
+            x: *const f32, ldx: usize, k: usize, w: *const u8, j0: usize, j1: usize, kb: usize, kc: usize,
             y: *mut f32, ldy: usize, accumulate: bool,
         ) {
             let ws = $crate::matmul::wsize(WT);
             let mut j = j0;
             while j + C <= j1 {
-                tile::<R, C, WT>(x, k, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
+                tile::<R, C, WT>(x, ldx, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
                 j += C;
             }
             while j < j1 {
-                tile::<R, 1, WT>(x, k, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
+                tile::<R, 1, WT>(x, ldx, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
                 j += 1;
             }
         }
@@ -164,6 +177,14 @@ macro_rules! simd_matmul {
             let ws = $crate::matmul::wsize(WT);
             // Few rows: no reuse of W to block for, stream it once with the whole k.
             let kc_max = if m <= MR { k } else { KC };
+            // Packed x tile on the stack (no heap): MR rows of KC floats, XLD apart.
+            const XLD: usize = KC + 16;
+            let pack = m > MR;
+            // 64-byte aligned so packed x loads never split a cache line.
+            #[repr(C, align(64))]
+            struct XTile([f32; MR * XLD]);
+            let mut xbuf = XTile([0.0f32; MR * XLD]);
+            let xbuf = &mut xbuf.0;
             let mut kb = 0;
             while kb < k {
                 let kc = kc_max.min(k - kb);
@@ -175,15 +196,25 @@ macro_rules! simd_matmul {
                     let mut i = 0;
                     while i < m {
                         let r = MR.min(m - i);
-                        let xp = x.add(i * k + kb);
+                        let (xp, ldx) = if pack {
+                            // Copy the x tile to rows XPAD floats apart: x rows k floats apart
+                            // (k*4 often a multiple of 4 KiB) would all land in the same L1
+                            // sets as the W rows and evict each other between W tiles.
+                            for ii in 0..r {
+                                std::ptr::copy_nonoverlapping(x.add((i + ii) * k + kb), xbuf.as_mut_ptr().add(ii * XLD), kc);
+                            }
+                            (xbuf.as_ptr(), XLD)
+                        } else {
+                            (x.add(i * k + kb), k)
+                        };
                         let yp = y.add(i * ldy);
                         match r {
-                            1 => row_strip::<1, NR1, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
-                            2 => row_strip::<2, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
-                            3 => row_strip::<3, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
-                            4 => row_strip::<4, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
-                            5 => row_strip::<5, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
-                            _ => row_strip::<MR, NR, WT>(xp, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            1 => row_strip::<1, NR1, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            2 => row_strip::<2, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            3 => row_strip::<3, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            4 => row_strip::<4, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            5 => row_strip::<5, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            _ => row_strip::<MR, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
                         }
                         i += r;
                     }

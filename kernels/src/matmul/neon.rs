@@ -54,6 +54,17 @@ fn hsum(v: V) -> f32 {
     vaddvq_f32(v)
 }
 
+/// Sums of four vectors with two levels of pairwise adds: [sum a, sum b, sum c, sum d].
+#[target_feature(enable = "neon")]
+#[inline]
+fn hsum4(a: V, b: V, c: V, d: V) -> [f32; 4] {
+    let s = vpaddq_f32(vpaddq_f32(a, b), vpaddq_f32(c, d));
+    let mut out = [0.0f32; 4];
+    // SAFETY: out has room for 4 floats.
+    unsafe { vst1q_f32(out.as_mut_ptr(), s) };
+    out
+}
+
 simd_matmul!("neon");
 
 fn leaf(w: WType) -> MatmulFn {

@@ -65,6 +65,21 @@ mod avx2 {
         _mm_cvtss_f32(s)
     }
 
+    /// Sums of four vectors (AVX2 tiles are 3 wide, so only the m = 1 tile uses this).
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn hsum4(a: V, b: V, c: V, d: V) -> [f32; 4] {
+        // hadd pairs within 128-bit halves, then fold the halves: [a, b, c, d].
+        let ab = _mm256_hadd_ps(a, b);
+        let cd = _mm256_hadd_ps(c, d);
+        let abcd = _mm256_hadd_ps(ab, cd);
+        let s = _mm_add_ps(_mm256_castps256_ps128(abcd), _mm256_extractf128_ps::<1>(abcd));
+        let mut out = [0.0f32; 4];
+        // SAFETY: out has room for 4 floats.
+        unsafe { _mm_storeu_ps(out.as_mut_ptr(), s) };
+        out
+    }
+
     simd_matmul!("avx2,fma,f16c");
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
@@ -87,7 +102,7 @@ mod avx512 {
     const MR: usize = 6;
     const NR: usize = 4;
     const NR1: usize = 8;
-    const KC: usize = 512;
+    const KC: usize = 1024;
 
     #[target_feature(enable = "avx512f")]
     #[inline]
@@ -119,6 +134,28 @@ mod avx512 {
     #[inline]
     fn hsum(v: V) -> f32 {
         _mm512_reduce_add_ps(v)
+    }
+
+    /// Sums of four vectors: fold 512 → 128 bits for all four at once with lane shuffles,
+    /// then a 4×4 horizontal add — 13 shuffles/adds instead of 4 × 8.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn hsum4(a: V, b: V, c: V, d: V) -> [f32; 4] {
+        // [a.q0+a.q2, a.q1+a.q3, b.q0+b.q2, b.q1+b.q3]
+        let ab = _mm512_add_ps(_mm512_shuffle_f32x4::<0x44>(a, b), _mm512_shuffle_f32x4::<0xEE>(a, b));
+        let cd = _mm512_add_ps(_mm512_shuffle_f32x4::<0x44>(c, d), _mm512_shuffle_f32x4::<0xEE>(c, d));
+        // 128-bit lane l holds 4 partial sums of input l (a, b, c, d)
+        let t = _mm512_add_ps(_mm512_shuffle_f32x4::<0x88>(ab, cd), _mm512_shuffle_f32x4::<0xDD>(ab, cd));
+        // within each lane: pairwise, then across pairs; every element of lane l = sum(l)
+        let t = _mm512_add_ps(t, _mm512_permute_ps::<0xB1>(t));
+        let t = _mm512_add_ps(t, _mm512_permute_ps::<0x4E>(t));
+        // element 0 of each lane -> [sum a, sum b, sum c, sum d]
+        let idx = _mm512_setr_epi32(0, 4, 8, 12, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0);
+        let s = _mm512_castps512_ps128(_mm512_permutexvar_ps(idx, t));
+        let mut out = [0.0f32; 4];
+        // SAFETY: out has room for 4 floats.
+        unsafe { _mm_storeu_ps(out.as_mut_ptr(), s) };
+        out
     }
 
     simd_matmul!("avx512f");
