@@ -7,6 +7,7 @@ use ftact_model::linear::Ctx;
 use ftact_model::plan::{self, PlanState, Recorder};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::st_write::{self, Data};
+use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::vision::VisionState;
 use ftact_model::{store, ModelDir, ModelError, Result};
 
@@ -76,7 +77,34 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
             outs.push(("pixel_values".into(), pshape, Data::F32(pv)));
             (grids, v)
         }
-        other => return Err(bad(format!("`{other}` input: raw frames are not supported by this build yet; give `pixel_values` or `vision_embeds` with `image_grid_thw`"))),
+        _ => {
+            // raw frames: U8 [H, W, 3] or [n, H, W, 3], resized to the model resolution
+            let (shape, px) = inp.read_u8("image")?.unwrap_or_default();
+            let (n, fh, fw) = match shape.as_slice() {
+                [h, w, 3] => (1, *h, *w),
+                [n, h, w, 3] => (*n, *h, *w),
+                _ => return Err(bad(format!("`image`: expected U8 [H, W, 3] or [n, H, W, 3] (RGB), found {shape:?}"))),
+            };
+            if inp.info("image_grid_thw").is_some() {
+                return Err(bad("`image_grid_thw` goes with `pixel_values` or `vision_embeds`; with `image` the grid is the model resolution".into()));
+            }
+            let vc = &cfg.vision;
+            let (oh, ow) = (cfg.ftact.image_height, cfg.ftact.image_width);
+            let mut pre = Preprocessor::new(fw.max(1920), fh.max(1080), oh, ow, vc.patch, vc.merge, vc.temporal_patch);
+            let per = pre.patches() * pre.row_len();
+            let mut pv = vec![0f32; n * per];
+            let frame_bytes = fh * fw * 3;
+            for i in 0..n {
+                let f = Frame { data: &px[i * frame_bytes..(i + 1) * frame_bytes], width: fw, height: fh, stride: 0, format: PixelFormat::Rgb8 };
+                pre.pixel_values(i, &f, &mut pv[i * per..(i + 1) * per])?;
+            }
+            let grids = vec![Grid { t: 1, h: oh / vc.patch, w: ow / vc.patch }; n];
+            let mut vs = VisionState::new(vc, &grids, ctx.pool.n_threads())?;
+            let mut v = vec![0f32; vs.tokens() * d];
+            model.vision.forward(&ctx, vc, &mut vs, &pv, &mut v)?;
+            outs.push(("pixel_values".into(), vec![n * pre.patches(), pre.row_len()], Data::F32(pv)));
+            (grids, v)
+        }
     };
     let vshape = vec![vision_embeds.len() / d, d];
     let mut st = PlanState::new(cfg, ctx.pool.n_threads());

@@ -100,6 +100,32 @@ fn plan_path_matches_the_float64_reference() {
 }
 
 #[test]
+fn raw_frames_match_the_float64_reference() {
+    // `trace_image.safetensors`: the raw frame(s) at the model resolution and instruction ids
+    let mut all = Vec::new();
+    for fx in fixtures() {
+        let name = fx.file_name().unwrap().to_string_lossy().to_string();
+        let dir = scratch(&format!("frames-{name}"));
+        let out = dir.join("img.safetensors");
+        trace(&fx.join("model"), &fx.join("trace_image.safetensors"), &out, "2");
+        eprintln!("{name} (raw frames, 2 threads):");
+        let exp = read_all(&fx.join("expected.safetensors"));
+        let got = read_all(&out);
+        let (pe, pg) = (&exp["pixel_values"].1, &got["pixel_values"].1);
+        assert_eq!(pe.len(), pg.len());
+        let max = pe.iter().zip(pg).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        eprintln!("  pixel_values max abs diff {max:.1e}");
+        if max > 1e-6 {
+            all.push(format!("{name}: pixel_values max abs diff {max:e} > 1e-6"));
+        }
+        let mut names = vec!["vision_embeds"];
+        names.extend_from_slice(COMPARED);
+        all.extend(compare_names(&fx, &out, &names).into_iter().map(|f| format!("{name} frames: {f}")));
+    }
+    assert!(all.is_empty(), "parity failures:\n{}", all.join("\n"));
+}
+
+#[test]
 fn vision_encoder_matches_the_float64_reference() {
     let mut all = Vec::new();
     for fx in fixtures() {

@@ -69,7 +69,11 @@ struct Case {
 }
 
 fn resize_cases() -> Vec<Case> {
-    let st = store::open_file(&fixtures().join("resize/expected.safetensors")).unwrap_or_else(|e| panic!("{e}"));
+    // FTACT_RESIZE_FIXTURE: another file from gen_resize.py (e.g. `--random 300`).
+    let path = std::env::var_os("FTACT_RESIZE_FIXTURE")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| fixtures().join("resize/expected.safetensors"));
+    let st = store::open_file(&path).unwrap_or_else(|e| panic!("{e}"));
     let (shape, rows) = st.read_i64("cases").unwrap().expect("cases");
     assert_eq!(shape[1], 7);
     (0..shape[0])
@@ -172,8 +176,9 @@ fn pixel_formats_and_strides_agree() {
     }
     assert_eq!(PixelFormat::from_u32(4), None);
     assert_eq!(PixelFormat::from_u32(u32::MAX), None);
-    // A resized size (both passes, one pass each way) and the model size (used as is).
-    for (w, h) in [(333usize, 251usize), (112, 300), (300, 112), (112, 112)] {
+    // Resized sizes (both passes horizontal first, both vertical first, one pass each way) and the
+    // model size (used as is).
+    for (w, h) in [(333usize, 251usize), (150, 400), (112, 300), (300, 112), (112, 112)] {
         let rgb = frame(w, h, 21);
         let mut pre = Preprocessor::new(640, 480, 112, 112, 14, 2, 2);
         let n = pre.patches() * 1176;
@@ -324,4 +329,29 @@ fn bad_frames_are_refused_with_clear_errors() {
     // A valid frame after all the refusals still works, and the scratch is reported.
     assert!(pre.resize(0, &fr(640, 480, 0, PixelFormat::Rgb8, 640 * 480 * 3)).is_ok());
     assert!(pre.bytes() >= 224 * 224 * 3);
+}
+
+#[test]
+fn resize_timing() {
+    // Informational (no assertion): per-frame resize + patchify time on this machine.
+    for (w, h, fmt) in [(640usize, 480usize, PixelFormat::Rgb8), (1280, 720, PixelFormat::Bgra8), (1920, 1080, PixelFormat::Rgb8)] {
+        let rgb = frame(w, h, 5);
+        let (data, stride) = convert(&rgb, w, h, fmt, 0);
+        let fr = Frame { data: &data, width: w, height: h, stride, format: fmt };
+        let mut pre = Preprocessor::new(1920, 1080, 224, 224, 14, 2, 2);
+        let mut pv = vec![0f32; pre.patches() * 1176];
+        pre.pixel_values(0, &fr, &mut pv).unwrap();
+        let n = 20;
+        let t = std::time::Instant::now();
+        for _ in 0..n {
+            pre.resize(0, &fr).unwrap();
+        }
+        let rs = t.elapsed().as_secs_f64() * 1e3 / n as f64;
+        let t = std::time::Instant::now();
+        for _ in 0..n {
+            pre.pixel_values(0, &fr, &mut pv).unwrap();
+        }
+        let pvs = t.elapsed().as_secs_f64() * 1e3 / n as f64;
+        println!("{w}x{h} {fmt:?} -> 224x224: resize {rs:.3} ms, resize+pixel_values {pvs:.3} ms (scratch {} KiB)", pre.bytes() / 1024);
+    }
 }

@@ -111,3 +111,12 @@ fn shared_between_threads() {
         assert_eq!(h.join().ok(), Some(1000));
     }
 }
+
+#[test]
+fn types_are_send_sync() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<ThreadPool>();
+    assert_send_sync::<ftact_kernels::Kernels>();
+    fn assert_copy<T: Copy>() {}
+    assert_copy::<ftact_kernels::Kernels>();
+}

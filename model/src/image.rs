@@ -29,8 +29,11 @@ pub const MIN_SIDE: usize = 28;
 /// Frames with max(w, h) / min(w, h) above this are refused (as the HF processor does).
 pub const MAX_ASPECT: usize = 200;
 
-/// CLIP image mean and std (`OPENAI_CLIP_MEAN` / `OPENAI_CLIP_STD`), used as f32 as HF does.
+/// CLIP image mean and std (`OPENAI_CLIP_MEAN` / `OPENAI_CLIP_STD`), written as HF writes them and
+/// rounded to f32 as numpy does (`np.array(mean, dtype=image.dtype)`).
+#[allow(clippy::excessive_precision)]
 pub const CLIP_MEAN: [f32; 3] = [0.48145466, 0.4578275, 0.40821073];
+#[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.26862954, 0.26130258, 0.27577711];
 
 /// Pass order of Pillow 13.0 (see the header); `false` gives Pillow ≤ 12's horizontal-first.
@@ -183,12 +186,13 @@ impl Axis {
                 ww += w;
             }
             let k = &mut self.kk[xx * ksize..(xx + 1) * ksize];
-            for x in 0..ksize {
+            for (x, kx) in k.iter_mut().enumerate() {
                 let mut v = if x < n { self.w[x] } else { 0.0 };
                 if x < n && ww != 0.0 {
                     v /= ww;
                 }
-                k[x] = if v < 0.0 { (-0.5 + v * one) as i32 } else { (0.5 + v * one) as i32 };
+                // normalize_coeffs_8bpc: round half away from zero, C's (int) truncation.
+                *kx = if v < 0.0 { (-0.5 + v * one) as i32 } else { (0.5 + v * one) as i32 };
             }
             self.bounds[xx] = (xmin, n);
         }

@@ -5,14 +5,19 @@ Frames are generated procedurally from an integer formula (`frame()` below, repr
 tests/preprocess.rs), so only the resized outputs are stored:
 
     python3 tools/reference/gen_resize.py      # -> tests/fixtures/resize/expected.safetensors
+    python3 tools/reference/gen_resize.py --random 300 --out /tmp/rs   # extra random sizes (not stored);
+    FTACT_RESIZE_FIXTURE=/tmp/rs/expected.safetensors cargo test --release --test preprocess
+
+The pass order is Pillow's (13.0 runs the vertical pass first in some cases, see model/src/image.rs),
+so the fixture records the Pillow version in its metadata; regenerate with the pinned one.
 
 expected.safetensors:
   cases   I64 [n, 7]  in_w, in_h, out_w, out_h, seed, sum of the input frame's bytes,
                       sum of (byte * (i % 251 + 1)) over the flat input frame (formula check)
   out_<i> U8 [out_h, out_w, 3]  PIL.Image.fromarray(frame).resize((out_w, out_h), Image.BICUBIC)
 """
+import argparse
 import os
-import sys
 
 import numpy as np
 import PIL
@@ -27,8 +32,9 @@ CASES = [
     (640, 480, 84, 56, 4),      # non-square model size (w 84, h 56)
     (640, 112, 112, 112, 5),    # only the width changes
     (56, 480, 56, 112, 6),      # only the height changes
-    (333, 251, 112, 112, 7),    # odd sizes
+    (333, 251, 84, 84, 7),      # odd sizes
     (150, 600, 112, 56, 8),     # height shrinks much more than width: Pillow 13 runs the vertical pass first
+    (75, 100, 84, 56, 10),      # upscale in x, downscale in y: vertical first too
     (1920, 1080, 56, 56, 9),    # 34x / 19x downscale: the widest kernels
 ]
 
@@ -55,12 +61,27 @@ def frame(w, h, seed):
     return v.astype(np.uint8)
 
 
+def random_cases(n):
+    rng = np.random.RandomState(12345)
+    out = []
+    while len(out) < n:
+        iw, ih = int(rng.randint(28, 1000)), int(rng.randint(28, 800))
+        ow, oh = 28 * int(rng.randint(1, 17)), 28 * int(rng.randint(1, 17))
+        if max(iw, ih) <= 200 * min(iw, ih):
+            out.append((iw, ih, ow, oh, 100 + len(out)))
+    return out
+
+
 def main():
-    out_dir = sys.argv[1] if len(sys.argv) > 1 else os.path.join(
-        os.path.dirname(__file__), "..", "..", "tests", "fixtures", "resize")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "tests", "fixtures", "resize"))
+    ap.add_argument("--random", type=int, default=0, help="write N random size pairs instead of the stored cases")
+    args = ap.parse_args()
+    out_dir = args.out
     os.makedirs(out_dir, exist_ok=True)
     tensors, rows = {}, []
-    for i, (iw, ih, ow, oh, seed) in enumerate(CASES):
+    cases = random_cases(args.random) if args.random else CASES
+    for i, (iw, ih, ow, oh, seed) in enumerate(cases):
         f = frame(iw, ih, seed)
         flat = f.reshape(-1).astype(np.int64)
         wsum = int((flat * (np.arange(flat.size, dtype=np.int64) % 251 + 1)).sum())

@@ -1,0 +1,75 @@
+//! After warm-up, the vision encoder and the plan path allocate nothing on the heap: a counting
+//! global allocator watches a second run of both, on one thread and on three.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use ftact_model::linear::Ctx;
+use ftact_model::plan::{self, PlanState};
+use ftact_model::prompt::{self, Grid};
+use ftact_model::store;
+use ftact_model::vision::VisionState;
+use ftact_model::ModelDir;
+
+struct Counting;
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn vision_and_plan_allocate_nothing_after_warm_up() {
+    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bf16_hub_cfg5_gqa3_2img_timmvar");
+    let md = ModelDir::open(&fx.join("model")).unwrap();
+    let model = md.model().unwrap();
+    let cfg = &md.config;
+    let inp = store::open_file(&fx.join("inputs.safetensors")).unwrap();
+    let (_, pv) = inp.read_f32("pixel_values").unwrap().unwrap();
+    let (_, g) = inp.read_i64("image_grid_thw").unwrap().unwrap();
+    let (_, instr) = inp.read_i64("instruction_ids").unwrap().unwrap();
+    let grids: Vec<Grid> = g.chunks(3).map(|r| Grid { t: r[0] as usize, h: r[1] as usize, w: r[2] as usize }).collect();
+    for threads in [1, 3] {
+        let ctx = Ctx::new(threads);
+        let mut vs = VisionState::new(&cfg.vision, &grids, threads).unwrap();
+        let mut ps = PlanState::new(cfg, threads);
+        let mut emb = vec![0f32; vs.tokens() * cfg.text.hidden];
+        let mut first = Vec::new();
+        for run in 0..3 {
+            COUNTING.store(run > 0, Ordering::SeqCst);
+            model.vision.forward(&ctx, &cfg.vision, &mut vs, &pv, &mut emb).unwrap();
+            prompt::build(cfg, &instr, &grids, &mut ps.ids).unwrap();
+            plan::run(&model.text, &model.plan, cfg, &ctx, &mut ps, &grids, &emb, None).unwrap();
+            COUNTING.store(false, Ordering::SeqCst);
+            if run == 0 {
+                first = ps.waypoints.clone();
+            } else {
+                assert_eq!(first, ps.waypoints, "runs differ");
+            }
+        }
+        let n = ALLOCS.swap(0, Ordering::SeqCst);
+        eprintln!("{threads} thread(s): {n} heap allocations in 2 warm runs of vision + plan");
+        assert_eq!(n, 0);
+    }
+}
