@@ -6,6 +6,10 @@
 //! variant for the running CPU is resolved once into [`Kernels`] (a table of function pointers);
 //! no `target-cpu` flag is needed. Dimension-order conventions are in `kernels/README.md`.
 
+// Kernel entry points take raw pointers plus every extent explicitly; bundling them in
+// structs would only hide the contract.
+#![allow(clippy::too_many_arguments)]
+
 pub mod matmul;
 pub mod ops;
 pub mod pool;

@@ -20,7 +20,7 @@ pub fn rmsnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /*
     if d == 0 {
         return;
     }
-    debug_assert!(x.len() % d == 0 && out.len() >= x.len());
+    debug_assert!(x.len().is_multiple_of(d) && out.len() >= x.len());
     for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
         let ss: f64 = xr.iter().map(|&v| (v as f64) * (v as f64)).sum();
         let inv = (1.0 / (ss / d as f64 + eps as f64).sqrt()) as f32;
@@ -230,7 +230,6 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// query row r sits at cache position start + r and attends to positions 0..=start+r.
 /// Head h uses kv head h / (n_heads / kv_heads). scores: scratch f32 [pool.n_threads(), cap].
 /// out: f32 [m, n_heads * head_dim].
-#[allow(clippy::too_many_arguments)]
 pub fn attention(
     pool: &ThreadPool,
     q: &[f32],
@@ -249,7 +248,7 @@ pub fn attention(
         return;
     }
     // Hard checks: the tasks below write through raw pointers, so these guard memory safety.
-    assert!(kv_heads > 0 && n_heads % kv_heads == 0, "attention: n_heads {n_heads} not a multiple of kv_heads {kv_heads}");
+    assert!(kv_heads > 0 && n_heads.is_multiple_of(kv_heads), "attention: n_heads {n_heads} not a multiple of kv_heads {kv_heads}");
     assert!(start + m <= cap, "attention: rows up to position {} exceed cache capacity {cap}", start + m);
     assert!(q.len() >= m * n_heads * head_dim && out.len() >= m * n_heads * head_dim);
     assert!(k_cache.len() >= kv_heads * cap * head_dim && v_cache.len() >= kv_heads * cap * head_dim);

@@ -1,6 +1,8 @@
 //! Every matmul variant this CPU can run, called directly, against the scalar reference, which
 //! is itself checked against an f64 loop; then `Kernels::matmul` through the pool.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 mod common;
 use common::Rng;
 use ftact_kernels::matmul::{variants, Variant};

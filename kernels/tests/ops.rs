@@ -1,5 +1,7 @@
 //! ops against straightforward f64 implementations of the Hugging Face formulas.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 mod common;
 use common::Rng;
 use ftact_kernels::ops;
@@ -105,7 +107,7 @@ fn erf_and_gelu() {
     }
     let mut v = [0.0f32, 1.0, -1.0];
     ops::gelu_erf(&mut v);
-    assert!((v[1] - 0.841_344_74).abs() < 1e-7 && (v[2] + 0.158_655_25).abs() < 1e-7, "{v:?}");
+    assert!((v[1] - 0.841_344_7).abs() < 1e-7 && (v[2] + 0.158_655_3).abs() < 1e-7, "{v:?}");
 }
 
 #[test]
@@ -144,7 +146,7 @@ fn mrope_ref(x: &[f32], m: usize, nh: usize, hd: usize, pos: &[i64], sec: [usize
     for rep in 0..2 {
         let _ = rep;
         for (s, &len) in sec.iter().enumerate() {
-            axis_of.extend(std::iter::repeat(s).take(len));
+            axis_of.extend(std::iter::repeat_n(s, len));
         }
     }
     assert_eq!(axis_of.len(), hd);

@@ -116,14 +116,20 @@ pub fn manifest(c: &Config) -> Vec<Entry> {
 }
 
 /// Writes `model.safetensors` for `c` into `dir` (the JSON files are the caller's).
-pub fn write_weights(c: &Config, dir: &Path, seed: u64, wtype: WType, mut progress: impl FnMut(usize, usize)) -> Result<()> {
-    let entries = manifest(c);
+pub fn write_weights(c: &Config, dir: &Path, seed: u64, wtype: WType, progress: impl FnMut(usize, usize)) -> Result<()> {
+    write_filtered(c, &dir.join("model.safetensors"), seed, wtype, |_| true, progress)
+}
+
+/// Writes the tensors of `c` whose names pass `keep` to one safetensors file (benchmarks write
+/// only the part they time, e.g. `visual.*`).
+pub fn write_filtered(c: &Config, path: &Path, seed: u64, wtype: WType, keep: impl Fn(&str) -> bool, mut progress: impl FnMut(usize, usize)) -> Result<()> {
+    let entries: Vec<Entry> = manifest(c).into_iter().filter(|e| keep(&e.name)).collect();
     let decls: Vec<Decl> = entries
         .iter()
         .map(|e| Decl { name: e.name.clone(), dtype: wtype.name(), shape: e.shape.clone(), elem: wtype.size() })
         .collect();
     let total: usize = decls.iter().map(Decl::bytes).sum();
-    let mut w = Writer::create(&dir.join("model.safetensors"), decls)?;
+    let mut w = Writer::create(path, decls)?;
     let mut rng = Xoshiro256::seeded(seed);
     const CHUNK: usize = 1 << 16;
     let mut vals = vec![0f32; CHUNK];

@@ -2,7 +2,7 @@
 //! Same algorithm as the scalar reference, see `mod.rs`; bf16 widens by zero-extend + shift
 //! left 16, f16 by F16C `vcvtph2ps`.
 
-use super::{Variant, WT_BF16, WT_F16, WT_F32};
+use super::Variant;
 use crate::WType;
 
 pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
@@ -169,5 +169,3 @@ mod avx512 {
     }
 }
 
-// Silence "unused" on the re-exported tags when a module uses only some of them.
-const _: [u8; 3] = [WT_F32, WT_F16, WT_BF16];
