@@ -4,6 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 cargo test --workspace --release
+# which SIMD variants this machine ran against the scalar reference
+cargo test --release -p ftact-kernels --test matmul all_variants_edge_shapes -- --nocapture 2>&1 | grep "variants run" || true
 if command -v aarch64-linux-gnu-gcc >/dev/null && command -v qemu-aarch64-static >/dev/null \
    && rustup target list --installed 2>/dev/null | grep -q aarch64-unknown-linux-gnu; then
   kernels/test-aarch64.sh

@@ -94,6 +94,22 @@ fn all_variants_edge_shapes() {
         }
     }
     eprintln!("matmul variants run: {}", ran.join("; "));
+    // The variants the CPU supports must all be there (a dispatch bug would otherwise hide them).
+    for wt in WTYPES {
+        let names: Vec<&str> = variants(wt).iter().map(|v| v.name).collect();
+        #[cfg(target_arch = "aarch64")]
+        assert!(names.contains(&"neon"), "{wt}: {names:?}");
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
+                assert!(names.contains(&"avx2"), "{wt}: {names:?}");
+            }
+            if is_x86_feature_detected!("avx512f") {
+                assert!(names.contains(&"avx512"), "{wt}: {names:?}");
+            }
+        }
+        let _ = &names;
+    }
 }
 
 #[test]
