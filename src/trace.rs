@@ -107,22 +107,25 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
         }
     };
     let vshape = vec![vision_embeds.len() / d, d];
-    let mut st = PlanState::new(cfg, ctx.pool.n_threads());
+    let mut ids = Vec::new();
     match inp.read_i64("input_ids")? {
-        Some((shape, ids)) => {
+        Some((shape, v)) => {
             if shape.len() != 1 {
                 return Err(bad(format!("`input_ids`: expected shape [L], found {shape:?}")));
             }
-            st.ids.extend_from_slice(&ids);
+            ids = v;
         }
         None => {
             let (shape, instr) = inp.read_i64("instruction_ids")?.ok_or_else(|| bad("`input_ids` or `instruction_ids` is required".into()))?;
             if shape.len() != 1 {
                 return Err(bad(format!("`instruction_ids`: expected shape [n], found {shape:?}")));
             }
-            prompt::build(cfg, &instr, &grids, &mut st.ids)?;
+            prompt::build(cfg, &instr, &grids, &mut ids)?;
         }
     }
+    // The trace sizes its state for the prompt it was given (an engine sizes for the template).
+    let mut st = PlanState::with_prompt_capacity(cfg, ids.len().max(cfg.max_prompt_len()), ctx.pool.n_threads());
+    st.ids.extend_from_slice(&ids);
 
     let mut rec = Rec(Vec::new());
     plan::run(&model.text, &model.plan, cfg, &ctx, &mut st, &grids, &vision_embeds, Some(&mut rec))?;

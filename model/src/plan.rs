@@ -69,14 +69,19 @@ pub struct PlanState {
 }
 
 impl PlanState {
+    /// Sized for the longest prompt the model's template allows.
     pub fn new(c: &Config, threads: usize) -> PlanState {
+        PlanState::with_prompt_capacity(c, c.max_prompt_len(), threads)
+    }
+
+    /// Sized for prompts of up to `max_prompt` tokens (the trace tool takes any `input_ids`).
+    pub fn with_prompt_capacity(c: &Config, max_prompt: usize, threads: usize) -> PlanState {
         let t = &c.text;
         let p = &c.ftact.plan;
-        let max_prompt = c.max_prompt_len();
         let tail = p.bridge_token_ids.len() + p.spatial_tokens;
         let n = c.ftact.action.as_ref().map_or(0, |a| a.depth);
         PlanState {
-            text: TextState::new(t, c.max_seq(), max_prompt.max(tail), threads),
+            text: TextState::new(t, max_prompt + c.plan_tokens(), max_prompt.max(tail), threads),
             ids: Vec::with_capacity(max_prompt),
             pos: vec![0; 3 * max_prompt],
             step_pos: vec![0; 3 * tail],
@@ -121,7 +126,7 @@ pub fn run(
     let c = &cfg.text;
     let d = c.hidden;
     let pc = &cfg.ftact.plan;
-    prompt::check_input_ids(cfg, &st.ids, grids, st.ids.capacity().max(cfg.max_prompt_len()))?;
+    prompt::check_input_ids(cfg, &st.ids, grids, st.pos.len() / 3)?;
     let n_img_tokens: usize = grids.iter().map(|g| g.tokens(cfg.vision.merge)).sum();
     if image_embeds.len() != n_img_tokens * d {
         return Err(ModelError::input(format!(
