@@ -1,5 +1,6 @@
-//! After warm-up, the vision encoder and the plan path allocate nothing on the heap: a counting
-//! global allocator watches a second run of both, on one thread and on three.
+//! After warm-up, frame preprocessing (with a resize), the vision encoder and the plan path
+//! allocate nothing on the heap: a counting global allocator watches later runs, on one thread
+//! and on three.
 
 mod common;
 
@@ -7,6 +8,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
+use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::linear::Ctx;
 use ftact_model::plan::{self, PlanState};
 use ftact_model::prompt::{self, Grid};
@@ -46,7 +48,7 @@ fn vision_and_plan_allocate_nothing_after_warm_up() {
     let model = md.model().unwrap();
     let cfg = &md.config;
     let inp = store::open_file(&fx.join("inputs.safetensors")).unwrap();
-    let (_, pv) = inp.read_f32("pixel_values").unwrap().unwrap();
+    let (_, mut pv) = inp.read_f32("pixel_values").unwrap().unwrap();
     let (_, g) = inp.read_i64("image_grid_thw").unwrap().unwrap();
     let (_, instr) = inp.read_i64("instruction_ids").unwrap().unwrap();
     let grids: Vec<Grid> = g.chunks(3).map(|r| Grid { t: r[0] as usize, h: r[1] as usize, w: r[2] as usize }).collect();
@@ -56,8 +58,20 @@ fn vision_and_plan_allocate_nothing_after_warm_up() {
         let mut ps = PlanState::new(cfg, threads);
         let mut emb = vec![0f32; vs.tokens() * cfg.text.hidden];
         let mut first = Vec::new();
+        let vc = &cfg.vision;
+        let (oh, ow) = (cfg.ftact.image_height, cfg.ftact.image_width);
+        let mut pre = Preprocessor::new(1920, 1080, oh, ow, vc.patch, vc.merge, vc.temporal_patch);
+        let per = pre.patches() * pre.row_len();
+        // a BGRA frame of another size, with padded rows: resize + format conversion + stride
+        let (fw, fh) = (150usize, 97usize);
+        let stride = fw * 4 + 12;
+        let bgra: Vec<u8> = (0..stride * fh).map(|i| (i * 31 % 251) as u8).collect();
+        let frame = Frame { data: &bgra, width: fw, height: fh, stride, format: PixelFormat::Bgra8 };
         for run in 0..3 {
             COUNTING.store(run > 0, Ordering::SeqCst);
+            for i in 0..grids.len() {
+                pre.pixel_values(i, &frame, &mut pv[i * per..(i + 1) * per]).unwrap();
+            }
             model.vision.forward(&ctx, &cfg.vision, &mut vs, &pv, &mut emb).unwrap();
             prompt::build(cfg, &instr, &grids, &mut ps.ids).unwrap();
             plan::run(&model.text, &model.plan, cfg, &ctx, &mut ps, &grids, &emb, None).unwrap();
@@ -69,7 +83,7 @@ fn vision_and_plan_allocate_nothing_after_warm_up() {
             }
         }
         let n = ALLOCS.swap(0, Ordering::SeqCst);
-        eprintln!("{threads} thread(s): {n} heap allocations in 2 warm runs of vision + plan");
+        eprintln!("{threads} thread(s): {n} heap allocations in 2 warm runs of preprocess + vision + plan");
         assert_eq!(n, 0);
     }
 }
