@@ -10,14 +10,17 @@ pub mod action;
 pub mod config;
 pub mod error;
 pub mod image;
+pub mod import_rdt;
 pub mod linear;
 pub mod plan;
 pub mod prompt;
 pub mod rng;
+pub mod sampler;
 pub mod st_write;
 pub mod store;
 pub mod synth;
 pub mod text;
+pub mod torch_zip;
 pub mod vision;
 
 use std::path::{Path, PathBuf};

@@ -1,0 +1,1 @@
+//! RDT-1B checkpoint import (placeholder; being written).

@@ -1,0 +1,1 @@
+//! Few-step diffusion samplers (placeholder; being written).

@@ -1,0 +1,1 @@
+//! Minimal reader of PyTorch zip checkpoints (placeholder; being written).
