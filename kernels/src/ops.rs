@@ -286,3 +286,75 @@ pub fn attention(
     };
     pool.run(n_heads * m, &task);
 }
+
+/// Non-causal multi-head attention (ViT windows, the action model's self- and cross-attention):
+/// every query row attends to all n key rows. q: f32 [m, heads, hd]; k, v: f32 [n, heads, hd]
+/// (row strides `q_stride`, `kv_stride` floats, so q/k/v may be column blocks of a fused qkv
+/// buffer); out: f32 [m, heads*hd]. Parallel over (head, row) on the pool; scores: scratch
+/// f32 [pool.n_threads(), n]. scale = 1/√hd.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_full(
+    pool: &ThreadPool,
+    q: &[f32],
+    q_stride: usize,
+    m: usize,
+    k: &[f32],
+    v: &[f32],
+    kv_stride: usize,
+    n: usize,
+    heads: usize,
+    hd: usize,
+    scores: &mut [f32],
+    out: &mut [f32],
+) {
+    if m == 0 || n == 0 || heads == 0 {
+        return;
+    }
+    let width = heads * hd;
+    // Hard checks: the tasks below write through raw pointers.
+    assert!(q_stride >= width && kv_stride >= width, "attention_full: strides smaller than heads*hd");
+    assert!(q.len() >= (m - 1) * q_stride + width && out.len() >= m * width);
+    assert!(k.len() >= (n - 1) * kv_stride + width && v.len() >= (n - 1) * kv_stride + width);
+    assert!(scores.len() >= pool.n_threads() * n, "attention_full: scores scratch must be [n_threads, n]");
+    let scale = 1.0 / (hd as f32).sqrt();
+    let sp = SyncPtr(scores.as_mut_ptr());
+    let op = SyncPtr(out.as_mut_ptr());
+    let task = |t: usize, thread: usize| {
+        let (h, r) = (t / m, t % m);
+        // SAFETY: scratch row `thread` is used by one task at a time; out[r, h, :] belongs to
+        // exactly one task; bounds checked above.
+        let (s, o) = unsafe {
+            (std::slice::from_raw_parts_mut(sp.get().add(thread * n), n), std::slice::from_raw_parts_mut(op.get().add(r * width + h * hd), hd))
+        };
+        let qr = &q[r * q_stride + h * hd..][..hd];
+        for (p, sv) in s.iter_mut().enumerate() {
+            *sv = dot(qr, &k[p * kv_stride + h * hd..][..hd]) * scale;
+        }
+        softmax(s);
+        o.iter_mut().for_each(|x| *x = 0.0);
+        for (p, &pw) in s.iter().enumerate() {
+            for (ov, &vv) in o.iter_mut().zip(&v[p * kv_stride + h * hd..][..hd]) {
+                *ov += pw * vv;
+            }
+        }
+    };
+    pool.run(heads * m, &task);
+}
+
+/// timm ≤ 1.0.12's RmsNorm without apex, as RDT-1B runs it: out = x · rsqrt(var(x) + eps) · w with
+/// the unbiased variance and x not centred (DESIGN §1.3 `timm_var`). Rows of width d = w.len;
+/// statistics in f64.
+pub fn varnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /* f32 [m, d] */) {
+    let d = w.len;
+    if d == 0 {
+        return;
+    }
+    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+        let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
+        let var = if d > 1 { xr.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (d - 1) as f64 } else { 0.0 };
+        let r = (1.0 / (var + eps as f64).sqrt()) as f32;
+        for (i, (o, &v)) in or.iter_mut().zip(xr).enumerate() {
+            *o = v * r * w.get(i);
+        }
+    }
+}

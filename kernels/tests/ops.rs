@@ -233,3 +233,59 @@ fn attention_matches_naive_gqa() {
         }
     }
 }
+
+#[test]
+fn attention_full_matches_naive() {
+    let mut rng = Rng(11);
+    for &(m, n, heads, hd, extra) in &[(1usize, 1usize, 1usize, 4usize, 0usize), (5, 7, 3, 8, 0), (9, 4, 2, 16, 5), (67, 6, 4, 8, 3)] {
+        let w = heads * hd;
+        let (qs, ks) = (w + extra, w + 2 * extra);
+        let q: Vec<f32> = rng.vec(m * qs).iter().map(|v| v * 2.0).collect();
+        let k: Vec<f32> = rng.vec(n * ks).iter().map(|v| v * 2.0).collect();
+        let v = rng.vec(n * ks);
+        for threads in [1usize, 3] {
+            let pool = ThreadPool::new(threads);
+            let mut scores = vec![0f32; threads * n];
+            let mut out = vec![0f32; m * w];
+            ops::attention_full(&pool, &q, qs, m, &k, &v, ks, n, heads, hd, &mut scores, &mut out);
+            for r in 0..m {
+                for h in 0..heads {
+                    let s: Vec<f64> = (0..n)
+                        .map(|p| (0..hd).map(|i| q[r * qs + h * hd + i] as f64 * k[p * ks + h * hd + i] as f64).sum::<f64>() / (hd as f64).sqrt())
+                        .collect();
+                    let mx = s.iter().cloned().fold(f64::MIN, f64::max);
+                    let e: Vec<f64> = s.iter().map(|x| (x - mx).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for i in 0..hd {
+                        let want: f64 = (0..n).map(|p| e[p] / z * v[p * ks + h * hd + i] as f64).sum();
+                        let got = out[r * w + h * hd + i];
+                        assert!(close(got, want, 1e-5, 1e-6), "m{m} n{n} h{h} [{r},{i}] {got} vs {want}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn varnorm_is_timm_unbiased_uncentred() {
+    let mut rng = Rng(5);
+    let (m, d) = (4usize, 33usize);
+    let x: Vec<f32> = rng.vec(m * d).iter().map(|v| v * 3.0 + 0.7).collect();
+    let wv = rng.vec(d);
+    let mut wb = Vec::new();
+    encode_all(WType::F32, &wv, &mut wb);
+    let w = WVec { bytes: &wb, wtype: WType::F32, len: d };
+    let mut out = vec![0f32; m * d];
+    ops::varnorm(&x, w, 1e-6, &mut out);
+    for r in 0..m {
+        let xr: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+        let mean = xr.iter().sum::<f64>() / d as f64;
+        let var = xr.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (d as f64 - 1.0);
+        for i in 0..d {
+            // x is not centred: only the scale uses the variance
+            let want = xr[i] / (var + 1e-6).sqrt() * wv[i] as f64;
+            assert!(close(out[r * d + i], want, 1e-6, 1e-7), "[{r},{i}] {} vs {want}", out[r * d + i]);
+        }
+    }
+}

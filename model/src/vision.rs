@@ -9,7 +9,6 @@
 //! `fullatt_block_indexes`, over each whole image, never across images; the PatchMerger; and
 //! the inverse permutation. All buffers live in `VisionState`, sized for the images' grids.
 
-use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{ops, WMat, WVec};
 
 use crate::config::VisionConfig;
@@ -215,55 +214,6 @@ impl VisionState {
     }
 }
 
-/// Bidirectional attention inside each segment: q, k, v f32 [n, heads, hd] → out f32 [n, heads*hd].
-fn segment_attention(pool: &ThreadPool, segs: &[Segment], heads: usize, hd: usize, q: &[f32], k: &[f32], v: &[f32], scores: &mut [f32], out: &mut [f32]) {
-    let longest = segs.iter().map(|s| s.len).max().unwrap_or(0);
-    if longest == 0 {
-        return;
-    }
-    let scale = 1.0 / (hd as f32).sqrt();
-    let width = heads * hd;
-    let out_ptr = SendPtr(out.as_mut_ptr());
-    let sc_ptr = SendPtr(scores.as_mut_ptr());
-    let tasks = segs.len() * heads;
-    pool.run(tasks, &|task, thread| {
-        let seg = segs[task / heads];
-        let h = task % heads;
-        // SAFETY: thread `thread` alone uses scores[thread*longest ..][..longest]; task (seg, h)
-        // alone writes the head-h columns of the segment's rows of `out`.
-        let sc = unsafe { std::slice::from_raw_parts_mut(sc_ptr.get().add(thread * longest), seg.len) };
-        for i in seg.start..seg.start + seg.len {
-            let qi = &q[i * width + h * hd..i * width + (h + 1) * hd];
-            for (jj, s) in sc.iter_mut().enumerate() {
-                let j = seg.start + jj;
-                let kj = &k[j * width + h * hd..j * width + (h + 1) * hd];
-                *s = qi.iter().zip(kj).map(|(a, b)| a * b).sum::<f32>() * scale;
-            }
-            ops::softmax(sc);
-            let o = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(i * width + h * hd), hd) };
-            o.fill(0.0);
-            for (jj, &p) in sc.iter().enumerate() {
-                let j = seg.start + jj;
-                let vj = &v[j * width + h * hd..j * width + (h + 1) * hd];
-                for (a, b) in o.iter_mut().zip(vj) {
-                    *a += p * b;
-                }
-            }
-        }
-    });
-}
-
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: used only to hand disjoint regions of one buffer to pool tasks (see segment_attention).
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-impl SendPtr {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 impl VisionModel<'_> {
     /// pixel_values f32 [n, 3*tp*p*p] (processor order, images concatenated) → image tokens
     /// f32 [n/4, out_hidden] written to `out`, images in order.
@@ -302,7 +252,10 @@ impl VisionModel<'_> {
             ops::mrope(&mut st.q, n, heads, hd, &st.pos, sections, &st.inv_freq);
             ops::mrope(&mut st.k, n, heads, hd, &st.pos, sections, &st.inv_freq);
             let segs = if c.fullatt_blocks.contains(&b) { &st.images } else { &st.windows };
-            segment_attention(&ctx.pool, segs, heads, hd, &st.q, &st.k, &st.v, &mut st.scores, &mut st.att);
+            for sg in segs {
+                let r = sg.start * ch..(sg.start + sg.len) * ch;
+                ops::attention_full(&ctx.pool, &st.q[r.clone()], ch, sg.len, &st.k[r.clone()], &st.v[r.clone()], ch, sg.len, heads, hd, &mut st.scores, &mut st.att[r]);
+            }
             blk.attn.proj.forward(ctx, &st.att, n, &mut st.h);
             add_into(&mut st.x, &st.h);
             ops::rmsnorm(&st.x, blk.norm2, 1e-6, &mut st.h);
