@@ -1,6 +1,8 @@
 //! `ftact`: the command-line tool. `trace` runs one step and writes every named intermediate
 //! (DESIGN §3), `synth` writes a random model of a preset.
 
+mod demo;
+mod png_io;
 mod trace;
 
 use std::path::{Path, PathBuf};
@@ -13,6 +15,10 @@ const USAGE: &str = "\
 ftact — on-robot inference for Fast-ThinkAct-style VLA policies
 
 usage:
+  ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--steps N] [--threads N] [--out OUT.png]
+  ftact run --model DIR --image FRAME.png [--image ...] --instruction-ids 1,2,3 --state 0.1,0.2,...
+            [--seed N] [--overlay OUT.png] [--json] [--threads N]
+  ftact import-rdt --rdt DIR --into MODEL_DIR
   ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N]
   ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16]
   ftact help
@@ -56,15 +62,15 @@ impl Args {
 
 fn main() -> ExitCode {
     let mut argv: Vec<String> = std::env::args().skip(1).collect();
-    if argv.is_empty() {
-        eprint!("{USAGE}");
-        return ExitCode::from(2);
-    }
-    let cmd = argv.remove(0);
+    // no command: the demo, the embedded default
+    let cmd = if argv.is_empty() { "demo".to_string() } else { argv.remove(0) };
     let args = Args { rest: argv };
     let r = match cmd.as_str() {
         "trace" => cmd_trace(args),
         "synth" => cmd_synth(args),
+        "demo" => cmd_demo(args),
+        "run" => cmd_run(args),
+        "import-rdt" => cmd_import_rdt(args),
         "help" | "--help" | "-h" => {
             print!("{USAGE}");
             Ok(())
@@ -98,6 +104,64 @@ fn cmd_trace(mut a: Args) -> Result<(), String> {
     Ok(())
 }
 
+fn cmd_demo(mut a: Args) -> Result<(), String> {
+    let preset = a.take("--preset")?.unwrap_or_else(|| "small".into());
+    let model = a.take("--model")?.map(PathBuf::from);
+    let image = a.take("--image")?.map(PathBuf::from);
+    let steps = match a.take("--steps")? {
+        None => 3,
+        Some(s) => s.parse().map_err(|_| format!("--steps: expected a number, found `{s}`"))?,
+    };
+    let out = PathBuf::from(a.take("--out")?.unwrap_or_else(|| "ftact-demo.png".into()));
+    let threads = threads(&mut a)?;
+    a.done()?;
+    demo::demo(&preset, model, image, steps, threads, &out)
+}
+
+fn list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>, String> {
+    if s.trim().is_empty() {
+        return Ok(Vec::new());
+    }
+    s.split(',').map(|x| x.trim().parse::<T>().map_err(|_| format!("{flag}: `{x}` is not a number"))).collect()
+}
+
+fn cmd_run(mut a: Args) -> Result<(), String> {
+    let model = PathBuf::from(a.need("--model")?);
+    let mut images = Vec::new();
+    while let Some(i) = a.take("--image")? {
+        images.push(PathBuf::from(i));
+    }
+    if images.is_empty() {
+        return Err("--image is required (once per camera of the template)".into());
+    }
+    let instruction = list::<i64>("--instruction-ids", &a.need("--instruction-ids")?)?;
+    let state = list::<f32>("--state", &a.take("--state")?.unwrap_or_default())?;
+    let seed = match a.take("--seed")? {
+        None => 0,
+        Some(s) => s.parse().map_err(|_| format!("--seed: expected an unsigned integer, found `{s}`"))?,
+    };
+    let overlay = a.take("--overlay")?.map(PathBuf::from);
+    let json = match a.rest.iter().position(|x| x == "--json") {
+        Some(i) => {
+            a.rest.remove(i);
+            true
+        }
+        None => false,
+    };
+    let threads = threads(&mut a)?;
+    a.done()?;
+    demo::run(demo::RunArgs { model, images, instruction, state, seed, overlay, json, threads })
+}
+
+fn cmd_import_rdt(mut a: Args) -> Result<(), String> {
+    let rdt = PathBuf::from(a.need("--rdt")?);
+    let into = PathBuf::from(a.need("--into")?);
+    a.done()?;
+    let report = ftact_model::import_rdt::import_rdt(&rdt, &into).map_err(|e| e.to_string())?;
+    print!("{report}");
+    Ok(())
+}
+
 fn cmd_synth(mut a: Args) -> Result<(), String> {
     let preset = a.need("--preset")?;
     let out = PathBuf::from(a.need("--out")?);
@@ -114,7 +178,7 @@ fn cmd_synth(mut a: Args) -> Result<(), String> {
     synth(&preset, &out, seed, wtype)
 }
 
-fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result<(), String> {
+pub(crate) fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result<(), String> {
     let (_, cfg_json, ft_json) = PRESETS
         .iter()
         .find(|p| p.0 == preset)

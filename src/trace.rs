@@ -7,6 +7,7 @@ use ftact_model::linear::Ctx;
 use ftact_model::plan::{self, PlanState, Recorder};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::st_write::{self, Data};
+use ftact_model::action::{ActionState, PlanMemory};
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::vision::VisionState;
 use ftact_model::{store, ModelDir, ModelError, Result};
@@ -139,8 +140,43 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
     outs.push(("latents".into(), vec![pc.latent_steps, d], Data::F32(st.latents.clone())));
     outs.push(("spatial_hidden".into(), vec![pc.spatial_tokens, d], Data::F32(st.spatial.clone())));
     outs.push(("waypoints".into(), vec![pc.spatial_tokens, 6], Data::F32(st.waypoints.clone())));
-    if let Some(a) = &cfg.ftact.action {
+    if let (Some(a), Some(am), Some(kv)) = (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
         outs.push(("plan_kv".into(), vec![a.depth, 2, t.kv_heads, pc.spatial_tokens, t.head_dim], Data::F32(st.plan_kv.clone())));
+        let (h, ad) = (a.horizon, a.action_dim);
+        let want = |name: &str, shape: &[usize]| -> Result<Option<Vec<f32>>> {
+            match inp.read_f32(name)? {
+                None => Ok(None),
+                Some((s, v)) if s == shape => Ok(Some(v)),
+                Some((s, _)) => Err(bad(format!("`{name}`: expected shape {shape:?}, found {s:?}"))),
+            }
+        };
+        let state = want("state", &[ad])?.ok_or_else(|| bad(format!("`state` F32 [{ad}] is required with an action model")))?;
+        let mask = want("action_mask", &[ad])?.unwrap_or_else(|| vec![1.0; ad]);
+        let noise = match (want("noise", &[h, ad])?, inp.read_i64("seed")?) {
+            (Some(_), Some(_)) => return Err(bad("give `noise` or `seed`, not both".into())),
+            (Some(n), None) => n,
+            (None, Some((s, v))) if s == [1] => {
+                let mut n = vec![0f32; h * ad];
+                ftact_model::rng::Xoshiro256::seeded(v[0] as u64).normals(&mut n);
+                n
+            }
+            (None, Some((s, _))) => return Err(bad(format!("`seed`: expected shape [1], found {s:?}"))),
+            (None, None) => return Err(bad(format!("`noise` F32 [{h}, {ad}] or `seed` I64 [1] is required with an action model"))),
+        };
+        for (name, v) in [("state", &state), ("action_mask", &mask), ("noise", &noise)] {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(bad(format!("`{name}`[{i}] is {} (must be finite)", v[i])));
+            }
+        }
+        let mut mem = PlanMemory::new(a, t, pc.spatial_tokens);
+        am.plan_memory(&ctx, kv, a, t, pc.spatial_tokens, &st.plan_kv, &mut mem);
+        let mut ast = ActionState::new(a, &a.sampler, pc.spatial_tokens, ctx.pool.n_threads())?;
+        am.act(&ctx, a, pc.spatial_tokens, &mut ast, &mem, &state, &mask, &noise, a.ctrl_freq);
+        let steps = ast.sampler.steps();
+        let ts: Vec<f32> = ast.sampler.timesteps().iter().map(|&x| x as f32).collect();
+        outs.push(("sampler_timesteps".into(), vec![steps], Data::F32(ts)));
+        outs.push(("sampler_x".into(), vec![steps + 1, h, ad], Data::F32(ast.sampler_x.clone())));
+        outs.push(("actions".into(), vec![h, ad], Data::F32(ast.actions.clone())));
     }
     st_write::write_all(out, &outs)?;
     let mut s = format!("wrote {} ({} tensors):\n", out.display(), outs.len());

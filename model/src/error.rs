@@ -21,6 +21,16 @@ pub enum ModelError {
     Config { file: &'static str, field: String, what: String },
     /// An input of a step (ids, image tokens, state) breaks a rule.
     Input { what: String },
+    /// An output buffer is smaller than the result.
+    BufferTooSmall { what: &'static str, need: usize, found: usize },
+    /// The call needs something that has not happened yet (an instruction, a completed plan).
+    NotReady { what: String },
+    /// Another call of the same kind is running on this engine.
+    Busy { what: &'static str },
+    /// A result is not finite; nothing was written.
+    Numeric { what: String },
+    /// The model needs something this build does not do.
+    Unsupported { what: String },
 }
 
 impl ModelError {
@@ -49,6 +59,11 @@ impl fmt::Display for ModelError {
             }
             ModelError::Config { file, field, what } => write!(f, "{file}: `{field}`: {what}"),
             ModelError::Input { what } => write!(f, "invalid input: {what}"),
+            ModelError::BufferTooSmall { what, need, found } => write!(f, "{what}: buffer holds {found} floats, needs {need}"),
+            ModelError::NotReady { what } => write!(f, "not ready: {what}"),
+            ModelError::Busy { what } => write!(f, "busy: {what}"),
+            ModelError::Numeric { what } => write!(f, "non-finite result: {what}"),
+            ModelError::Unsupported { what } => write!(f, "unsupported: {what}"),
         }
     }
 }

@@ -8,6 +8,7 @@
 
 pub mod action;
 pub mod config;
+pub mod engine;
 pub mod error;
 pub mod image;
 pub mod import_rdt;

@@ -106,9 +106,25 @@ impl PlanState {
     }
 }
 
-/// Receives named intermediates as they are produced (the trace); the control path passes none.
+/// Receives named intermediates as they are produced (the trace) and stage boundaries (test
+/// hooks); the control path passes none.
 pub trait Recorder {
-    fn f32(&mut self, name: &str, shape: &[usize], data: &[f32]);
+    fn f32(&mut self, _name: &str, _shape: &[usize], _data: &[f32]) {}
+    /// Called after each stage ("prefill", "latents", "spatial").
+    fn stage(&mut self, _name: &'static str) {}
+}
+
+/// Wall time of the plan's stages, in milliseconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PlanTimes {
+    pub prefill_ms: f32,
+    pub latents_ms: f32,
+    /// bridge + spatial forward, waypoint MLP and plan-KV extraction
+    pub spatial_ms: f32,
+}
+
+fn ms(t: std::time::Instant) -> f32 {
+    t.elapsed().as_secs_f32() * 1e3
 }
 
 /// Runs the plan on a prompt already in `st.ids` (checked against `grids`) and the image tokens
@@ -122,7 +138,8 @@ pub fn run(
     grids: &[Grid],
     image_embeds: &[f32],
     mut rec: Option<&mut dyn Recorder>,
-) -> Result<()> {
+) -> Result<PlanTimes> {
+    let mut times = PlanTimes::default();
     let c = &cfg.text;
     let d = c.hidden;
     let pc = &cfg.ftact.plan;
@@ -141,6 +158,7 @@ pub fn run(
     }
 
     // Prefill.
+    let t0 = std::time::Instant::now();
     let mut img_row = 0;
     for (i, &id) in st.ids.iter().enumerate() {
         let dst = &mut st.text.x[i * d..(i + 1) * d];
@@ -153,9 +171,12 @@ pub fn run(
     }
     st.max_pos = prompt::rope_index(cfg, &st.ids, grids, &mut st.pos[..3 * l]);
     text.forward(ctx, c, &mut st.text, l, &st.pos[..3 * l], 0);
+    times.prefill_ms = ms(t0);
     if let Some(r) = rec.as_deref_mut() {
         r.f32("prefill_hidden", &[l, d], &st.text.out[..l * d]);
+        r.stage("prefill");
     }
+    let t0 = std::time::Instant::now();
 
     // Latent steps: z_1 is the last prefill row; feeding z_m gives z_{m+1}.
     let m_steps = pc.latent_steps;
@@ -168,6 +189,12 @@ pub fn run(
             st.latents[(m + 1) * d..(m + 2) * d].copy_from_slice(&st.text.out[..d]);
         }
     }
+
+    times.latents_ms = ms(t0);
+    if let Some(r) = rec.as_deref_mut() {
+        r.stage("latents");
+    }
+    let t0 = std::time::Instant::now();
 
     // Bridge tokens then the spatial tokens, in one forward.
     let nb = pc.bridge_token_ids.len();
@@ -216,5 +243,9 @@ pub fn run(
             }
         }
     }
-    Ok(())
+    times.spatial_ms = ms(t0);
+    if let Some(r) = rec.as_deref_mut() {
+        r.stage("spatial");
+    }
+    Ok(times)
 }

@@ -1,1 +1,674 @@
-//! Minimal reader of PyTorch zip checkpoints (placeholder; being written).
+//! Minimal reader of PyTorch zip checkpoints (`torch.save`, the format since torch 1.6): a ZIP
+//! archive with `<prefix>/data.pkl` (a pickled `state_dict`), `<prefix>/data/<key>` (one raw
+//! storage per key) and a few small metadata entries (`version`, `byteorder`, ...).
+//!
+//! Two parts, both written against the specs rather than any loader:
+//! - ZIP (PKWARE APPNOTE 6.3): the end-of-central-directory record (and its ZIP64 form, which
+//!   `torch.save` writes for archives over 4 GiB), the central directory, and each entry's local
+//!   header (whose extra field differs from the central one: torch pads it so that storages start
+//!   64-byte aligned). Only STORED entries are read — torch never compresses, and reading a
+//!   deflated entry would need an inflater we do not ship; one is refused with a clear error.
+//! - Pickle: a small VM that knows only the opcodes a torch `state_dict` uses (protocol 2, plus the
+//!   protocol-4 FRAME/MEMOIZE/STACK_GLOBAL/SHORT_BINUNICODE that other writers emit) and only the
+//!   globals needed to rebuild tensors. Pickle is a program: `GLOBAL os system` + `REDUCE` would
+//!   run a shell command in Python. Here every global outside a short allowlist is an error that
+//!   names it, and REDUCE only ever "calls" the allowlisted constructors, which we interpret
+//!   ourselves — nothing is ever executed.
+//!
+//! The result is the ordered list of tensors (name, dtype, shape, byte range in the mapped file);
+//! bytes stay in the memory map.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+
+use memmap2::Mmap;
+
+use crate::error::{ModelError, Result};
+
+/// One tensor of a checkpoint: a contiguous byte range of the mapped archive.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TorchTensor {
+    pub name: String,
+    /// safetensors spelling: `F32`, `F16` or `BF16`
+    pub dtype: &'static str,
+    pub shape: Vec<usize>,
+    /// absolute byte range in the file
+    pub start: usize,
+    pub end: usize,
+}
+
+/// A mapped torch zip checkpoint and its tensors, in pickle (state_dict) order.
+pub struct TorchCheckpoint {
+    pub path: PathBuf,
+    map: Mmap,
+    pub tensors: Vec<TorchTensor>,
+}
+
+impl TorchCheckpoint {
+    /// Maps `path`, reads the archive directory and unpickles `data.pkl`.
+    pub fn open(path: &Path) -> Result<TorchCheckpoint> {
+        let file = File::open(path).map_err(|e| io(path, e.to_string()))?;
+        // SAFETY: mapped read-only; as for model files we rely on the checkpoint not being
+        // truncated while it is read.
+        let map = unsafe { Mmap::map(&file) }.map_err(|e| io(path, e.to_string()))?;
+        let tensors = read_archive(path, &map)?;
+        Ok(TorchCheckpoint { path: path.to_path_buf(), map, tensors })
+    }
+
+    /// The raw (little-endian) bytes of a tensor.
+    pub fn bytes(&self, t: &TorchTensor) -> &[u8] {
+        &self.map[t.start..t.end]
+    }
+}
+
+fn io(path: &Path, what: impl Into<String>) -> ModelError {
+    ModelError::Io { path: path.to_path_buf(), what: what.into() }
+}
+
+/// True if the bytes start like a ZIP archive (a local file header).
+pub fn looks_like_zip(head: &[u8]) -> bool {
+    head.starts_with(b"PK\x03\x04")
+}
+
+// ---------------------------------------------------------------------------------------------
+// ZIP
+// ---------------------------------------------------------------------------------------------
+
+/// One STORED entry: where its data lies in the file.
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    start: usize,
+    len: usize,
+}
+
+fn u16_at(b: &[u8], at: usize) -> Option<u16> {
+    b.get(at..at + 2).map(|s| u16::from_le_bytes([s[0], s[1]]))
+}
+fn u32_at(b: &[u8], at: usize) -> Option<u32> {
+    b.get(at..at + 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+}
+fn u64_at(b: &[u8], at: usize) -> Option<u64> {
+    b.get(at..at + 8).map(|s| u64::from_le_bytes([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]))
+}
+
+const EOCD_SIG: u32 = 0x0605_4b50;
+const EOCD64_LOC_SIG: u32 = 0x0706_4b50;
+const EOCD64_SIG: u32 = 0x0606_4b50;
+const CDIR_SIG: u32 = 0x0201_4b50;
+const LOCAL_SIG: u32 = 0x0403_4b50;
+
+/// Reads the central directory: entry name -> data range. Refuses compressed, encrypted and
+/// multi-disk archives, and any range outside the file.
+fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
+    let bad = |what: String| io(path, format!("not a readable torch zip archive: {what}"));
+    if !looks_like_zip(b) {
+        return Err(io(
+            path,
+            "not a zip archive (torch.save's zip format, torch >= 1.6, is required; the legacy format of \
+             `_use_new_zipfile_serialization=False` is not supported — re-save it with a current torch)",
+        ));
+    }
+    // The EOCD record is 22 bytes plus a comment of at most 65535 bytes, at the very end.
+    let min = b.len().saturating_sub(22 + 65535);
+    let mut eocd = None;
+    let mut at = b.len().saturating_sub(22);
+    loop {
+        if u32_at(b, at) == Some(EOCD_SIG) && u16_at(b, at + 20).map(|c| at + 22 + c as usize) == Some(b.len()) {
+            eocd = Some(at);
+            break;
+        }
+        if at == min || at == 0 {
+            break;
+        }
+        at -= 1;
+    }
+    let eocd = eocd.ok_or_else(|| bad("no end-of-central-directory record (truncated file?)".into()))?;
+    let field16 = |o: usize| u16_at(b, eocd + o).unwrap_or(0);
+    if field16(4) != 0 || field16(6) != 0 {
+        return Err(bad("multi-disk archives are not supported".into()));
+    }
+    let mut n_entries = field16(10) as u64;
+    let mut cd_size = u32_at(b, eocd + 12).unwrap_or(0) as u64;
+    let mut cd_off = u32_at(b, eocd + 16).unwrap_or(0) as u64;
+    // ZIP64: any saturated field means the real values are in the ZIP64 EOCD record, found
+    // through the locator just before the EOCD.
+    if n_entries == 0xFFFF || cd_size == 0xFFFF_FFFF || cd_off == 0xFFFF_FFFF {
+        let loc = eocd.checked_sub(20).ok_or_else(|| bad("ZIP64 fields but no ZIP64 locator".into()))?;
+        if u32_at(b, loc) != Some(EOCD64_LOC_SIG) {
+            return Err(bad("ZIP64 fields but no ZIP64 end-of-central-directory locator".into()));
+        }
+        let rec = u64_at(b, loc + 8).and_then(|r| usize::try_from(r).ok()).ok_or_else(|| bad("bad ZIP64 locator".into()))?;
+        if u32_at(b, rec) != Some(EOCD64_SIG) {
+            return Err(bad(format!("no ZIP64 end-of-central-directory record at offset {rec}")));
+        }
+        n_entries = u64_at(b, rec + 32).ok_or_else(|| bad("truncated ZIP64 record".into()))?;
+        cd_size = u64_at(b, rec + 40).ok_or_else(|| bad("truncated ZIP64 record".into()))?;
+        cd_off = u64_at(b, rec + 48).ok_or_else(|| bad("truncated ZIP64 record".into()))?;
+    }
+    let cd_end = cd_off.checked_add(cd_size).filter(|&e| e <= b.len() as u64).ok_or_else(|| {
+        bad(format!("central directory [{cd_off}, +{cd_size}) lies outside the {}-byte file", b.len()))
+    })?;
+    let (mut p, cd_end) = (cd_off as usize, cd_end as usize);
+    let mut out = HashMap::new();
+    for i in 0..n_entries {
+        if p + 46 > cd_end || u32_at(b, p) != Some(CDIR_SIG) {
+            return Err(bad(format!("central directory entry {i} is malformed")));
+        }
+        let flags = u16_at(b, p + 8).unwrap_or(0);
+        let method = u16_at(b, p + 10).unwrap_or(0);
+        let mut csize = u32_at(b, p + 20).unwrap_or(0) as u64;
+        let mut usize_ = u32_at(b, p + 24).unwrap_or(0) as u64;
+        let nlen = u16_at(b, p + 28).unwrap_or(0) as usize;
+        let xlen = u16_at(b, p + 30).unwrap_or(0) as usize;
+        let clen = u16_at(b, p + 32).unwrap_or(0) as usize;
+        let mut local = u32_at(b, p + 42).unwrap_or(0) as u64;
+        let name_b = b.get(p + 46..p + 46 + nlen).ok_or_else(|| bad(format!("entry {i}: name outside the directory")))?;
+        let name = String::from_utf8_lossy(name_b).into_owned();
+        let extra = b.get(p + 46 + nlen..p + 46 + nlen + xlen).ok_or_else(|| bad(format!("entry `{name}`: extra field outside the directory")))?;
+        // ZIP64 extended information (header 0x0001): 8-byte values, present only for the
+        // fields saturated in the fixed header, in this order.
+        let mut x = 0;
+        while x + 4 <= extra.len() {
+            let id = u16_at(extra, x).unwrap_or(0);
+            let sz = u16_at(extra, x + 2).unwrap_or(0) as usize;
+            let body = extra.get(x + 4..x + 4 + sz).unwrap_or(&[]);
+            if id == 0x0001 {
+                let mut q = 0;
+                let mut take = |v: &mut u64| {
+                    if *v == 0xFFFF_FFFF {
+                        if let Some(n) = u64_at(body, q) {
+                            *v = n;
+                        }
+                        q += 8;
+                    }
+                };
+                take(&mut usize_);
+                take(&mut csize);
+                take(&mut local);
+            }
+            x += 4 + sz;
+        }
+        if flags & 1 != 0 {
+            return Err(bad(format!("entry `{name}` is encrypted")));
+        }
+        if method != 0 {
+            let what = if method == 8 { "deflate-compressed".to_string() } else { format!("compressed (method {method})") };
+            return Err(io(
+                path,
+                format!(
+                    "zip entry `{name}` is {what}; only STORED (uncompressed) entries are supported, as torch.save writes them \
+                     — re-save the checkpoint with torch.save instead of re-zipping it"
+                ),
+            ));
+        }
+        if csize != usize_ {
+            return Err(bad(format!("STORED entry `{name}` has compressed size {csize} != size {usize_}")));
+        }
+        // The data follows the local header, whose name/extra lengths are its own.
+        let lh = usize::try_from(local).map_err(|_| bad(format!("entry `{name}`: local header offset {local} too large")))?;
+        if u32_at(b, lh) != Some(LOCAL_SIG) {
+            return Err(bad(format!("entry `{name}`: no local header at offset {lh}")));
+        }
+        let lnlen = u16_at(b, lh + 26).unwrap_or(0) as usize;
+        let lxlen = u16_at(b, lh + 28).unwrap_or(0) as usize;
+        let start = lh + 30 + lnlen + lxlen;
+        let end = (start as u64).checked_add(usize_).filter(|&e| e <= b.len() as u64).ok_or_else(|| {
+            bad(format!("entry `{name}`: data [{start}, +{usize_}) lies outside the {}-byte file", b.len()))
+        })?;
+        if out.insert(name.clone(), Entry { start, len: (end as usize) - start }).is_some() {
+            return Err(bad(format!("entry `{name}` appears twice")));
+        }
+        p += 46 + nlen + xlen + clen;
+    }
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Pickle
+// ---------------------------------------------------------------------------------------------
+
+/// The globals a state_dict pickle may name. Anything else is refused by name.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Global {
+    OrderedDict,
+    RebuildTensorV2,
+    RebuildParameter,
+    /// a typed storage class: its safetensors dtype and element size
+    Storage(&'static str, usize),
+}
+
+fn allow_global(module: &str, name: &str) -> std::result::Result<Global, String> {
+    Ok(match (module, name) {
+        ("collections", "OrderedDict") => Global::OrderedDict,
+        ("torch._utils", "_rebuild_tensor_v2") => Global::RebuildTensorV2,
+        ("torch._utils", "_rebuild_parameter") => Global::RebuildParameter,
+        ("torch", "FloatStorage") => Global::Storage("F32", 4),
+        ("torch", "HalfStorage") => Global::Storage("F16", 2),
+        ("torch", "BFloat16Storage") => Global::Storage("BF16", 2),
+        ("torch", s) if s.ends_with("Storage") => {
+            return Err(format!("storage type `torch.{s}` is not supported (weights must be F32, F16 or BF16: FloatStorage, HalfStorage, BFloat16Storage)"))
+        }
+        _ => {
+            return Err(format!(
+                "global `{module}.{name}` is not allowed: only collections.OrderedDict, torch._utils._rebuild_tensor_v2, \
+                 torch._utils._rebuild_parameter and the F32/F16/BF16 storage types may appear in a weight checkpoint"
+            ))
+        }
+    })
+}
+
+#[derive(Clone, Debug)]
+struct Storage {
+    dtype: &'static str,
+    elem: usize,
+    key: String,
+    numel: u64,
+}
+
+#[derive(Clone, Debug)]
+enum Val {
+    None,
+    /// requires_grad and the like: the value is never needed
+    Bool,
+    Int(i64),
+    Str(Rc<str>),
+    Tuple(Rc<Vec<Val>>),
+    List(Rc<Vec<Val>>),
+    Dict(Rc<Vec<(Val, Val)>>),
+    Global(Global),
+    Storage(Rc<Storage>),
+    Tensor(Rc<(Storage, usize, Vec<usize>)>), // storage, element offset, shape
+}
+
+impl Val {
+    fn kind(&self) -> &'static str {
+        match self {
+            Val::None => "None",
+            Val::Bool => "bool",
+            Val::Int(_) => "int",
+            Val::Str(_) => "str",
+            Val::Tuple(_) => "tuple",
+            Val::List(_) => "list",
+            Val::Dict(_) => "dict",
+            Val::Global(_) => "class",
+            Val::Storage(_) => "storage",
+            Val::Tensor(_) => "tensor",
+        }
+    }
+}
+
+/// Real state_dict pickles are a few hundred KiB; the bound keeps a corrupt entry from making
+/// the VM chew on gigabytes.
+const MAX_PICKLE: usize = 256 << 20;
+
+struct Vm<'a> {
+    code: &'a [u8],
+    pc: usize,
+    stack: Vec<Val>,
+    marks: Vec<usize>,
+    memo: HashMap<u32, Val>,
+}
+
+impl<'a> Vm<'a> {
+    fn take(&mut self, n: usize) -> std::result::Result<&'a [u8], String> {
+        let s = self.code.get(self.pc..self.pc + n).ok_or_else(|| format!("truncated at byte {}", self.pc))?;
+        self.pc += n;
+        Ok(s)
+    }
+    fn u8(&mut self) -> std::result::Result<u8, String> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> std::result::Result<u32, String> {
+        let s = self.take(4)?;
+        Ok(u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+    }
+    fn pop(&mut self) -> std::result::Result<Val, String> {
+        if self.marks.last().is_some_and(|&m| m >= self.stack.len()) {
+            return Err("stack underflow (popped past a MARK)".into());
+        }
+        self.stack.pop().ok_or_else(|| "stack underflow".into())
+    }
+    fn pop_mark(&mut self) -> std::result::Result<Vec<Val>, String> {
+        let m = self.marks.pop().ok_or("no MARK on the stack")?;
+        if m > self.stack.len() {
+            return Err("MARK beyond the stack".into());
+        }
+        Ok(self.stack.split_off(m))
+    }
+    fn top_mut(&mut self) -> std::result::Result<&mut Val, String> {
+        self.stack.last_mut().ok_or_else(|| "stack underflow".into())
+    }
+    fn string(&mut self, n: usize) -> std::result::Result<Val, String> {
+        let s = self.take(n)?;
+        let s = std::str::from_utf8(s).map_err(|_| "string is not UTF-8".to_string())?;
+        Ok(Val::Str(Rc::from(s)))
+    }
+    fn line(&mut self) -> std::result::Result<&'a str, String> {
+        let rest = self.code.get(self.pc..).unwrap_or(&[]);
+        let n = rest.iter().position(|&c| c == b'\n').ok_or("GLOBAL without a newline")?;
+        let s = std::str::from_utf8(&rest[..n]).map_err(|_| "GLOBAL name is not UTF-8".to_string())?;
+        self.pc += n + 1;
+        Ok(s)
+    }
+
+    fn run(&mut self) -> std::result::Result<Val, String> {
+        loop {
+            let at = self.pc;
+            let op = self.u8()?;
+            match op {
+                0x80 => {
+                    // PROTO
+                    let v = self.u8()?;
+                    if v > 5 {
+                        return Err(format!("pickle protocol {v} is unknown"));
+                    }
+                }
+                0x95 => {
+                    // FRAME: a length hint only
+                    self.take(8)?;
+                }
+                b'}' => self.stack.push(Val::Dict(Rc::new(Vec::new()))),
+                b']' => self.stack.push(Val::List(Rc::new(Vec::new()))),
+                b')' => self.stack.push(Val::Tuple(Rc::new(Vec::new()))),
+                b'(' => self.marks.push(self.stack.len()),
+                b't' => {
+                    let items = self.pop_mark()?;
+                    self.stack.push(Val::Tuple(Rc::new(items)));
+                }
+                0x85..=0x87 => {
+                    let n = (op - 0x84) as usize;
+                    let mut items = Vec::with_capacity(n);
+                    for _ in 0..n {
+                        items.push(self.pop()?);
+                    }
+                    items.reverse();
+                    self.stack.push(Val::Tuple(Rc::new(items)));
+                }
+                b'X' => {
+                    let n = self.u32()? as usize;
+                    let v = self.string(n)?;
+                    self.stack.push(v);
+                }
+                0x8c => {
+                    let n = self.u8()? as usize;
+                    let v = self.string(n)?;
+                    self.stack.push(v);
+                }
+                b'J' => {
+                    let v = self.u32()? as i32;
+                    self.stack.push(Val::Int(v as i64));
+                }
+                b'K' => {
+                    let v = self.u8()?;
+                    self.stack.push(Val::Int(v as i64));
+                }
+                b'M' => {
+                    let s = self.take(2)?;
+                    self.stack.push(Val::Int(u16::from_le_bytes([s[0], s[1]]) as i64));
+                }
+                0x8a => {
+                    // LONG1: n little-endian two's-complement bytes; sizes beyond i64 are refused
+                    let n = self.u8()? as usize;
+                    let s = self.take(n)?;
+                    if n > 8 {
+                        return Err(format!("integer of {n} bytes is too large"));
+                    }
+                    let mut v: i64 = if s.last().is_some_and(|&b| b & 0x80 != 0) { -1 } else { 0 };
+                    for &byte in s.iter().rev() {
+                        v = (v << 8) | byte as i64;
+                    }
+                    self.stack.push(Val::Int(v));
+                }
+                0x88 | 0x89 => self.stack.push(Val::Bool),
+                b'N' => self.stack.push(Val::None),
+                b'q' | b'r' | 0x94 => {
+                    let idx = match op {
+                        b'q' => self.u8()? as u32,
+                        b'r' => self.u32()?,
+                        _ => self.memo.len() as u32,
+                    };
+                    let v = self.stack.last().cloned().ok_or("PUT on an empty stack")?;
+                    // Values are shared through Rc, so memoising is O(1) whatever they hold.
+                    self.memo.insert(idx, v);
+                }
+                b'h' | b'j' => {
+                    let idx = if op == b'h' { self.u8()? as u32 } else { self.u32()? };
+                    let v = self.memo.get(&idx).cloned().ok_or_else(|| format!("GET of unknown memo slot {idx}"))?;
+                    self.stack.push(v);
+                }
+                b's' => {
+                    let v = self.pop()?;
+                    let k = self.pop()?;
+                    match self.top_mut()? {
+                        Val::Dict(d) => Rc::make_mut(d).push((k, v)),
+                        other => return Err(format!("SETITEM on a {}", other.kind())),
+                    }
+                }
+                b'u' => {
+                    let items = self.pop_mark()?;
+                    if items.len() % 2 != 0 {
+                        return Err("SETITEMS with an odd number of items".into());
+                    }
+                    match self.top_mut()? {
+                        Val::Dict(d) => {
+                            let d = Rc::make_mut(d);
+                            let mut it = items.into_iter();
+                            while let (Some(k), Some(v)) = (it.next(), it.next()) {
+                                d.push((k, v));
+                            }
+                        }
+                        other => return Err(format!("SETITEMS on a {}", other.kind())),
+                    }
+                }
+                b'a' => {
+                    let v = self.pop()?;
+                    match self.top_mut()? {
+                        Val::List(l) => Rc::make_mut(l).push(v),
+                        other => return Err(format!("APPEND on a {}", other.kind())),
+                    }
+                }
+                b'e' => {
+                    let items = self.pop_mark()?;
+                    match self.top_mut()? {
+                        Val::List(l) => Rc::make_mut(l).extend(items),
+                        other => return Err(format!("APPENDS on a {}", other.kind())),
+                    }
+                }
+                b'c' => {
+                    let module = self.line()?;
+                    let name = self.line()?;
+                    let g = allow_global(module, name)?;
+                    self.stack.push(Val::Global(g));
+                }
+                0x93 => {
+                    // STACK_GLOBAL (protocol 4)
+                    let name = self.pop()?;
+                    let module = self.pop()?;
+                    match (&module, &name) {
+                        (Val::Str(m), Val::Str(n)) => {
+                            let g = allow_global(m, n)?;
+                            self.stack.push(Val::Global(g));
+                        }
+                        _ => return Err("STACK_GLOBAL without two strings".into()),
+                    }
+                }
+                b'Q' => {
+                    let pid = self.pop()?;
+                    let s = persistent_storage(&pid)?;
+                    self.stack.push(Val::Storage(Rc::new(s)));
+                }
+                b'R' => {
+                    let args = self.pop()?;
+                    let f = self.pop()?;
+                    let args = match args {
+                        Val::Tuple(t) => t,
+                        other => return Err(format!("REDUCE with {} arguments instead of a tuple", other.kind())),
+                    };
+                    let v = match f {
+                        Val::Global(Global::OrderedDict) if args.is_empty() => Val::Dict(Rc::new(Vec::new())),
+                        Val::Global(Global::RebuildTensorV2) => rebuild_tensor(&args)?,
+                        Val::Global(Global::RebuildParameter) => match args.first() {
+                            Some(t @ Val::Tensor(_)) => t.clone(),
+                            _ => return Err("_rebuild_parameter without a tensor".into()),
+                        },
+                        Val::Global(g) => return Err(format!("{g:?} cannot be called with these arguments")),
+                        other => return Err(format!("REDUCE calls a {}, not an allowed global", other.kind())),
+                    };
+                    self.stack.push(v);
+                }
+                b'b' => {
+                    // BUILD: a state_dict's `_metadata` (module versions) set on the OrderedDict;
+                    // it carries no weights, so it is checked for shape and dropped.
+                    let state = self.pop()?;
+                    match (self.stack.last(), &state) {
+                        (Some(Val::Dict(_)), Val::Dict(_) | Val::None) => {}
+                        (Some(t), _) => return Err(format!("BUILD of a {} with a {} state", t.kind(), state.kind())),
+                        (None, _) => return Err("BUILD on an empty stack".into()),
+                    }
+                }
+                b'.' => {
+                    let v = self.pop()?;
+                    return Ok(v);
+                }
+                _ => return Err(format!("opcode 0x{op:02x} at byte {at} is not supported in a weight checkpoint")),
+            }
+        }
+    }
+}
+
+/// `('storage', storage_type, key, location, numel)`
+fn persistent_storage(pid: &Val) -> std::result::Result<Storage, String> {
+    let Val::Tuple(t) = pid else { return Err(format!("persistent id is a {}, not a tuple", pid.kind())) };
+    match t.as_slice() {
+        [Val::Str(tag), Val::Global(Global::Storage(dtype, elem)), Val::Str(key), Val::Str(_loc), Val::Int(numel)] if &**tag == "storage" && *numel >= 0 => {
+            Ok(Storage { dtype, elem: *elem, key: key.to_string(), numel: *numel as u64 })
+        }
+        [Val::Str(tag), ..] if &**tag == "storage" => Err("persistent id `storage` with an unexpected layout".into()),
+        _ => Err("persistent id is not a ('storage', type, key, location, numel) tuple".into()),
+    }
+}
+
+fn ints(v: &Val, what: &str) -> std::result::Result<Vec<i64>, String> {
+    match v {
+        Val::Tuple(t) => t.iter().map(|x| if let Val::Int(i) = x { Ok(*i) } else { Err(format!("{what} holds a {}", x.kind())) }).collect(),
+        other => Err(format!("{what} is a {}, not a tuple", other.kind())),
+    }
+}
+
+/// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, backward_hooks[, metadata])`
+fn rebuild_tensor(args: &[Val]) -> std::result::Result<Val, String> {
+    if args.len() < 6 || args.len() > 7 {
+        return Err(format!("_rebuild_tensor_v2 with {} arguments (expected 6 or 7)", args.len()));
+    }
+    let Val::Storage(st) = &args[0] else { return Err(format!("_rebuild_tensor_v2 of a {}, not a storage", args[0].kind())) };
+    let Val::Int(off) = args[1] else { return Err("storage offset is not an int".into()) };
+    let size = ints(&args[2], "size")?;
+    let stride = ints(&args[3], "stride")?;
+    if off < 0 || size.iter().any(|&s| s < 0) || size.len() != stride.len() {
+        return Err(format!("bad view: offset {off}, size {size:?}, stride {stride:?}"));
+    }
+    // Only row-major contiguous views map to a byte range; dims of size 1 may carry any stride
+    // (torch does not normalise them).
+    let mut want = 1i64;
+    for (&n, &s) in size.iter().zip(&stride).rev() {
+        if n != 1 && s != want {
+            return Err(format!("tensor of size {size:?} has strides {stride:?}, not contiguous (expected row-major strides); save `.contiguous()` tensors"));
+        }
+        want = want.saturating_mul(n);
+    }
+    let shape: Vec<usize> = size.iter().map(|&n| n as usize).collect();
+    let numel: u64 = shape.iter().try_fold(1u64, |a, &n| a.checked_mul(n as u64)).ok_or("tensor too large")?;
+    if (off as u64).checked_add(numel).is_none_or(|e| e > st.numel) {
+        return Err(format!("view [offset {off}, {numel} elements] exceeds its storage of {} elements", st.numel));
+    }
+    Ok(Val::Tensor(Rc::new(((**st).clone(), off as usize, shape))))
+}
+
+fn read_archive(path: &Path, b: &[u8]) -> Result<Vec<TorchTensor>> {
+    let entries = zip_entries(path, b)?;
+    let pkls: Vec<&String> = entries.keys().filter(|n| n.ends_with("/data.pkl") || n.as_str() == "data.pkl").collect();
+    let pkl_name = match pkls.as_slice() {
+        [one] => (*one).clone(),
+        [] => return Err(io(path, "zip archive has no `data.pkl`: not a torch.save checkpoint")),
+        _ => return Err(io(path, format!("zip archive has {} `data.pkl` entries; expected one", pkls.len()))),
+    };
+    let prefix = &pkl_name[..pkl_name.len() - "data.pkl".len()];
+    // torch >= 2.1 records the byte order of the storages; the data is read as little-endian.
+    if let Some(e) = entries.get(&format!("{prefix}byteorder")) {
+        let order = &b[e.start..e.start + e.len];
+        if order != b"little" {
+            return Err(io(path, format!("storages are `{}`-endian; only little-endian checkpoints are supported", String::from_utf8_lossy(order))));
+        }
+    }
+    let pe = entries[&pkl_name];
+    if pe.len > MAX_PICKLE {
+        return Err(io(path, format!("`{pkl_name}` is {} bytes, over the {MAX_PICKLE}-byte limit for a state_dict pickle", pe.len)));
+    }
+    let mut vm = Vm { code: &b[pe.start..pe.start + pe.len], pc: 0, stack: Vec::new(), marks: Vec::new(), memo: HashMap::new() };
+    let top = vm.run().map_err(|e| io(path, format!("`{pkl_name}`: {e}")))?;
+    let Val::Dict(items) = top else {
+        return Err(io(path, format!("`{pkl_name}` holds a {}, not a state_dict (a dict of tensors)", top.kind())));
+    };
+    let mut out = Vec::with_capacity(items.len());
+    let mut seen = std::collections::HashSet::new();
+    for (k, v) in items.iter() {
+        let Val::Str(name) = k else { return Err(io(path, format!("state_dict key is a {}, not a string", k.kind()))) };
+        let Val::Tensor(t) = v else {
+            return Err(io(path, format!("state_dict entry `{name}` is a {}, not a tensor", v.kind())));
+        };
+        let (st, off, shape) = &**t;
+        let key = format!("{prefix}data/{}", st.key);
+        let e = entries.get(&key).ok_or_else(|| io(path, format!("tensor `{name}`: its storage `{key}` is not in the archive")))?;
+        let need = st.numel.checked_mul(st.elem as u64).unwrap_or(u64::MAX);
+        if (e.len as u64) < need {
+            return Err(io(path, format!("tensor `{name}`: storage `{key}` is {} bytes, its {} elements need {need}", e.len, st.numel)));
+        }
+        let n: usize = shape.iter().product();
+        let start = e.start + off * st.elem;
+        if !seen.insert(name.to_string()) {
+            return Err(io(path, format!("state_dict has `{name}` twice")));
+        }
+        out.push(TorchTensor { name: name.to_string(), dtype: st.dtype, shape: shape.clone(), start, end: start + n * st.elem });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(code: &[u8]) -> std::result::Result<Val, String> {
+        Vm { code, pc: 0, stack: Vec::new(), marks: Vec::new(), memo: HashMap::new() }.run()
+    }
+
+    #[test]
+    fn refuses_os_system() {
+        let e = run(b"\x80\x02cos\nsystem\nX\x02\x00\x00\x00ls\x85R.").unwrap_err();
+        assert!(e.contains("os.system"), "{e}");
+    }
+
+    #[test]
+    fn refuses_builtins_eval_and_double_storage() {
+        assert!(run(b"\x80\x02cbuiltins\neval\n.").unwrap_err().contains("builtins.eval"));
+        assert!(run(b"\x80\x02ctorch\nDoubleStorage\n.").unwrap_err().contains("DoubleStorage"));
+    }
+
+    #[test]
+    fn long1_and_ints() {
+        // as Python's pickle.dumps(32768, 2) and pickle.dumps(-32768, 2) write them
+        match run(b"\x8a\x03\x00\x80\x00.").unwrap() {
+            Val::Int(v) => assert_eq!(v, 32768),
+            v => panic!("{v:?}"),
+        }
+        match run(b"\x8a\x02\x00\x80.").unwrap() {
+            Val::Int(v) => assert_eq!(v, -32768),
+            v => panic!("{v:?}"),
+        }
+        match run(b"\x8a\x01\xff.").unwrap() {
+            Val::Int(v) => assert_eq!(v, -1),
+            v => panic!("{v:?}"),
+        }
+    }
+}

@@ -65,6 +65,7 @@ FIXTURES = [
                     ctrl_freq=25.0,
                     sampler=dict(kind="ddim", steps=8, train_timesteps=100,
                                  beta_schedule="squaredcos_cap_v2", prediction="epsilon", clip_sample=True)),
+        action_mask=[1.0, 1.0, 0.0, 1.0, 1.0], act_gains={"x_pos_embed": 0.5},
     ),
     dict(
         name="f32_t5_cfg4_mha_112sq_bridge3",
@@ -87,8 +88,22 @@ FIXTURES = [
         M=6, K=5, bridge=[255], wp_hidden=32, wp_act="gelu", wp_out="identity",
         action=dict(hidden_size=32, depth=2, num_heads=4, horizon=6, action_dim=5, norm="timm_var", norm_eps=1e-6,
                     ctrl_freq=10.0,
-                    sampler=dict(kind="dpmsolver++", steps=5, train_timesteps=1000,
-                                 beta_schedule="squaredcos_cap_v2", prediction="sample", clip_sample=False)),
+                    sampler=dict(kind="dpmsolver++", steps=6, train_timesteps=1000,
+                                 beta_schedule="linear", prediction="epsilon", clip_sample=False)),
+        action_mask=[1.0, 0.0, 1.0, 1.0, 0.0],
+    ),
+    dict(
+        name="f32_hub_cfg5_gqa2_56sq_ddimx0",
+        seed=5005, dtype="f32", names="hub", cfg="5x", shards=1, lm_head=False,
+        hidden=48, layers=3, heads=4, kv_heads=2, inter=64, theta=1e6, mrope=[2, 2, 2], rms_eps=1e-6,
+        window=112, image=(56, 56), n_images=1,
+        template=[13, -1, -2, 14], instr_len=5, max_instr=8,
+        M=4, K=3, bridge=[], wp_hidden=16, wp_act="gelu", wp_out="sigmoid",
+        action=dict(hidden_size=24, depth=2, num_heads=3, horizon=7, action_dim=3, norm="timm_var", norm_eps=1e-5,
+                    ctrl_freq=30.0,
+                    sampler=dict(kind="ddim", steps=10, train_timesteps=1000,
+                                 beta_schedule="scaled_linear", prediction="sample", clip_sample=False)),
+        action_mask=[1.0, 0.0, 1.0],
     ),
 ]
 
@@ -96,6 +111,9 @@ VISION = dict(depth=2, hidden_size=32, intermediate_size=48, num_heads=2, patch_
               temporal_patch_size=2, fullatt_block_indexes=[1], tokens_per_second=2)
 
 QK_GAIN = 1.8  # q/k projections scaled up so attention logits have std ~3 (far from uniform)
+ACT_GAINS = {"q_norm.weight": 1.8, "k_norm.weight": 1.8, "state_adaptor.4.weight": 3.0,
+             "cross_attn.kv.weight": 2.0}  # action model, see action_gain
+SENS_ASSERT = True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -222,6 +240,21 @@ def draw_param(name, shape, g):
     return w
 
 
+def action_gain(name, fx):
+    """Extra scale on top of draw_param for the action model (applied before rounding to the stored dtype):
+    q/k norm weights x1.8 so attention logits have std ~3 (normed q, k have unit RMS, so logits would otherwise
+    be ~N(0,1) and attention nearly uniform); the state adaptor's output layer x3 and cross_attn.kv x2 so the
+    state and noisy-action tokens are not swamped by x_pos_embed (N(0,1)) and the actions depend on the state;
+    per-fixture extras in `act_gains` (suffix -> factor)."""
+    if not name.startswith("action."):
+        return 1.0
+    g = 1.0
+    for suffix, f in list(ACT_GAINS.items()) + list(fx.get("act_gains", {}).items()):
+        if name.endswith(suffix):
+            g *= f
+    return g
+
+
 def plan_action_shapes(fx):
     d, hd = fx["hidden"], fx["hidden"] // fx["heads"]
     kvd = fx["kv_heads"] * hd
@@ -278,7 +311,7 @@ def build_model(fx, g):
                                                                               dtype=F64) / 8.0, fx["dtype"]))
     extra = {}
     for name, shape in plan_action_shapes(fx).items():
-        extra[name] = round_dtype(draw_param(name, shape, g), fx["dtype"])
+        extra[name] = round_dtype(draw_param(name, shape, g) * action_gain(name, fx), fx["dtype"])
     fix_inv_freq(model, fx)
     return model, extra
 
@@ -588,6 +621,300 @@ def reference(model, extra, fx, frames, instr, log):
 
 
 # ----------------------------------------------------------------------------------------------
+# Seeded initial noise (DESIGN §1.4): SplitMix64(seed) -> xoshiro256** state -> Box-Muller pairs.
+# Two implementations (numpy uint64 and Python ints) are asserted equal on every fixture.
+# ----------------------------------------------------------------------------------------------
+_M64 = (1 << 64) - 1
+
+
+def _noise_python(seed, n):
+    x = seed & _M64
+
+    def splitmix():
+        nonlocal x
+        x = (x + 0x9E3779B97F4A7C15) & _M64
+        z = x
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+        return z ^ (z >> 31)
+
+    s = [splitmix() for _ in range(4)]
+    rotl = lambda v, k: ((v << k) | (v >> (64 - k))) & _M64
+
+    def nxt():
+        r = (rotl((s[1] * 5) & _M64, 7) * 9) & _M64
+        t = (s[1] << 17) & _M64
+        s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl(s[3], 45)
+        return r
+
+    out = []
+    while len(out) < n:
+        u1 = 1.0 - (nxt() >> 11) * 2.0 ** -53
+        u2 = (nxt() >> 11) * 2.0 ** -53
+        r = math.sqrt(-2.0 * math.log(u1))
+        out += [r * math.cos(2.0 * math.pi * u2), r * math.sin(2.0 * math.pi * u2)]
+    return np.array(out[:n], dtype=np.float64).astype(np.float32)
+
+
+def seeded_noise(seed, shape):
+    """DESIGN §1.4 generator in numpy (uint64 wrap-around arithmetic), row-major [H, A] f32."""
+    n = int(np.prod(shape))
+    U = np.uint64
+    with np.errstate(over="ignore"):
+        x = U(seed & _M64)
+
+        def splitmix():
+            nonlocal x
+            x = x + U(0x9E3779B97F4A7C15)
+            z = x
+            z = (z ^ (z >> U(30))) * U(0xBF58476D1CE4E5B9)
+            z = (z ^ (z >> U(27))) * U(0x94D049BB133111EB)
+            return z ^ (z >> U(31))
+
+        s = [splitmix() for _ in range(4)]
+        rotl = lambda v, k: (v << U(k)) | (v >> U(64 - k))
+
+        def nxt():
+            r = rotl(s[1] * U(5), 7) * U(9)
+            t = s[1] << U(17)
+            s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl(s[3], 45)
+            return r
+
+        draws = np.array([nxt() for _ in range(2 * ((n + 1) // 2))], dtype=np.uint64)
+    u = (draws >> U(11)).astype(np.float64) * 2.0 ** -53
+    u1, u2 = 1.0 - u[0::2], u[1::2]
+    r = np.sqrt(-2.0 * np.log(u1))
+    z = np.stack([r * np.cos(2.0 * np.pi * u2), r * np.sin(2.0 * np.pi * u2)], 1).reshape(-1)[:n]
+    out = z.astype(np.float32).reshape(shape)
+    assert np.array_equal(out.reshape(-1), _noise_python(seed, n)), "numpy and Python generators disagree"
+    return out
+
+
+def check_generator_vectors():
+    """Published test vectors: SplitMix64(0) first output; xoshiro256** from state {1,2,3,4}."""
+    x = 0x9E3779B97F4A7C15
+    z = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    assert z ^ (z >> 31) == 0xE220A8397B1DCDAF
+    s = [1, 2, 3, 4]
+    rotl = lambda v, k: ((v << k) | (v >> (64 - k))) & _M64
+    got = []
+    for _ in range(4):
+        got.append((rotl((s[1] * 5) & _M64, 7) * 9) & _M64)
+        t = (s[1] << 17) & _M64
+        s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl(s[3], 45)
+    assert got == [11520, 0, 1509978240, 1215971899390074240], got
+
+
+# ----------------------------------------------------------------------------------------------
+# diffusers 0.42 schedulers in float64.  The stock classes keep betas/alphas_cumprod/sigmas in float32
+# and upcast `sample` to float32 inside DPMSolverMultistep/FlowMatchEuler `step`.  `f64_scheduler_classes`
+# loads the three scheduler modules from diffusers' own source with every `torch.float32`/`np.float32`
+# replaced by float64 (nothing else changed); the stock classes are run too and must agree at f32 level.
+# ----------------------------------------------------------------------------------------------
+_F64_SCHED = {}
+
+
+def scheduler_classes(f64):
+    import diffusers
+    from diffusers.schedulers import scheduling_ddim, scheduling_dpmsolver_multistep, \
+        scheduling_flow_match_euler_discrete
+    mods = {"dpmsolver++": (scheduling_dpmsolver_multistep, "DPMSolverMultistepScheduler"),
+            "ddim": (scheduling_ddim, "DDIMScheduler"),
+            "flow_euler": (scheduling_flow_match_euler_discrete, "FlowMatchEulerDiscreteScheduler")}
+    if not f64:
+        return {k: getattr(m, c) for k, (m, c) in mods.items()}
+    if not _F64_SCHED:
+        import inspect
+        import types
+        for kind, (mod, cls) in mods.items():
+            src = inspect.getsource(mod)
+            n = src.count("torch.float32") + src.count("np.float32")
+            src = src.replace("torch.float32", "torch.float64").replace("np.float32", "np.float64")
+            m = types.ModuleType(mod.__name__ + "_f64")
+            m.__package__ = mod.__package__
+            m.__file__ = mod.__file__
+            exec(compile(src, mod.__file__ + " [float32->float64]", "exec"), m.__dict__)
+            _F64_SCHED[kind] = getattr(m, cls)
+            _F64_SCHED[kind]._f64_replacements = n
+        assert diffusers.__version__.startswith("0.42"), diffusers.__version__
+    return _F64_SCHED
+
+
+def make_scheduler(sp, f64=True):
+    cls = scheduler_classes(f64)[sp["kind"]]
+    T = sp["train_timesteps"]
+    if sp["kind"] == "dpmsolver++":
+        sch = cls(num_train_timesteps=T, beta_schedule=sp["beta_schedule"], prediction_type=sp["prediction"])
+        c = sch.config  # the DESIGN §1.4 defaults
+        assert (c.solver_order, c.algorithm_type, c.solver_type, c.lower_order_final, c.final_sigmas_type,
+                c.timestep_spacing, c.thresholding, c.use_karras_sigmas) == \
+            (2, "dpmsolver++", "midpoint", True, "zero", "linspace", False, False)
+    elif sp["kind"] == "ddim":
+        sch = cls(num_train_timesteps=T, beta_schedule=sp["beta_schedule"], prediction_type=sp["prediction"],
+                  clip_sample=sp["clip_sample"], set_alpha_to_one=True, steps_offset=0)
+        assert sch.config.timestep_spacing == "leading" and sch.config.clip_sample_range == 1.0
+    elif sp["kind"] == "flow_euler":
+        assert sp["prediction"] == "velocity" and not sp["clip_sample"]
+        sch = cls(num_train_timesteps=T, shift=1.0)
+    else:
+        raise ValueError(sp["kind"])
+    sch.set_timesteps(sp["steps"])
+    return sch
+
+
+# ----------------------------------------------------------------------------------------------
+# Action model (DESIGN §1.3), by hand in float64.
+# ----------------------------------------------------------------------------------------------
+def act_norm(x, w, kind, eps):
+    if kind == "rms":
+        v = x.pow(2).mean(-1, keepdim=True)
+    elif kind == "timm_var":
+        v = x.var(-1, keepdim=True, unbiased=True)  # timm <= 1.0.12 RmsNorm without apex: not centred
+    else:
+        raise ValueError(kind)
+    return x * torch.rsqrt(v + eps) * w
+
+
+def sinusoid256(t):
+    f = torch.exp(-math.log(10000.0) * torch.arange(128, dtype=F64) / 128)
+    a = torch.as_tensor(t, dtype=F64) * f
+    return torch.cat([torch.cos(a), torch.sin(a)])
+
+
+def _heads(x, nh):  # [T, D] -> [nh, T, D/nh], heads of consecutive rows
+    return x.reshape(x.shape[0], nh, -1).transpose(0, 1)
+
+
+def _attend(q, k, v, stats=None):
+    att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]), -1)
+    if stats is not None:
+        ent = -(att * torch.log(att.clamp_min(1e-300))).sum(-1)
+        stats.append(float(ent.mean() / math.log(k.shape[-2])))
+    o = att @ v  # nh, T, hd
+    return o.transpose(0, 1).reshape(o.shape[1], -1)
+
+
+def action_model(W, a, plan_kv, state, mask, x, t, freq, stats=None):
+    """One model evaluation: x [H, A] noisy sample, t the scheduler's timestep value -> output [H, A]."""
+    D, nh, H = a["hidden_size"], a["num_heads"], a["horizon"]
+    nk, eps = a["norm"], a["norm_eps"]
+    gelu = lambda z: F.gelu(z, approximate="tanh")
+    lin = lambda z, n: F.linear(z, W[n + ".weight"], W[n + ".bias"])
+    nrm = lambda z, n: act_norm(z, W[n + ".weight"], nk, eps)
+
+    def adaptor(z):
+        z = gelu(lin(z, "action.state_adaptor.0"))
+        z = gelu(lin(z, "action.state_adaptor.2"))
+        return lin(z, "action.state_adaptor.4")
+
+    def emb(name, v):
+        return lin(F.silu(lin(sinusoid256(v), f"action.model.{name}.mlp.0")), f"action.model.{name}.mlp.2")
+
+    s = adaptor(torch.cat([state, mask]))
+    ai = adaptor(torch.cat([x, mask[None].expand(H, -1)], 1))
+    h = torch.cat([emb("t_embedder", t)[None], emb("freq_embedder", freq)[None], s[None], ai], 0)
+    h = h + W["action.model.x_pos_embed"][0]
+    K = plan_kv.shape[3]
+    for b in range(a["depth"]):
+        p = f"action.model.blocks.{b}."
+        q, k, v = lin(nrm(h, p + "norm1"), p + "attn.qkv").split(D, -1)
+        q, k = nrm(_heads(q, nh), p + "attn.q_norm"), nrm(_heads(k, nh), p + "attn.k_norm")
+        h = h + lin(_attend(q, k, _heads(v, nh), None if stats is None else stats.setdefault("self", [])),
+                    p + "attn.proj")
+        pk = lin(plan_kv[b, 0].transpose(0, 1).reshape(K, -1), "plan.kv_proj.k")  # [K, kv_heads*hd] head-major
+        pv = lin(plan_kv[b, 1].transpose(0, 1).reshape(K, -1), "plan.kv_proj.v")
+        sk, sv = lin(s, p + "cross_attn.kv").split(D)
+        mk, mv = torch.cat([pk, sk[None]], 0), torch.cat([pv, sv[None]], 0)
+        q = nrm(_heads(lin(nrm(h, p + "norm2"), p + "cross_attn.q"), nh), p + "cross_attn.q_norm")
+        mk = nrm(_heads(mk, nh), p + "cross_attn.k_norm")
+        h = h + lin(_attend(q, mk, _heads(mv, nh), None if stats is None else stats.setdefault("cross", [])),
+                    p + "cross_attn.proj")
+        h = h + lin(gelu(lin(nrm(h, p + "norm3"), p + "ffn.fc1")), p + "ffn.fc2")
+    f = "action.model.final_layer."
+    y = act_norm(h[-H:], W[f + "norm_final.weight"], nk, eps)
+    return lin(gelu(lin(y, f + "ffn_final.fc1")), f + "ffn_final.fc2")
+
+
+def sample_actions(W, a, plan_kv, state, mask, noise, freq, f64_sched=True, stats=None):
+    """The sampler loop with diffusers' scheduler.step; returns timesteps [S], samples [S+1, H, A] (before the
+    final mask multiply), actions [H, A] and per-step DDIM clip counts."""
+    sp = a["sampler"]
+    sch = make_scheduler(sp, f64_sched)
+    x = noise.to(F64)
+    xs, ts, clipped = [x], [], []
+    for t in sch.timesteps:
+        tv = float(t)
+        out = action_model(W, a, plan_kv, state, mask, x, tv, freq, stats)
+        kw = {}
+        if sp["kind"] == "ddim":
+            kw = dict(eta=0.0)
+            ac = sch.alphas_cumprod[int(t)].to(F64)
+            x0 = (x - (1 - ac).sqrt() * out) / ac.sqrt() if sp["prediction"] == "epsilon" else out
+            clipped.append(int((x0.abs() > 1.0).sum()))
+        r = sch.step(out, t, x, **kw)
+        if sp["kind"] == "ddim":  # our unclipped x0 is the scheduler's, clipped by it
+            ref = x0.clamp(-1, 1) if sp["clip_sample"] else x0
+            assert rel(r.pred_original_sample, ref) < (1e-12 if f64_sched else 1e-5)
+        x = r.prev_sample
+        assert x.dtype == F64
+        xs.append(x)
+        ts.append(tv)
+    return torch.tensor(ts, dtype=F64), torch.stack(xs), x * mask, clipped, sch
+
+
+@torch.no_grad()
+def action_reference(extra, fx, plan_kv, state, mask, noise, log):
+    a, sp = fx["action"], fx["action"]["sampler"]
+    freq = float(a["ctrl_freq"])
+    st = {}
+    ts, xs, actions, clipped, sch = sample_actions(extra, a, plan_kv, state, mask, noise, freq, stats=st)
+    S = sp["steps"]
+    assert ts.shape == (S,) and xs.shape == (S + 1, a["horizon"], a["action_dim"])
+    # Timesteps as DESIGN §1.4 states them (independent formulas).
+    T = sp["train_timesteps"]
+    if sp["kind"] == "dpmsolver++":
+        want = np.linspace(0, T - 1, S + 1).round()[::-1][:-1]
+        assert sch.sigmas[-1] == 0 and sch.sigmas.dtype == F64
+    elif sp["kind"] == "ddim":
+        want = (np.arange(S) * (T // S))[::-1]
+    else:
+        want = np.linspace(1.0, 1.0 / T, S) * T  # t = sigma * T, sigma = linspace(1, 1/T, S) then 0
+        assert torch.equal(sch.timesteps, sch.sigmas[:-1] * T) and float(sch.sigmas[-1]) == 0.0
+        assert np.allclose(sch.sigmas[:-1].numpy(), np.linspace(1.0, 1.0 / T, S), rtol=0, atol=1e-15)
+    assert np.allclose(ts.numpy(), want, rtol=1e-15, atol=1e-12), (ts, want)
+    # Stock (float32-internal) diffusers classes: same timesteps (flow: f32-rounded), f32-level agreement.
+    ts32, xs32, act32, _, _ = sample_actions(extra, a, plan_kv, state, mask, noise, freq, f64_sched=False)
+    e_stock = rel(act32, actions)
+    assert rel(ts32, ts) < 1e-6 and e_stock < 1e-5, (e_stock,)
+    if sp["kind"] == "dpmsolver++":
+        assert S >= 4  # steps 1..S-2 use the second-order multistep update
+    if sp["kind"] == "ddim" and sp["clip_sample"]:
+        assert sum(clipped) > 0, "DDIM clipping never fired"
+    # Sensitivities.
+    _, _, a_zero_kv, _, _ = sample_actions(extra, a, torch.zeros_like(plan_kv), state, mask, noise, freq)
+    g2 = np.random.RandomState(fx["seed"] + 99)
+    state2 = torch.from_numpy(g2.uniform(-1, 1, size=state.shape)).to(F64)
+    _, _, a_state2, _, _ = sample_actions(extra, a, plan_kv, state2, mask, noise, freq)
+    _, _, a_freq2, _, _ = sample_actions(extra, a, plan_kv, state, mask, noise, freq * 2.0)
+    sens = dict(plan_kv=rel(a_zero_kv, actions), state=rel(a_state2, actions), ctrl_freq=rel(a_freq2, actions))
+    ent = {k: sum(v) / len(v) for k, v in st.items()}
+    log(f"  action: {sp['kind']} {sp['prediction']} {sp['beta_schedule'] if sp['kind'] != 'flow_euler' else ''} "
+        f"S={S} T={T} norm={a['norm']} timesteps {[round(v, 4) for v in ts.tolist()]}")
+    log(f"    |x| RMS per step: " + " ".join(f"{float(v.pow(2).mean().sqrt()):.3g}" for v in xs)
+        + f"; actions RMS {float(actions.pow(2).mean().sqrt()):.3g} max|.| {float(actions.abs().max()):.3g}"
+        + f"; mask {mask.tolist()}")
+    log(f"    sensitivity (rel L2 change of actions): plan_kv zeroed {sens['plan_kv']:.3f}, other state "
+        f"{sens['state']:.3f}, ctrl_freq x2 {sens['ctrl_freq']:.3f}; attention entropy/uniform: self "
+        f"{ent['self']:.2f} cross {ent['cross']:.2f}; stock f32 diffusers vs f64 {e_stock:.1e}")
+    if sp["kind"] == "ddim":
+        log(f"    DDIM predicted x0 elements outside [-1,1] per step (clip_sample={sp['clip_sample']}): {clipped}")
+    assert SENS_ASSERT is False or (sens["plan_kv"] > 0.05 and sens["state"] > 0.05), sens
+    return dict(sampler_timesteps=ts, sampler_x=xs, actions=actions), \
+        dict(sens=sens, ent=ent, clipped=clipped, e_stock=e_stock)
+
+
+# ----------------------------------------------------------------------------------------------
 def verify_loadable(mdir, model, fx):
     """The checkpoint loads into transformers 5.27 (both name styles) with the same values."""
     import logging as _lg
@@ -617,10 +944,15 @@ def gen_one(fx, root, log):
             instr.append(t)
     a = fx["action"]
     state = rng.uniform(-1, 1, size=(a["action_dim"],)).astype(np.float32)
-    noise = rng.standard_normal(size=(a["horizon"], a["action_dim"])).astype(np.float32)
     seed = np.array([fx["seed"] * 7919 + 17], dtype=np.int64)
+    noise = seeded_noise(int(seed[0]), (a["horizon"], a["action_dim"]))  # so `noise` and `seed` agree
+    mask = np.array(fx.get("action_mask", [1.0] * a["action_dim"]), dtype=np.float32)
+    assert mask.shape == (a["action_dim"],) and a["depth"] < fx["layers"]
 
     pv, grid, ve64, input_ids, expected, st = reference(model, extra, fx, frames, instr, log)
+    act_exp, act_st = action_reference(extra, fx, expected["plan_kv"], torch.from_numpy(state).to(F64),
+                                       torch.from_numpy(mask).to(F64), torch.from_numpy(noise), log)
+    expected.update(act_exp)
 
     fdir = os.path.join(root, fx["name"])
     if os.path.isdir(fdir):
@@ -637,14 +969,16 @@ def gen_one(fx, root, log):
     image = frames[0] if fx["n_images"] == 1 else frames
     ve32 = ve64.to(torch.float32).numpy()
     ii = np.array(instr, dtype=np.int64)
-    common = {"instruction_ids": ii, "state": state, "seed": seed, "noise": noise}
+    am = {"action_mask": mask} if "action_mask" in fx else {}  # absent: ones (DESIGN §3)
+    common = {"instruction_ids": ii, "state": state, "seed": seed, "noise": noise, **am}
     np_save_file({"image": np.ascontiguousarray(image), "pixel_values": pv, "image_grid_thw": grid,
                   "vision_embeds": ve32, **common}, os.path.join(fdir, "inputs.safetensors"))
-    # Ready-to-use trace inputs with exactly one image source (DESIGN §3).
-    np_save_file({"image": np.ascontiguousarray(image), "instruction_ids": ii, "state": state, "seed": seed},
+    # Ready-to-use trace inputs with exactly one image source (DESIGN §3); the same expected `actions` for both
+    # (trace_image's seed draws exactly trace_embeds' noise).
+    np_save_file({"image": np.ascontiguousarray(image), "instruction_ids": ii, "state": state, "seed": seed, **am},
                  os.path.join(fdir, "trace_image.safetensors"))
     np_save_file({"vision_embeds": ve32, "image_grid_thw": grid, "input_ids": input_ids.numpy(), "state": state,
-                  "noise": noise}, os.path.join(fdir, "trace_embeds.safetensors"))
+                  "noise": noise, **am}, os.path.join(fdir, "trace_embeds.safetensors"))
 
     exp = {}
     for k, v in expected.items():
@@ -662,7 +996,7 @@ def gen_one(fx, root, log):
     log(f"  => L={st['L']} P={st['P']} cache T={st['T']} img_tokens={st['n_tok']}x{fx['n_images']} "
         f"RMS: {mags}; wp range [{float(expected['waypoints'].min()):.3f}, {float(expected['waypoints'].max()):.3f}]"
         f"; {size / 1024:.0f} KiB")
-    return size
+    return size, act_st
 
 
 def main():
@@ -676,12 +1010,21 @@ def main():
     torch.set_grad_enabled(False)
     set_precise(True)
     os.makedirs(args.out, exist_ok=True)
-    total = 0
+    check_generator_vectors()
+    total, summary = 0, []
     for fx in FIXTURES:
         if args.only and fx["name"] not in args.only:
             continue
         print(f"[{fx['name']}]")
-        total += gen_one(fx, args.out, lambda s: print(s, flush=True))
+        size, st = gen_one(fx, args.out, lambda s: print(s, flush=True))
+        total += size
+        a, sp = fx["action"], fx["action"]["sampler"]
+        summary.append(f"  {fx['name']:<40} {sp['kind']:<11} S={sp['steps']:<2} T={sp['train_timesteps']:<4} "
+                       f"{sp['prediction']:<8} {sp['beta_schedule'] if sp['kind'] != 'flow_euler' else '-':<17} "
+                       f"clip={str(sp['clip_sample'])[0]} {a['norm']:<8} N={a['depth']}/{fx['layers']} "
+                       f"sens kv {st['sens']['plan_kv']:.2f} state {st['sens']['state']:.2f}"
+                       + (f" clipped/step {st['clipped']}" if sp['kind'] == 'ddim' else ""))
+    print("\n".join(summary))
     print(f"total {total / 1024:.0f} KiB")
 
 

@@ -1,0 +1,458 @@
+//! The step API: open a model directory, set the instruction, `plan` (frames → vision → VLM →
+//! waypoints and plan memory), `act` (the sampler over the newest completed plan) and `step`
+//! (plan, then act on it). Semantics are DESIGN §4's, which the C ABI exposes unchanged.
+//!
+//! Dual rate: one `plan` and one `act` may run at the same time (a planner thread and a control
+//! thread). Plans are handed to `act` through a wait-free triple buffer: the planner fills the
+//! slot it owns and swaps it into the middle; `act` swaps the middle into its own slot only when
+//! a fresh one is there. Neither side ever waits for the other, `act` never sees a half-written
+//! plan, and each side's scratch sits behind a `try_lock` that reports overlap as `Busy`.
+//! Everything a step touches is allocated by [`Engine::open`].
+
+use std::cell::UnsafeCell;
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Mutex, MutexGuard, TryLockError};
+use std::time::Instant;
+
+use crate::action::{ActionState, PlanMemory};
+use crate::error::{ModelError, Result};
+use crate::image::{Frame, Preprocessor};
+use crate::linear::Ctx;
+use crate::plan::{self, PlanState, Recorder};
+use crate::prompt::{self, Grid};
+use crate::rng::Xoshiro256;
+use crate::vision::VisionState;
+use crate::{Config, Model, ModelDir};
+
+/// Open options (the C ABI's `ftact_options`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Options {
+    /// threads of the planner's pool; 0: one per core
+    pub plan_threads: usize,
+    /// threads of the actor's pool; 0: act runs on the calling thread only
+    pub act_threads: usize,
+    /// largest input frame; frames beyond it are refused (resize scratch is sized from it)
+    pub max_frame_width: usize,
+    pub max_frame_height: usize,
+    /// lock the mapped weights in RAM; open fails if it cannot
+    pub mlock: bool,
+}
+
+impl Default for Options {
+    fn default() -> Options {
+        Options { plan_threads: 0, act_threads: 0, max_frame_width: 1920, max_frame_height: 1080, mlock: false }
+    }
+}
+
+/// What one plan or act reads.
+#[derive(Clone, Copy, Debug)]
+pub struct Observation<'a> {
+    /// one frame per image block of the template, in order (read by plan)
+    pub images: &'a [Frame<'a>],
+    /// f32 [action_dim] (read by act)
+    pub state: &'a [f32],
+    /// f32 [action_dim]; None: all ones
+    pub action_mask: Option<&'a [f32]>,
+    /// f32 [horizon, action_dim]; None: drawn from `seed` (DESIGN §1.4)
+    pub noise: Option<&'a [f32]>,
+    pub seed: u64,
+    /// Hz; None: the model's `action.ctrl_freq`
+    pub ctrl_freq: Option<f32>,
+}
+
+/// Per-stage wall time in milliseconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    pub vision_ms: f32,
+    pub prefill_ms: f32,
+    pub latents_ms: f32,
+    pub spatial_ms: f32,
+    pub action_ms: f32,
+}
+
+/// What an act reports besides its outputs.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ActInfo {
+    /// which plan the actions used (1, 2, ...)
+    pub plan_seq: u64,
+    /// time since that plan completed
+    pub plan_age_ms: f32,
+    /// that plan's duration
+    pub plan_ms: f32,
+    pub act_ms: f32,
+    /// the plan's stages and this act's action stage
+    pub stages: StageTimes,
+}
+
+/// One published plan.
+struct Slot {
+    seq: u64,                // 0: empty
+    instruction: u64,        // the instruction generation it was planned for
+    waypoints: Vec<f32>,     // f32 [K, 6]
+    mem: Option<PlanMemory>, // projected plan KV, with an action model
+    done: Option<Instant>,
+    plan_ms: f32,
+    times: StageTimes,
+}
+
+struct PlanSide {
+    ctx: Ctx,
+    pre: Preprocessor,
+    vision: VisionState,
+    plan: PlanState,
+    pixel_values: Vec<f32>, // f32 [n_images * patches, 1176]
+    embeds: Vec<f32>,       // f32 [n_img_tokens, d]
+    grids: Vec<Grid>,       // the model resolution, once per image block
+    prompt: Vec<i64>,       // i64 [L] built by set_instruction_ids
+    has_instruction: bool,
+    back: usize, // the slot the planner owns
+    next_seq: u64,
+}
+
+struct ActSide {
+    ctx: Ctx,
+    state: Option<ActionState>,
+    noise: Vec<f32>, // f32 [H, A] drawn from the seed
+    ones: Vec<f32>,  // f32 [A]
+    front: usize,    // the slot the actor owns
+}
+
+const FRESH: usize = 4;
+
+type Hook = Box<dyn Fn(&'static str) + Send + Sync>;
+
+/// An open model with everything a step needs.
+pub struct Engine {
+    // Field order is drop order: `model` borrows `md` and goes first.
+    model: Model<'static>,
+    planner: Mutex<PlanSide>,
+    actor: Mutex<ActSide>,
+    slots: [UnsafeCell<Slot>; 3],
+    /// the middle slot's index, | FRESH when the planner put a plan there the actor has not taken
+    middle: AtomicUsize,
+    /// bumped by every set_instruction_ids; a plan is current only for the generation it used
+    instruction: AtomicU64,
+    hook: Option<Hook>,
+    scratch: usize,
+    md: Box<ModelDir>,
+}
+
+// SAFETY: `slots` are shared by the triple-buffer protocol: slot `back` is touched only under
+// the planner lock, slot `front` only under the actor lock, the middle slot by nobody; indices
+// change hands through the `middle` atomic with acquire/release ordering. Everything else is
+// Sync on its own (Mutex, atomics, immutable model views into a map that outlives them).
+unsafe impl Sync for Engine {}
+unsafe impl Send for Engine {}
+
+fn lock<'a, T>(m: &'a Mutex<T>, what: &'static str) -> Result<MutexGuard<'a, T>> {
+    match m.try_lock() {
+        Ok(g) => Ok(g),
+        // A panic inside an earlier call leaves scratch that is rebuilt by the next call, never
+        // reused half-written: every call overwrites what it reads first.
+        Err(TryLockError::Poisoned(p)) => Ok(p.into_inner()),
+        Err(TryLockError::WouldBlock) => Err(ModelError::Busy { what }),
+    }
+}
+
+fn finite(what: &str, v: &[f32]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(ModelError::Input { what: format!("{what}[{i}] is {} (must be finite)", v[i]) }),
+    }
+}
+
+struct HookRec<'a>(&'a Option<Hook>);
+
+impl Recorder for HookRec<'_> {
+    fn stage(&mut self, name: &'static str) {
+        if let Some(h) = self.0 {
+            h(name);
+        }
+    }
+}
+
+impl Engine {
+    pub fn open(dir: &Path, opts: &Options) -> Result<Engine> {
+        let md = Box::new(ModelDir::open(dir)?);
+        if opts.mlock {
+            md.store.mlock()?;
+        }
+        let model: Model<'_> = md.model()?;
+        // SAFETY: the views borrow the maps inside `*md`, which is boxed (never moves), lives in
+        // the same Engine and is dropped after `model` (field order); no view escapes `self`.
+        let model: Model<'static> = unsafe { std::mem::transmute::<Model<'_>, Model<'static>>(model) };
+        let c: &Config = &md.config;
+        let f = &c.ftact;
+        let (k, vc) = (f.plan.spatial_tokens, &c.vision);
+        let plan_ctx = Ctx::new(opts.plan_threads);
+        let act_ctx = Ctx::new(opts.act_threads.max(1));
+        let n_img = c.n_images();
+        let grids = vec![Grid { t: 1, h: f.image_height / vc.patch, w: f.image_width / vc.patch }; n_img];
+        let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
+        let vision = VisionState::new(vc, &grids, plan_ctx.pool.n_threads())?;
+        let pixel_values = vec![0f32; n_img * pre.patches() * pre.row_len()];
+        let embeds = vec![0f32; vision.tokens() * c.text.hidden];
+        let plan = PlanState::new(c, plan_ctx.pool.n_threads());
+        let (state, noise, ones, mems) = match &f.action {
+            Some(a) => {
+                let st = ActionState::new(a, &a.sampler, k, act_ctx.pool.n_threads())?;
+                let mems = [PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k)];
+                (Some(st), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))
+            }
+            None => (None, Vec::new(), Vec::new(), None),
+        };
+        let mut mems = mems.map(|m| m.map(Some)).unwrap_or([None, None, None]);
+        let mk = |mem: Option<PlanMemory>| {
+            UnsafeCell::new(Slot { seq: 0, instruction: 0, waypoints: vec![0.0; k * 6], mem, done: None, plan_ms: 0.0, times: StageTimes::default() })
+        };
+        let slots = [mk(mems[0].take()), mk(mems[1].take()), mk(mems[2].take())];
+        let scratch = pre.bytes()
+            + vision.bytes()
+            + plan.bytes()
+            + 4 * (pixel_values.len() + embeds.len() + noise.len())
+            + state.as_ref().map_or(0, |s| s.bytes())
+            + slots.iter().map(|s| unsafe { &*s.get() }.mem.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
+        let mut prompt = Vec::with_capacity(c.max_prompt_len());
+        prompt.clear();
+        Ok(Engine {
+            model,
+            planner: Mutex::new(PlanSide {
+                ctx: plan_ctx,
+                pre,
+                vision,
+                plan,
+                pixel_values,
+                embeds,
+                grids,
+                prompt,
+                has_instruction: false,
+                back: 0,
+                next_seq: 1,
+            }),
+            actor: Mutex::new(ActSide { ctx: act_ctx, state, noise, ones, front: 2 }),
+            slots,
+            middle: AtomicUsize::new(1),
+            instruction: AtomicU64::new(0),
+            hook: None,
+            scratch,
+            md,
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.md.config
+    }
+
+    /// Bytes of scratch allocated at open (activations, KV cache, sampler and hand-off buffers).
+    pub fn scratch_bytes(&self) -> usize {
+        self.scratch
+    }
+
+    /// The kernel variants in use.
+    pub fn describe(&self) -> String {
+        self.actor.try_lock().map(|a| a.ctx.kernels.describe()).unwrap_or_default()
+    }
+
+    /// Test hook: called with the stage name after "vision", "prefill", "latents", "spatial".
+    /// A hook that blocks parks the plan there (the dual-rate tests use it).
+    pub fn set_stage_hook(&mut self, hook: Option<Hook>) {
+        self.hook = hook;
+    }
+
+    /// Sets the instruction (token ids); the published plan is no longer current until a plan
+    /// for this instruction completes.
+    pub fn set_instruction_ids(&self, ids: &[i64]) -> Result<()> {
+        let mut p = lock(&self.planner, "a plan is running on this engine")?;
+        let p = &mut *p;
+        let c = &self.md.config;
+        prompt::build(c, ids, &p.grids, &mut p.prompt)?;
+        p.has_instruction = true;
+        self.instruction.fetch_add(1, Ordering::AcqRel);
+        Ok(())
+    }
+
+    /// Checks an observation's act inputs and output sizes.
+    fn check_act(&self, obs: &Observation, waypoints: &[f32], actions: &[f32]) -> Result<()> {
+        let f = &self.md.config.ftact;
+        let k6 = f.plan.spatial_tokens * 6;
+        if waypoints.len() < k6 {
+            return Err(ModelError::BufferTooSmall { what: "waypoints", need: k6, found: waypoints.len() });
+        }
+        if let Some(a) = &f.action {
+            let (ad, ha) = (a.action_dim, a.horizon * a.action_dim);
+            if actions.len() < ha {
+                return Err(ModelError::BufferTooSmall { what: "actions", need: ha, found: actions.len() });
+            }
+            if obs.state.len() != ad {
+                return Err(ModelError::input(format!("state has {} values, the model's action_dim is {ad}", obs.state.len())));
+            }
+            finite("state", obs.state)?;
+            if let Some(m) = obs.action_mask {
+                if m.len() != ad {
+                    return Err(ModelError::input(format!("action_mask has {} values, the model's action_dim is {ad}", m.len())));
+                }
+                finite("action_mask", m)?;
+            }
+            if let Some(n) = obs.noise {
+                if n.len() != ha {
+                    return Err(ModelError::input(format!("noise has {} values, needs horizon x action_dim = {ha}", n.len())));
+                }
+                finite("noise", n)?;
+            }
+            if let Some(fq) = obs.ctrl_freq {
+                if !(fq.is_finite() && fq >= 0.0) {
+                    return Err(ModelError::input(format!("ctrl_freq {fq} must be a finite frequency in Hz (0: the model's default)")));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the frames of an observation.
+    fn check_frames(&self, p: &PlanSide, obs: &Observation) -> Result<()> {
+        let n = self.md.config.n_images();
+        if obs.images.len() != n {
+            return Err(ModelError::input(format!("{} images given, the model's template takes {n}", obs.images.len())));
+        }
+        for (i, f) in obs.images.iter().enumerate() {
+            p.pre.validate(i, f)?;
+        }
+        Ok(())
+    }
+
+    /// Runs vision + VLM + plan into the planner's slot, without publishing it.
+    fn plan_into_back(&self, p: &mut PlanSide, obs: &Observation) -> Result<()> {
+        let t_start = Instant::now();
+        let c = &self.md.config;
+        let m = &self.model;
+        let per = p.pre.patches() * p.pre.row_len();
+        let t0 = Instant::now();
+        for (i, f) in obs.images.iter().enumerate() {
+            p.pre.pixel_values(i, f, &mut p.pixel_values[i * per..(i + 1) * per])?;
+        }
+        m.vision.forward(&p.ctx, &c.vision, &mut p.vision, &p.pixel_values, &mut p.embeds)?;
+        let vision_ms = t0.elapsed().as_secs_f32() * 1e3;
+        if let Some(h) = &self.hook {
+            h("vision");
+        }
+        p.plan.ids.clear();
+        p.plan.ids.extend_from_slice(&p.prompt);
+        let mut rec = HookRec(&self.hook);
+        let pt = plan::run(&m.text, &m.plan, c, &p.ctx, &mut p.plan, &p.grids, &p.embeds, Some(&mut rec))?;
+        if let Some(i) = p.plan.waypoints.iter().position(|x| !x.is_finite()) {
+            return Err(ModelError::Numeric { what: format!("waypoint value {i} is {}", p.plan.waypoints[i]) });
+        }
+        // SAFETY: slot `back` belongs to the planner, whose lock the caller holds.
+        let slot = unsafe { &mut *self.slots[p.back].get() };
+        if let (Some(am), Some(kv), Some(a), Some(mem)) = (&m.action, &m.plan.kv_proj, &c.ftact.action, slot.mem.as_mut()) {
+            am.plan_memory(&p.ctx, kv, a, &c.text, c.ftact.plan.spatial_tokens, &p.plan.plan_kv, mem);
+            if mem.k.iter().chain(&mem.v).any(|x| !x.is_finite()) {
+                return Err(ModelError::Numeric { what: "plan memory (projected plan KV) is not finite".into() });
+            }
+        }
+        slot.waypoints.copy_from_slice(&p.plan.waypoints);
+        slot.seq = p.next_seq;
+        slot.instruction = self.instruction.load(Ordering::Acquire);
+        slot.times = StageTimes { vision_ms, prefill_ms: pt.prefill_ms, latents_ms: pt.latents_ms, spatial_ms: pt.spatial_ms, action_ms: 0.0 };
+        slot.plan_ms = t_start.elapsed().as_secs_f32() * 1e3;
+        slot.done = Some(Instant::now());
+        Ok(())
+    }
+
+    fn publish(&self, p: &mut PlanSide) {
+        let prev = self.middle.swap(p.back | FRESH, Ordering::AcqRel);
+        p.back = prev & 3;
+        p.next_seq += 1;
+    }
+
+    /// Vision + VLM + plan on the observation's frames; publishes the plan for `act`.
+    pub fn plan(&self, obs: &Observation) -> Result<()> {
+        let mut g = lock(&self.planner, "another plan or step is running on this engine")?;
+        let p = &mut *g;
+        if !p.has_instruction {
+            return Err(ModelError::NotReady { what: "no instruction has been set".into() });
+        }
+        self.check_frames(p, obs)?;
+        self.plan_into_back(p, obs)?;
+        self.publish(p);
+        Ok(())
+    }
+
+    /// Samples an action chunk on the newest completed plan; writes that plan's waypoints
+    /// (f32 [K, 6]) and the actions (f32 [H, A]) only on success.
+    pub fn act(&self, obs: &Observation, waypoints: &mut [f32], actions: &mut [f32]) -> Result<ActInfo> {
+        let mut g = lock(&self.actor, "another act or step is running on this engine")?;
+        let a = &mut *g;
+        self.check_act(obs, waypoints, actions)?;
+        if self.middle.load(Ordering::Acquire) & FRESH != 0 {
+            let prev = self.middle.swap(a.front, Ordering::AcqRel);
+            a.front = prev & 3;
+        }
+        // SAFETY: slot `front` belongs to the actor, whose lock we hold.
+        let slot = unsafe { &*self.slots[a.front].get() };
+        self.act_on(a, slot, obs, waypoints, actions)
+    }
+
+    fn act_on(&self, a: &mut ActSide, slot: &Slot, obs: &Observation, waypoints: &mut [f32], actions: &mut [f32]) -> Result<ActInfo> {
+        let t0 = Instant::now();
+        if slot.seq == 0 {
+            return Err(ModelError::NotReady { what: "no plan has completed yet".into() });
+        }
+        if slot.instruction != self.instruction.load(Ordering::Acquire) {
+            return Err(ModelError::NotReady { what: "no plan has completed for the current instruction".into() });
+        }
+        let c = &self.md.config;
+        let k = c.ftact.plan.spatial_tokens;
+        let mut times = slot.times;
+        if let (Some(am), Some(cfg), Some(st), Some(mem)) = (&self.model.action, &c.ftact.action, a.state.as_mut(), slot.mem.as_ref()) {
+            let noise: &[f32] = match obs.noise {
+                Some(n) => n,
+                None => {
+                    Xoshiro256::seeded(obs.seed).normals(&mut a.noise);
+                    &a.noise
+                }
+            };
+            let mask = obs.action_mask.unwrap_or(&a.ones);
+            let freq = match obs.ctrl_freq {
+                Some(f) if f > 0.0 => f,
+                _ => cfg.ctrl_freq,
+            };
+            am.act(&a.ctx, cfg, k, st, mem, obs.state, mask, noise, freq);
+            if let Some(i) = st.actions.iter().position(|x| !x.is_finite()) {
+                return Err(ModelError::Numeric { what: format!("action value {i} is {}", st.actions[i]) });
+            }
+            actions[..st.actions.len()].copy_from_slice(&st.actions);
+        }
+        waypoints[..k * 6].copy_from_slice(&slot.waypoints);
+        let act_ms = t0.elapsed().as_secs_f32() * 1e3;
+        times.action_ms = act_ms;
+        Ok(ActInfo {
+            plan_seq: slot.seq,
+            plan_age_ms: slot.done.map_or(0.0, |d| d.elapsed().as_secs_f32() * 1e3),
+            plan_ms: slot.plan_ms,
+            act_ms,
+            stages: times,
+        })
+    }
+
+    /// Plan, then act on that plan. Every argument is checked before anything runs; when the
+    /// step fails the published plan is unchanged.
+    pub fn step(&self, obs: &Observation, waypoints: &mut [f32], actions: &mut [f32]) -> Result<ActInfo> {
+        let mut pg = lock(&self.planner, "a plan or step is running on this engine")?;
+        let mut ag = lock(&self.actor, "an act or step is running on this engine")?;
+        let (p, a) = (&mut *pg, &mut *ag);
+        if !p.has_instruction {
+            return Err(ModelError::NotReady { what: "no instruction has been set".into() });
+        }
+        self.check_frames(p, obs)?;
+        self.check_act(obs, waypoints, actions)?;
+        self.plan_into_back(p, obs)?;
+        // SAFETY: slot `back` belongs to the planner, whose lock we hold; it is published only
+        // after the act on it succeeded.
+        let slot = unsafe { &*self.slots[p.back].get() };
+        let info = self.act_on(a, slot, obs, waypoints, actions)?;
+        self.publish(p);
+        Ok(info)
+    }
+}

@@ -1,0 +1,175 @@
+//! `ftact demo` (the README's main job) and `ftact run` (one real step on a user's model and
+//! frame). Both go through the engine's step API, as a controller would.
+
+use std::path::{Path, PathBuf};
+
+use ftact_model::engine::{Engine, Observation, Options};
+use ftact_model::image::{Frame, PixelFormat};
+
+use crate::png_io::{self, Rgb};
+
+/// A 640×480 test scene (so the demo exercises the resize): a floor gradient, a table edge and
+/// three coloured blocks.
+fn scene() -> Rgb {
+    let (w, h) = (640usize, 480usize);
+    let mut data = vec![0u8; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            let o = (y * w + x) * 3;
+            let table = y > h / 2;
+            let base = if table { [150 + (x * 40 / w) as u8, 110, 70] } else { [200, 205 + (y * 40 / h) as u8, 215] };
+            data[o..o + 3].copy_from_slice(&base);
+        }
+    }
+    for (cx, cy, c) in [(200usize, 320usize, [220u8, 30, 30]), (330, 360, [30, 160, 60]), (460, 310, [40, 70, 220])] {
+        for y in cy - 30..cy + 30 {
+            for x in cx - 30..cx + 30 {
+                let o = (y * w + x) * 3;
+                data[o..o + 3].copy_from_slice(&c);
+            }
+        }
+    }
+    Rgb { width: w, height: h, data }
+}
+
+fn cache_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("FTACT_CACHE") {
+        return PathBuf::from(d);
+    }
+    if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(d).join("ftact");
+    }
+    match std::env::var_os("HOME") {
+        Some(h) => PathBuf::from(h).join(".cache/ftact"),
+        None => std::env::temp_dir().join("ftact-cache"),
+    }
+}
+
+fn frames<'a>(imgs: &'a [Rgb]) -> Vec<Frame<'a>> {
+    imgs.iter().map(|i| Frame { data: &i.data, width: i.width, height: i.height, stride: 0, format: PixelFormat::Rgb8 }).collect()
+}
+
+fn summary(actions: &[f32], h: usize, a: usize) -> String {
+    let mut s = format!("action chunk [{h} x {a}]:\n");
+    let (mn, mx) = actions.iter().fold((f32::MAX, f32::MIN), |(l, u), &v| (l.min(v), u.max(v)));
+    let mean = actions.iter().sum::<f32>() / actions.len().max(1) as f32;
+    s += &format!("  min {mn:.4}  max {mx:.4}  mean {mean:.4}\n");
+    for r in [0, h / 2, h - 1] {
+        let row: Vec<String> = actions[r * a..(r + 1) * a].iter().take(8).map(|v| format!("{v:7.3}")).collect();
+        s += &format!("  row {r:3}: {}{}\n", row.join(" "), if a > 8 { " ..." } else { "" });
+    }
+    s
+}
+
+pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps: usize, threads: usize, out: &Path) -> Result<(), String> {
+    let dir = match model {
+        Some(d) => d,
+        None => {
+            let d = cache_dir().join(format!("{preset}-bf16"));
+            if !d.join("ftact.json").exists() {
+                println!("synthesizing the `{preset}` model (random bf16 weights) into {} — once", d.display());
+                crate::synth(preset, &d, 0, ftact_quant::WType::BF16)?;
+            }
+            d
+        }
+    };
+    let t0 = std::time::Instant::now();
+    let opts = Options { plan_threads: threads, act_threads: threads, ..Options::default() };
+    let eng = Engine::open(&dir, &opts).map_err(|e| e.to_string())?;
+    let c = eng.config().clone();
+    println!("opened {} in {:.0} ms ({:.1} MB scratch; {})", dir.display(), t0.elapsed().as_secs_f64() * 1e3, eng.scratch_bytes() as f64 / 1e6, eng.describe());
+    let img = match image {
+        Some(p) => png_io::read_rgb(&p)?,
+        None => scene(),
+    };
+    let imgs: Vec<Rgb> = (0..c.n_images()).map(|_| Rgb { width: img.width, height: img.height, data: img.data.clone() }).collect();
+    let fr = frames(&imgs);
+    // illustrative instruction ids (any ids below the vocabulary and outside the vision ids)
+    let instr: Vec<i64> = [3, 5, 7, 11, 13].iter().map(|&i| i * 37 % 500 + 20).take(c.ftact.max_instruction_tokens).collect();
+    eng.set_instruction_ids(&instr).map_err(|e| e.to_string())?;
+    let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
+    let state: Vec<f32> = (0..a).map(|i| (i as f32 * 0.7).sin() * 0.5).collect();
+    let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
+    let mut act = vec![0f32; h * a];
+    println!("frame {}x{} -> {}x{}; {} step(s)", img.width, img.height, c.ftact.image_width, c.ftact.image_height, steps);
+    println!("{:>4} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "step", "vision", "prefill", "latents", "spatial", "action", "total ms");
+    for s in 0..steps.max(1) {
+        let obs = Observation { images: &fr, state: &state, action_mask: None, noise: None, seed: s as u64, ctrl_freq: None };
+        let info = eng.step(&obs, &mut wp, &mut act).map_err(|e| e.to_string())?;
+        let t = info.stages;
+        println!(
+            "{:>4} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+            s + 1,
+            t.vision_ms,
+            t.prefill_ms,
+            t.latents_ms,
+            t.spatial_ms,
+            t.action_ms,
+            info.plan_ms + info.act_ms
+        );
+    }
+    println!("waypoints (x, y single arm | x, y left | x, y right; normalised, origin top-left):");
+    for w in wp.chunks_exact(6) {
+        println!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}", w[0], w[1], w[2], w[3], w[4], w[5]);
+    }
+    if h > 0 {
+        print!("{}", summary(&act, h, a));
+    }
+    let mut overlay = img;
+    png_io::draw_waypoints(&mut overlay, &wp);
+    png_io::write_rgb(out, &overlay)?;
+    println!("wrote {} (waypoints drawn on the frame)", out.display());
+    Ok(())
+}
+
+pub struct RunArgs {
+    pub model: PathBuf,
+    pub images: Vec<PathBuf>,
+    pub instruction: Vec<i64>,
+    pub state: Vec<f32>,
+    pub seed: u64,
+    pub overlay: Option<PathBuf>,
+    pub json: bool,
+    pub threads: usize,
+}
+
+pub fn run(r: RunArgs) -> Result<(), String> {
+    let opts = Options { plan_threads: r.threads, act_threads: r.threads, ..Options::default() };
+    let eng = Engine::open(&r.model, &opts).map_err(|e| e.to_string())?;
+    let c = eng.config().clone();
+    let imgs: Vec<Rgb> = r.images.iter().map(|p| png_io::read_rgb(p)).collect::<Result<_, _>>()?;
+    let fr = frames(&imgs);
+    eng.set_instruction_ids(&r.instruction).map_err(|e| e.to_string())?;
+    let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
+    let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
+    let mut act = vec![0f32; h * a];
+    let obs = Observation { images: &fr, state: &r.state, action_mask: None, noise: None, seed: r.seed, ctrl_freq: None };
+    let info = eng.step(&obs, &mut wp, &mut act).map_err(|e| e.to_string())?;
+    if r.json {
+        let rows = |v: &[f32], w: usize| -> Vec<Vec<f32>> { v.chunks_exact(w.max(1)).map(|c| c.to_vec()).collect() };
+        let t = info.stages;
+        let j = serde_json::json!({
+            "waypoints": rows(&wp, 6),
+            "actions": rows(&act, a),
+            "plan_seq": info.plan_seq,
+            "ms": {"vision": t.vision_ms, "prefill": t.prefill_ms, "latents": t.latents_ms, "spatial": t.spatial_ms,
+                   "action": t.action_ms, "plan": info.plan_ms, "act": info.act_ms},
+        });
+        println!("{j}");
+    } else {
+        println!("waypoints:");
+        for w in wp.chunks_exact(6) {
+            println!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}", w[0], w[1], w[2], w[3], w[4], w[5]);
+        }
+        if h > 0 {
+            print!("{}", summary(&act, h, a));
+        }
+        println!("plan {:.1} ms, act {:.1} ms", info.plan_ms, info.act_ms);
+    }
+    if let (Some(p), Some(first)) = (&r.overlay, imgs.into_iter().next()) {
+        let mut o = first;
+        png_io::draw_waypoints(&mut o, &wp);
+        png_io::write_rgb(p, &o)?;
+    }
+    Ok(())
+}
