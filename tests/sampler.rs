@@ -3,9 +3,9 @@
 //! references are in tests/fixtures/samplers, from tools/reference/gen_samplers.py.
 //!
 //! Sampler parity: every case runs diffusers' scheduler on a fixed x_0 with the model function
-//! `scale·tanh(0.7·x_j + 0.001·t·cos(j)) + 0.1·sin(j)`, which this test computes the same way (f64,
-//! rounded to f32 as the action model's outputs are); every intermediate sample must be within
-//! relative L2 1e-5 and the timesteps exact.
+//! `f32(mix·x_j + scale·tanh(0.7·x_j + 0.001·t·cos(j)) + bias·sin(j))`, which this test computes
+//! the same way (f64, rounded to f32 as the action model's outputs are); every intermediate sample
+//! must be within relative L2 1e-5 and the timesteps exact.
 //!
 //! The generator is single-threaded, so "every thread count" holds trivially: a sampler run and
 //! the noise it starts from depend only on (config, seed), never on threads.
@@ -90,11 +90,20 @@ fn cfg_of(c: &Value) -> SamplerConfig {
     }
 }
 
+/// (mix, scale, bias) of the model function.
+#[derive(Clone, Copy)]
+struct Fun {
+    mix: f64,
+    scale: f64,
+    bias: f64,
+}
+
 /// The generator's model function (gen_samplers.py `model_fn`), f64 then f32.
-fn model_fn(x: &[f32], t: f64, scale: f64, out: &mut [f32]) {
+fn model_fn(x: &[f32], t: f64, f: Fun, out: &mut [f32]) {
     for (j, (o, &xv)) in out.iter_mut().zip(x).enumerate() {
         let jf = j as f64;
-        *o = (scale * (0.7 * xv as f64 + 0.001 * t * jf.cos()).tanh() + 0.1 * jf.sin()) as f32;
+        let xv = xv as f64;
+        *o = (f.mix * xv + f.scale * (0.7 * xv + 0.001 * t * jf.cos()).tanh() + f.bias * jf.sin()) as f32;
     }
 }
 
@@ -107,13 +116,13 @@ fn rel_l2(a: &[f32], b: &[f64]) -> f64 {
 
 /// Runs a sampler from x0 with the model function; returns every intermediate sample [S+1][len].
 /// `forget_history` calls reset() before every step (so every dpmsolver++ step is first order).
-fn run(s: &mut Sampler, x0: &[f32], scale: f64, forget_history: bool) -> Vec<Vec<f32>> {
+fn run(s: &mut Sampler, x0: &[f32], f: Fun, forget_history: bool) -> Vec<Vec<f32>> {
     let mut x = x0.to_vec();
     let mut m = vec![0f32; x.len()];
     let mut rows = vec![x.clone()];
     s.reset();
     for i in 0..s.steps() {
-        model_fn(&x, s.timestep(i), scale, &mut m);
+        model_fn(&x, s.timestep(i), f, &mut m);
         if forget_history {
             s.reset();
         }
@@ -126,7 +135,7 @@ fn run(s: &mut Sampler, x0: &[f32], scale: f64, forget_history: bool) -> Vec<Vec
 struct Case {
     name: String,
     c: Value,
-    scale: f64,
+    f: Fun,
     x: Vec<f64>, // f64 [S+1, len]
     ts: Vec<f64>,
 }
@@ -144,7 +153,7 @@ fn cases() -> (usize, Vec<Case>) {
         out.push(Case {
             name: name.clone(),
             c: c.clone(),
-            scale: c["scale"].as_f64().unwrap(),
+            f: Fun { mix: c["mix"].as_f64().unwrap(), scale: c["scale"].as_f64().unwrap(), bias: c["bias"].as_f64().unwrap() },
             x: x.f64s.clone(),
             ts: t[&format!("{name}.sampler_timesteps")].f64s.clone(),
         });
@@ -157,6 +166,7 @@ fn samplers_match_diffusers_step_for_step() {
     let (len, cases) = cases();
     assert!(cases.len() >= 40, "{} cases", cases.len());
     let mut worst_all = 0f64;
+    let mut failed = Vec::new();
     for k in &cases {
         let cfg = cfg_of(&k.c);
         let mut s = Sampler::new(&cfg, len).unwrap_or_else(|e| panic!("{}: {e}", k.name));
@@ -164,7 +174,7 @@ fn samplers_match_diffusers_step_for_step() {
         assert_eq!(s.timesteps(), &k.ts[..], "{}: timesteps", k.name);
         let x0: Vec<f32> = k.x[..len].iter().map(|&v| v as f32).collect();
         assert!(x0.iter().zip(&k.x[..len]).all(|(&a, &b)| a as f64 == b), "x_0 is f32-exact");
-        let rows = run(&mut s, &x0, k.scale, false);
+        let rows = run(&mut s, &x0, k.f, false);
         let mut worst = (0f64, 0usize);
         for (i, r) in rows.iter().enumerate().skip(1) {
             let e = rel_l2(r, &k.x[i * len..(i + 1) * len]);
@@ -174,13 +184,16 @@ fn samplers_match_diffusers_step_for_step() {
             }
         }
         println!("{:38} worst rel L2 {:.2e} (sample {} of {})", k.name, worst.0, worst.1, cfg.steps);
-        assert!(worst.0 <= TOL, "{}: intermediate sample {} off by rel L2 {:.3e} > {TOL}", k.name, worst.1, worst.0);
+        if worst.0 > TOL {
+            failed.push(format!("{}: intermediate sample {} off by rel L2 {:.3e} > {TOL}", k.name, worst.1, worst.0));
+        }
         worst_all = worst_all.max(worst.0);
         // a second run after reset() gives the same bits (history cleared, nothing carried over)
-        let again = run(&mut s, &x0, k.scale, false);
+        let again = run(&mut s, &x0, k.f, false);
         assert!(rows.iter().flatten().zip(again.iter().flatten()).all(|(a, b)| a.to_bits() == b.to_bits()), "{}: rerun differs", k.name);
     }
     println!("worst over all cases: {worst_all:.2e}");
+    assert!(failed.is_empty(), "{}", failed.join("\n"));
 }
 
 #[test]
@@ -207,7 +220,7 @@ fn named_schedules_are_exact() {
 }
 
 /// The parity test can fail: dropping the second-order update (reset before every step) or the
-/// DDIM clip takes the samples well outside the tolerance.
+/// DDIM clip takes some intermediate sample well outside the tolerance.
 #[test]
 fn parity_is_sensitive_to_order_and_clipping() {
     let (len, cases) = cases();
@@ -216,11 +229,16 @@ fn parity_is_sensitive_to_order_and_clipping() {
     for k in &cases {
         let mut cfg = cfg_of(&k.c);
         let x0: Vec<f32> = k.x[..len].iter().map(|&v| v as f32).collect();
-        let last = |rows: &[Vec<f32>]| rel_l2(&rows[cfg.steps], &k.x[cfg.steps * len..]);
-        if cfg.kind == SamplerKind::DpmSolverPP && cfg.steps >= 4 {
+        let worst = |rows: &[Vec<f32>]| (1..rows.len()).map(|i| rel_l2(&rows[i], &k.x[i * len..(i + 1) * len])).fold(0f64, f64::max);
+        // An ε model with mix = 0 drives x to ~1e4 under squaredcos_cap_v2 (x0 = (x − σε)/α with
+        // α ≈ 5e-5 at t = 999), where the second-order term is below the tolerance; the
+        // `nearnoise` cases cover ε with that schedule instead.
+        let blind = cfg.prediction == Prediction::Epsilon && cfg.beta_schedule == BetaSchedule::SquaredCosCapV2 && k.f.mix == 0.0;
+        if cfg.kind == SamplerKind::DpmSolverPP && cfg.steps >= 4 && !blind {
             let mut s = Sampler::new(&cfg, len).unwrap();
-            let e = last(&run(&mut s, &x0, k.scale, true));
-            assert!(e > 1e3 * TOL, "{}: first-order-only run is within {e:.2e}", k.name);
+            let e = worst(&run(&mut s, &x0, k.f, true));
+            println!("{:40} first-order-only: worst rel L2 {e:.2e}", k.name);
+            assert!(e > 1e3 * TOL, "{}: first-order-only run stays within {e:.2e}", k.name);
             order_checked += 1;
         }
         if cfg.clip_sample {
@@ -228,8 +246,9 @@ fn parity_is_sensitive_to_order_and_clipping() {
             assert!(clipped > 0, "{}: the fixture's clip never fired", k.name);
             cfg.clip_sample = false;
             let mut s = Sampler::new(&cfg, len).unwrap();
-            let e = last(&run(&mut s, &x0, k.scale, false));
-            assert!(e > 1e3 * TOL, "{}: unclipped run is within {e:.2e} ({clipped} clipped elements)", k.name);
+            let e = worst(&run(&mut s, &x0, k.f, false));
+            println!("{:40} without clip: worst rel L2 {e:.2e}", k.name);
+            assert!(e > 1e3 * TOL, "{}: unclipped run stays within {e:.2e} ({clipped} clipped elements)", k.name);
             clip_checked += 1;
         }
     }

@@ -22,10 +22,17 @@
 //! - `flow_euler`: σ_k = f32(linspace(T, f64(f32(1/T))·T, S)_k / T), then 0 (DESIGN's
 //!   linspace(1, 1/T, S) up to f32 rounding), timestep = f32(σ_k · T), x ← x + (σ_{k+1} − σ_k)·v.
 //!
-//! Every scalar coefficient is computed in f64 from the f32 tables in [`Sampler::new`]; the
-//! per-element update runs in f64 and rounds to f32. diffusers itself casts the sample to f32 at the
-//! start of dpmsolver++ and flow-match steps and keeps its 0-d coefficients in f32, so the two
-//! differ at the 1e-7 level. The multistep history (the previous x0 prediction) is kept in f64.
+//! Coefficients are computed once in [`Sampler::new`]. diffusers keeps them as 0-d f32 tensors;
+//! where they come from IEEE-exact f32 operations (+ − × ÷ sqrt) this reproduces diffusers' f32
+//! values exactly: the dpmsolver++ ε → x0 conversion's α_s, σ_s, all four DDIM coefficients and
+//! the flow dt. That matters for the conversion x0 = (x − σ_s·ε)/α_s, which cancels at high noise
+//! (α ≈ 5e-5 at t = 999 of squaredcos_cap_v2): f64 values there put the next sample 5e-4 away
+//! from diffusers. The coefficients that go through log/exp (λ, h, e^{−h} − 1, r0, σ_t/σ_s) are
+//! f64 from the f32 sigmas — their f32 versions would depend on the libm. The per-element update
+//! runs in f64 and rounds to f32 (x and model outputs are f32 buffers; diffusers itself casts the
+//! sample to f32 inside dpmsolver++ and flow-match steps). The multistep history (the previous
+//! x0 prediction) is kept in f64. Measured against diffusers in float64: ≤ 3.2e-7 relative L2 per
+//! intermediate sample (tests/sampler.rs).
 //!
 //! Thread count: a sampler runs on one thread; its results do not depend on anything else.
 
@@ -37,12 +44,12 @@ const FT: &str = "ftact.json";
 /// The largest train_timesteps accepted: T must be exact in f32 (flow timesteps are f32(σ·T)).
 const MAX_TRAIN_TIMESTEPS: usize = 1 << 24;
 
-/// Coefficients of one dpmsolver++ step (f64).
+/// Coefficients of one dpmsolver++ step.
 #[derive(Clone, Copy, Debug)]
 struct DpmStep {
     /// Second order (midpoint) if the previous step's x0 prediction is in the history.
     order2: bool,
-    /// α_s0, σ_s0 of the current sigma (epsilon → x0 conversion).
+    /// α_s0, σ_s0 of the current sigma (epsilon → x0 conversion), f32 values as diffusers'.
     alpha_s0: f64,
     sigma_s0: f64,
     /// σ_t / σ_s0.
@@ -53,7 +60,7 @@ struct DpmStep {
     inv_r0: f64,
 }
 
-/// Coefficients of one DDIM step (f64).
+/// Coefficients of one DDIM step: diffusers' f32 values, held as f64.
 #[derive(Clone, Copy, Debug)]
 struct DdimStep {
     sqrt_a: f64,
@@ -68,7 +75,7 @@ enum Plan {
     Dpm(Vec<DpmStep>),
     /// [S]
     Ddim(Vec<DdimStep>),
-    /// dt_k = σ_{k+1} − σ_k, f64 [S]
+    /// dt_k = σ_{k+1} − σ_k (an f32 difference, held as f64) [S]
     Flow(Vec<f64>),
 }
 
@@ -162,6 +169,16 @@ fn alpha_sigma(sigma: f64) -> (f64, f64) {
     (alpha, sigma * alpha)
 }
 
+/// (α_t, σ_t) as diffusers computes them from its f32 sigma, every operation rounded to f32:
+/// `1 / ((σ² + 1) ** 0.5)`, `σ · α`. Used for the epsilon → x0 conversion x0 = (x − σ_t·ε)/α_t,
+/// which cancels at high noise: at t = 999 of squaredcos_cap_v2 (α ≈ 5e-5) a 1-ulp change of
+/// σ_t moves x0 by ~1e-3, so the conversion takes diffusers' own f32 values (measured: f64 values
+/// put the next sample 5e-4 away from diffusers for an ε model that nearly predicts the noise).
+fn alpha_sigma_f32(sigma: f32) -> (f64, f64) {
+    let alpha = 1.0f32 / (sigma * sigma + 1.0f32).sqrt();
+    (alpha as f64, (sigma * alpha) as f64)
+}
+
 fn lambda(sigma: f64) -> f64 {
     let (a, s) = alpha_sigma(sigma);
     a.ln() - s.ln()
@@ -229,7 +246,7 @@ impl Sampler {
                 sig.push(0.0);
                 let mut plan = Vec::with_capacity(s);
                 for i in 0..s {
-                    let (alpha_s0, sigma_s0) = alpha_sigma(sig[i]);
+                    let (alpha_s0, sigma_s0) = alpha_sigma_f32(sig[i] as f32);
                     let (alpha_t, sigma_t) = alpha_sigma(sig[i + 1]);
                     // h = λ_t − λ_s0; at the final σ = 0, λ_t = +∞ and e^{−h} = 0.
                     let h = lambda(sig[i + 1]) - lambda(sig[i]);
@@ -257,12 +274,21 @@ impl Sampler {
                 let ts: Vec<usize> = (0..s).map(|k| (s - 1 - k) * ratio).collect();
                 let mut plan = Vec::with_capacity(s);
                 for &ti in &ts {
-                    let a = ac[ti] as f64;
+                    let a = ac[ti];
                     if !(a > 0.0 && a < 1.0) {
                         return Err(bad_schedule(format!("alphas_cumprod[{ti}] = {a} is not in (0, 1) (train_timesteps {t})")));
                     }
-                    let a_prev = if ti >= ratio { ac[ti - ratio] as f64 } else { 1.0 };
-                    plan.push(DdimStep { sqrt_a: a.sqrt(), sqrt_b: (1.0 - a).sqrt(), sqrt_a_prev: a_prev.sqrt(), sqrt_dir: (1.0 - a_prev).sqrt() });
+                    // diffusers' 0-d f32 scalars, each an IEEE-exact f32 operation: ᾱ_t ** 0.5,
+                    // (1 − ᾱ_t) ** 0.5, ᾱ_prev ** 0.5, (1 − ᾱ_prev − std²) ** 0.5 with std = 0.
+                    let a = ac[ti];
+                    let a_prev = if ti >= ratio { ac[ti - ratio] } else { 1.0f32 };
+                    let st = DdimStep {
+                        sqrt_a: a.sqrt() as f64,
+                        sqrt_b: (1.0f32 - a).sqrt() as f64,
+                        sqrt_a_prev: a_prev.sqrt() as f64,
+                        sqrt_dir: (1.0f32 - a_prev - 0.0f32).sqrt() as f64,
+                    };
+                    plan.push(st);
                 }
                 (ts.iter().map(|&v| v as f64).collect(), Plan::Ddim(plan), 0)
             }
@@ -273,7 +299,8 @@ impl Sampler {
                 let mut sig: Vec<f32> = grid.iter().map(|&v| (v / tf) as f32).collect();
                 let ts = sig.iter().map(|&v| (v * t as f32) as f64).collect();
                 sig.push(0.0);
-                (ts, Plan::Flow(sig.windows(2).map(|w| w[1] as f64 - w[0] as f64).collect()), 0)
+                // dt = σ_next − σ, an f32 subtraction in diffusers
+                (ts, Plan::Flow(sig.windows(2).map(|w| (w[1] - w[0]) as f64).collect()), 0)
             }
         };
         Ok(Sampler { prediction: cfg.prediction, clip: cfg.clip_sample, len, timesteps, plan, hist: vec![0.0; hist_len], last: None })

@@ -621,7 +621,7 @@ fn read_archive(path: &Path, b: &[u8]) -> Result<Vec<TorchTensor>> {
         let (st, off, shape) = &**t;
         let key = format!("{prefix}data/{}", st.key);
         let e = entries.get(&key).ok_or_else(|| io(path, format!("tensor `{name}`: its storage `{key}` is not in the archive")))?;
-        let need = st.numel.checked_mul(st.elem as u64).unwrap_or(u64::MAX);
+        let need = st.numel.saturating_mul(st.elem as u64);
         if (e.len as u64) < need {
             return Err(io(path, format!("tensor `{name}`: storage `{key}` is {} bytes, its {} elements need {need}", e.len, st.numel)));
         }
@@ -653,6 +653,58 @@ mod tests {
     fn refuses_builtins_eval_and_double_storage() {
         assert!(run(b"\x80\x02cbuiltins\neval\n.").unwrap_err().contains("builtins.eval"));
         assert!(run(b"\x80\x02ctorch\nDoubleStorage\n.").unwrap_err().contains("DoubleStorage"));
+    }
+
+    /// A one-entry archive in the ZIP64 layout torch.save uses past 4 GiB: saturated sizes and
+    /// offset in the central directory with the real values in the 0x0001 extra field, and a
+    /// ZIP64 end record found through its locator.
+    #[test]
+    fn reads_zip64_layout() {
+        let name = b"archive/data.pkl";
+        let pkl = b"\x80\x02ccollections\nOrderedDict\n)R.";
+        let mut z = Vec::new();
+        z.extend_from_slice(&LOCAL_SIG.to_le_bytes());
+        z.extend_from_slice(&[0u8; 22]); // version, flags, method 0, time, date, crc, sizes (unused)
+        z.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        z.extend_from_slice(&0u16.to_le_bytes());
+        z.extend_from_slice(name);
+        z.extend_from_slice(pkl);
+        let cd = z.len();
+        z.extend_from_slice(&CDIR_SIG.to_le_bytes());
+        z.extend_from_slice(&[45, 0, 45, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]); // versions, flags, method, time, date, crc
+        z.extend_from_slice(&u32::MAX.to_le_bytes()); // compressed size -> extra
+        z.extend_from_slice(&u32::MAX.to_le_bytes()); // size -> extra
+        z.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        z.extend_from_slice(&28u16.to_le_bytes()); // extra length
+        z.extend_from_slice(&[0u8; 10]); // comment len, disk, internal and external attrs
+        z.extend_from_slice(&u32::MAX.to_le_bytes()); // local header offset -> extra
+        z.extend_from_slice(name);
+        z.extend_from_slice(&1u16.to_le_bytes());
+        z.extend_from_slice(&24u16.to_le_bytes());
+        for v in [pkl.len() as u64, pkl.len() as u64, 0u64] {
+            z.extend_from_slice(&v.to_le_bytes());
+        }
+        let cd_size = (z.len() - cd) as u64;
+        let rec = z.len() as u64;
+        z.extend_from_slice(&EOCD64_SIG.to_le_bytes());
+        z.extend_from_slice(&44u64.to_le_bytes());
+        z.extend_from_slice(&[45, 0, 45, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+        for v in [1u64, 1, cd_size, cd as u64] {
+            z.extend_from_slice(&v.to_le_bytes());
+        }
+        z.extend_from_slice(&EOCD64_LOC_SIG.to_le_bytes());
+        z.extend_from_slice(&0u32.to_le_bytes());
+        z.extend_from_slice(&rec.to_le_bytes());
+        z.extend_from_slice(&1u32.to_le_bytes());
+        z.extend_from_slice(&EOCD_SIG.to_le_bytes());
+        z.extend_from_slice(&[0, 0, 0, 0, 0xff, 0xff, 0xff, 0xff]);
+        z.extend_from_slice(&[0xff; 8]);
+        z.extend_from_slice(&0u16.to_le_bytes());
+        let p = Path::new("zip64-test");
+        let e = zip_entries(p, &z).unwrap();
+        let d = e["archive/data.pkl"];
+        assert_eq!(&z[d.start..d.start + d.len], pkl);
+        assert!(read_archive(p, &z).unwrap().is_empty());
     }
 
     #[test]

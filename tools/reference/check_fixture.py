@@ -9,6 +9,11 @@ integer tensors must be equal; float tensors report the relative L2 error of the
 (||out - ref|| / ||ref||), the max abs error, and the worst per-row relative L2 (rows = all leading
 axes, the last axis is the row vector; --rows prints every row). Exit status 1 when a tensor is
 missing, has the wrong shape, or exceeds --tol.
+
+Action outputs (DESIGN §3): `sampler_timesteps` [S] (the t fed to the model), `sampler_x` [S+1, H, A] (the
+sample before each step and after the last, before the mask) and `actions` [H, A] (= sampler_x[S] * mask) are
+compared like the rest; for `sampler_x` the relative L2 of every step's [H, A] sample is printed as well
+(step 0 is the initial noise, so it shows whether `seed` drew the same noise as the fixture's `noise`).
 """
 
 import argparse
@@ -31,28 +36,28 @@ def main():
     out = load_file(args.out)
     bad = 0
     names = [k for k in exp if not k.endswith(".f64")]
-    print(f"{'tensor':<16} {'shape':<22} {'rel L2':>10} {'max abs':>10} {'worst row':>10}")
+    print(f"{'tensor':<18} {'shape':<22} {'rel L2':>10} {'max abs':>10} {'worst row':>10}")
     for name in names:
         ref = exp.get(name + ".f64", exp[name])
         if name not in out:
-            print(f"{name:<16} MISSING in output")
+            print(f"{name:<18} MISSING in output")
             bad += 1
             continue
         got = out[name]
         shape = "x".join(map(str, ref.shape))
         if tuple(got.shape) != tuple(ref.shape):
-            print(f"{name:<16} {shape:<22} SHAPE MISMATCH: output {tuple(got.shape)}")
+            print(f"{name:<18} {shape:<22} SHAPE MISMATCH: output {tuple(got.shape)}")
             bad += 1
             continue
         if not ref.is_floating_point():
             ok = torch.equal(got.to(torch.int64), ref.to(torch.int64))
             n_diff = int((got.to(torch.int64) != ref.to(torch.int64)).sum())
-            print(f"{name:<16} {shape:<22} {'exact' if ok else f'{n_diff} differ':>10}")
+            print(f"{name:<18} {shape:<22} {'exact' if ok else f'{n_diff} differ':>10}")
             bad += 0 if ok else 1
             continue
         r, g = ref.to(torch.float64), got.to(torch.float64)
         if not torch.isfinite(g).all():
-            print(f"{name:<16} {shape:<22} NON-FINITE values in output")
+            print(f"{name:<18} {shape:<22} NON-FINITE values in output")
             bad += 1
             continue
         rel = float((g - r).norm() / r.norm().clamp_min(1e-300))
@@ -60,7 +65,10 @@ def main():
         r2, g2 = r.reshape(-1, r.shape[-1]) if r.dim() > 1 else r[None], g.reshape(-1, g.shape[-1]) if g.dim() > 1 else g[None]
         rows = ((g2 - r2).norm(dim=-1) / r2.norm(dim=-1).clamp_min(1e-300))
         flag = "" if rel <= args.tol else "  <-- FAIL"
-        print(f"{name:<16} {shape:<22} {rel:>10.2e} {mab:>10.2e} {float(rows.max()):>10.2e}{flag}")
+        print(f"{name:<18} {shape:<22} {rel:>10.2e} {mab:>10.2e} {float(rows.max()):>10.2e}{flag}")
+        if name == "sampler_x" and r.dim() == 3:
+            steps = ((g - r).flatten(1).norm(dim=1) / r.flatten(1).norm(dim=1).clamp_min(1e-300)).tolist()
+            print("    per step (0 = initial noise): " + " ".join(f"{e:.1e}" for e in steps))
         if args.rows:
             for i, e in enumerate(rows.tolist()):
                 print(f"    row {i:>4}: {e:.2e}")

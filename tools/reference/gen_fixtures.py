@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
-"""Float64 reference fixtures for ftact (plan path: vision -> prefill -> latents -> spatial -> waypoints -> plan KV).
+"""Float64 reference fixtures for ftact (vision -> prefill -> latents -> spatial -> waypoints -> plan KV -> action
+model x sampler steps -> actions).
 
 Regenerate everything (deterministic, fixed seeds):
 
     python3 tools/reference/gen_fixtures.py            # writes tests/fixtures/<name>/
 
-Requires torch, transformers==5.27.0, pillow, safetensors, numpy (diffusers is not needed yet).
-See tools/reference/README.md for what is written and what was found in transformers 5.27.
+Requires torch, transformers==5.27.0, diffusers==0.42.x (schedulers only), pillow, safetensors, numpy.
+See tools/reference/README.md for what is written and what was found in transformers 5.27 / diffusers 0.42.
 """
 
 import argparse
@@ -88,13 +89,13 @@ FIXTURES = [
         M=6, K=5, bridge=[255], wp_hidden=32, wp_act="gelu", wp_out="identity",
         action=dict(hidden_size=32, depth=2, num_heads=4, horizon=6, action_dim=5, norm="timm_var", norm_eps=1e-6,
                     ctrl_freq=10.0,
-                    sampler=dict(kind="dpmsolver++", steps=6, train_timesteps=1000,
+                    sampler=dict(kind="dpmsolver++", steps=6, train_timesteps=100,
                                  beta_schedule="linear", prediction="epsilon", clip_sample=False)),
         action_mask=[1.0, 0.0, 1.0, 1.0, 0.0],
     ),
     dict(
-        name="f32_hub_cfg5_gqa2_56sq_ddimx0",
-        seed=5005, dtype="f32", names="hub", cfg="5x", shards=1, lm_head=False,
+        name="bf16_t5_cfg4_gqa2_56sq_ddimx0",
+        seed=5005, dtype="bf16", names="t5", cfg="4x", shards=1, lm_head=False,
         hidden=48, layers=3, heads=4, kv_heads=2, inter=64, theta=1e6, mrope=[2, 2, 2], rms_eps=1e-6,
         window=112, image=(56, 56), n_images=1,
         template=[13, -1, -2, 14], instr_len=5, max_instr=8,
@@ -113,7 +114,6 @@ VISION = dict(depth=2, hidden_size=32, intermediate_size=48, num_heads=2, patch_
 QK_GAIN = 1.8  # q/k projections scaled up so attention logits have std ~3 (far from uniform)
 ACT_GAINS = {"q_norm.weight": 1.8, "k_norm.weight": 1.8, "state_adaptor.4.weight": 3.0,
              "cross_attn.kv.weight": 2.0}  # action model, see action_gain
-SENS_ASSERT = True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -836,11 +836,60 @@ def action_model(W, a, plan_kv, state, mask, x, t, freq, stats=None):
     return lin(gelu(lin(y, f + "ffn_final.fc1")), f + "ffn_final.fc2")
 
 
+def action_model_rdt_layout(W, a, plan_kv, state, mask, x, t, freq):
+    """Second, independent transcription of the same model in RDT/timm's batched layout (qkv.reshape(B, N, 3,
+    heads, hd).permute(2, 0, 3, 1, 4), kv.reshape(B, L, 2, heads, hd), F.scaled_dot_product_attention, the final
+    layer on all tokens then the last H), used only to cross-check `action_model`'s head/row layouts."""
+    D, nh, H = a["hidden_size"], a["num_heads"], a["horizon"]
+    hd = D // nh
+    nrm = lambda z, n: act_norm(z, W[n + ".weight"], a["norm"], a["norm_eps"])
+    L = lambda n: (lambda z: F.linear(z, W[n + ".weight"], W[n + ".bias"]))
+    mlp = lambda z, n1, n2: L(n2)(F.gelu(L(n1)(z), approximate="tanh"))
+    sa = lambda z: L("action.state_adaptor.4")(F.gelu(L("action.state_adaptor.2")(
+        F.gelu(L("action.state_adaptor.0")(z), approximate="tanh")), approximate="tanh"))
+    half = 128
+    fr = torch.exp(-math.log(10000) * torch.arange(0, half, dtype=F64) / half)
+    temb = lambda v, n: L(n + ".mlp.2")(F.silu(L(n + ".mlp.0")(torch.cat([torch.cos(v * fr), torch.sin(v * fr)])[None])))
+    state_c = sa(torch.cat([state, mask])[None, None])  # B=1, 1, D
+    traj = sa(torch.cat([x, mask.expand(H, -1)], -1)[None])  # 1, H, D
+    z = torch.cat([temb(torch.tensor(t, dtype=F64), "action.model.t_embedder")[:, None],
+                   temb(torch.tensor(freq, dtype=F64), "action.model.freq_embedder")[:, None], state_c, traj], 1)
+    z = z + W["action.model.x_pos_embed"]
+    B, N, C = z.shape
+    for b in range(a["depth"]):
+        p = f"action.model.blocks.{b}."
+        qkv = L(p + "attn.qkv")(nrm(z, p + "norm1")).reshape(B, N, 3, nh, hd).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)
+        q, k = nrm(q, p + "attn.q_norm"), nrm(k, p + "attn.k_norm")
+        o = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, N, C)
+        z = z + L(p + "attn.proj")(o)
+        kvd = plan_kv.shape[2] * plan_kv.shape[4]
+        ck = L("plan.kv_proj.k")(plan_kv[b, 0].permute(1, 0, 2).reshape(1, -1, kvd))
+        cv = L("plan.kv_proj.v")(plan_kv[b, 1].permute(1, 0, 2).reshape(1, -1, kvd))
+        skv = L(p + "cross_attn.kv")(state_c).reshape(B, 1, 2, nh, hd).permute(2, 0, 3, 1, 4)
+        Kc = torch.cat([ck.reshape(B, -1, nh, hd).transpose(1, 2), skv[0]], 2)
+        Vc = torch.cat([cv.reshape(B, -1, nh, hd).transpose(1, 2), skv[1]], 2)
+        q = L(p + "cross_attn.q")(nrm(z, p + "norm2")).reshape(B, N, nh, hd).permute(0, 2, 1, 3)
+        q, Kc = nrm(q, p + "cross_attn.q_norm"), nrm(Kc, p + "cross_attn.k_norm")
+        o = F.scaled_dot_product_attention(q, Kc, Vc).permute(0, 2, 1, 3).reshape(B, N, C)
+        z = z + L(p + "cross_attn.proj")(o)
+        z = z + mlp(nrm(z, p + "norm3"), p + "ffn.fc1", p + "ffn.fc2")
+    f = "action.model.final_layer."
+    out = mlp(nrm(z, f + "norm_final"), f + "ffn_final.fc1", f + "ffn_final.fc2")
+    return out[0, -H:]
+
+
 def sample_actions(W, a, plan_kv, state, mask, noise, freq, f64_sched=True, stats=None):
     """The sampler loop with diffusers' scheduler.step; returns timesteps [S], samples [S+1, H, A] (before the
     final mask multiply), actions [H, A] and per-step DDIM clip counts."""
     sp = a["sampler"]
     sch = make_scheduler(sp, f64_sched)
+    orders = []
+    if sp["kind"] == "dpmsolver++":  # record which update diffusers runs at each step
+        for o, fn in ((1, "dpm_solver_first_order_update"), (2, "multistep_dpm_solver_second_order_update"),
+                      (3, "multistep_dpm_solver_third_order_update")):
+            setattr(sch, fn, (lambda f, o: lambda *args, **kw: (orders.append(o), f(*args, **kw))[1])(
+                getattr(sch, fn), o))
     x = noise.to(F64)
     xs, ts, clipped = [x], [], []
     for t in sch.timesteps:
@@ -860,6 +909,7 @@ def sample_actions(W, a, plan_kv, state, mask, noise, freq, f64_sched=True, stat
         assert x.dtype == F64
         xs.append(x)
         ts.append(tv)
+    sch.orders = orders
     return torch.tensor(ts, dtype=F64), torch.stack(xs), x * mask, clipped, sch
 
 
@@ -870,6 +920,9 @@ def action_reference(extra, fx, plan_kv, state, mask, noise, log):
     st = {}
     ts, xs, actions, clipped, sch = sample_actions(extra, a, plan_kv, state, mask, noise, freq, stats=st)
     S = sp["steps"]
+    e_layout = max(rel(action_model_rdt_layout(extra, a, plan_kv, state, mask, xs[i], float(ts[i]), freq),
+                       action_model(extra, a, plan_kv, state, mask, xs[i], float(ts[i]), freq)) for i in range(S))
+    assert e_layout < 1e-12, e_layout
     assert ts.shape == (S,) and xs.shape == (S + 1, a["horizon"], a["action_dim"])
     # Timesteps as DESIGN §1.4 states them (independent formulas).
     T = sp["train_timesteps"]
@@ -887,8 +940,8 @@ def action_reference(extra, fx, plan_kv, state, mask, noise, log):
     ts32, xs32, act32, _, _ = sample_actions(extra, a, plan_kv, state, mask, noise, freq, f64_sched=False)
     e_stock = rel(act32, actions)
     assert rel(ts32, ts) < 1e-6 and e_stock < 1e-5, (e_stock,)
-    if sp["kind"] == "dpmsolver++":
-        assert S >= 4  # steps 1..S-2 use the second-order multistep update
+    if sp["kind"] == "dpmsolver++":  # first order, then second order, first order at the last (final sigma 0)
+        assert sch.orders == [1] + [2] * (S - 2) + [1] and S >= 4, sch.orders
     if sp["kind"] == "ddim" and sp["clip_sample"]:
         assert sum(clipped) > 0, "DDIM clipping never fired"
     # Sensitivities.
@@ -897,19 +950,23 @@ def action_reference(extra, fx, plan_kv, state, mask, noise, log):
     state2 = torch.from_numpy(g2.uniform(-1, 1, size=state.shape)).to(F64)
     _, _, a_state2, _, _ = sample_actions(extra, a, plan_kv, state2, mask, noise, freq)
     _, _, a_freq2, _, _ = sample_actions(extra, a, plan_kv, state, mask, noise, freq * 2.0)
-    sens = dict(plan_kv=rel(a_zero_kv, actions), state=rel(a_state2, actions), ctrl_freq=rel(a_freq2, actions))
+    a_norm = dict(a, norm={"rms": "timm_var", "timm_var": "rms"}[a["norm"]])
+    _, _, a_norm2, _, _ = sample_actions(extra, a_norm, plan_kv, state, mask, noise, freq)
+    sens = dict(plan_kv=rel(a_zero_kv, actions), state=rel(a_state2, actions), ctrl_freq=rel(a_freq2, actions),
+                norm=rel(a_norm2, actions))
     ent = {k: sum(v) / len(v) for k, v in st.items()}
     log(f"  action: {sp['kind']} {sp['prediction']} {sp['beta_schedule'] if sp['kind'] != 'flow_euler' else ''} "
-        f"S={S} T={T} norm={a['norm']} timesteps {[round(v, 4) for v in ts.tolist()]}")
+        f"S={S} T={T} norm={a['norm']} timesteps {[round(v, 4) for v in ts.tolist()]}"
+        + (f", solver order per step {sch.orders}" if sch.orders else ""))
     log(f"    |x| RMS per step: " + " ".join(f"{float(v.pow(2).mean().sqrt()):.3g}" for v in xs)
         + f"; actions RMS {float(actions.pow(2).mean().sqrt()):.3g} max|.| {float(actions.abs().max()):.3g}"
         + f"; mask {mask.tolist()}")
     log(f"    sensitivity (rel L2 change of actions): plan_kv zeroed {sens['plan_kv']:.3f}, other state "
-        f"{sens['state']:.3f}, ctrl_freq x2 {sens['ctrl_freq']:.3f}; attention entropy/uniform: self "
-        f"{ent['self']:.2f} cross {ent['cross']:.2f}; stock f32 diffusers vs f64 {e_stock:.1e}")
+        f"{sens['state']:.3f}, ctrl_freq x2 {sens['ctrl_freq']:.3f}, other norm {sens['norm']:.3f}; attention entropy/uniform: self "
+        f"{ent['self']:.2f} cross {ent['cross']:.2f}; stock f32 diffusers vs f64 {e_stock:.1e}; RDT-layout transcription {e_layout:.0e}")
     if sp["kind"] == "ddim":
         log(f"    DDIM predicted x0 elements outside [-1,1] per step (clip_sample={sp['clip_sample']}): {clipped}")
-    assert SENS_ASSERT is False or (sens["plan_kv"] > 0.05 and sens["state"] > 0.05), sens
+    assert sens["plan_kv"] > 0.2 and sens["state"] > 0.05 and sens["norm"] > 0.01, sens
     return dict(sampler_timesteps=ts, sampler_x=xs, actions=actions), \
         dict(sens=sens, ent=ent, clipped=clipped, e_stock=e_stock)
 
@@ -1023,7 +1080,7 @@ def main():
                        f"{sp['prediction']:<8} {sp['beta_schedule'] if sp['kind'] != 'flow_euler' else '-':<17} "
                        f"clip={str(sp['clip_sample'])[0]} {a['norm']:<8} N={a['depth']}/{fx['layers']} "
                        f"sens kv {st['sens']['plan_kv']:.2f} state {st['sens']['state']:.2f}"
-                       + (f" clipped/step {st['clipped']}" if sp['kind'] == 'ddim' else ""))
+                       + (f" x0 outside [-1,1] per step {st['clipped']}" if sp['kind'] == 'ddim' else ""))
     print("\n".join(summary))
     print(f"total {total / 1024:.0f} KiB")
 

@@ -150,6 +150,13 @@ def torch_bytes(obj):
     return buf.getvalue()
 
 
+def zput(z, name, data, method):
+    # a fixed timestamp keeps the archives byte-identical on rerun
+    info = zipfile.ZipInfo(name, date_time=(2024, 1, 1, 0, 0, 0))
+    info.compress_type = method
+    z.writestr(info, data)
+
+
 def write(path, data):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "wb") as f:
@@ -165,6 +172,12 @@ def main():
 
     # 1. torch zip, F32, a real state_dict (with _metadata).
     sd = runner_state_dict(1, torch.float32)
+    # Two tensors as views into one larger storage at non-zero offsets (as a state_dict of split
+    # or tied parameters pickles them), so the reader's storage_offset handling is exercised.
+    hd = D // HEADS
+    shared = torch.randn(2 * hd + 3)
+    sd["model.blocks.0.attn.q_norm.weight"] = shared[2:2 + hd]
+    sd["model.blocks.0.attn.k_norm.weight"] = shared[2 + hd:2 + 2 * hd]
     write(f"{out}/torch_f32/pytorch_model.bin", torch_bytes(sd))
     for k, v in sd.items():
         if used(k):
@@ -192,17 +205,18 @@ def main():
     evil = b"\x80\x02cos\nsystem\nq\x00X\x0b\x00\x00\x00echo pwnedq\x01\x85q\x02Rq\x03."
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
-        z.writestr("archive/data.pkl", evil)
-        z.writestr("archive/version", b"3\n")
+        zput(z, "archive/data.pkl", evil, zipfile.ZIP_STORED)
+        zput(z, "archive/version", b"3\n", zipfile.ZIP_STORED)
     write(f"{out}/bad_global/pytorch_model.bin", buf.getvalue())
 
     # A real torch.save archive with its entries deflated.
+    torch.manual_seed(6)
     small = OrderedDict([("model.x_pos_embed", torch.randn(1, HORIZON + 3, D))])
     src = zipfile.ZipFile(io.BytesIO(torch_bytes(small)))
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
         for info in src.infolist():
-            z.writestr(info.filename, src.read(info.filename))
+            zput(z, info.filename, src.read(info.filename), zipfile.ZIP_DEFLATED)
     write(f"{out}/bad_deflate/pytorch_model.bin", buf.getvalue())
 
     # A transposed view: torch.save keeps the storage and the (1, 3) strides.

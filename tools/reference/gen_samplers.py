@@ -8,12 +8,15 @@ Samplers: each case builds the diffusers 0.42 scheduler DESIGN §1.4 names, with
 and runs it on torch.float64 tensors of shape [1, LEN] from a fixed initial sample x_0 (the
 generator below, seed X0_SEED, f32 values) with a model that both sides compute from (x, t):
 
-    model(x, t)_j = scale · tanh(0.7 · x_j + 0.001 · t · cos(j)) + 0.1 · sin(j)      (j = 0..LEN-1)
+    model(x, t)_j = f32(mix · x_j + scale · tanh(0.7 · x_j + 0.001 · t · cos(j)) + bias · sin(j))
 
-where t is the timestep fed to the model (scheduler.timesteps[i] as a float). Because the output
-depends on x, an error anywhere on the sample path changes every later step. tests/sampler.rs
-computes the same function in f64 from ftact's f32 sample, rounds it to f32, and compares every
-intermediate sample.
+(j = 0..LEN-1; computed in f64, rounded to f32 as a model's outputs are, then fed to the scheduler
+as float64) where t is the timestep fed to the model (scheduler.timesteps[i] as a float). Because
+the output depends on x, an error anywhere on the sample path changes every later step.
+tests/sampler.rs computes the same function from ftact's f32 sample and compares every
+intermediate sample. mix = 1 with tiny scale/bias makes an epsilon model that nearly predicts
+the noise at t = 999, so x0 = (x − σ·ε)/α stays O(1) even where α ≈ 5e-5 (squaredcos_cap_v2);
+with mix = 0 such an ε model drives x to ~1e4 and the second-order term becomes invisible.
 
 Generator: an independent numpy implementation of DESIGN §1.4 (SplitMix64 -> xoshiro256** in
 numpy uint64 arithmetic; u = (next() >> 11) · 2^-53; Box–Muller from u1 = 1 − u then u2, f64, then
@@ -103,10 +106,11 @@ def normals(seed, count):
 
 
 # ---------------------------------------------------------------- samplers
-def model_fn(x, t, scale):
-    """x: f64 [1, LEN]; t: python float."""
+def model_fn(x, t, c):
+    """x: f64 [1, LEN]; t: python float -> f64 [1, LEN] holding f32 values."""
     j = torch.arange(x.shape[-1], dtype=torch.float64)
-    return scale * torch.tanh(0.7 * x + 0.001 * t * torch.cos(j)) + 0.1 * torch.sin(j)
+    m = c["mix"] * x + c["scale"] * torch.tanh(0.7 * x + 0.001 * t * torch.cos(j)) + c["bias"] * torch.sin(j)
+    return m.to(torch.float32).to(torch.float64)
 
 
 def make_scheduler(c):
@@ -138,7 +142,7 @@ def run_case(c, x0):
     clipped = []
     for t in ts:
         tf = float(t)
-        m = model_fn(x, tf, c["scale"])
+        m = model_fn(x, tf, c)
         if c["kind"] == "ddim":
             a = sch.alphas_cumprod[int(t)].double()
             x0u = m if c["prediction"] == "sample" else (x - (1 - a) ** 0.5 * m) / a**0.5
@@ -189,10 +193,19 @@ def cases():
                        prediction="velocity", clip_sample=False, scale=1.0))
     cs.append(dict(kind="flow_euler", steps=4, train_timesteps=100, beta_schedule="linear",
                    prediction="velocity", clip_sample=False, scale=1.0))
+    # epsilon models that nearly predict the noise (see the module doc)
+    for n in [4, 5, 10]:
+        cs.append(dict(kind="dpmsolver++", steps=n, train_timesteps=1000, beta_schedule="squaredcos_cap_v2",
+                       prediction="epsilon", clip_sample=False, scale=2e-4, mix=1.0, bias=5e-5, tag="nearnoise"))
+    cs.append(dict(kind="ddim", steps=8, train_timesteps=100, beta_schedule="squaredcos_cap_v2",
+                   prediction="epsilon", clip_sample=True, scale=2e-2, mix=1.0, bias=5e-3, tag="nearnoise"))
     for c in cs:
+        c.setdefault("mix", 0.0)
+        c.setdefault("bias", 0.1)
         tag = {"dpmsolver++": "dpm", "ddim": "ddim", "flow_euler": "flow"}[c["kind"]]
         bs = {"squaredcos_cap_v2": "cos", "linear": "lin", "scaled_linear": "slin"}[c["beta_schedule"]]
-        c["name"] = f"{tag}_{c['prediction']}_{bs}_T{c['train_timesteps']}_S{c['steps']}" + ("_clip" if c["clip_sample"] else "")
+        c["name"] = f"{tag}_{c['prediction']}_{bs}_T{c['train_timesteps']}_S{c['steps']}" + ("_clip" if c["clip_sample"] else "") + (
+            "_" + c.pop("tag") if "tag" in c else "")
     return cs
 
 

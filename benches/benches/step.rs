@@ -1,0 +1,126 @@
+//! The full control step and each stage (vision, prefill, latent steps, spatial tokens, action
+//! sampler) for the `small` and `3b` presets with bf16 weights (as checkpoints ship), next to the
+//! kernel roofline measured in the same run: faer's f32 matmul (compute) and a STREAM-triad
+//! bandwidth (memory), so a figure reads as a fraction of what the machine can do.
+//!
+//! `cargo bench -p ftact-benches --bench step [-- small|3b]` (FTACT_BENCH_THREADS overrides the
+//! thread count). Random weights are synthesized once under target/bench-models (3b: ~10 GB).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use ftact_model::engine::{Engine, Observation, Options};
+use ftact_model::image::{Frame, PixelFormat};
+use ftact_model::Config;
+use ftact_quant::WType;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// STREAM triad a = b + s·c over 3 × 64 MB, GB/s (best of 5).
+fn triad(threads: usize) -> f64 {
+    let n = 16 << 20;
+    let b = vec![1.0f32; n];
+    let c = vec![2.0f32; n];
+    let mut a = vec![0.0f32; n];
+    let mut best = f64::MAX;
+    for _ in 0..5 {
+        let t0 = Instant::now();
+        std::thread::scope(|s| {
+            let chunk = n.div_ceil(threads);
+            for ((ac, bc), cc) in a.chunks_mut(chunk).zip(b.chunks(chunk)).zip(c.chunks(chunk)) {
+                s.spawn(move || {
+                    for ((x, y), z) in ac.iter_mut().zip(bc).zip(cc) {
+                        *x = y + 3.0 * z;
+                    }
+                });
+            }
+        });
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    std::hint::black_box(&a);
+    3.0 * (n * 4) as f64 / best / 1e9
+}
+
+fn faer_gflops(threads: usize) -> f64 {
+    let (m, k, n) = (256, 2048, 2048);
+    let a = faer::Mat::<f32>::from_fn(m, k, |i, j| ((i + j) % 7) as f32 * 0.1);
+    let b = faer::Mat::<f32>::from_fn(k, n, |i, j| ((i * 3 + j) % 5) as f32 * 0.1);
+    let mut c = faer::Mat::<f32>::zeros(m, n);
+    let par = if threads == 1 { faer::Par::Seq } else { faer::Par::rayon(threads) };
+    let mut t = Vec::new();
+    for _ in 0..5 {
+        let t0 = Instant::now();
+        faer::linalg::matmul::matmul(c.as_mut(), faer::Accum::Replace, a.as_ref(), b.as_ref(), 1.0f32, par);
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    2.0 * (m * k * n) as f64 / median(t) / 1e9
+}
+
+const PRESETS: &[(&str, &str, &str)] = &[
+    ("small", include_str!("../../presets/small/config.json"), include_str!("../../presets/small/ftact.json")),
+    ("3b", include_str!("../../presets/3b/config.json"), include_str!("../../presets/3b/ftact.json")),
+];
+
+fn main() {
+    let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let threads = std::env::var("FTACT_BENCH_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+    let t = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let bw = triad(t);
+    let gf = faer_gflops(t);
+    println!("machine, {t} thread(s): STREAM triad {bw:.1} GB/s; faer f32 matmul 256x2048x2048 {gf:.1} GFLOP/s");
+    for (name, cj, fj) in PRESETS {
+        if !only.is_empty() && !only.iter().any(|o| o == name) {
+            continue;
+        }
+        let cfg = Config::parse(cj, fj).expect("preset");
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../target/bench-models/{name}-bf16"));
+        if !dir.join("ftact.json").exists() {
+            eprintln!("writing random {name} weights (bf16) to {} ...", dir.display());
+            std::fs::create_dir_all(&dir).expect("dir");
+            ftact_model::synth::write_weights(&cfg, &dir, 1, WType::BF16, |_, _| {}).expect("synth");
+            std::fs::write(dir.join("config.json"), cj).expect("write");
+            std::fs::write(dir.join("ftact.json"), fj).expect("write");
+        }
+        let eng = Engine::open(&dir, &Options { plan_threads: t, act_threads: t, ..Options::default() }).expect("open");
+        let c = eng.config();
+        let a = c.ftact.action.as_ref().expect("action");
+        let (w, h) = (640usize, 480usize);
+        let img: Vec<u8> = (0..w * h * 3).map(|i| ((i * 2654435761usize) >> 11) as u8).collect();
+        let fr = vec![Frame { data: &img, width: w, height: h, stride: 0, format: PixelFormat::Rgb8 }; c.n_images()];
+        let state = vec![0.1f32; a.action_dim];
+        eng.set_instruction_ids(&[40, 41, 42, 43, 44, 45, 46, 47]).expect("instruction");
+        let (mut wp, mut ac) = (vec![0f32; c.ftact.plan.spatial_tokens * 6], vec![0f32; a.horizon * a.action_dim]);
+        let reps = if *name == "3b" { 2 } else { 4 };
+        let mut rows: Vec<[f64; 7]> = Vec::new();
+        for r in 0..=reps {
+            let obs = Observation { images: &fr, state: &state, action_mask: None, noise: None, seed: r as u64, ctrl_freq: None };
+            let t0 = Instant::now();
+            let info = eng.step(&obs, &mut wp, &mut ac).expect("step");
+            let total = t0.elapsed().as_secs_f64() * 1e3;
+            let s = info.stages;
+            if r > 0 {
+                rows.push([s.vision_ms as f64, s.prefill_ms as f64, s.latents_ms as f64, s.spatial_ms as f64, s.action_ms as f64, info.plan_ms as f64, total]);
+            }
+        }
+        let med = |i: usize| median(rows.iter().map(|r| r[i]).collect());
+        println!(
+            "{name:>6}: 640x480 frame, bf16 weights, {} scratch MB | vision {:.1} | prefill {:.1} | latents {:.1} | spatial {:.1} | action {:.1} | plan {:.1} | step {:.1} ms",
+            eng.scratch_bytes() / 1_000_000,
+            med(0),
+            med(1),
+            med(2),
+            med(3),
+            med(4),
+            med(5),
+            med(6)
+        );
+        // The latent steps stream every text weight once per token: a bandwidth-bound stage.
+        let t = &c.text;
+        let text_params = t.layers * (t.hidden * (t.heads + 2 * t.kv_heads) * t.head_dim + t.heads * t.head_dim * t.hidden + 3 * t.hidden * t.ffn);
+        let gbs = c.ftact.plan.latent_steps as f64 * (text_params * 2) as f64 / (med(2) * 1e-3) / 1e9;
+        println!("        latent steps stream {gbs:.1} GB/s of bf16 weights = {:.2} of triad", gbs / bw);
+    }
+}
