@@ -13,7 +13,7 @@ use ftact_model::st_write::{self, Data};
 use ftact_model::store;
 
 const TOL: f64 = 1e-4;
-const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv"];
+const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
 
 fn fixtures() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
@@ -24,17 +24,26 @@ fn fixtures() -> Vec<PathBuf> {
 }
 
 /// Trace inputs of the template path: one image source (`vision_embeds` or `pixel_values`) with
-/// its grid, and the instruction ids.
-fn template_inputs(fx: &Path, source: &str, out: &Path) {
+/// its grid, the instruction ids, the robot state and mask, and `noise_source` (`seed` or `noise`).
+fn template_inputs(fx: &Path, source: &str, noise_source: &str, out: &Path) {
     let st = store::open_file(&fx.join("inputs.safetensors")).unwrap();
     let (vs, v) = st.read_f32(source).unwrap().unwrap();
     let (gs, g) = st.read_i64("image_grid_thw").unwrap().unwrap();
     let (is, i) = st.read_i64("instruction_ids").unwrap().unwrap();
-    st_write::write_all(
-        out,
-        &[(source.into(), vs, Data::F32(v)), ("image_grid_thw".into(), gs, Data::I64(g)), ("instruction_ids".into(), is, Data::I64(i))],
-    )
-    .unwrap();
+    let mut t = vec![(source.to_string(), vs, Data::F32(v)), ("image_grid_thw".into(), gs, Data::I64(g)), ("instruction_ids".into(), is, Data::I64(i))];
+    for name in ["state", "action_mask", "noise"] {
+        if name == "noise" && noise_source != "noise" {
+            continue;
+        }
+        if let Some((s, v)) = st.read_f32(name).unwrap() {
+            t.push((name.into(), s, Data::F32(v)));
+        }
+    }
+    if noise_source == "seed" {
+        let (s, v) = st.read_i64("seed").unwrap().unwrap();
+        t.push(("seed".into(), s, Data::I64(v)));
+    }
+    st_write::write_all(out, &t).unwrap();
 }
 
 fn trace(model: &Path, inputs: &Path, out: &Path, threads: &str) {
@@ -53,7 +62,7 @@ fn compare_names(fx: &Path, out: &Path, compared: &[&str]) -> Vec<String> {
     let exp = read_all(&fx.join("expected.safetensors"));
     let got = read_all(out);
     let mut failures = Vec::new();
-    for name in ["input_ids", "position_ids"] {
+    for name in ["input_ids", "position_ids", "sampler_timesteps"] {
         let (es, ev) = &exp[name];
         let (gs, gv) = got.get(name).unwrap_or_else(|| panic!("{name} missing from trace output"));
         assert_eq!(es, gs, "{name} shape");
@@ -90,7 +99,7 @@ fn plan_path_matches_the_float64_reference() {
         all.extend(compare(&fx, &out).into_iter().map(|f| format!("{name} input_ids: {f}")));
         // template + instruction ids, 3 threads
         let inp = dir.join("tpl_in.safetensors");
-        template_inputs(&fx, "vision_embeds", &inp);
+        template_inputs(&fx, "vision_embeds", "seed", &inp);
         let out = dir.join("tpl.safetensors");
         trace(&fx.join("model"), &inp, &out, "3");
         eprintln!("{name} (template, 3 threads):");
@@ -132,7 +141,7 @@ fn vision_encoder_matches_the_float64_reference() {
         let name = fx.file_name().unwrap().to_string_lossy().to_string();
         let dir = scratch(&format!("vision-{name}"));
         let inp = dir.join("pv_in.safetensors");
-        template_inputs(&fx, "pixel_values", &inp);
+        template_inputs(&fx, "pixel_values", "noise", &inp);
         let out = dir.join("pv.safetensors");
         trace(&fx.join("model"), &inp, &out, "2");
         eprintln!("{name} (pixel_values, 2 threads):");
@@ -156,6 +165,8 @@ fn the_comparison_catches_a_wrong_answer() {
         let (s, v) = st.read_i64(n).unwrap().unwrap();
         tensors.push((n.to_string(), s, Data::I64(v)));
     }
+    let (s, v) = st.read_f32("sampler_timesteps").unwrap().unwrap();
+    tensors.push(("sampler_timesteps".into(), s, Data::F32(v)));
     for n in COMPARED {
         let (s, mut v) = st.read_f32(n).unwrap().unwrap();
         if *n == "latents" {
