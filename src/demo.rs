@@ -84,8 +84,13 @@ pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps:
     };
     let imgs: Vec<Rgb> = (0..c.n_images()).map(|_| Rgb { width: img.width, height: img.height, data: img.data.clone() }).collect();
     let fr = frames(&imgs);
-    // illustrative instruction ids (any ids below the vocabulary and outside the vision ids)
-    let instr: Vec<i64> = [3, 5, 7, 11, 13].iter().map(|&i| i * 37 % 500 + 20).take(c.ftact.max_instruction_tokens).collect();
+    // illustrative instruction ids: ordinary text ids, below the vocabulary and outside the vision ids
+    let t = &c.tokens;
+    let instr: Vec<i64> = (20..c.text.vocab as i64)
+        .filter(|&i| ![t.image, t.video, t.vision_start, t.vision_end].contains(&i))
+        .step_by(7)
+        .take(5.min(c.ftact.max_instruction_tokens))
+        .collect();
     eng.set_instruction_ids(&instr).map_err(|e| e.to_string())?;
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
     let state: Vec<f32> = (0..a).map(|i| (i as f32 * 0.7).sin() * 0.5).collect();
