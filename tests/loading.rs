@@ -49,6 +49,8 @@ fn random_inputs(path: &Path, d: usize, n_tok: usize, grid: [i64; 3]) {
             ("vision_embeds".into(), vec![n_tok, d], Data::F32(v)),
             ("image_grid_thw".into(), vec![1, 3], Data::I64(grid.to_vec())),
             ("instruction_ids".into(), vec![3], Data::I64(vec![20, 21, 22])),
+            ("state".into(), vec![7], Data::F32(vec![0.1, -0.2, 0.3, 0.0, 0.5, -0.6, 0.7])),
+            ("seed".into(), vec![1], Data::I64(vec![11])),
         ],
     )
     .unwrap();
