@@ -247,3 +247,44 @@ fn acts_complete_while_a_plan_is_parked() {
     let (mut wp, mut ac) = (vec![0f32; f.k6], vec![0f32; f.ha]);
     assert_eq!(f.eng.act(&obs, &mut wp, &mut ac).unwrap().plan_seq, 2);
 }
+
+/// Overwrites every value of one F32 tensor of a single-file model with `v`.
+fn poison(model: &Path, tensor: &str, v: f32) {
+    let p = model.join("model.safetensors");
+    let mut b = std::fs::read(&p).unwrap();
+    let hlen = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+    let h: serde_json::Value = serde_json::from_slice(&b[8..8 + hlen]).unwrap();
+    let o = h[tensor]["data_offsets"].as_array().unwrap();
+    let (s, e) = (o[0].as_u64().unwrap() as usize, o[1].as_u64().unwrap() as usize);
+    for c in b[8 + hlen + s..8 + hlen + e].chunks_exact_mut(4) {
+        c.copy_from_slice(&v.to_le_bytes());
+    }
+    std::fs::write(&p, b).unwrap();
+}
+
+#[test]
+fn non_finite_results_are_an_error_and_never_written() {
+    for (tensor, stage) in [("plan.waypoint_head.fc2.bias", "plan"), ("action.model.final_layer.ffn_final.fc2.bias", "act")] {
+        let d = common::tiny_model("poison", ftact_quant::WType::F32);
+        poison(&d, tensor, f32::NAN);
+        let eng = Engine::open(&d, &Options::default()).unwrap();
+        eng.set_instruction_ids(&[20, 21]).unwrap();
+        let img = vec![100u8; 56 * 56 * 3];
+        let fr = [Frame { data: &img, width: 56, height: 56, stride: 0, format: PixelFormat::Rgb8 }];
+        let state = vec![0f32; 7];
+        let obs = Observation { images: &fr, state: &state, action_mask: None, noise: None, seed: 0, ctrl_freq: None };
+        let (mut wp, mut ac) = (vec![7f32; 30], vec![7f32; 56]);
+        let e = eng.step(&obs, &mut wp, &mut ac).unwrap_err();
+        assert!(matches!(e, ModelError::Numeric { .. }), "{stage}: {e}");
+        assert!(wp.iter().chain(&ac).all(|&v| v == 7.0), "{stage}: outputs written");
+        if stage == "act" {
+            // the plan itself is fine; the failed step did not publish it, so act is not ready
+            assert!(matches!(eng.act(&obs, &mut wp, &mut ac), Err(ModelError::NotReady { .. })));
+            eng.plan(&obs).unwrap();
+            assert!(matches!(eng.act(&obs, &mut wp, &mut ac), Err(ModelError::Numeric { .. })));
+            assert!(wp.iter().chain(&ac).all(|&v| v == 7.0));
+        } else {
+            assert!(matches!(eng.plan(&obs), Err(ModelError::Numeric { .. })));
+        }
+    }
+}
