@@ -86,11 +86,18 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
                 [n, h, w, 3] => (*n, *h, *w),
                 _ => return Err(bad(format!("`image`: expected U8 [H, W, 3] or [n, H, W, 3] (RGB), found {shape:?}"))),
             };
-            if inp.info("image_grid_thw").is_some() {
-                return Err(bad("`image_grid_thw` goes with `pixel_values` or `vision_embeds`; with `image` the grid is the model resolution".into()));
-            }
             let vc = &cfg.vision;
             let (oh, ow) = (cfg.ftact.image_height, cfg.ftact.image_width);
+            // frames are resized to the model resolution, so a grid given alongside must say so
+            if inp.info("image_grid_thw").is_some() {
+                let g = grids(&inp, vc.merge)?;
+                let want = Grid { t: 1, h: oh / vc.patch, w: ow / vc.patch };
+                if g.len() != n || g.iter().any(|x| *x != want) {
+                    return Err(bad(format!(
+                        "`image_grid_thw` {g:?} disagrees with `image`: {n} frame(s) resized to the model resolution {oh}x{ow} give {n} x {want:?}"
+                    )));
+                }
+            }
             let mut pre = Preprocessor::new(fw.max(1920), fh.max(1080), oh, ow, vc.patch, vc.merge, vc.temporal_patch);
             let per = pre.patches() * pre.row_len();
             let mut pv = vec![0f32; n * per];
