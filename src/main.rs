@@ -1,7 +1,9 @@
 //! `ftact`: the command-line tool. `trace` runs one step and writes every named intermediate
 //! (DESIGN §3), `synth` writes a random model of a preset.
 
+mod convert;
 mod demo;
+mod inspect;
 mod png_io;
 mod trace;
 
@@ -19,6 +21,8 @@ usage:
   ftact run --model DIR --image FRAME.png [--image ...] --instruction-ids 1,2,3 --state 0.1,0.2,...
             [--seed N] [--overlay OUT.png] [--json] [--threads N]
   ftact import-rdt --rdt DIR --into MODEL_DIR
+  ftact convert --model IN --out OUT --weights f16|q8_0
+  ftact inspect DIR
   ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N]
   ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16]
   ftact help
@@ -71,6 +75,8 @@ fn main() -> ExitCode {
         "demo" => cmd_demo(args),
         "run" => cmd_run(args),
         "import-rdt" => cmd_import_rdt(args),
+        "convert" => cmd_convert(args),
+        "inspect" => cmd_inspect(args),
         "help" | "--help" | "-h" => {
             print!("{USAGE}");
             Ok(())
@@ -159,6 +165,25 @@ fn cmd_import_rdt(mut a: Args) -> Result<(), String> {
     a.done()?;
     let report = ftact_model::import_rdt::import_rdt(&rdt, &into).map_err(|e| e.to_string())?;
     print!("{report}");
+    Ok(())
+}
+
+fn cmd_convert(mut a: Args) -> Result<(), String> {
+    let model = PathBuf::from(a.need("--model")?);
+    let out = PathBuf::from(a.need("--out")?);
+    let weights = a.need("--weights")?;
+    a.done()?;
+    print!("{}", convert::convert(&model, &out, &weights)?);
+    Ok(())
+}
+
+fn cmd_inspect(mut a: Args) -> Result<(), String> {
+    if a.rest.is_empty() {
+        return Err("inspect needs a model directory".into());
+    }
+    let dir = PathBuf::from(a.rest.remove(0));
+    a.done()?;
+    print!("{}", inspect::inspect(&dir)?);
     Ok(())
 }
 

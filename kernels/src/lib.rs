@@ -1,6 +1,6 @@
 //! ftact's CPU kernels: a persistent thread pool, matrix multiplication against borrowed
-//! (memory-mapped, unaligned, possibly bf16/f16) weights, and the elementwise / attention ops of
-//! the Qwen2.5-VL decoder.
+//! (memory-mapped, unaligned, f32/f16/bf16 or q8_0-quantized) weights, and the elementwise /
+//! attention ops of the Qwen2.5-VL decoder.
 //!
 //! Every SIMD path has a scalar twin that is the reference it is tested against. The best
 //! variant for the running CPU is resolved once into [`Kernels`] (a table of function pointers);
@@ -20,7 +20,8 @@ use matmul::{MatmulFn, Variant};
 use pool::ThreadPool;
 
 /// Borrowed weight matrix, row-major [rows = out features n, cols = in features k];
-/// `bytes.len() == rows * cols * wtype.size()`. The bytes may start at any alignment.
+/// `bytes.len() == rows * wtype.row_bytes(cols)` (q8_0: each row is `ceil(cols/32)` 34-byte
+/// blocks, the last one zero-padded). The bytes may start at any alignment.
 #[derive(Clone, Copy, Debug)]
 pub struct WMat<'a> {
     pub bytes: &'a [u8],
@@ -38,7 +39,8 @@ pub struct WVec<'a> {
 }
 
 impl WVec<'_> {
-    /// Element `i` widened to f32 (scalar; vectors are small next to the matrices).
+    /// Element `i` widened to f32 (scalar; vectors are small next to the matrices). A q8_0
+    /// vector is one row of blocks.
     #[inline]
     pub fn get(&self, i: usize) -> f32 {
         self.wtype.get(self.bytes, i)
@@ -48,9 +50,11 @@ impl WVec<'_> {
 impl WMat<'_> {
     /// Widen row `r` into `out` (f32 [cols]); used for the embedding gather, so only the rows
     /// actually needed are ever converted.
+    /// For q8_0 this dequantizes exactly the row's blocks (34 bytes per 32 weights).
     pub fn row_into(&self, r: usize, out: &mut [f32]) {
         debug_assert!(r < self.rows && out.len() >= self.cols);
-        self.wtype.decode_into(self.bytes, r * self.cols, &mut out[..self.cols]);
+        let rb = self.wtype.row_bytes(self.cols);
+        self.wtype.decode_into(&self.bytes[r * rb..(r + 1) * rb], 0, &mut out[..self.cols]);
     }
 }
 
@@ -78,7 +82,7 @@ const COL_GRANULE: usize = 8;
 #[derive(Clone, Copy, Debug)]
 pub struct Kernels {
     /// Indexed by [`wtype_index`].
-    mm: [Variant; 3],
+    mm: [Variant; 4],
 }
 
 #[inline]
@@ -87,10 +91,12 @@ fn wtype_index(w: WType) -> usize {
         WType::F32 => 0,
         WType::F16 => 1,
         WType::BF16 => 2,
+        WType::Q8_0 => 3,
     }
 }
 
-const ALL_WTYPES: [WType; 3] = [WType::F32, WType::F16, WType::BF16];
+/// Every weight type the kernels take (tests iterate over it).
+pub const ALL_WTYPES: [WType; 4] = [WType::F32, WType::F16, WType::BF16, WType::Q8_0];
 
 impl Kernels {
     /// The best variant available on this CPU for each weight type (the last one listed by
@@ -104,10 +110,10 @@ impl Kernels {
         Kernels { mm: ALL_WTYPES.map(matmul::scalar_variant) }
     }
 
-    /// E.g. "matmul f32=avx512 bf16=avx512 f16=avx512".
+    /// E.g. "matmul f32=avx512 bf16=avx512 f16=avx512 q8_0=avx512".
     pub fn describe(&self) -> String {
         let name = |w: WType| self.mm[wtype_index(w)].name;
-        format!("matmul f32={} bf16={} f16={}", name(WType::F32), name(WType::BF16), name(WType::F16))
+        format!("matmul f32={} bf16={} f16={} q8_0={}", name(WType::F32), name(WType::BF16), name(WType::F16), name(WType::Q8_0))
     }
 
     /// The matmul leaf this table uses for weights of type `w`.
@@ -125,7 +131,8 @@ impl Kernels {
     /// nothing is computed and y is filled with NaN so the error cannot go unnoticed.
     pub fn matmul(&self, pool: &ThreadPool, x: &[f32], m: usize, w: WMat, y: &mut [f32]) {
         let (n, k) = (w.rows, w.cols);
-        let ok = x.len() >= m * k && y.len() >= m * n && w.bytes.len() >= n * k * w.wtype.size();
+        let rb = w.wtype.row_bytes(k); // bytes per W row (q8_0: whole blocks)
+        let ok = x.len() >= m * k && y.len() >= m * n && w.wtype.mat_bytes(n, k).is_some_and(|b| w.bytes.len() >= b);
         debug_assert!(ok, "matmul shapes: x {} (m={m} k={k}) y {} (n={n}) w {} bytes", x.len(), y.len(), w.bytes.len());
         if !ok {
             y.iter_mut().for_each(|v| *v = f32::NAN);
@@ -135,7 +142,6 @@ impl Kernels {
             return;
         }
         let f: MatmulFn = self.mm[wtype_index(w.wtype)].f;
-        let ws = w.wtype.size();
         let t = pool.n_threads().max(1);
         let n_chunks = t.min(n.div_ceil(COL_GRANULE)).max(1);
         // Rows are split only when columns alone cannot feed all threads; 8 rows keep the
@@ -155,7 +161,7 @@ impl Kernels {
             }
             // SAFETY: lengths were checked above; task (cc, rc) writes only y[i0..i1, j0..j1],
             // and those rectangles are disjoint across tasks.
-            unsafe { f(xp.get().add(i0 * k), i1 - i0, k, wp.get().add(j0 * k * ws), j1 - j0, yp.get().add(i0 * n + j0), n) }
+            unsafe { f(xp.get().add(i0 * k), i1 - i0, k, wp.get().add(j0 * rb), j1 - j0, yp.get().add(i0 * n + j0), n) }
         };
         pool.run(n_chunks * m_chunks, &task);
     }

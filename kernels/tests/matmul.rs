@@ -8,25 +8,27 @@ use common::Rng;
 use ftact_kernels::matmul::{variants, Variant};
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{Kernels, WMat, WType};
-use ftact_quant::encode_all;
+use ftact_quant::encode_mat;
 
-const WTYPES: [WType; 3] = [WType::F32, WType::F16, WType::BF16];
+const WTYPES: [WType; 4] = ftact_kernels::ALL_WTYPES;
 
-/// Weight bytes starting at byte `offset` of the returned buffer (to test unaligned access).
-fn encode_at(wt: WType, vals: &[f32], offset: usize) -> Vec<u8> {
+/// Weight bytes of the row-major [n, k] matrix `vals`, starting at byte `offset` of the
+/// returned buffer (to test unaligned access); q8_0 rows are padded to whole blocks.
+fn encode_at(wt: WType, vals: &[f32], k: usize, offset: usize) -> Vec<u8> {
     let mut b = vec![0xAAu8; offset];
-    encode_all(wt, vals, &mut b);
+    encode_mat(wt, vals, k, &mut b);
     b
 }
 
 /// f64 reference on the decoded weights: (value, sum |x*w| for the tolerance).
 fn reference(x: &[f32], m: usize, k: usize, wb: &[u8], wt: WType, n: usize) -> Vec<(f64, f64)> {
     let mut out = Vec::with_capacity(m * n);
+    let rb = wt.row_bytes(k);
     for i in 0..m {
         for j in 0..n {
             let (mut s, mut a) = (0.0f64, 0.0f64);
             for p in 0..k {
-                let t = x[i * k + p] as f64 * wt.get(wb, j * k + p) as f64;
+                let t = x[i * k + p] as f64 * wt.get(&wb[j * rb..], p) as f64;
                 s += t;
                 a += t.abs();
             }
@@ -76,13 +78,14 @@ fn all_variants_edge_shapes() {
         assert_eq!(vs[0].name, "scalar");
         ran.push(format!("{wt}: {}", vs.iter().map(|v| v.name).collect::<Vec<_>>().join(", ")));
         for &m in &[1usize, 2, 3, 5, 17, 64] {
-            for &k in &[1usize, 3, 7, 8, 15, 16, 17, 31, 33, 100, 1000] {
+            // q8_0 blocks are 32 wide: whole blocks (32, 64, 96, 1024) and padded rows
+            for &k in &[1usize, 3, 7, 8, 15, 16, 17, 31, 32, 33, 64, 96, 100, 1000, 1024] {
                 for &n in &[1usize, 2, 3, 5, 9, 16, 33, 130] {
                     let x = rng.vec(m * k);
                     let wv = rng.vec(n * k);
                     // odd byte offsets: the kernels must not assume any alignment
                     let off = 1 + (m + k + n) % 3;
-                    let buf = encode_at(wt, &wv, off);
+                    let buf = encode_at(wt, &wv, k, off);
                     let wb = &buf[off..];
                     let r = reference(&x, m, k, wb, wt, n);
                     let ldy = if (m + n) % 2 == 0 { n } else { n + 3 };
@@ -120,7 +123,7 @@ fn all_variants_larger_than_cache() {
     let x = rng.vec(m * k);
     let wv = rng.vec(n * k);
     for wt in WTYPES {
-        let buf = encode_at(wt, &wv, 1);
+        let buf = encode_at(wt, &wv, k, 1);
         let wb = &buf[1..];
         let r = reference(&x, m, k, wb, wt, n);
         for v in variants(wt) {
@@ -137,7 +140,7 @@ fn all_variants_prefill_blocking() {
     let x = rng.vec(m * k);
     let wv = rng.vec(n * k);
     for wt in WTYPES {
-        let buf = encode_at(wt, &wv, 3);
+        let buf = encode_at(wt, &wv, k, 3);
         let wb = &buf[3..];
         let r = reference(&x, m, k, wb, wt, n);
         for v in variants(wt) {
@@ -161,7 +164,7 @@ fn kernels_matmul_through_pool() {
         for &(m, k, n) in &[(1usize, 300usize, 257usize), (3, 64, 5), (37, 129, 100), (256, 64, 40), (9, 17, 1), (2, 5, 2000)] {
             let x = rng.vec(m * k);
             let wv = rng.vec(n * k);
-            let buf = encode_at(wt, &wv, 1);
+            let buf = encode_at(wt, &wv, k, 1);
             let w = WMat { bytes: &buf[1..], wtype: wt, rows: n, cols: k };
             let mut direct = vec![0.0f32; m * n];
             // SAFETY: sizes match the contract.
@@ -198,4 +201,49 @@ fn kernels_matmul_degenerate() {
     // m = 0 / n = 0: nothing happens
     let mut e: Vec<f32> = vec![];
     kern.matmul(&pool, &[], 0, w, &mut e);
+}
+
+#[test]
+fn q8_0_variants_long_rows_and_padding() {
+    // k multiples of 32 far beyond L2 (11008: the 3B down_proj), the 3B vision FFN width 3420
+    // and the patch embed 1176 (padded last block), odd n, m = 1 and odd m, odd byte offsets.
+    let mut rng = Rng(0x51_0A_D5);
+    let wt = WType::Q8_0;
+    let vs = variants(wt);
+    for &(m, k, n) in &[(1usize, 11008usize, 301usize), (3, 11008, 33), (1, 3420, 67), (7, 3420, 9), (13, 1176, 33), (1, 2048, 1025), (9, 2080, 5)] {
+        let x = rng.vec(m * k);
+        let wv = rng.vec(n * k);
+        let off = 1 + (m + n) % 3;
+        let buf = encode_at(wt, &wv, k, off);
+        let wb = &buf[off..];
+        assert_eq!(wb.len(), n * k.div_ceil(32) * 34);
+        let r = reference(&x, m, k, wb, wt, n);
+        for v in &vs {
+            check_variant(v, &x, m, k, wb, n, n + (m % 2), &r);
+        }
+    }
+    eprintln!("q8_0 long-row variants run: {}", vs.iter().map(|v| v.name).collect::<Vec<_>>().join(", "));
+}
+
+#[test]
+fn row_into_every_format() {
+    // The embedding gather: row r widened exactly as the scalar reference decodes it.
+    let mut rng = Rng(99);
+    for wt in WTYPES {
+        for &(n, k) in &[(5usize, 64usize), (3, 40), (4, 7)] {
+            let wv = rng.vec(n * k);
+            let buf = encode_at(wt, &wv, k, 1);
+            let w = WMat { bytes: &buf[1..], wtype: wt, rows: n, cols: k };
+            let rb = wt.row_bytes(k);
+            for r in 0..n {
+                let mut out = vec![0f32; k];
+                w.row_into(r, &mut out);
+                for p in 0..k {
+                    assert_eq!(out[p], wt.get(&w.bytes[r * rb..], p), "{wt} row {r} col {p}");
+                    let tol = if wt == WType::Q8_0 { 1.0 / 127.0 } else { 1e-2 };
+                    assert!((out[p] - wv[r * k + p]).abs() <= tol, "{wt} row {r} col {p}: {} vs {}", out[p], wv[r * k + p]);
+                }
+            }
+        }
+    }
 }

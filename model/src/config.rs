@@ -130,11 +130,17 @@ pub struct ActionConfig {
     pub sampler: SamplerConfig,
 }
 
+/// ftact.json `quant`, written by `ftact convert` (layout: quant/README.md).
 #[derive(Clone, Debug, PartialEq)]
 pub struct QuantConfig {
+    /// `f16` or `q8_0`: the format the converter gave the weight matrices
     pub format: String,
-    /// every other field of the section, kept for the quant crate to interpret
-    pub rest: Map<String, Value>,
+    /// dtype of the checkpoint it was converted from (`F32`, `F16`, `BF16`); informational
+    pub source_dtype: Option<String>,
+    /// The tensors stored as q8_0 blocks, by canonical name, with their logical shape
+    /// (`[rows, ...]`, cols = the product of the rest). In the file each is
+    /// `U8 [rows, ceil(cols/32)·34]`. Empty for `f16` (F16 is a native safetensors dtype).
+    pub tensors: std::collections::BTreeMap<String, Vec<usize>>,
 }
 
 /// ftact.json.
@@ -607,22 +613,45 @@ fn parse_ftact(v: &Value) -> Result<FtactConfig> {
     };
     let quant = match top.opt("quant") {
         None => None,
-        Some(q) => {
-            let map = q.as_object().ok_or_else(|| ModelError::config(FT, "quant", format!("expected an object, found {q}")))?;
-            let format = map
-                .get("format")
-                .and_then(Value::as_str)
-                .ok_or_else(|| ModelError::config(FT, "quant.format", "missing or not a string"))?;
-            if format != "f16" && format != "q8_0" {
-                return Err(ModelError::config(FT, "quant.format", format!("expected one of [\"f16\", \"q8_0\"], found `{format}`")));
-            }
-            let mut rest = map.clone();
-            rest.remove("format");
-            Some(QuantConfig { format: format.to_string(), rest })
-        }
+        Some(q) => Some(parse_quant(q)?),
     };
     top.finish()?;
     Ok(FtactConfig { image_height, image_width, template, max_instruction_tokens, plan, action, quant })
+}
+
+/// `quant`: `format` (required), `source_dtype` (optional string), `tensors` (q8_0 only:
+/// `{name: [rows, ...]}`); anything else is refused like every other ftact.json field.
+fn parse_quant(v: &Value) -> Result<QuantConfig> {
+    let mut q = Obj::new("quant", v)?;
+    let format = q.choice("format", &[("f16", "f16"), ("q8_0", "q8_0")])?.to_string();
+    let source_dtype = match q.opt("source_dtype") {
+        None => None,
+        Some(s) => Some(
+            s.as_str()
+                .filter(|s| ["F32", "F16", "BF16"].contains(s))
+                .ok_or_else(|| ModelError::config(FT, "quant.source_dtype", format!("expected \"F32\", \"F16\" or \"BF16\", found {s}")))?
+                .to_string(),
+        ),
+    };
+    let mut tensors = std::collections::BTreeMap::new();
+    if let Some(t) = q.opt("tensors") {
+        let map = t.as_object().ok_or_else(|| ModelError::config(FT, "quant.tensors", format!("expected an object {{name: shape}}, found {t}")))?;
+        if format != "q8_0" && !map.is_empty() {
+            return Err(ModelError::config(FT, "quant.tensors", format!("only `q8_0` models list block-quantized tensors (format is `{format}`)")));
+        }
+        for (name, shape) in map {
+            let f = format!("quant.tensors.{name}");
+            let dims: Option<Vec<usize>> = shape.as_array().map(|a| a.iter().map(|d| d.as_u64().map(|d| d as usize)).collect::<Option<Vec<usize>>>()).unwrap_or(None);
+            match dims {
+                Some(d) if d.len() >= 2 && d.iter().all(|&x| x > 0) => {
+                    tensors.insert(name.clone(), d);
+                }
+                _ => return Err(ModelError::config(FT, f, format!("expected a shape of at least 2 positive integers, found {shape}"))),
+            }
+        }
+    }
+    q.finish()?;
+    Ok(QuantConfig { format, source_dtype, tensors })
 }
 
 fn parse_action(v: &Value) -> Result<ActionConfig> {

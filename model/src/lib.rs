@@ -8,6 +8,7 @@
 
 pub mod action;
 pub mod config;
+pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod image;
@@ -52,14 +53,12 @@ impl ModelDir {
             return Err(ModelError::Io { path: dir.to_path_buf(), what: "not a directory (the model directory must exist)".into() });
         }
         let config = Config::parse(&read_json(&dir.join("config.json"))?, &read_json(&dir.join("ftact.json"))?)?;
+        let mut store = store::open_dir(dir)?;
+        // A converted model (`ftact convert`): q8_0 matrices are U8 blocks listed in the quant
+        // section; they are checked here and then served zero-copy like any other weight.
         if let Some(q) = &config.ftact.quant {
-            return Err(ModelError::config(
-                "ftact.json",
-                "quant.format",
-                format!("`{}` weights are not supported by this build yet (f32, f16 and bf16 source weights are)", q.format),
-            ));
+            store.apply_quant(q)?;
         }
-        let store = store::open_dir(dir)?;
         Ok(ModelDir { dir: dir.to_path_buf(), config, store })
     }
 

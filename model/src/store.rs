@@ -9,6 +9,11 @@
 //! Names are canonicalised to the Hub spelling: transformers-5 checkpoints write
 //! `model.visual.*` and `model.language_model.*` where the Hub has `visual.*` and `model.*`.
 //! These two prefixes are the only aliases.
+//!
+//! Quantized models (quant/README.md): a q8_0 matrix is a `U8 [rows, ceil(cols/32)·34]` tensor
+//! listed with its logical shape in ftact.json `quant.tensors`. [`Store::apply_quant`] checks
+//! each one (dtype, block count, finite scales) and from then on it is served by [`Store::mat`]
+//! as a `WMat` of `WType::Q8_0` pointing into the map: no copy, no repacking.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -20,8 +25,8 @@ use serde_json::Value;
 
 use crate::error::{ModelError, Result};
 
-/// Element types a safetensors file may hold. Weights must be F32/F16/BF16; the integer types
-/// appear in trace inputs.
+/// Element types a safetensors file may hold. Weights must be F32/F16/BF16 (or Q8_0: U8 bytes
+/// listed in the quant section); the integer types appear in trace inputs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StDType {
     W(WType),
@@ -57,8 +62,12 @@ impl StDType {
 #[derive(Clone, Debug)]
 pub struct TensorInfo {
     pub dtype: StDType,
+    /// the header's dtype string, or `Q8_0` once [`Store::apply_quant`] has accepted the tensor
     pub dtype_name: String,
+    /// the logical shape (for q8_0 tensors: the one in `quant.tensors`)
     pub shape: Vec<usize>,
+    /// the shape in the file header (q8_0: `[rows, blocks·34]` of U8)
+    pub stored_shape: Vec<usize>,
     /// the name as the file spells it
     pub file_name: String,
     file: usize,
@@ -172,6 +181,17 @@ pub fn canonical(name: &str) -> String {
     }
 }
 
+impl TensorInfo {
+    /// Bytes the tensor occupies in its file.
+    pub fn nbytes(&self) -> usize {
+        self.end - self.start
+    }
+    /// Elements of the logical shape (parameters).
+    pub fn elements(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
 impl Store {
     fn add_file(&mut self, path: &Path) -> Result<()> {
         let file = File::open(path).map_err(|e| io(path, e))?;
@@ -253,7 +273,7 @@ impl Store {
             }
             self.tensors.insert(
                 canon,
-                TensorInfo { dtype, dtype_name: dtype_name.to_string(), shape, file_name: name.clone(), file: file_idx, start: data_start + b, end: data_start + e },
+                TensorInfo { dtype, dtype_name: dtype_name.to_string(), stored_shape: shape.clone(), shape, file_name: name.clone(), file: file_idx, start: data_start + b, end: data_start + e },
             );
         }
         ranges.sort_unstable();
@@ -301,13 +321,108 @@ impl Store {
 
     fn weight(&self, name: &str, shape: &[usize]) -> Result<(&TensorInfo, WType)> {
         let t = self.get(name)?;
+        // dtype first: an unlisted U8 block tensor has its stored (block) shape, and "not a
+        // weight dtype" is the error that says what is wrong
+        let w = match t.dtype {
+            StDType::W(w) => w,
+            StDType::U8 => {
+                return Err(ModelError::DType {
+                    name: name.to_string(),
+                    expected: "F32, F16, BF16, or Q8_0 (U8 blocks listed in ftact.json `quant.tensors`)".into(),
+                    found: "U8 not listed in `quant.tensors`".into(),
+                })
+            }
+            _ => return Err(ModelError::DType { name: name.to_string(), expected: "F32, F16 or BF16".into(), found: t.dtype_name.clone() }),
+        };
         if t.shape != shape {
             return Err(ModelError::Shape { name: name.to_string(), expected: shape.to_vec(), found: t.shape.clone() });
         }
-        match t.dtype {
-            StDType::W(w) => Ok((t, w)),
-            _ => Err(ModelError::DType { name: name.to_string(), expected: "F32, F16 or BF16".into(), found: t.dtype_name.clone() }),
+        Ok((t, w))
+    }
+
+    /// Tensor names in file order (file, then offset): the order the converter streams them.
+    pub fn names_in_file_order(&self) -> Vec<&str> {
+        let mut v: Vec<(&str, usize, usize)> = self.tensors.iter().map(|(n, t)| (n.as_str(), t.file, t.start)).collect();
+        v.sort_unstable_by_key(|&(_, f, s)| (f, s));
+        v.into_iter().map(|(n, _, _)| n).collect()
+    }
+
+    /// Accepts the q8_0 tensors listed in ftact.json `quant.tensors`: each must exist as
+    /// `U8 [rows, ceil(cols/32)·34]` (one f16 scale per 32 weights, whole blocks per row) and
+    /// every scale must be finite. Afterwards `mat`/`mat_nd` serve them as `WType::Q8_0`.
+    ///
+    /// The scale scan reads one u16 per 34 bytes, i.e. it touches every page of the q8_0
+    /// data once. That is deliberate (quant/README.md): it turns a NaN scale into an error at
+    /// open instead of a NaN action, and it pre-faults the file-backed pages so the first
+    /// control step does not pay the page faults. It runs on all cores.
+    pub fn apply_quant(&mut self, q: &crate::config::QuantConfig) -> Result<()> {
+        use ftact_quant::{q8_0, BLOCK_Q8_0_BYTES, QK8_0};
+        let mut checks: Vec<(String, usize, usize, usize)> = Vec::with_capacity(q.tensors.len()); // name, file, start, cols
+        for (name, shape) in &q.tensors {
+            let canon = canonical(name);
+            let path = |t: &TensorInfo| self.files[t.file].path.clone();
+            let t = self.tensors.get(&canon).ok_or_else(|| ModelError::MissingTensor { name: format!("{name} (listed in ftact.json `quant.tensors`)") })?;
+            if t.dtype != StDType::U8 {
+                return Err(ModelError::DType {
+                    name: name.clone(),
+                    expected: "U8 (q8_0 blocks, as listed in ftact.json `quant.tensors`)".into(),
+                    found: t.dtype_name.clone(),
+                });
+            }
+            let rows = shape[0];
+            let cols: usize = shape[1..].iter().product();
+            let blocks = cols.div_ceil(QK8_0);
+            let want = [rows, blocks * BLOCK_Q8_0_BYTES];
+            if t.stored_shape != want {
+                let per_row = t.stored_shape.get(1).map_or(0, |w| *w) as f64 / BLOCK_Q8_0_BYTES as f64;
+                return Err(ModelError::st(
+                    &path(t),
+                    format!(
+                        "q8_0 tensor `{name}` {shape:?}: wrong scale count: stored as U8 {:?} ({per_row} blocks of 34 bytes per row, {} rows),                          but {rows} rows of {cols} weights need U8 {want:?} ({blocks} blocks per row: one f16 scale per 32 weights)",
+                        t.stored_shape,
+                        t.stored_shape.first().map_or(0, |r| *r),
+                    ),
+                ));
+            }
+            checks.push((canon, t.file, t.start, cols));
         }
+        // Scan the scales on all cores, tensors dealt round-robin (big and small ones alternate).
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(checks.len()).max(1);
+        let files = &self.files;
+        let tensors = &self.tensors;
+        let bad: Option<(String, q8_0::BadScale)> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..threads)
+                .map(|t| {
+                    let checks = &checks;
+                    s.spawn(move || {
+                        for (name, file, start, cols) in checks.iter().skip(t).step_by(threads) {
+                            let info = &tensors[name];
+                            let bytes = &files[*file].map[*start..info.end];
+                            if let Err(e) = q8_0::check_scales(bytes, *cols) {
+                                return Some((name.clone(), e));
+                            }
+                        }
+                        None
+                    })
+                })
+                .collect();
+            hs.into_iter().filter_map(|h| h.join().unwrap_or(None)).next()
+        });
+        if let Some((name, e)) = bad {
+            let t = &self.tensors[&name];
+            return Err(ModelError::st(
+                &self.files[t.file].path,
+                format!("q8_0 tensor `{name}`: row {} block {} has a non-finite scale ({}); the file is corrupt", e.row, e.block, e.value),
+            ));
+        }
+        for (name, shape) in &q.tensors {
+            if let Some(t) = self.tensors.get_mut(&canonical(name)) {
+                t.dtype = StDType::W(WType::Q8_0);
+                t.dtype_name = "Q8_0".into();
+                t.shape = shape.clone();
+            }
+        }
+        Ok(())
     }
 
     /// A weight matrix `[rows, cols]` (PyTorch Linear layout: [out, in]).

@@ -12,6 +12,7 @@ See tools/reference/README.md for what is written and what was found in transfor
 
 import argparse
 import contextlib
+import copy
 import json
 import math
 import os
@@ -492,7 +493,7 @@ def act_fn(name):
 
 
 @torch.no_grad()
-def reference(model, extra, fx, frames, instr, log):
+def reference(model, extra, fx, frames, instr, log, ve_override=None):
     vm = model.model
     lm = vm.language_model
     d = fx["hidden"]
@@ -507,6 +508,8 @@ def reference(model, extra, fx, frames, instr, log):
     vis = vm.visual(torch.from_numpy(pv).to(F64), grid_thw=torch.from_numpy(grid))
     vision_embeds64 = vis.pooler_output
     ve_in = vision_embeds64.to(torch.float32).to(F64)  # what the Rust side will read back from inputs
+    if ve_override is not None:  # quantized references fed the unquantized model's image tokens (trace_embeds)
+        ve_in = ve_override
 
     n_tok = int(grid[0].prod()) // 4
     ids = build_input_ids(fx["template"], instr, n_tok, fx["n_images"])
@@ -972,6 +975,133 @@ def action_reference(extra, fx, plan_kv, state, mask, noise, log):
 
 
 # ----------------------------------------------------------------------------------------------
+# Quantized references (quant/README.md): the weights `ftact convert` converts are quantized and
+# dequantized on the format's grid, then the same float64 reference runs on them. The difference
+# to the unquantized reference is what the format itself costs; ftact's quantized outputs are held
+# to 2x that (tests/quant_accuracy.rs).
+# ----------------------------------------------------------------------------------------------
+QUANT_FORMATS = ("f16", "q8_0")
+QUANT_NAMES = ("prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "actions")
+
+
+def quant_rule(name, shape):
+    """The converter's rule (model/src/convert.rs `target_of`): `.weight` tensors of rank >= 2."""
+    return name.endswith(".weight") and len(shape) >= 2
+
+
+def np_roundf(n):
+    """gguf-py's np_roundf: round half away from zero."""
+    a = np.abs(n)
+    floored = np.floor(a)
+    b = floored + np.floor(2 * (a - floored))
+    return np.sign(n) * b
+
+
+def q8_0_quantize_rows(x32):
+    """[rows, cols] float32 -> (uint8 [rows, ceil(cols/32)*34] blocks, float32 dequantized [rows, cols]).
+    Rows are zero-padded to whole blocks; per block exactly gguf-py's Q8_0.quantize_blocks (float32)."""
+    rows, cols = x32.shape
+    nb = -(-cols // 32)
+    pad = np.zeros((rows, nb * 32), dtype=np.float32)
+    pad[:, :cols] = x32
+    blocks = pad.reshape(-1, 32)
+    d = np.abs(blocks).max(axis=1, keepdims=True) / 127
+    with np.errstate(divide="ignore"):
+        idd = np.where(d == 0, 0, 1 / d)
+    qs = np_roundf(blocks * idd)
+    d16 = d.astype(np.float16)
+    raw = np.concatenate([d16.view(np.uint8), qs.astype(np.int8).view(np.uint8)], axis=1).reshape(rows, nb * 34)
+    deq = (d16.astype(np.float32) * qs.astype(np.int8).astype(np.float32)).reshape(rows, nb * 32)[:, :cols]
+    return raw, deq
+
+
+def check_q8_0_against_gguf(raw, x32):
+    """Bit-exactness with llama.cpp's Q8_0 as gguf-py computes it (when gguf is installed)."""
+    try:
+        from gguf import GGMLQuantizationType
+        from gguf.quants import quantize as gguf_quantize
+    except ImportError:
+        return False
+    rows, cols = x32.shape
+    pad = np.zeros((rows, raw.shape[1] // 34 * 32), dtype=np.float32)
+    pad[:, :cols] = x32
+    ref = np.asarray(gguf_quantize(pad, GGMLQuantizationType.Q8_0)).reshape(rows, -1)
+    assert np.array_equal(ref, raw), "q8_0 blocks differ from gguf-py"
+    return True
+
+
+def roundtrip(t, fmt):
+    """float64 tensor (stored-dtype values) -> float64 tensor of the values `fmt` stores."""
+    x32 = t.detach().to(torch.float32).numpy()  # exact: the values are f32/bf16 already
+    if fmt == "f16":
+        assert np.abs(x32).max() <= 65504
+        return torch.from_numpy(x32.astype(np.float16).astype(np.float64)).reshape(t.shape)
+    raw, deq = q8_0_quantize_rows(x32.reshape(t.shape[0], -1))
+    check_q8_0_against_gguf(raw, x32.reshape(t.shape[0], -1))
+    return torch.from_numpy(deq.astype(np.float64)).reshape(t.shape)
+
+
+def quantized_copy(model, extra, fmt):
+    qm = copy.deepcopy(model)
+    n = 0
+    with torch.no_grad():
+        for name, p in qm.named_parameters():
+            if name != "lm_head.weight" and quant_rule(name, tuple(p.shape)):
+                p.copy_(roundtrip(p, fmt))
+                n += 1
+    qe = {k: (roundtrip(v, fmt) if quant_rule(k, tuple(v.shape)) else v) for k, v in extra.items()}
+    return qm, qe, n + sum(quant_rule(k, tuple(v.shape)) for k, v in extra.items())
+
+
+def quant_references(model, extra, fx, frames, instr, ve_in, state, mask, noise, expected, log):
+    """`{fmt}/{name}` (trace_embeds inputs: image tokens of the unquantized model) and
+    `{fmt}/image/{name}` (trace_image inputs: the quantized vision tower too), float64."""
+    out = {}
+    quiet = lambda s: None
+    for fmt in QUANT_FORMATS:
+        qm, qe, n = quantized_copy(model, extra, fmt)
+        figs = []
+        for tag, ve in (("", ve_in), ("image/", None)):
+            _, _, _, _, e, _ = reference(qm, qe, fx, frames, instr, quiet, ve_override=ve)
+            a, _ = action_reference(qe, fx, e["plan_kv"], state, mask, noise, quiet)
+            e.update(a)
+            for k in QUANT_NAMES:
+                out[f"{fmt}/{tag}{k}"] = e[k].to(F64).contiguous()
+            figs.append(" ".join(f"{k} {rel(e[k], expected[k]):.1e}" for k in ("latents", "waypoints", "actions")))
+        log(f"  {fmt} reference ({n} tensors on the {fmt} grid), inherent rel L2 vs unquantized: embeds: {figs[0]}; "
+            f"image: {figs[1]}")
+    return out
+
+
+def write_q8_0_golden(root, log):
+    """tests/fixtures/quant/q8_0_golden.safetensors: f32 rows and their Q8_0 blocks from gguf-py itself
+    (ties at .5, all-zero and tiny blocks, a padded row), for quant's bit-exactness test."""
+    try:
+        from gguf import GGMLQuantizationType
+        from gguf.quants import quantize as gguf_quantize
+    except ImportError:
+        log("gguf not installed: q8_0 golden file not rewritten")
+        return
+    g = np.random.RandomState(808)
+    rows = [g.standard_normal(256).astype(np.float32) * s for s in (1.0, 1e-3, 3e4)]
+    ties = (np.arange(32, dtype=np.float32) - 15.5)  # max 16.5 -> d = 16.5/127, many x*id near .5
+    rows.append(np.concatenate([ties, np.zeros(32, np.float32), np.full(32, 1e-30, np.float32), g.uniform(-1, 1, 160).astype(np.float32)]))
+    x = np.stack(rows)  # [4, 256]
+    q = np.asarray(gguf_quantize(x, GGMLQuantizationType.Q8_0)).reshape(x.shape[0], -1)
+    raw, _ = q8_0_quantize_rows(x)
+    assert np.array_equal(raw, q)
+    odd = g.standard_normal((3, 40)).astype(np.float32)  # 40 wide: padded to 64 with zero weights
+    oraw, _ = q8_0_quantize_rows(odd)
+    pad = np.zeros((3, 64), np.float32)
+    pad[:, :40] = odd
+    assert np.array_equal(oraw, np.asarray(gguf_quantize(pad, GGMLQuantizationType.Q8_0)).reshape(3, -1))
+    d = os.path.join(root, "quant")
+    os.makedirs(d, exist_ok=True)
+    np_save_file({"x": x, "q8_0": q, "x_odd": odd, "q8_0_odd": oraw}, os.path.join(d, "q8_0_golden.safetensors"))
+    log(f"q8_0 golden: {x.shape} + {odd.shape} rows, gguf-py bit-exact")
+
+
+# ----------------------------------------------------------------------------------------------
 def verify_loadable(mdir, model, fx):
     """The checkpoint loads into transformers 5.27 (both name styles) with the same values."""
     import logging as _lg
@@ -1010,6 +1140,9 @@ def gen_one(fx, root, log):
     act_exp, act_st = action_reference(extra, fx, expected["plan_kv"], torch.from_numpy(state).to(F64),
                                        torch.from_numpy(mask).to(F64), torch.from_numpy(noise), log)
     expected.update(act_exp)
+    qexp = quant_references(model, extra, fx, frames, instr, ve64.to(torch.float32).to(F64),
+                            torch.from_numpy(state).to(F64), torch.from_numpy(mask).to(F64), torch.from_numpy(noise),
+                            expected, log)
 
     fdir = os.path.join(root, fx["name"])
     if os.path.isdir(fdir):
@@ -1047,6 +1180,9 @@ def gen_one(fx, root, log):
                 exp[k + ".f64"] = v.to(F64).contiguous()
     save_file(exp, os.path.join(fdir, "expected.safetensors"), metadata={"generator": (
         f"tools/reference/gen_fixtures.py (transformers {transformers.__version__}, torch {torch.__version__})")})
+    save_file(qexp, os.path.join(fdir, "expected_quant.safetensors"), metadata={"generator": (
+        "tools/reference/gen_fixtures.py quant_references: float64 reference with the converted weights on the "
+        "f16 / q8_0 grid")})
     size = sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(fdir) for f in fs)
     mags = " ".join(f"{k}={float(v.pow(2).mean().sqrt()):.3g}" for k, v in expected.items()
                     if v.dtype == F64 and k != "pixel_values")
@@ -1068,6 +1204,7 @@ def main():
     set_precise(True)
     os.makedirs(args.out, exist_ok=True)
     check_generator_vectors()
+    write_q8_0_golden(args.out, print)
     total, summary = 0, []
     for fx in FIXTURES:
         if args.only and fx["name"] not in args.only:

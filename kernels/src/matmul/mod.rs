@@ -1,5 +1,11 @@
-//! Matrix multiplication y = x · Wᵀ against borrowed weights (f32 / f16 / bf16 bytes, any
-//! alignment), as PyTorch's `F.linear(x, W)` without bias.
+//! Matrix multiplication y = x · Wᵀ against borrowed weights (f32 / f16 / bf16 / q8_0 bytes,
+//! any alignment), as PyTorch's `F.linear(x, W)` without bias.
+//!
+//! q8_0 (`simd_matmul_q8!`) uses the same dot-product tiles: each 32-weight block is widened
+//! int8 → f32 in registers and multiplied by its f16 scale, which gives exactly the dequantized
+//! weight `f16(d)·q` (an 8-bit × 11-bit product is exact in f32), so every variant computes the
+//! f32 product with the format's own grid and nothing else: activations stay f32 (no second
+//! quantization error, no activation buffer). See `kernels/README.md` for the trade-off.
 //!
 //! Design: a dot-product micro-kernel that needs no packing. Both x [m, k] and W [n, k] are
 //! contiguous along k, so a register tile of R rows of x × C rows of W keeps R·C vector
@@ -20,7 +26,7 @@ mod neon;
 
 /// Leaf signature shared by every variant: `y[i*ldy + j] = sum_p x[i*k + p] * W[j, p]` for
 /// i < m, j < n. x: f32 [m, k] (row stride k); w: W bytes [n, k] of the variant's weight type,
-/// row stride k elements, any alignment; y: f32 rows of stride `ldy >= n`, only columns < n are
+/// row stride `wtype.row_bytes(k)` bytes, any alignment; y: f32 rows of stride `ldy >= n`, only columns < n are
 /// written.
 ///
 /// # Safety
@@ -42,6 +48,7 @@ pub fn scalar_variant(wtype: WType) -> Variant {
         WType::F32 => scalar::matmul_f32,
         WType::F16 => scalar::matmul_f16,
         WType::BF16 => scalar::matmul_bf16,
+        WType::Q8_0 => scalar::matmul_q8_0,
     };
     Variant { name: "scalar", wtype, f }
 }
@@ -226,3 +233,160 @@ macro_rules! simd_matmul {
     };
 }
 pub(crate) use simd_matmul;
+
+/// Bytes of a q8_0 block / weights per block (see `ftact_quant::BlockQ8_0`).
+pub(crate) const QB: usize = ftact_quant::BLOCK_Q8_0_BYTES;
+pub(crate) const QK: usize = ftact_quant::QK8_0;
+
+/// Scalar decode of weight `q` of a q8_0 row starting at `w` (k tails of the q8_0 tiles).
+///
+/// # Safety
+/// `w` must be valid for the block holding weight `q`.
+#[inline(always)]
+pub(crate) unsafe fn q8_scalar(w: *const u8, q: usize) -> f32 {
+    unsafe {
+        let b = w.add((q / QK) * QB);
+        let d = half::f16::from_bits(u16::from_le(std::ptr::read_unaligned(b as *const u16))).to_f32();
+        d * (*b.add(2 + q % QK) as i8) as f32
+    }
+}
+
+/// Generates the q8_0 tile and driver inside an ISA module, from the primitives of
+/// `simd_matmul!` plus `loadq` (L int8 → f32 lanes), `loadd` (the block's f16 scale broadcast
+/// to all lanes) and `mul`, with the module's `MRQ`/`NRQ` (tile), `NRQ1` (m = 1 tile) and `KC`
+/// (a multiple of 32, so k blocks never split a q8_0 block).
+///
+/// Per block: C scales are loaded once, each of the 32/L W vectors is widened and scaled once
+/// and reused by all R x rows; registers: R·C accumulators + C scales + C W vectors + 1 x.
+macro_rules! simd_matmul_q8 {
+    ($feat:literal) => {
+        /// y[i, j] (+)= sum_{p<kc} x[i*ldx + p] * W_j[p], i < R, j < C; `w` points at the
+        /// current block of W row 0, W rows `ldw` bytes apart; kc is a multiple of 32 except
+        /// at the end of k (the partial last block is finished in scalar).
+        #[target_feature(enable = $feat)]
+        unsafe fn tile_q8<const R: usize, const C: usize>(
+            x: *const f32, ldx: usize, w: *const u8, ldw: usize, kc: usize, y: *mut f32, ldy: usize, accumulate: bool,
+        ) {
+            use $crate::matmul::{QB, QK};
+            let nfull = kc / QK;
+            let mut acc = [[zero(); C]; R];
+            for b in 0..nfull {
+                let mut d = [zero(); C];
+                for j in 0..C {
+                    d[j] = loadd(w.add(j * ldw + b * QB));
+                }
+                for v in 0..QK / L {
+                    let mut wv = [zero(); C];
+                    for j in 0..C {
+                        wv[j] = mul(loadq(w.add(j * ldw + b * QB + 2 + v * L)), d[j]);
+                    }
+                    for i in 0..R {
+                        let xv = loadx(x.add(i * ldx + b * QK + v * L));
+                        for j in 0..C {
+                            acc[i][j] = fma(xv, wv[j], acc[i][j]);
+                        }
+                    }
+                }
+            }
+            let p = nfull * QK;
+            for i in 0..R {
+                for jq in 0..C / 4 {
+                    let j = 4 * jq;
+                    let s4 = hsum4(acc[i][j], acc[i][j + 1], acc[i][j + 2], acc[i][j + 3]);
+                    for jj in 0..4 {
+                        finish_q8(s4[jj], x.add(i * ldx), w.add((j + jj) * ldw), p, kc, y.add(i * ldy + j + jj), accumulate);
+                    }
+                }
+                for j in (C / 4) * 4..C {
+                    finish_q8(hsum(acc[i][j]), x.add(i * ldx), w.add(j * ldw), p, kc, y.add(i * ldy + j), accumulate);
+                }
+            }
+            /// Adds the scalar tail [p, kc) (the reference decode) and stores.
+            #[inline(always)]
+            unsafe fn finish_q8(mut s: f32, x: *const f32, w: *const u8, p: usize, kc: usize, y: *mut f32, accumulate: bool) {
+                for q in p..kc {
+                    s += *x.add(q) * $crate::matmul::q8_scalar(w, q);
+                }
+                if accumulate {
+                    *y += s;
+                } else {
+                    *y = s;
+                }
+            }
+        }
+
+        /// R rows of x against W rows [j0, j1) at k block `kb` (a multiple of 32).
+        #[target_feature(enable = $feat)]
+        unsafe fn row_strip_q8<const R: usize, const C: usize>(
+            x: *const f32, ldx: usize, w: *const u8, ldw: usize, j0: usize, j1: usize, kb: usize, kc: usize,
+            y: *mut f32, ldy: usize, accumulate: bool,
+        ) {
+            let off = (kb / $crate::matmul::QK) * $crate::matmul::QB;
+            let mut j = j0;
+            while j + C <= j1 {
+                tile_q8::<R, C>(x, ldx, w.add(j * ldw + off), ldw, kc, y.add(j), ldy, accumulate);
+                j += C;
+            }
+            while j < j1 {
+                tile_q8::<R, 1>(x, ldx, w.add(j * ldw + off), ldw, kc, y.add(j), ldy, accumulate);
+                j += 1;
+            }
+        }
+
+        /// Blocked q8_0 driver with the [`MatmulFn`] contract (same blocking as `driver`).
+        #[target_feature(enable = $feat)]
+        unsafe fn driver_q8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+            if k == 0 {
+                for i in 0..m {
+                    for j in 0..n {
+                        *y.add(i * ldy + j) = 0.0;
+                    }
+                }
+                return;
+            }
+            let ldw = $crate::WType::Q8_0.row_bytes(k);
+            let kc_max = if m <= MRQ { k } else { KC };
+            const XLD: usize = KC + 16;
+            let pack = m > MRQ;
+            #[repr(C, align(64))]
+            struct XTile([f32; MRQ * XLD]);
+            // Packed x tile on the stack (no heap), as in `driver`.
+            let mut xbuf = XTile([0.0f32; MRQ * XLD]);
+            let xbuf = &mut xbuf.0;
+            let mut kb = 0;
+            while kb < k {
+                let kc = kc_max.min(k - kb);
+                let accumulate = kb > 0;
+                let kbytes = kc.div_ceil($crate::matmul::QK) * $crate::matmul::QB;
+                let nc = ($crate::matmul::L2_BLOCK / kbytes).max(NRQ) / NRQ * NRQ;
+                let mut jb = 0;
+                while jb < n {
+                    let je = (jb + nc).min(n);
+                    let mut i = 0;
+                    while i < m {
+                        let r = MRQ.min(m - i);
+                        let (xp, ldx) = if pack {
+                            for ii in 0..r {
+                                std::ptr::copy_nonoverlapping(x.add((i + ii) * k + kb), xbuf.as_mut_ptr().add(ii * XLD), kc);
+                            }
+                            (xbuf.as_ptr(), XLD)
+                        } else {
+                            (x.add(i * k + kb), k)
+                        };
+                        let yp = y.add(i * ldy);
+                        match r {
+                            1 => row_strip_q8::<1, NRQ1>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
+                            2 => row_strip_q8::<2, NRQ>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
+                            3 => row_strip_q8::<3, NRQ>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
+                            _ => row_strip_q8::<MRQ, NRQ>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
+                        }
+                        i += r;
+                    }
+                    jb = je;
+                }
+                kb += kc;
+            }
+        }
+    };
+}
+pub(crate) use simd_matmul_q8;

@@ -3,7 +3,7 @@
 //! `mod.rs`; bf16 widens with `ushll #16`, f16 with `fcvtl` (`vcvt_f32_f16`, stable since
 //! Rust 1.94; the f16→f32 conversion is base ARMv8 and needs no FP16 extension).
 
-use super::{simd_matmul, MatmulFn, Variant, WT_BF16, WT_F16, WT_F32};
+use super::{simd_matmul, simd_matmul_q8, MatmulFn, Variant, WT_BF16, WT_F16, WT_F32};
 use crate::WType;
 use core::arch::aarch64::*;
 
@@ -20,6 +20,34 @@ const MR: usize = 6;
 const NR: usize = 4;
 const NR1: usize = 8;
 const KC: usize = 512;
+// q8_0: 16 accumulators + 4 scales + 4 W vectors + 1 x (m = 1: 8 + 8 + 8 + 1) of 32.
+const MRQ: usize = 4;
+const NRQ: usize = 4;
+const NRQ1: usize = 8;
+
+/// 4 int8 weights widened to f32 (`sxtl` twice, `scvtf`).
+#[target_feature(enable = "neon")]
+#[inline]
+unsafe fn loadq(p: *const u8) -> V {
+    unsafe {
+        let b = core::ptr::read_unaligned(p as *const u32);
+        vcvtq_f32_s32(vmovl_s16(vget_low_s16(vmovl_s8(vreinterpret_s8_u32(vdup_n_u32(b))))))
+    }
+}
+/// The f16 scale at `p` in every lane (`fcvtl`, base ARMv8).
+#[target_feature(enable = "neon")]
+#[inline]
+unsafe fn loadd(p: *const u8) -> V {
+    unsafe {
+        let bits = u16::from_le(core::ptr::read_unaligned(p as *const u16));
+        vcvt_f32_f16(vreinterpret_f16_u16(vdup_n_u16(bits)))
+    }
+}
+#[target_feature(enable = "neon")]
+#[inline]
+fn mul(a: V, b: V) -> V {
+    vmulq_f32(a, b)
+}
 
 #[target_feature(enable = "neon")]
 #[inline]
@@ -66,11 +94,13 @@ fn hsum4(a: V, b: V, c: V, d: V) -> [f32; 4] {
 }
 
 simd_matmul!("neon");
+simd_matmul_q8!("neon");
 
 fn leaf(w: WType) -> MatmulFn {
     match w {
         WType::F32 => driver::<WT_F32>,
         WType::F16 => driver::<WT_F16>,
         WType::BF16 => driver::<WT_BF16>,
+        WType::Q8_0 => driver_q8,
     }
 }

@@ -7,14 +7,16 @@ use crate::WType;
 /// # Safety
 /// [`super::MatmulFn`] contract.
 unsafe fn matmul_any(wt: WType, x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+    let rb = wt.row_bytes(k); // bytes per W row (q8_0: whole blocks)
     // SAFETY: the caller guarantees these extents.
-    let (x, w) = unsafe { (std::slice::from_raw_parts(x, m * k), std::slice::from_raw_parts(w, n * k * wt.size())) };
+    let (x, w) = unsafe { (std::slice::from_raw_parts(x, m * k), std::slice::from_raw_parts(w, n * rb)) };
     for i in 0..m {
         let xr = &x[i * k..(i + 1) * k];
         for j in 0..n {
+            let wr = &w[j * rb..(j + 1) * rb];
             let mut s = 0.0f32;
             for (p, &xv) in xr.iter().enumerate() {
-                s += xv * wt.get(w, j * k + p);
+                s += xv * wt.get(wr, p);
             }
             // SAFETY: i < m, j < n <= ldy.
             unsafe { *y.add(i * ldy + j) = s };
@@ -36,4 +38,9 @@ pub(super) unsafe fn matmul_f16(x: *const f32, m: usize, k: usize, w: *const u8,
 /// [`super::MatmulFn`] contract.
 pub(super) unsafe fn matmul_bf16(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
     unsafe { matmul_any(WType::BF16, x, m, k, w, n, y, ldy) }
+}
+/// # Safety
+/// [`super::MatmulFn`] contract.
+pub(super) unsafe fn matmul_q8_0(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+    unsafe { matmul_any(WType::Q8_0, x, m, k, w, n, y, ldy) }
 }

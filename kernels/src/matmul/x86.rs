@@ -1,6 +1,7 @@
 //! x86-64 matmul variants: AVX2+FMA (8 lanes, 4×3 tile) and AVX-512F (16 lanes, 6×4 tile).
 //! Same algorithm as the scalar reference, see `mod.rs`; bf16 widens by zero-extend + shift
-//! left 16, f16 by F16C `vcvtph2ps`.
+//! left 16, f16 by F16C `vcvtph2ps`, q8_0 by `vpmovsxbd` + `vcvtdq2ps` times the block scale
+//! (q8_0 tiles: AVX2 4×2 / 1×4, AVX-512 4×4 / 1×8, sized for the extra scale registers).
 
 use super::Variant;
 use crate::WType;
@@ -18,7 +19,7 @@ pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
 }
 
 mod avx2 {
-    use super::super::{simd_matmul, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use super::super::{simd_matmul, simd_matmul_q8, MatmulFn, WT_BF16, WT_F16, WT_F32};
     use crate::WType;
     use core::arch::x86_64::*;
 
@@ -29,11 +30,35 @@ mod avx2 {
     const NR: usize = 3;
     const NR1: usize = 8;
     const KC: usize = 512;
+    // q8_0: 8 accumulators + 2 scales + 2 W vectors + 1 x (m = 1: 4 + 4 + 4 + 1) of 16.
+    const MRQ: usize = 4;
+    const NRQ: usize = 2;
+    const NRQ1: usize = 4;
 
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
     fn zero() -> V {
         _mm256_setzero_ps()
+    }
+    /// 8 int8 weights widened to f32.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn loadq(p: *const u8) -> V {
+        unsafe { _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p as *const __m128i))) }
+    }
+    /// The f16 scale at `p` in every lane.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn loadd(p: *const u8) -> V {
+        unsafe {
+            let bits = u16::from_le(core::ptr::read_unaligned(p as *const u16));
+            _mm256_broadcastss_ps(_mm_cvtph_ps(_mm_cvtsi32_si128(bits as i32)))
+        }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn mul(a: V, b: V) -> V {
+        _mm256_mul_ps(a, b)
     }
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
@@ -81,18 +106,20 @@ mod avx2 {
     }
 
     simd_matmul!("avx2,fma,f16c");
+    simd_matmul_q8!("avx2,fma,f16c");
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
         match w {
             WType::F32 => driver::<WT_F32>,
             WType::F16 => driver::<WT_F16>,
             WType::BF16 => driver::<WT_BF16>,
+            WType::Q8_0 => driver_q8,
         }
     }
 }
 
 mod avx512 {
-    use super::super::{simd_matmul, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use super::super::{simd_matmul, simd_matmul_q8, MatmulFn, WT_BF16, WT_F16, WT_F32};
     use crate::WType;
     use core::arch::x86_64::*;
 
@@ -103,11 +130,35 @@ mod avx512 {
     const NR: usize = 4;
     const NR1: usize = 8;
     const KC: usize = 1024;
+    // q8_0: 16 accumulators + 4 scales + 4 W vectors + 1 x (m = 1: 8 + 8 + 8 + 1) of 32.
+    const MRQ: usize = 4;
+    const NRQ: usize = 4;
+    const NRQ1: usize = 8;
 
     #[target_feature(enable = "avx512f")]
     #[inline]
     fn zero() -> V {
         _mm512_setzero_ps()
+    }
+    /// 16 int8 weights widened to f32.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn loadq(p: *const u8) -> V {
+        unsafe { _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p as *const __m128i))) }
+    }
+    /// The f16 scale at `p` in every lane (`vcvtph2ps` zmm is AVX-512F; no F16C needed).
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn loadd(p: *const u8) -> V {
+        unsafe {
+            let bits = u16::from_le(core::ptr::read_unaligned(p as *const u16));
+            _mm512_cvtph_ps(_mm256_set1_epi16(bits as i16))
+        }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn mul(a: V, b: V) -> V {
+        _mm512_mul_ps(a, b)
     }
     #[target_feature(enable = "avx512f")]
     #[inline]
@@ -159,12 +210,14 @@ mod avx512 {
     }
 
     simd_matmul!("avx512f");
+    simd_matmul_q8!("avx512f");
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
         match w {
             WType::F32 => driver::<WT_F32>,
             WType::F16 => driver::<WT_F16>,
             WType::BF16 => driver::<WT_BF16>,
+            WType::Q8_0 => driver_q8,
         }
     }
 }

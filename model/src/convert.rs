@@ -1,0 +1,392 @@
+//! `ftact convert` and `ftact inspect` as library functions (the CLI in `src/` only adds the
+//! progress bar and printing): f32/f16/bf16 checkpoints → f16 or q8_0 models, streamed tensor by
+//! tensor, and a per-component summary of a model directory.
+//!
+//! What gets converted (the rule, quant/README.md): every tensor whose name ends in `.weight` and
+//! that has rank ≥ 2 — the Linear weights, the patch-embed conv (viewed as `[out, 3·2·14·14]`),
+//! the token embedding (gathered per row) and an unused `lm_head` — is written in the target
+//! format; everything else (norm weights, biases, `plan.spatial_tokens`,
+//! `action.model.x_pos_embed`) keeps its source bytes. The float64 reference generator applies
+//! the same rule (`tools/reference/gen_fixtures.py`, `quant_rule`).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use ftact_quant::{WType, BLOCK_Q8_0_BYTES, QK8_0};
+use serde_json::Value;
+
+use crate::config::{Config, QuantConfig};
+use crate::error::{ModelError, Result};
+use crate::st_write::{Decl, Writer};
+use crate::store::{self, StDType};
+
+/// A target format of `ftact convert --weights`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Target {
+    F16,
+    Q8_0,
+}
+
+impl Target {
+    pub fn parse(s: &str) -> Option<Target> {
+        match s {
+            "f16" => Some(Target::F16),
+            "q8_0" => Some(Target::Q8_0),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Target::F16 => "f16",
+            Target::Q8_0 => "q8_0",
+        }
+    }
+    pub fn wtype(self) -> WType {
+        match self {
+            Target::F16 => WType::F16,
+            Target::Q8_0 => WType::Q8_0,
+        }
+    }
+}
+
+/// The conversion rule: the format tensor `name` of `shape` is written in, or None to keep
+/// its source bytes.
+pub fn target_of(name: &str, shape: &[usize], t: Target) -> Option<WType> {
+    (name.ends_with(".weight") && shape.len() >= 2).then_some(t.wtype())
+}
+
+/// The (safetensors dtype, stored shape, bytes) of a tensor of logical `shape` in `w`.
+pub fn stored_layout(shape: &[usize], w: WType) -> (&'static str, Vec<usize>, usize) {
+    let rows = shape.first().copied().unwrap_or(1);
+    let cols: usize = shape.iter().skip(1).product();
+    match w {
+        WType::Q8_0 => {
+            let rb = cols.div_ceil(QK8_0) * BLOCK_Q8_0_BYTES;
+            ("U8", vec![rows, rb], rows * rb)
+        }
+        _ => (w.name(), shape.to_vec(), shape.iter().product::<usize>() * w.size()),
+    }
+}
+
+/// Bytes of a model of `c` converted to `t` from `src` weights, from the tensor manifest
+/// (what a file would hold, without writing it).
+pub fn manifest_bytes(c: &Config, src: WType, t: Option<Target>) -> usize {
+    crate::synth::manifest(c)
+        .iter()
+        .map(|e| {
+            let w = t.and_then(|t| target_of(&e.name, &e.shape, t)).unwrap_or(src);
+            stored_layout(&e.shape, w).2
+        })
+        .sum()
+}
+
+fn io(path: &Path, e: std::io::Error) -> ModelError {
+    ModelError::Io { path: path.to_path_buf(), what: e.to_string() }
+}
+
+/// One output tensor: where its values come from and how they are written.
+struct Plan {
+    name: String,
+    shape: Vec<usize>,
+    /// None: copy the source bytes
+    to: Option<WType>,
+}
+
+/// Converts the model in `src` to `t` in the new directory `out` (which must not exist or be
+/// empty). Reads sharded or single-file f32/f16/bf16 checkpoints; writes one
+/// `model.safetensors`, `config.json` (copied) and `ftact.json` with a `quant` section.
+/// Everything is written to `OUT.partial/` and renamed when complete and re-opened
+/// successfully, so a failure leaves nothing under `out`. `progress(done, total)` counts
+/// source bytes. Returns a summary.
+pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize, usize)) -> Result<String> {
+    let t0 = std::time::Instant::now();
+    let cfg_text = std::fs::read_to_string(src.join("config.json")).map_err(|e| io(&src.join("config.json"), e))?;
+    let ft_text = std::fs::read_to_string(src.join("ftact.json")).map_err(|e| io(&src.join("ftact.json"), e))?;
+    let cfg = Config::parse(&cfg_text, &ft_text)?;
+    if let Some(q) = &cfg.ftact.quant {
+        return Err(ModelError::Unsupported {
+            what: format!(
+                "{} is already converted (ftact.json quant.format = `{}`); re-quantizing would compound the rounding error — convert from the original f32/f16/bf16 checkpoint",
+                src.display(),
+                q.format
+            ),
+        });
+    }
+    if out.exists() {
+        let empty = out.is_dir() && std::fs::read_dir(out).map_err(|e| io(out, e))?.next().is_none();
+        if !empty {
+            return Err(ModelError::Io { path: out.to_path_buf(), what: "already exists (the output directory must be new or empty)".into() });
+        }
+    }
+    let st = store::open_dir(src)?;
+    let mut plans = Vec::new();
+    let mut src_bytes: BTreeMap<&'static str, usize> = BTreeMap::new();
+    let mut total = 0usize;
+    for name in st.names_in_file_order() {
+        let Some(info) = st.info(name) else { continue };
+        let to = match info.dtype {
+            StDType::W(w) => {
+                *src_bytes.entry(w.name()).or_default() += info.nbytes();
+                target_of(name, &info.shape, t)
+            }
+            _ => None,
+        };
+        total += info.nbytes();
+        plans.push(Plan { name: info.file_name.clone(), shape: info.shape.clone(), to });
+    }
+    let source_dtype = src_bytes.iter().max_by_key(|(_, b)| **b).map(|(n, _)| n.to_string());
+
+    let mut tmp = out.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+    let r = (|| -> Result<String> {
+        let mut tensors = BTreeMap::new();
+        let mut decls = Vec::with_capacity(plans.len());
+        for p in &plans {
+            let info = st.info(&store::canonical(&p.name)).ok_or_else(|| ModelError::MissingTensor { name: p.name.clone() })?;
+            match p.to {
+                Some(w) => {
+                    let (dt, shape, _) = stored_layout(&p.shape, w);
+                    if w == WType::Q8_0 {
+                        tensors.insert(p.name.clone(), p.shape.clone());
+                    }
+                    decls.push(Decl { name: p.name.clone(), dtype: dt, shape, elem: if w == WType::Q8_0 { 1 } else { w.size() } });
+                }
+                None => {
+                    let elem = info.nbytes() / info.shape.iter().product::<usize>().max(1);
+                    decls.push(Decl { name: p.name.clone(), dtype: leak_dtype(&info.dtype_name), shape: p.shape.clone(), elem });
+                }
+            }
+        }
+        let mut w = Writer::create(&tmp.join("model.safetensors"), decls)?;
+        let mut done = 0usize;
+        let mut row = Vec::new(); // f32 [cols]: one source row widened
+        let mut enc = Vec::new(); // u8: that row in the target format
+        for p in &plans {
+            let info = st.info(&store::canonical(&p.name)).ok_or_else(|| ModelError::MissingTensor { name: p.name.clone() })?;
+            let bytes = st.bytes(info);
+            match (p.to, info.dtype) {
+                (Some(to), StDType::W(from)) => {
+                    let rows = p.shape[0];
+                    let cols: usize = p.shape[1..].iter().product();
+                    let rb_in = from.row_bytes(cols);
+                    row.resize(cols, 0.0);
+                    enc.resize(to.row_bytes(cols), 0);
+                    for r in 0..rows {
+                        from.decode_into(&bytes[r * rb_in..(r + 1) * rb_in], 0, &mut row);
+                        if let Some(i) = row.iter().position(|v| !v.is_finite() || (to == WType::F16 && v.abs() > 65504.0)) {
+                            return Err(ModelError::Numeric {
+                                what: format!(
+                                    "tensor `{}` row {r} column {i} is {}: {} weights must be finite{}",
+                                    p.name,
+                                    row[i],
+                                    t.name(),
+                                    if to == WType::F16 { " and within ±65504" } else { "" }
+                                ),
+                            });
+                        }
+                        to.encode_row(&row, &mut enc);
+                        w.write(&enc)?;
+                        done += rb_in;
+                        // every 256 rows: a progress bar can move inside one big tensor cheaply
+                        if r % 256 == 255 {
+                            progress(done, total);
+                        }
+                    }
+                }
+                _ => {
+                    w.write(bytes)?;
+                    done += bytes.len();
+                }
+            }
+            progress(done, total);
+        }
+        w.finish()?;
+        std::fs::write(tmp.join("config.json"), &cfg_text).map_err(|e| io(&tmp, e))?;
+        let mut ft: Value = serde_json::from_str(&ft_text).map_err(|e| ModelError::Io { path: src.join("ftact.json"), what: e.to_string() })?;
+        let q = QuantConfig { format: t.name().into(), source_dtype: source_dtype.clone(), tensors };
+        if let Some(o) = ft.as_object_mut() {
+            let mut qj = serde_json::Map::new();
+            qj.insert("format".into(), Value::from(q.format.clone()));
+            if let Some(s) = &q.source_dtype {
+                qj.insert("source_dtype".into(), Value::from(s.clone()));
+            }
+            if t == Target::Q8_0 {
+                qj.insert("tensors".into(), serde_json::to_value(&q.tensors).unwrap_or(Value::Null));
+            }
+            o.insert("quant".into(), Value::Object(qj));
+        }
+        let text = serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n";
+        std::fs::write(tmp.join("ftact.json"), text).map_err(|e| io(&tmp, e))?;
+        // The result must open and bind every weight before it gets the final name.
+        let md = crate::ModelDir::open(&tmp)?;
+        md.model()?;
+        let out_bytes = md.store.mapped_bytes();
+        Ok(format!(
+            "converted {} -> {} ({}): {} tensors, {} in {}; {:.1} MB -> {:.1} MB ({:.1}%) in {:.1} s",
+            src.display(),
+            out.display(),
+            t.name(),
+            plans.len(),
+            plans.iter().filter(|p| p.to.is_some()).count(),
+            t.name(),
+            total as f64 / 1e6,
+            out_bytes as f64 / 1e6,
+            100.0 * out_bytes as f64 / total.max(1) as f64,
+            t0.elapsed().as_secs_f64()
+        ))
+    })();
+    match r {
+        Ok(s) => {
+            if out.exists() {
+                std::fs::remove_dir(out).map_err(|e| io(out, e))?;
+            }
+            std::fs::rename(&tmp, out).map_err(|e| {
+                let _ = std::fs::remove_dir_all(&tmp);
+                io(out, e)
+            })?;
+            Ok(s)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// `Decl::dtype` is `&'static str`; source dtypes are a closed set, anything else stays "U8".
+fn leak_dtype(s: &str) -> &'static str {
+    match s {
+        "F32" => "F32",
+        "F16" => "F16",
+        "BF16" => "BF16",
+        "F64" => "F64",
+        "I64" => "I64",
+        "I32" => "I32",
+        "U8" => "U8",
+        _ => "U8",
+    }
+}
+
+/// Writes a random model of `c` straight in format `t` (no f32 intermediate: the 3b preset is
+/// 19.8 GB in f32): the same tensors as `synth::write_weights` with the same distributions,
+/// matrices encoded as `convert` would, plus the JSON files. For benchmarks and size tests.
+pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, seed: u64, t: Target, mut progress: impl FnMut(usize, usize)) -> Result<()> {
+    use crate::synth::{manifest, Init};
+    let entries = manifest(c);
+    let mut tensors = BTreeMap::new();
+    let decls: Vec<Decl> = entries
+        .iter()
+        .map(|e| {
+            let w = target_of(&e.name, &e.shape, t).unwrap_or(WType::F32);
+            if w == WType::Q8_0 {
+                tensors.insert(e.name.clone(), e.shape.clone());
+            }
+            let (dt, shape, _) = stored_layout(&e.shape, w);
+            Decl { name: e.name.clone(), dtype: dt, shape, elem: if w == WType::Q8_0 { 1 } else { w.size() } }
+        })
+        .collect();
+    let total: usize = decls.iter().map(Decl::bytes).sum();
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    let mut w = Writer::create(&dir.join("model.safetensors"), decls)?;
+    let mut rng = crate::rng::Xoshiro256::seeded(seed);
+    let (mut row, mut enc) = (Vec::new(), Vec::new());
+    let mut done = 0;
+    for e in &entries {
+        let wt = target_of(&e.name, &e.shape, t).unwrap_or(WType::F32);
+        let rows = e.shape.first().copied().unwrap_or(1);
+        let cols: usize = if e.shape.len() >= 2 { e.shape[1..].iter().product() } else { 1 };
+        let (rows, cols) = if e.shape.len() >= 2 { (rows, cols) } else { (1, e.shape.iter().product()) };
+        let (base, std) = match e.init {
+            Init::Norm => (1.0, 0.1),
+            Init::Small => (0.0, 0.02),
+            Init::Fan(f) => (0.0, 1.0 / (f as f64).sqrt()),
+            Init::Unit => (0.0, 1.0),
+        };
+        let a = 3f64.sqrt() * std;
+        row.resize(cols, 0.0f32);
+        enc.resize(wt.row_bytes(cols), 0u8);
+        for _ in 0..rows {
+            for v in row.iter_mut() {
+                *v = (base + a * (2.0 * rng.uniform() - 1.0)) as f32;
+            }
+            wt.encode_row(&row, &mut enc);
+            w.write(&enc)?;
+            done += enc.len();
+        }
+        progress(done, total);
+    }
+    w.finish()?;
+    let mut ft: Value = serde_json::from_str(ft_json).map_err(|e| ModelError::Io { path: dir.join("ftact.json"), what: e.to_string() })?;
+    if let Some(o) = ft.as_object_mut() {
+        let mut qj = serde_json::Map::new();
+        qj.insert("format".into(), Value::from(t.name()));
+        qj.insert("source_dtype".into(), Value::from("F32"));
+        if t == Target::Q8_0 {
+            qj.insert("tensors".into(), serde_json::to_value(&tensors).unwrap_or(Value::Null));
+        }
+        o.insert("quant".into(), Value::Object(qj));
+    }
+    std::fs::write(dir.join("config.json"), cfg_json).map_err(|e| io(dir, e))?;
+    std::fs::write(dir.join("ftact.json"), serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n").map_err(|e| io(dir, e))
+}
+
+/// `ftact inspect DIR`: every tensor (name, format, logical shape, bytes) and, per component
+/// (vision `visual.*`, text `model.*`, plan `plan.*`, action `action.*`), the parameters and
+/// bytes by format.
+pub fn inspect(dir: &Path) -> Result<String> {
+    let md = crate::ModelDir::open(dir)?;
+    let st = &md.store;
+    let mut s = String::new();
+    let q = md.config.ftact.quant.as_ref();
+    s += &format!(
+        "{}: quant {}{}\n",
+        dir.display(),
+        q.map_or("none (source weights)", |q| q.format.as_str()),
+        q.and_then(|q| q.source_dtype.as_ref()).map_or(String::new(), |d| format!(" (from {d})"))
+    );
+    s += &format!("{:<64} {:>5} {:>22} {:>14}\n", "tensor", "fmt", "shape", "bytes");
+    // component -> format -> (tensors, params, bytes)
+    let mut comp: BTreeMap<&'static str, BTreeMap<String, (usize, usize, usize)>> = BTreeMap::new();
+    let names = st.names_in_file_order();
+    for name in &names {
+        let Some(t) = st.info(name) else { continue };
+        s += &format!("{:<64} {:>5} {:>22} {:>14}\n", name, t.dtype_name, format!("{:?}", t.shape), t.nbytes());
+        let c = component(name);
+        let e = comp.entry(c).or_default().entry(t.dtype_name.clone()).or_default();
+        e.0 += 1;
+        e.1 += t.elements();
+        e.2 += t.nbytes();
+    }
+    s += "\ncomponent  format  tensors        params            bytes\n";
+    let (mut tp, mut tb) = (0usize, 0usize);
+    for (c, fm) in &comp {
+        let (mut cp, mut cb) = (0usize, 0usize);
+        for (f, (n, p, b)) in fm {
+            s += &format!("{c:<10} {f:<6} {n:>8} {p:>13} {b:>16}\n");
+            cp += p;
+            cb += b;
+        }
+        s += &format!("{c:<10} {:<6} {:>8} {cp:>13} {cb:>16}  ({:.3} GB, {:.2} bytes/param)\n", "total", "", cb as f64 / 1e9, cb as f64 / cp.max(1) as f64);
+        tp += cp;
+        tb += cb;
+    }
+    s += &format!("all        {:<6} {:>8} {tp:>13} {tb:>16}  ({:.3} GB, {:.2} bytes/param)\n", "", names.len(), tb as f64 / 1e9, tb as f64 / tp.max(1) as f64);
+    Ok(s)
+}
+
+fn component(name: &str) -> &'static str {
+    if name.starts_with("visual.") {
+        "vision"
+    } else if name.starts_with("model.") {
+        "text"
+    } else if name.starts_with("plan.") {
+        "plan"
+    } else if name.starts_with("action.") {
+        "action"
+    } else {
+        "other"
+    }
+}
