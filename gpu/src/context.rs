@@ -1,0 +1,494 @@
+//! Device/context creation, buffers, readback and submission.
+
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::{Arc, Mutex};
+
+use crate::block_on::block_on;
+use crate::error::GpuError;
+use crate::ops::Op;
+use crate::pipelines::PipelineCache;
+use crate::WFormat;
+
+/// What the adapter is and offers (printed by the tests and the benchmark).
+#[derive(Clone, Debug)]
+pub struct AdapterReport {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    /// Features::SHADER_F16 (native f16 arithmetic; the kernels decode f16 with
+    /// unpack2x16float and accumulate in f32 either way).
+    pub shader_f16: bool,
+    /// Features::SUBGROUP: the subgroup matvec is compiled and used.
+    pub subgroup: bool,
+    pub subgroup_min_size: u32,
+    pub subgroup_max_size: u32,
+    pub max_storage_buffer_binding_size: u64,
+    pub max_buffer_size: u64,
+    pub max_compute_workgroup_storage_size: u32,
+    /// Number of compute pipelines compiled at creation.
+    pub pipelines: usize,
+}
+
+impl std::fmt::Display for AdapterReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} ({}, {}, driver {}) SHADER_F16={} SUBGROUP={} (sizes {}..{}) max_storage_binding={} MiB max_buffer={} MiB, {} pipelines",
+            self.name,
+            self.backend,
+            self.device_type,
+            self.driver,
+            self.shader_f16,
+            self.subgroup,
+            self.subgroup_min_size,
+            self.subgroup_max_size,
+            self.max_storage_buffer_binding_size >> 20,
+            self.max_buffer_size >> 20,
+            self.pipelines
+        )
+    }
+}
+
+/// An f32 (or i32) device buffer of `len` 4-byte elements: activations, KV caches, positions.
+#[derive(Clone, Debug)]
+pub struct GpuBuffer {
+    pub(crate) buf: wgpu::Buffer,
+    pub(crate) len: usize,
+}
+
+impl GpuBuffer {
+    /// Length in 4-byte elements.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// A weight matrix [rows, cols] (or vector: rows = 1) uploaded once, in its storage format.
+#[derive(Clone, Debug)]
+pub struct GpuWeight {
+    pub(crate) buf: wgpu::Buffer,
+    pub format: WFormat,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+/// A staging buffer planned at setup for reading one device buffer back.
+#[derive(Debug)]
+pub struct Readback {
+    pub(crate) src: wgpu::Buffer,
+    pub(crate) staging: wgpu::Buffer,
+    pub(crate) len: usize,
+    /// 0 = pending, 1 = mapped, 2 = failed; written by the map callback.
+    pub(crate) state: Arc<AtomicU8>,
+}
+
+impl Readback {
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// The wgpu instance/adapter/device/queue plus every compute pipeline.
+pub struct GpuContext {
+    pub(crate) device: wgpu::Device,
+    pub(crate) queue: wgpu::Queue,
+    pub(crate) pipelines: PipelineCache,
+    pub(crate) limits: wgpu::Limits,
+    report: AdapterReport,
+    /// First error the device reported outside an error scope (checked after each run).
+    uncaptured: Arc<Mutex<Option<String>>>,
+}
+
+impl GpuContext {
+    /// Opens the best adapter of any native backend (Vulkan, Metal, DX12, GL; `WGPU_BACKEND`
+    /// and the other wgpu environment variables apply), requests a device with every limit the
+    /// adapter offers and the features SUBGROUP / SHADER_F16 where present, and compiles all
+    /// pipelines. [`GpuError::NoAdapter`] when there is no adapter at all.
+    pub fn new() -> Result<GpuContext, GpuError> {
+        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let backends = format!("{:?}", desc.backends);
+        let instance = wgpu::Instance::new(desc);
+        let adapter = block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| GpuError::NoAdapter {
+            backends,
+            detail: e.to_string(),
+        })?;
+        let info = adapter.get_info();
+        let af = adapter.features();
+        let wanted = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
+        let features = af & wanted;
+        let limits = adapter.limits();
+        let (device, queue) = block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ftact"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| GpuError::RequestDevice {
+            requested: format!("features {features:?}, the adapter's limits"),
+            detail: e.to_string(),
+        })?;
+        let uncaptured: Arc<Mutex<Option<String>>> = Arc::new(Mutex::new(None));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            let mut g = sink.lock().unwrap_or_else(|p| p.into_inner());
+            if g.is_none() {
+                *g = Some(e.to_string());
+            }
+        }));
+        let subgroup = features.contains(wgpu::Features::SUBGROUP);
+        let pipelines = PipelineCache::build(&device, subgroup)?;
+        let report = AdapterReport {
+            name: info.name.clone(),
+            backend: format!("{:?}", info.backend),
+            device_type: format!("{:?}", info.device_type),
+            driver: format!("{} {}", info.driver, info.driver_info),
+            shader_f16: features.contains(wgpu::Features::SHADER_F16),
+            subgroup,
+            subgroup_min_size: info.subgroup_min_size,
+            subgroup_max_size: info.subgroup_max_size,
+            max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
+            max_buffer_size: limits.max_buffer_size,
+            max_compute_workgroup_storage_size: limits.max_compute_workgroup_storage_size,
+            pipelines: pipelines.len(),
+        };
+        Ok(GpuContext {
+            device,
+            queue,
+            pipelines,
+            limits,
+            report,
+            uncaptured,
+        })
+    }
+
+    pub fn report(&self) -> &AdapterReport {
+        &self.report
+    }
+
+    pub fn has_subgroup(&self) -> bool {
+        self.report.subgroup
+    }
+
+    fn check_size(&self, what: &str, bytes: u64) -> Result<(), GpuError> {
+        let limit = self
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size);
+        if bytes > limit {
+            return Err(GpuError::TooLarge {
+                what: what.to_string(),
+                bytes,
+                limit,
+            });
+        }
+        Ok(())
+    }
+
+    fn storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer, GpuError> {
+        // +4 bytes of slack (the q8_0 decoder reads one word past a block), rounded to 16.
+        let size = (bytes + 4).div_ceil(16) * 16;
+        self.check_size(label, size)?;
+        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        }))
+    }
+
+    /// Writes `bytes` at byte 0 of `buf`, the last partial word zero-padded.
+    fn write_bytes(&self, buf: &wgpu::Buffer, bytes: &[u8]) {
+        let whole = bytes.len() / 4 * 4;
+        if whole > 0 {
+            self.queue.write_buffer(buf, 0, &bytes[..whole]);
+        }
+        if whole < bytes.len() {
+            let mut tail = [0u8; 4];
+            tail[..bytes.len() - whole].copy_from_slice(&bytes[whole..]);
+            self.queue.write_buffer(buf, whole as u64, &tail);
+        }
+    }
+
+    /// A zero-filled buffer of `len` f32 (or i32) elements (setup only).
+    pub fn tensor(&self, label: &str, len: usize) -> Result<GpuBuffer, GpuError> {
+        Ok(GpuBuffer {
+            buf: self.storage(label, len as u64 * 4)?,
+            len,
+        })
+    }
+
+    /// A buffer holding `data` (setup only).
+    pub fn tensor_from(&self, label: &str, data: &[f32]) -> Result<GpuBuffer, GpuError> {
+        let t = self.tensor(label, data.len())?;
+        self.write(&t, data)?;
+        Ok(t)
+    }
+
+    /// Uploads weights once: `bytes` are the raw little-endian bytes of a row-major
+    /// [rows, cols] matrix in `format` (any alignment; padded to whole words on the device).
+    pub fn upload_weight(
+        &self,
+        label: &str,
+        bytes: &[u8],
+        format: WFormat,
+        rows: usize,
+        cols: usize,
+    ) -> Result<GpuWeight, GpuError> {
+        let expected = format
+            .matrix_bytes(rows, cols)
+            .ok_or_else(|| GpuError::Shape {
+                op: "upload_weight",
+                what: format!("{label} size"),
+                expected: "< 2^64 bytes".into(),
+                found: format!("[{rows}, {cols}]"),
+            })?;
+        if bytes.len() != expected {
+            return Err(GpuError::Shape {
+                op: "upload_weight",
+                what: format!("{label} bytes ({format} [{rows}, {cols}])"),
+                expected: expected.to_string(),
+                found: bytes.len().to_string(),
+            });
+        }
+        let buf = self.storage(label, bytes.len() as u64)?;
+        self.write_bytes(&buf, bytes);
+        Ok(GpuWeight {
+            buf,
+            format,
+            rows,
+            cols,
+        })
+    }
+
+    /// Uploads a weight vector (norm weight, bias) of `len` elements.
+    pub fn upload_vector(
+        &self,
+        label: &str,
+        bytes: &[u8],
+        format: WFormat,
+        len: usize,
+    ) -> Result<GpuWeight, GpuError> {
+        if format == WFormat::Q8_0 {
+            return Err(GpuError::Shape {
+                op: "upload_vector",
+                what: label.into(),
+                expected: "F32, F16 or BF16".into(),
+                found: "Q8_0".into(),
+            });
+        }
+        self.upload_weight(label, bytes, format, 1, len)
+    }
+
+    /// Writes the first `data.len()` elements of `t` (a step's inputs). Queued: takes effect
+    /// before the next submitted run.
+    pub fn write(&self, t: &GpuBuffer, data: &[f32]) -> Result<(), GpuError> {
+        self.write_words(t, bytemuck::cast_slice(data), "write")
+    }
+
+    /// [`GpuContext::write`] for i32 data (M-RoPE positions).
+    pub fn write_i32(&self, t: &GpuBuffer, data: &[i32]) -> Result<(), GpuError> {
+        self.write_words(t, bytemuck::cast_slice(data), "write_i32")
+    }
+
+    fn write_words(&self, t: &GpuBuffer, bytes: &[u8], op: &'static str) -> Result<(), GpuError> {
+        if bytes.len() / 4 > t.len {
+            return Err(GpuError::Shape {
+                op,
+                what: "elements".into(),
+                expected: format!("<= {}", t.len),
+                found: (bytes.len() / 4).to_string(),
+            });
+        }
+        if !bytes.is_empty() {
+            self.queue.write_buffer(&t.buf, 0, bytes);
+        }
+        Ok(())
+    }
+
+    /// Plans the readback of `t`'s first `len` elements (setup only).
+    pub fn readback(&self, t: &GpuBuffer, len: usize) -> Result<Readback, GpuError> {
+        if len > t.len {
+            return Err(GpuError::Shape {
+                op: "readback",
+                what: "elements".into(),
+                expected: format!("<= {}", t.len),
+                found: len.to_string(),
+            });
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: (len.max(1) as u64 * 4).div_ceil(16) * 16,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Ok(Readback {
+            src: t.buf.clone(),
+            staging,
+            len,
+            state: Arc::new(AtomicU8::new(0)),
+        })
+    }
+
+    /// Records `ops` in order into one compute pass and submits once (no wait).
+    pub fn run(&self, ops: &[&Op]) -> Result<(), GpuError> {
+        self.run_and_read(ops, &mut [])
+    }
+
+    /// [`GpuContext::run`], then copies each readback's source to its staging buffer in the
+    /// same submission, waits, and copies the values into the caller's slices
+    /// (`out.len()` ≤ the readback's length).
+    pub fn run_and_read(
+        &self,
+        ops: &[&Op],
+        reads: &mut [(&Readback, &mut [f32])],
+    ) -> Result<(), GpuError> {
+        for (rb, out) in reads.iter() {
+            if out.len() > rb.len {
+                return Err(GpuError::Shape {
+                    op: "run_and_read",
+                    what: "output slice".into(),
+                    expected: format!("<= {}", rb.len),
+                    found: out.len().to_string(),
+                });
+            }
+        }
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("step"),
+            });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("step"),
+                timestamp_writes: None,
+            });
+            for op in ops {
+                op.record(&mut pass);
+            }
+        }
+        for (rb, out) in reads.iter() {
+            if !out.is_empty() {
+                enc.copy_buffer_to_buffer(
+                    &rb.src,
+                    0,
+                    &rb.staging,
+                    0,
+                    (out.len() as u64 * 4).div_ceil(4) * 4,
+                );
+            }
+        }
+        self.queue.submit(Some(enc.finish()));
+        if reads.is_empty() {
+            return self.take_error("run");
+        }
+        for (rb, out) in reads.iter() {
+            if out.is_empty() {
+                continue;
+            }
+            rb.state.store(0, Ordering::Release);
+            let st = rb.state.clone();
+            rb.staging
+                .map_async(wgpu::MapMode::Read, ..(out.len() as u64 * 4), move |r| {
+                    st.store(if r.is_ok() { 1 } else { 2 }, Ordering::Release)
+                });
+        }
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError::Device {
+                during: "run_and_read (poll)",
+                message: e.to_string(),
+            })?;
+        self.take_error("run_and_read")?;
+        for (rb, out) in reads.iter_mut() {
+            if out.is_empty() {
+                continue;
+            }
+            // When several threads share the device, another thread's poll may be the one
+            // running our map callback; wait for it (bounded) instead of failing.
+            let t0 = std::time::Instant::now();
+            while rb.state.load(Ordering::Acquire) == 0
+                && t0.elapsed() < std::time::Duration::from_secs(30)
+            {
+                std::thread::yield_now();
+                let _ = self.device.poll(wgpu::PollType::Poll);
+            }
+            if rb.state.load(Ordering::Acquire) != 1 {
+                return Err(GpuError::Map {
+                    message: "staging buffer was not mapped after the wait".into(),
+                });
+            }
+            {
+                let view = rb
+                    .staging
+                    .get_mapped_range(..(out.len() as u64 * 4))
+                    .map_err(|e| GpuError::Map {
+                        message: e.to_string(),
+                    })?;
+                out.copy_from_slice(bytemuck::cast_slice(&view[..out.len() * 4]));
+            }
+            rb.staging.unmap();
+        }
+        Ok(())
+    }
+
+    /// Waits until all submitted work has finished (benchmarks).
+    pub fn wait(&self) -> Result<(), GpuError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError::Device {
+                during: "wait",
+                message: e.to_string(),
+            })?;
+        self.take_error("wait")
+    }
+
+    /// Convenience for tests and tools (allocates a staging buffer; not for a step).
+    pub fn read(&self, t: &GpuBuffer) -> Result<Vec<f32>, GpuError> {
+        let rb = self.readback(t, t.len)?;
+        let mut out = vec![0.0f32; t.len];
+        self.run_and_read(&[], &mut [(&rb, &mut out)])?;
+        Ok(out)
+    }
+
+    fn take_error(&self, during: &'static str) -> Result<(), GpuError> {
+        let mut g = self.uncaptured.lock().unwrap_or_else(|p| p.into_inner());
+        match g.take() {
+            Some(message) => Err(GpuError::Device { during, message }),
+            None => Ok(()),
+        }
+    }
+
+    /// Runs `f` (which creates wgpu objects) inside a validation error scope.
+    pub(crate) fn scoped<T>(
+        &self,
+        during: &'static str,
+        f: impl FnOnce() -> T,
+    ) -> Result<T, GpuError> {
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let v = f();
+        match block_on(scope.pop()) {
+            Some(e) => Err(GpuError::Device {
+                during,
+                message: e.to_string(),
+            }),
+            None => Ok(v),
+        }
+    }
+}

@@ -1,0 +1,806 @@
+//! Planned ops: each owns its pipeline, bind group and uniform parameter block, created once
+//! by a `GpuContext::*_op` constructor after checking every extent against the buffers.
+
+use crate::context::{GpuBuffer, GpuContext, GpuWeight};
+use crate::error::GpuError;
+use crate::pipelines::{signature, Kernel, PipelineKey};
+use crate::WFormat;
+
+/// Unary activations (in place).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Act {
+    Silu,
+    Sigmoid,
+    Relu,
+    /// GELU, exact (erf) form.
+    GeluErf,
+    /// GELU, tanh approximation.
+    GeluTanh,
+}
+
+impl Act {
+    pub const ALL: [Act; 5] = [
+        Act::Silu,
+        Act::Sigmoid,
+        Act::Relu,
+        Act::GeluErf,
+        Act::GeluTanh,
+    ];
+    pub(crate) fn entry(self) -> &'static str {
+        match self {
+            Act::Silu => "silu",
+            Act::Sigmoid => "sigmoid",
+            Act::Relu => "relu",
+            Act::GeluErf => "gelu_erf",
+            Act::GeluTanh => "gelu_tanh",
+        }
+    }
+}
+
+/// Which matmul kernel an op uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MatmulKernel {
+    /// Matvec (subgroup where available) for m ≤ 8, tiled above.
+    Auto,
+    Tiled,
+    MatvecWorkgroup,
+    MatvecSubgroup,
+}
+
+/// Shape of a causal attention over one layer's KV cache.
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionShape {
+    /// Query rows (tokens) of the step.
+    pub m: usize,
+    pub n_heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    /// Cache capacity (positions) of k_cache / v_cache [kv_heads, cap, head_dim].
+    pub cap: usize,
+}
+
+/// Operands of a non-causal attention (element offsets and row strides in floats, so q, k, v
+/// may be column blocks of one fused qkv buffer, like `ops::attention_full`).
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionFull<'a> {
+    pub q: &'a GpuBuffer,
+    pub q_off: usize,
+    pub q_stride: usize,
+    pub m: usize,
+    pub k: &'a GpuBuffer,
+    pub k_off: usize,
+    pub v: &'a GpuBuffer,
+    pub v_off: usize,
+    pub kv_stride: usize,
+    pub n: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+}
+
+/// A cos/sin table for RoPE: [npos, half, 2] f32, built on the CPU at setup exactly as
+/// `ops::mrope` computes its angles (f64 product, rounded to f32).
+#[derive(Clone, Debug)]
+pub struct RopeTable {
+    pub(crate) buf: GpuBuffer,
+    pub half: usize,
+    pub npos: usize,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct StartSlot {
+    word: u64,
+    max_start: usize,
+}
+
+/// One planned dispatch. Created only by `GpuContext::*_op` (setup); recorded by
+/// [`GpuContext::run`] without creating anything.
+#[derive(Debug)]
+pub struct Op {
+    kernel: Kernel,
+    pipeline: wgpu::ComputePipeline,
+    bind_group: wgpu::BindGroup,
+    params: wgpu::Buffer,
+    queue: wgpu::Queue,
+    groups: [u32; 3],
+    start: Option<StartSlot>,
+}
+
+impl Op {
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Workgroups dispatched.
+    pub fn groups(&self) -> [u32; 3] {
+        self.groups
+    }
+
+    /// Sets the sequence position of the first query row (attention over the KV cache) or of
+    /// the first appended row (KV append) for the next run — the one parameter that changes
+    /// from step to step. Checked against the cache capacity.
+    pub fn set_start(&self, start: usize) -> Result<(), GpuError> {
+        let slot = self.start.ok_or(GpuError::Shape {
+            op: "set_start",
+            what: format!("{:?}", self.kernel),
+            expected: "an attention or KV-append op".into(),
+            found: "an op without a start position".into(),
+        })?;
+        if start > slot.max_start {
+            return Err(GpuError::Shape {
+                op: "set_start",
+                what: "start + rows".into(),
+                expected: format!("start <= {}", slot.max_start),
+                found: start.to_string(),
+            });
+        }
+        self.queue
+            .write_buffer(&self.params, slot.word * 4, &(start as u32).to_le_bytes());
+        Ok(())
+    }
+
+    pub(crate) fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind_group, &[]);
+        pass.dispatch_workgroups(self.groups[0], self.groups[1], self.groups[2]);
+    }
+}
+
+fn need(op: &'static str, what: &str, have: usize, want: usize) -> Result<(), GpuError> {
+    if have < want {
+        return Err(GpuError::Shape {
+            op,
+            what: what.to_string(),
+            expected: format!(">= {want} elements"),
+            found: have.to_string(),
+        });
+    }
+    Ok(())
+}
+
+fn fits_u32(op: &'static str, what: &str, v: usize) -> Result<u32, GpuError> {
+    u32::try_from(v).map_err(|_| GpuError::Shape {
+        op,
+        what: what.to_string(),
+        expected: "< 2^32".into(),
+        found: v.to_string(),
+    })
+}
+
+fn distinct(op: &'static str, a: &GpuBuffer, b: &GpuBuffer, what: &str) -> Result<(), GpuError> {
+    if a.buf == b.buf {
+        return Err(GpuError::Shape {
+            op,
+            what: what.to_string(),
+            expected: "distinct buffers".into(),
+            found: "the same buffer".into(),
+        });
+    }
+    Ok(())
+}
+
+fn vector(op: &'static str, w: &GpuWeight) -> Result<usize, GpuError> {
+    if w.rows != 1 || w.format == WFormat::Q8_0 {
+        return Err(GpuError::Shape {
+            op,
+            what: "weight vector".into(),
+            expected: "an F32/F16/BF16 vector (rows = 1)".into(),
+            found: format!("{} [{}, {}]", w.format, w.rows, w.cols),
+        });
+    }
+    Ok(w.cols)
+}
+
+impl GpuContext {
+    fn groups_linear(&self, op: &'static str, g: usize) -> Result<[u32; 3], GpuError> {
+        let maxd = self.limits.max_compute_workgroups_per_dimension as usize;
+        let x = g.clamp(1, maxd);
+        let y = g.div_ceil(maxd).max(1);
+        if y > maxd {
+            return Err(GpuError::Shape {
+                op,
+                what: "workgroups".into(),
+                expected: format!("<= {}", maxd * maxd),
+                found: g.to_string(),
+            });
+        }
+        Ok([x as u32, y as u32, 1])
+    }
+
+    fn plan(
+        &self,
+        key: PipelineKey,
+        params: &[u32],
+        bindings: &[&wgpu::Buffer],
+        groups: [u32; 3],
+        start: Option<StartSlot>,
+    ) -> Result<Op, GpuError> {
+        let cached = self.pipelines.get(&key)?;
+        let sig = signature(key.kernel);
+        debug_assert_eq!(sig.len(), bindings.len() + 1);
+        let mut words = params.to_vec();
+        words.resize(params.len().div_ceil(4).max(1) * 4, 0);
+        let (pbuf, bg) = self.scoped("op planning", || {
+            let pbuf = self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("params"),
+                size: words.len() as u64 * 4,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            self.queue
+                .write_buffer(&pbuf, 0, bytemuck::cast_slice(&words));
+            let mut entries = vec![wgpu::BindGroupEntry {
+                binding: 0,
+                resource: pbuf.as_entire_binding(),
+            }];
+            for (&(binding, _), b) in sig[1..].iter().zip(bindings) {
+                entries.push(wgpu::BindGroupEntry {
+                    binding,
+                    resource: b.as_entire_binding(),
+                });
+            }
+            let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: None,
+                layout: &cached.layout,
+                entries: &entries,
+            });
+            (pbuf, bg)
+        })?;
+        Ok(Op {
+            kernel: key.kernel,
+            pipeline: cached.pipeline.clone(),
+            bind_group: bg,
+            params: pbuf,
+            queue: self.queue.clone(),
+            groups,
+            start,
+        })
+    }
+
+    /// y[m, n] = x[m, k] · Wᵀ (W = `w` [n, k]); y fully overwritten. Matvec for m ≤ 8, tiled
+    /// above.
+    pub fn matmul_op(
+        &self,
+        w: &GpuWeight,
+        x: &GpuBuffer,
+        y: &GpuBuffer,
+        m: usize,
+    ) -> Result<Op, GpuError> {
+        self.matmul_op_with(MatmulKernel::Auto, w, x, y, m)
+    }
+
+    /// [`GpuContext::matmul_op`] with an explicit kernel (tests, benchmarks).
+    pub fn matmul_op_with(
+        &self,
+        kernel: MatmulKernel,
+        w: &GpuWeight,
+        x: &GpuBuffer,
+        y: &GpuBuffer,
+        m: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "matmul";
+        let (n, k) = (w.rows, w.cols);
+        need(OP, "x [m, k]", x.len, m * k)?;
+        need(OP, "y [m, n]", y.len, m * n)?;
+        distinct(OP, x, y, "x and y")?;
+        let (m32, n32, k32) = (
+            fits_u32(OP, "m", m)?,
+            fits_u32(OP, "n", n)?,
+            fits_u32(OP, "k", k)?,
+        );
+        fits_u32(OP, "m * k", m * k)?;
+        fits_u32(OP, "m * n", m * n)?;
+        let kernel = match kernel {
+            MatmulKernel::Auto if m <= 8 => {
+                if self.has_subgroup() {
+                    Kernel::MatvecSubgroup
+                } else {
+                    Kernel::MatvecWorkgroup
+                }
+            }
+            MatmulKernel::Auto | MatmulKernel::Tiled => Kernel::Matmul,
+            MatmulKernel::MatvecWorkgroup => Kernel::MatvecWorkgroup,
+            MatmulKernel::MatvecSubgroup => Kernel::MatvecSubgroup,
+        };
+        let maxd = self.limits.max_compute_workgroups_per_dimension as usize;
+        let groups = if kernel == Kernel::Matmul {
+            let g = [n.div_ceil(64).max(1), m.div_ceil(64).max(1), 1];
+            if g[0] > maxd || g[1] > maxd {
+                return Err(GpuError::Shape {
+                    op: OP,
+                    what: "tiles".into(),
+                    expected: format!("<= {maxd} per dimension"),
+                    found: format!("{g:?}"),
+                });
+            }
+            [g[0] as u32, g[1] as u32, 1]
+        } else {
+            let mut g = self.groups_linear(OP, n)?;
+            g[2] = m.div_ceil(8).max(1) as u32;
+            g
+        };
+        let key = PipelineKey {
+            kernel,
+            format: Some(w.format),
+            aligned: k % 4 == 0,
+        };
+        self.plan(
+            key,
+            &[m32, n32, k32, 0],
+            &[&w.buf, &x.buf, &y.buf],
+            groups,
+            None,
+        )
+    }
+
+    fn norm_op(
+        &self,
+        kernel: Kernel,
+        x: &GpuBuffer,
+        w: &GpuWeight,
+        eps: f32,
+        out: &GpuBuffer,
+        m: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "norm";
+        let d = vector(OP, w)?;
+        need(OP, "x [m, d]", x.len, m * d)?;
+        need(OP, "out [m, d]", out.len, m * d)?;
+        distinct(OP, x, out, "x and out")?;
+        let key = PipelineKey {
+            kernel,
+            format: Some(w.format),
+            aligned: false,
+        };
+        let groups = self.groups_linear(OP, m)?;
+        self.plan(
+            key,
+            &[
+                fits_u32(OP, "d", d)?,
+                fits_u32(OP, "m", m)?,
+                eps.to_bits(),
+                0,
+            ],
+            &[&w.buf, &x.buf, &out.buf],
+            groups,
+            None,
+        )
+    }
+
+    /// out[m, d] = RMSNorm(x[m, d]) · w (d = w's length; x and out distinct).
+    pub fn rmsnorm_op(
+        &self,
+        x: &GpuBuffer,
+        w: &GpuWeight,
+        eps: f32,
+        out: &GpuBuffer,
+        m: usize,
+    ) -> Result<Op, GpuError> {
+        self.norm_op(Kernel::RmsNorm, x, w, eps, out, m)
+    }
+
+    /// out[m, d] = x · rsqrt(var(x) + eps) · w (timm ≤ 1.0.12 RmsNorm, `ops::varnorm`).
+    pub fn varnorm_op(
+        &self,
+        x: &GpuBuffer,
+        w: &GpuWeight,
+        eps: f32,
+        out: &GpuBuffer,
+        m: usize,
+    ) -> Result<Op, GpuError> {
+        self.norm_op(Kernel::VarNorm, x, w, eps, out, m)
+    }
+
+    fn elementwise(
+        &self,
+        op: &'static str,
+        key: PipelineKey,
+        len: usize,
+        n: u32,
+        bufs: &[&wgpu::Buffer],
+    ) -> Result<Op, GpuError> {
+        let groups = self.groups_linear(op, len.div_ceil(256))?;
+        self.plan(
+            key,
+            &[fits_u32(op, "len", len)?, n, 0, 0],
+            bufs,
+            groups,
+            None,
+        )
+    }
+
+    /// y[m, n] += b (n = b's length).
+    pub fn add_bias_op(&self, y: &GpuBuffer, b: &GpuWeight, m: usize) -> Result<Op, GpuError> {
+        const OP: &str = "add_bias";
+        let n = vector(OP, b)?;
+        need(OP, "y [m, n]", y.len, m * n)?;
+        let key = PipelineKey {
+            kernel: Kernel::AddBias,
+            format: Some(b.format),
+            aligned: false,
+        };
+        self.elementwise(OP, key, m * n, fits_u32(OP, "n", n)?, &[&b.buf, &y.buf])
+    }
+
+    /// x[..len] = act(x) in place.
+    pub fn act_op(&self, act: Act, x: &GpuBuffer, len: usize) -> Result<Op, GpuError> {
+        need("act", "x", x.len, len)?;
+        self.elementwise(
+            "act",
+            PipelineKey {
+                kernel: Kernel::Act(act),
+                format: None,
+                aligned: false,
+            },
+            len,
+            0,
+            &[&x.buf],
+        )
+    }
+
+    /// gate[..len] = silu(gate) · up (SwiGLU).
+    pub fn silu_mul_op(
+        &self,
+        gate: &GpuBuffer,
+        up: &GpuBuffer,
+        len: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "silu_mul";
+        need(OP, "gate", gate.len, len)?;
+        need(OP, "up", up.len, len)?;
+        distinct(OP, gate, up, "gate and up")?;
+        self.elementwise(
+            OP,
+            PipelineKey {
+                kernel: Kernel::SiluMul,
+                format: None,
+                aligned: false,
+            },
+            len,
+            0,
+            &[&gate.buf, &up.buf],
+        )
+    }
+
+    /// y[..len] += x (residual).
+    pub fn add_op(&self, y: &GpuBuffer, x: &GpuBuffer, len: usize) -> Result<Op, GpuError> {
+        const OP: &str = "add";
+        need(OP, "y", y.len, len)?;
+        need(OP, "x", x.len, len)?;
+        distinct(OP, y, x, "y and x")?;
+        self.elementwise(
+            OP,
+            PipelineKey {
+                kernel: Kernel::Add,
+                format: None,
+                aligned: false,
+            },
+            len,
+            0,
+            &[&y.buf, &x.buf],
+        )
+    }
+
+    /// Softmax of each row of x [rows, n] in place.
+    pub fn softmax_op(&self, x: &GpuBuffer, rows: usize, n: usize) -> Result<Op, GpuError> {
+        const OP: &str = "softmax";
+        need(OP, "x [rows, n]", x.len, rows * n)?;
+        let groups = self.groups_linear(OP, rows)?;
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::Softmax,
+                format: None,
+                aligned: false,
+            },
+            &[fits_u32(OP, "n", n)?, fits_u32(OP, "rows", rows)?],
+            &[&x.buf],
+            groups,
+            None,
+        )
+    }
+
+    /// The RoPE cos/sin table for positions 0..npos (setup): angle = p · inv_freq[i] in f64,
+    /// cos/sin rounded to f32, as `ops::mrope`. inv_freq: f64 [head_dim / 2] (`ops::rope_inv_freq`).
+    pub fn rope_table(&self, inv_freq: &[f64], npos: usize) -> Result<RopeTable, GpuError> {
+        let half = inv_freq.len();
+        let mut t = Vec::with_capacity(npos * half * 2);
+        for p in 0..npos {
+            for &f in inv_freq {
+                let a = p as f64 * f;
+                t.push(a.cos() as f32);
+                t.push(a.sin() as f32);
+            }
+        }
+        Ok(RopeTable {
+            buf: self.tensor_from("rope table", &t)?,
+            half,
+            npos,
+        })
+    }
+
+    /// M-RoPE in place on x [m, heads, head_dim]; pos: i32 [3, m] (written per step);
+    /// sections sum to head_dim / 2 (1-D RoPE: [head_dim / 2, 0, 0]).
+    pub fn mrope_op(
+        &self,
+        x: &GpuBuffer,
+        m: usize,
+        heads: usize,
+        head_dim: usize,
+        pos: &GpuBuffer,
+        sections: [usize; 3],
+        table: &RopeTable,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "mrope";
+        let half = head_dim / 2;
+        if sections.iter().sum::<usize>() != half || head_dim % 2 != 0 || table.half != half {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "sections / table".into(),
+                expected: format!(
+                    "even head_dim, sections summing to {half}, a table of {half} frequencies"
+                ),
+                found: format!(
+                    "head_dim {head_dim}, sections {sections:?}, table {}",
+                    table.half
+                ),
+            });
+        }
+        need(OP, "x [m, heads, head_dim]", x.len, m * heads * head_dim)?;
+        need(OP, "pos [3, m]", pos.len, 3 * m)?;
+        let groups = self.groups_linear(OP, (m * heads * half).div_ceil(256))?;
+        let p = [m, heads, head_dim, table.npos, sections[0], sections[1]].map(|v| v as u32);
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::Mrope,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&x.buf, &pos.buf, &table.buf.buf],
+            groups,
+            None,
+        )
+    }
+
+    /// Causal GQA attention of `s.m` query rows over one layer's KV cache (`ops::attention`):
+    /// q [m, n_heads, hd] (RoPE'd), caches [kv_heads, cap, hd], row r at position start + r;
+    /// out [m, n_heads * hd]. `start` can be changed per step with [`Op::set_start`].
+    pub fn attention_op(
+        &self,
+        q: &GpuBuffer,
+        k_cache: &GpuBuffer,
+        v_cache: &GpuBuffer,
+        out: &GpuBuffer,
+        s: AttentionShape,
+        start: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "attention";
+        let AttentionShape {
+            m,
+            n_heads,
+            kv_heads,
+            head_dim: hd,
+            cap,
+        } = s;
+        if kv_heads == 0
+            || n_heads % kv_heads != 0
+            || hd == 0
+            || hd > 256
+            || m == 0
+            || m > cap
+            || start + m > cap
+        {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "shape".into(),
+                expected: "n_heads % kv_heads == 0, 0 < head_dim <= 256, 0 < start + m <= cap"
+                    .into(),
+                found: format!("{s:?}, start {start}"),
+            });
+        }
+        need(OP, "q", q.len, m * n_heads * hd)?;
+        need(OP, "k_cache", k_cache.len, kv_heads * cap * hd)?;
+        need(OP, "v_cache", v_cache.len, kv_heads * cap * hd)?;
+        need(OP, "out", out.len, m * n_heads * hd)?;
+        for b in [q, k_cache, v_cache] {
+            distinct(OP, b, out, "inputs and out")?;
+        }
+        let groups = self.groups_linear(OP, n_heads * m)?;
+        let p = [
+            m as u32,
+            n_heads as u32,
+            (n_heads / kv_heads) as u32,
+            hd as u32,
+            1,
+            start as u32,
+            0,
+            0,
+            (n_heads * hd) as u32,
+            0,
+            0,
+            fits_u32(OP, "cap * hd", cap * hd)?,
+            hd as u32,
+            (n_heads * hd) as u32,
+            (1.0 / (hd as f32).sqrt()).to_bits(),
+            0,
+        ];
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::Attention,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&q.buf, &k_cache.buf, &v_cache.buf, &out.buf],
+            groups,
+            Some(StartSlot {
+                word: 5,
+                max_start: cap - m,
+            }),
+        )
+    }
+
+    /// Non-causal attention (`ops::attention_full`): out [m, heads * hd].
+    pub fn attention_full_op(&self, a: AttentionFull<'_>, out: &GpuBuffer) -> Result<Op, GpuError> {
+        const OP: &str = "attention_full";
+        let width = a.heads * a.head_dim;
+        if a.m == 0
+            || a.n == 0
+            || a.head_dim == 0
+            || a.head_dim > 256
+            || a.q_stride < width
+            || a.kv_stride < width
+        {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "shape".into(),
+                expected: "m, n > 0, 0 < head_dim <= 256, strides >= heads * head_dim".into(),
+                found: format!(
+                    "m {} n {} hd {} q_stride {} kv_stride {}",
+                    a.m, a.n, a.head_dim, a.q_stride, a.kv_stride
+                ),
+            });
+        }
+        need(OP, "q", a.q.len, a.q_off + (a.m - 1) * a.q_stride + width)?;
+        need(OP, "k", a.k.len, a.k_off + (a.n - 1) * a.kv_stride + width)?;
+        need(OP, "v", a.v.len, a.v_off + (a.n - 1) * a.kv_stride + width)?;
+        need(OP, "out", out.len, a.m * width)?;
+        for b in [a.q, a.k, a.v] {
+            distinct(OP, b, out, "inputs and out")?;
+        }
+        let groups = self.groups_linear(OP, a.heads * a.m)?;
+        let p = [
+            a.m,
+            a.heads,
+            1,
+            a.head_dim,
+            0,
+            0,
+            a.n,
+            a.q_off,
+            a.q_stride,
+            a.k_off,
+            a.v_off,
+            a.head_dim,
+            a.kv_stride,
+            width,
+        ]
+        .map(|v| v as u32);
+        let mut p = p.to_vec();
+        p.push((1.0 / (a.head_dim as f32).sqrt()).to_bits());
+        p.push(0);
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::Attention,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf],
+            groups,
+            None,
+        )
+    }
+
+    /// Appends m rows of new keys / values to the caches at positions start.. (per step via
+    /// [`Op::set_start`]): key row r, head g is src[k_off + r * src_stride + g * hd ..][..hd]
+    /// (values at v_off), so the fused qkv output can be the source.
+    pub fn kv_append_op(
+        &self,
+        src: &GpuBuffer,
+        k_off: usize,
+        v_off: usize,
+        src_stride: usize,
+        m: usize,
+        k_cache: &GpuBuffer,
+        v_cache: &GpuBuffer,
+        kv_heads: usize,
+        head_dim: usize,
+        cap: usize,
+        start: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "kv_append";
+        let row = kv_heads * head_dim;
+        if m == 0 || start + m > cap || src_stride < row {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "rows".into(),
+                expected: format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
+                found: format!("start {start} m {m} src_stride {src_stride}"),
+            });
+        }
+        need(
+            OP,
+            "src (keys)",
+            src.len,
+            k_off + (m - 1) * src_stride + row,
+        )?;
+        need(
+            OP,
+            "src (values)",
+            src.len,
+            v_off + (m - 1) * src_stride + row,
+        )?;
+        need(OP, "k_cache", k_cache.len, kv_heads * cap * head_dim)?;
+        need(OP, "v_cache", v_cache.len, kv_heads * cap * head_dim)?;
+        distinct(OP, k_cache, v_cache, "k_cache and v_cache")?;
+        distinct(OP, src, k_cache, "src and k_cache")?;
+        distinct(OP, src, v_cache, "src and v_cache")?;
+        let groups = self.groups_linear(OP, (m * row).div_ceil(256))?;
+        let p = [m, kv_heads, head_dim, cap, start, src_stride, k_off, v_off].map(|v| v as u32);
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::KvAppend,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&src.buf, &k_cache.buf, &v_cache.buf],
+            groups,
+            Some(StartSlot {
+                word: 4,
+                max_start: cap - m,
+            }),
+        )
+    }
+
+    /// Plan-KV extraction: cache positions pos0 .. pos0 + count of one cache
+    /// [kv_heads, cap, hd], each flattened head-major, to out[out_off + i * kv_heads * hd ..].
+    pub fn kv_extract_op(
+        &self,
+        cache: &GpuBuffer,
+        kv_heads: usize,
+        head_dim: usize,
+        cap: usize,
+        pos0: usize,
+        count: usize,
+        out: &GpuBuffer,
+        out_off: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "kv_extract";
+        let row = kv_heads * head_dim;
+        if count == 0 || pos0 + count > cap {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "positions".into(),
+                expected: format!("0 < pos0 + count <= cap {cap}"),
+                found: format!("pos0 {pos0} count {count}"),
+            });
+        }
+        need(OP, "cache", cache.len, kv_heads * cap * head_dim)?;
+        need(OP, "out", out.len, out_off + count * row)?;
+        distinct(OP, cache, out, "cache and out")?;
+        let groups = self.groups_linear(OP, (count * row).div_ceil(256))?;
+        let p = [count, kv_heads, head_dim, cap, pos0, 0, out_off, 0].map(|v| v as u32);
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::KvExtract,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&cache.buf, &out.buf],
+            groups,
+            None,
+        )
+    }
+}
