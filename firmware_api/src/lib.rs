@@ -1,0 +1,796 @@
+//! ftact's C ABI (DESIGN §4): `libftact.so` / `libftact.a` and the header `include/ftact.h`
+//! (generated from this file by the pinned cbindgen, see `cbindgen.toml`; `tests/header.rs`
+//! fails when the committed header is stale).
+//!
+//! This layer checks everything only C can get wrong — NULL pointers, struct sizes, lengths given
+//! as (pointer, count), pixel formats, the number of frames and instruction ids, misaligned or
+//! overlapping buffers — and only then builds Rust slices and calls [`Engine`], which checks the
+//! rest (frame sizes, strides, finiteness, capacities, readiness, overlap of calls) and writes
+//! outputs only on success. Every entry point runs inside `catch_unwind`: a panic is
+//! `FTACT_E_INTERNAL` with the panic's message in `ftact_last_error`, and nothing is printed.
+//!
+//! Nothing on the success path of `ftact_plan`, `ftact_act` or `ftact_step` allocates: frames are
+//! gathered into a per-engine vector reserved at open (the plan side is single-entrant), act
+//! passes no frames at all, and the error message (which allocates) is built only on failure.
+
+#![allow(non_camel_case_types)]
+#![allow(clippy::missing_safety_doc)]
+
+use std::cell::{Cell, RefCell};
+use std::ffi::{c_char, CStr, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::Path;
+use std::sync::{Mutex, MutexGuard, Once, TryLockError};
+
+use ftact_model::engine::{Engine, Observation, Options};
+use ftact_model::image::{Frame, PixelFormat};
+use ftact_model::ModelError;
+
+#[cfg(feature = "test-hooks")]
+pub mod test_hooks;
+
+// ---------------------------------------------------------------------------------------------
+// Values. The header spells these as DESIGN §4 does (anonymous enums and the FTACT_ABI_VERSION
+// macro, written verbatim by cbindgen.toml's `after_includes`); these Rust copies are excluded
+// from the generated part and checked against the compiled header by tests/layout.rs.
+
+/// major << 16 | minor
+pub const FTACT_ABI_VERSION: u32 = 1 << 16;
+
+pub const FTACT_OK: i32 = 0;
+pub const FTACT_E_INVALID_ARGUMENT: i32 = -1;
+pub const FTACT_E_IO: i32 = -2;
+pub const FTACT_E_MODEL_FORMAT: i32 = -3;
+pub const FTACT_E_UNSUPPORTED: i32 = -4;
+pub const FTACT_E_BUFFER_TOO_SMALL: i32 = -5;
+pub const FTACT_E_NOT_READY: i32 = -6;
+pub const FTACT_E_BACKEND: i32 = -7;
+pub const FTACT_E_NUMERIC: i32 = -8;
+pub const FTACT_E_BUSY: i32 = -9;
+pub const FTACT_E_INTERNAL: i32 = -99;
+
+pub const FTACT_BACKEND_CPU: u32 = 0;
+pub const FTACT_BACKEND_WGPU: u32 = 1;
+
+pub const FTACT_FLAG_MLOCK: u32 = 1 << 0;
+
+pub const FTACT_PIXEL_RGB8: u32 = 0;
+pub const FTACT_PIXEL_BGR8: u32 = 1;
+pub const FTACT_PIXEL_RGBA8: u32 = 2;
+pub const FTACT_PIXEL_BGRA8: u32 = 3;
+
+// ---------------------------------------------------------------------------------------------
+// Structs (version 1 layouts; later versions only append fields).
+
+/// Open options; initialise with ftact_options_init.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ftact_options {
+    pub struct_size: u32,
+    /// FTACT_BACKEND_*
+    pub backend: u32,
+    /// FTACT_FLAG_*
+    pub flags: u32,
+    /// 0: one per core
+    pub plan_threads: u32,
+    /// 0: act runs on the calling thread
+    pub act_threads: u32,
+    /// largest input frame; 0: 1920 x 1080
+    pub max_frame_width: u32,
+    pub max_frame_height: u32,
+    pub reserved: [u32; 9],
+}
+
+/// One camera frame.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct ftact_image {
+    pub data: *const u8,
+    pub width: u32,
+    pub height: u32,
+    /// 0: tightly packed
+    pub stride_bytes: u32,
+    /// FTACT_PIXEL_*
+    pub format: u32,
+}
+
+/// What one plan / act / step reads.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct ftact_observation {
+    pub struct_size: u32,
+    /// read by plan
+    pub images: *const ftact_image,
+    pub n_images: usize,
+    /// read by act: action_dim floats
+    pub state: *const f32,
+    pub n_state: usize,
+    /// NULL/0: all ones
+    pub action_mask: *const f32,
+    pub n_action_mask: usize,
+    /// NULL/0: drawn from seed
+    pub noise: *const f32,
+    pub n_noise: usize,
+    pub seed: u64,
+    /// 0: the model's default
+    pub ctrl_freq: f32,
+}
+
+/// What act / step write.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct ftact_step_output {
+    pub struct_size: u32,
+    /// floats; needs spatial_tokens*6
+    pub waypoints: *mut f32,
+    pub waypoints_capacity: usize,
+    /// floats; needs horizon*action_dim
+    pub actions: *mut f32,
+    pub actions_capacity: usize,
+    /// which plan the actions used (1, 2, ...)
+    pub plan_seq: u64,
+    pub plan_age_ms: f32,
+    pub plan_ms: f32,
+    pub act_ms: f32,
+}
+
+/// The model's sizes.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ftact_model_info {
+    pub struct_size: u32,
+    pub image_height: u32,
+    pub image_width: u32,
+    pub n_images: u32,
+    pub spatial_tokens: u32,
+    pub latent_steps: u32,
+    pub horizon: u32,
+    pub action_dim: u32,
+    pub max_instruction_tokens: u32,
+}
+
+/// An open model (opaque).
+pub struct ftact_engine {
+    eng: Engine,
+    info: ftact_model_info,
+    /// Frames of the running plan / step, borrowed from the caller for the length of one call
+    /// only (cleared before the lock is released, also on unwind); capacity n_images from open.
+    frames: Mutex<Vec<Frame<'static>>>,
+    #[cfg(feature = "test-hooks")]
+    hooks: std::sync::Arc<test_hooks::Hooks>,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Errors, the thread-local message and the panic guard.
+
+struct Fail {
+    status: i32,
+    msg: String,
+}
+
+type R<T> = std::result::Result<T, Fail>;
+
+fn invalid(msg: impl Into<String>) -> Fail {
+    Fail {
+        status: FTACT_E_INVALID_ARGUMENT,
+        msg: msg.into(),
+    }
+}
+
+fn status_of(e: &ModelError) -> i32 {
+    match e {
+        ModelError::Io { .. } => FTACT_E_IO,
+        ModelError::SafeTensors { .. }
+        | ModelError::MissingTensor { .. }
+        | ModelError::Shape { .. }
+        | ModelError::DType { .. }
+        | ModelError::Config { .. } => FTACT_E_MODEL_FORMAT,
+        ModelError::Input { .. } => FTACT_E_INVALID_ARGUMENT,
+        ModelError::BufferTooSmall { .. } => FTACT_E_BUFFER_TOO_SMALL,
+        ModelError::NotReady { .. } => FTACT_E_NOT_READY,
+        ModelError::Busy { .. } => FTACT_E_BUSY,
+        ModelError::Numeric { .. } => FTACT_E_NUMERIC,
+        ModelError::Unsupported { .. } => FTACT_E_UNSUPPORTED,
+    }
+}
+
+impl From<ModelError> for Fail {
+    fn from(e: ModelError) -> Fail {
+        Fail {
+            status: status_of(&e),
+            msg: e.to_string(),
+        }
+    }
+}
+
+thread_local! {
+    /// The calling thread's last failure message (None: no failure yet).
+    static LAST: RefCell<Option<CString>> = const { RefCell::new(None) };
+    /// Set while this thread is inside an ftact call: the panic hook stays silent then.
+    static IN_CALL: Cell<bool> = const { Cell::new(false) };
+    /// What the panic hook saw (message and location) for the call that is unwinding.
+    static PANIC: RefCell<Option<String>> = const { RefCell::new(None) };
+}
+
+fn set_error(msg: &str) {
+    let c = CString::new(msg.replace('\0', "\\0")).unwrap_or_default();
+    let _ = LAST.try_with(|l| *l.borrow_mut() = Some(c));
+}
+
+static HOOK: Once = Once::new();
+
+/// A panic inside an ftact call prints nothing (DESIGN §4: the library writes nothing to stdout
+/// or stderr); its message goes to ftact_last_error. Panics elsewhere in the process (a Rust
+/// host linking the rlib) still reach the previous hook.
+fn install_panic_hook() {
+    HOOK.call_once(|| {
+        let prev = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if IN_CALL.try_with(|c| c.get()).unwrap_or(false) {
+                let _ = PANIC.try_with(|p| *p.borrow_mut() = Some(info.to_string()));
+            } else {
+                prev(info);
+            }
+        }));
+    });
+}
+
+/// Runs one entry point: no panic escapes, a failure sets the thread's message.
+fn guard(f: impl FnOnce() -> R<()>) -> i32 {
+    install_panic_hook();
+    let outer = IN_CALL.with(|c| c.replace(true));
+    let r = catch_unwind(AssertUnwindSafe(f));
+    IN_CALL.with(|c| c.set(outer));
+    match r {
+        Ok(Ok(())) => FTACT_OK,
+        Ok(Err(e)) => {
+            set_error(&e.msg);
+            e.status
+        }
+        Err(payload) => {
+            let seen = PANIC.try_with(|p| p.borrow_mut().take()).ok().flatten();
+            let what = seen.unwrap_or_else(|| {
+                payload
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| payload.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "a panic with no message".into())
+            });
+            // Dropping a panic payload may itself panic; keep it from unwinding into C.
+            let _ = catch_unwind(AssertUnwindSafe(move || drop(payload)));
+            set_error(&format!(
+                "internal error (caught panic: {what}); the engine's state is rebuilt by the next call, \
+                 which either succeeds or reports what is wrong"
+            ));
+            FTACT_E_INTERNAL
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Argument checks that only C can get wrong.
+
+unsafe fn engine_ref<'a>(e: *const ftact_engine) -> R<&'a ftact_engine> {
+    if e.is_null() {
+        return Err(invalid("engine is NULL"));
+    }
+    Ok(unsafe { &*e })
+}
+
+fn check_size(what: &str, found: u32, need: usize) -> R<()> {
+    if (found as usize) < need {
+        return Err(invalid(format!(
+            "{what}.struct_size is {found}, smaller than version 1's {need} (set it to sizeof({what}))"
+        )));
+    }
+    Ok(())
+}
+
+/// A read-only C array as a slice; None for n == 0.
+unsafe fn in_slice<'a, T>(what: &str, p: *const T, n: usize) -> R<Option<&'a [T]>> {
+    if n == 0 {
+        return Ok(None);
+    }
+    if p.is_null() {
+        return Err(invalid(format!("{what} is NULL but its count is {n}")));
+    }
+    if n > isize::MAX as usize / std::mem::size_of::<T>() {
+        return Err(invalid(format!("{what}: count {n} is too large")));
+    }
+    if !(p as usize).is_multiple_of(std::mem::align_of::<T>()) {
+        return Err(invalid(format!(
+            "{what} is not aligned to {} bytes",
+            std::mem::align_of::<T>()
+        )));
+    }
+    Ok(Some(unsafe { std::slice::from_raw_parts(p, n) }))
+}
+
+/// Byte range of a C array.
+fn span<T>(p: *const T, n: usize) -> (usize, usize) {
+    let a = p as usize;
+    (
+        a,
+        a.saturating_add(n.saturating_mul(std::mem::size_of::<T>())),
+    )
+}
+
+fn overlap(a: (usize, usize), b: (usize, usize)) -> bool {
+    a.0 < a.1 && b.0 < b.1 && a.0 < b.1 && b.0 < a.1
+}
+
+/// The act inputs of an observation.
+struct ActIn<'a> {
+    state: &'a [f32],
+    mask: Option<&'a [f32]>,
+    noise: Option<&'a [f32]>,
+    seed: u64,
+    ctrl_freq: Option<f32>,
+}
+
+unsafe fn obs_ref<'a>(o: *const ftact_observation) -> R<&'a ftact_observation> {
+    if o.is_null() {
+        return Err(invalid("obs is NULL"));
+    }
+    let o = unsafe { &*o };
+    check_size(
+        "ftact_observation",
+        o.struct_size,
+        std::mem::size_of::<ftact_observation>(),
+    )?;
+    Ok(o)
+}
+
+unsafe fn act_in<'a>(o: &ftact_observation) -> R<ActIn<'a>> {
+    Ok(ActIn {
+        state: unsafe { in_slice("obs->state", o.state, o.n_state)? }.unwrap_or(&[]),
+        mask: unsafe { in_slice("obs->action_mask", o.action_mask, o.n_action_mask)? },
+        noise: unsafe { in_slice("obs->noise", o.noise, o.n_noise)? },
+        seed: o.seed,
+        ctrl_freq: if o.ctrl_freq == 0.0 {
+            None
+        } else {
+            Some(o.ctrl_freq)
+        },
+    })
+}
+
+/// One C frame as an engine frame. Only what the engine cannot see is checked here (format,
+/// NULL data, a byte length that overflows); sizes, stride and the max frame size are the
+/// engine's checks, made before it reads a byte. A frame whose stride is smaller than a row, or
+/// that is empty, is passed with no data so that the engine reports it.
+unsafe fn frame<'a>(i: usize, im: &ftact_image) -> R<Frame<'a>> {
+    let format = PixelFormat::from_u32(im.format).ok_or_else(|| {
+        invalid(format!(
+            "frame {i}: unknown pixel format {} (FTACT_PIXEL_RGB8 0, BGR8 1, RGBA8 2, BGRA8 3)",
+            im.format
+        ))
+    })?;
+    let (w, h) = (im.width as usize, im.height as usize);
+    let row = w * format.channels();
+    let stride = if im.stride_bytes == 0 {
+        row
+    } else {
+        im.stride_bytes as usize
+    };
+    let len = if w == 0 || h == 0 || stride < row {
+        0
+    } else {
+        stride
+            .checked_mul(h - 1)
+            .and_then(|s| s.checked_add(row))
+            .filter(|&n| n <= isize::MAX as usize)
+            .ok_or_else(|| {
+                invalid(format!(
+                    "frame {i}: {w}x{h} with stride {stride} is too large"
+                ))
+            })?
+    };
+    let data: &[u8] = if len == 0 {
+        &[]
+    } else if im.data.is_null() {
+        return Err(invalid(format!("frame {i}: data is NULL")));
+    } else {
+        unsafe { std::slice::from_raw_parts(im.data, len) }
+    };
+    Ok(Frame {
+        data,
+        width: w,
+        height: h,
+        stride: im.stride_bytes as usize,
+        format,
+    })
+}
+
+/// The engine's frame vector, filled from the observation; cleared when dropped.
+struct Frames<'e>(MutexGuard<'e, Vec<Frame<'static>>>);
+
+impl Drop for Frames<'_> {
+    fn drop(&mut self) {
+        self.0.clear();
+    }
+}
+
+impl ftact_engine {
+    unsafe fn frames(&self, o: &ftact_observation) -> R<Frames<'_>> {
+        let n = self.info.n_images as usize;
+        if o.n_images != n {
+            return Err(invalid(format!(
+                "obs->n_images is {}, the model's template takes {n} images",
+                o.n_images
+            )));
+        }
+        let imgs = unsafe { in_slice("obs->images", o.images, o.n_images)? }.unwrap_or(&[]);
+        let g = match self.frames.try_lock() {
+            Ok(g) => g,
+            Err(TryLockError::Poisoned(p)) => p.into_inner(),
+            Err(TryLockError::WouldBlock) => {
+                return Err(Fail {
+                    status: FTACT_E_BUSY,
+                    msg: "busy: another plan or step is running on this engine".into(),
+                })
+            }
+        };
+        let mut f = Frames(g);
+        f.0.clear();
+        for (i, im) in imgs.iter().enumerate() {
+            let fr = unsafe { frame(i, im)? };
+            // SAFETY: the frames borrow the caller's buffers for this call only: `Frames` clears
+            // the vector before the lock is released (also when unwinding), and the slice handed
+            // to the engine is borrowed from the guard, so no frame outlives the call.
+            f.0.push(unsafe { std::mem::transmute::<Frame<'_>, Frame<'static>>(fr) });
+        }
+        Ok(f)
+    }
+}
+
+/// Output arrays of a step output; checked for NULL, alignment and overlap with each other and
+/// with the inputs. Each slice is at most as long as needed (`need`), never longer than the
+/// caller's capacity, so a too-small capacity still reaches the engine's size check.
+unsafe fn outputs<'a>(
+    e: &ftact_engine,
+    out: &ftact_step_output,
+    inputs: &[(usize, usize)],
+) -> R<(&'a mut [f32], &'a mut [f32])> {
+    let k6 = e.info.spatial_tokens as usize * 6;
+    let ha = e.info.horizon as usize * e.info.action_dim as usize;
+    let one = |what: &str, p: *mut f32, cap: usize, need: usize| -> R<&'a mut [f32]> {
+        if cap == 0 || need == 0 {
+            return Ok(&mut []);
+        }
+        if p.is_null() {
+            return Err(invalid(format!(
+                "out->{what} is NULL but out->{what}_capacity is {cap}"
+            )));
+        }
+        if !(p as usize).is_multiple_of(std::mem::align_of::<f32>()) {
+            return Err(invalid(format!("out->{what} is not aligned to 4 bytes")));
+        }
+        let n = cap.min(need);
+        let s = span(p, n);
+        if inputs.iter().any(|&i| overlap(i, s)) {
+            return Err(invalid(format!("out->{what} overlaps an input array")));
+        }
+        Ok(unsafe { std::slice::from_raw_parts_mut(p, n) })
+    };
+    let wp = one("waypoints", out.waypoints, out.waypoints_capacity, k6)?;
+    let ac = one("actions", out.actions, out.actions_capacity, ha)?;
+    if overlap(span(wp.as_ptr(), wp.len()), span(ac.as_ptr(), ac.len())) {
+        return Err(invalid("out->waypoints and out->actions overlap"));
+    }
+    Ok((wp, ac))
+}
+
+unsafe fn out_ref<'a>(out: *mut ftact_step_output) -> R<&'a mut ftact_step_output> {
+    if out.is_null() {
+        return Err(invalid("out is NULL"));
+    }
+    let o = unsafe { &mut *out };
+    check_size(
+        "ftact_step_output",
+        o.struct_size,
+        std::mem::size_of::<ftact_step_output>(),
+    )?;
+    Ok(o)
+}
+
+fn input_spans(a: &ActIn) -> [(usize, usize); 3] {
+    let s = |x: Option<&[f32]>| x.map_or((0, 0), |v| span(v.as_ptr(), v.len()));
+    [s(Some(a.state)), s(a.mask), s(a.noise)]
+}
+
+// ---------------------------------------------------------------------------------------------
+// Entry points.
+
+/// FTACT_ABI_VERSION of the library (major << 16 | minor).
+#[no_mangle]
+pub extern "C" fn ftact_abi_version() -> u32 {
+    FTACT_ABI_VERSION
+}
+
+/// A static description of a status; never NULL, "unknown status" for unknown values.
+#[no_mangle]
+pub extern "C" fn ftact_status_string(status: i32) -> *const c_char {
+    let s: &'static CStr = match status {
+        FTACT_OK => c"ok",
+        FTACT_E_INVALID_ARGUMENT => c"invalid argument",
+        FTACT_E_IO => c"i/o error",
+        FTACT_E_MODEL_FORMAT => c"malformed model",
+        FTACT_E_UNSUPPORTED => c"unsupported",
+        FTACT_E_BUFFER_TOO_SMALL => c"buffer too small",
+        FTACT_E_NOT_READY => c"not ready",
+        FTACT_E_BACKEND => c"backend not available",
+        FTACT_E_NUMERIC => c"non-finite result",
+        FTACT_E_BUSY => c"busy",
+        FTACT_E_INTERNAL => c"internal error",
+        _ => c"unknown status",
+    };
+    s.as_ptr()
+}
+
+/// Sets struct_size and the defaults: CPU backend, flags 0, all counts 0. NULL is ignored.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_options_init(options: *mut ftact_options) {
+    if !options.is_null() {
+        // SAFETY: the caller passes a writable ftact_options (version 1 at least).
+        unsafe {
+            options.write(ftact_options {
+                struct_size: std::mem::size_of::<ftact_options>() as u32,
+                ..Default::default()
+            })
+        };
+    }
+}
+
+/// Opens a model directory. `options` NULL: defaults. `*out` is written only on success.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_open(
+    model_dir: *const c_char,
+    options: *const ftact_options,
+    out: *mut *mut ftact_engine,
+) -> i32 {
+    guard(|| {
+        if out.is_null() {
+            return Err(invalid("out is NULL"));
+        }
+        if model_dir.is_null() {
+            return Err(invalid("model_dir is NULL"));
+        }
+        let opt = if options.is_null() {
+            ftact_options {
+                struct_size: std::mem::size_of::<ftact_options>() as u32,
+                ..Default::default()
+            }
+        } else {
+            let o = unsafe { *options };
+            check_size(
+                "ftact_options",
+                o.struct_size,
+                std::mem::size_of::<ftact_options>(),
+            )?;
+            o
+        };
+        match opt.backend {
+            FTACT_BACKEND_CPU => {}
+            FTACT_BACKEND_WGPU => {
+                return Err(Fail { status: FTACT_E_BACKEND, msg: "backend FTACT_BACKEND_WGPU is not built into this library (only FTACT_BACKEND_CPU is)".into() })
+            }
+            b => return Err(invalid(format!("options->backend {b} is not a FTACT_BACKEND_* value"))),
+        }
+        if opt.flags & !FTACT_FLAG_MLOCK != 0 {
+            return Err(invalid(format!(
+                "options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1)",
+                opt.flags
+            )));
+        }
+        let dir = unsafe { CStr::from_ptr(model_dir) }
+            .to_str()
+            .map_err(|e| invalid(format!("model_dir is not valid UTF-8 ({e})")))?;
+        let o = Options {
+            plan_threads: opt.plan_threads as usize,
+            act_threads: opt.act_threads as usize,
+            max_frame_width: if opt.max_frame_width == 0 {
+                1920
+            } else {
+                opt.max_frame_width as usize
+            },
+            max_frame_height: if opt.max_frame_height == 0 {
+                1080
+            } else {
+                opt.max_frame_height as usize
+            },
+            mlock: opt.flags & FTACT_FLAG_MLOCK != 0,
+        };
+        #[allow(unused_mut)]
+        let mut eng = Engine::open(Path::new(dir), &o)?;
+        #[cfg(feature = "test-hooks")]
+        let hooks = {
+            let h = std::sync::Arc::new(test_hooks::Hooks::default());
+            let hh = h.clone();
+            eng.set_stage_hook(Some(Box::new(move |s| hh.stage(s))));
+            h
+        };
+        let c = eng.config();
+        let f = &c.ftact;
+        let u = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+        let info = ftact_model_info {
+            struct_size: std::mem::size_of::<ftact_model_info>() as u32,
+            image_height: u(f.image_height),
+            image_width: u(f.image_width),
+            n_images: u(c.n_images()),
+            spatial_tokens: u(f.plan.spatial_tokens),
+            latent_steps: u(f.plan.latent_steps),
+            horizon: f.action.as_ref().map_or(0, |a| u(a.horizon)),
+            action_dim: f.action.as_ref().map_or(0, |a| u(a.action_dim)),
+            max_instruction_tokens: u(f.max_instruction_tokens),
+        };
+        let frames = Mutex::new(Vec::with_capacity(c.n_images()));
+        let e = Box::new(ftact_engine {
+            eng,
+            info,
+            frames,
+            #[cfg(feature = "test-hooks")]
+            hooks,
+        });
+        unsafe { out.write(Box::into_raw(e)) };
+        Ok(())
+    })
+}
+
+/// Closes an engine; NULL is fine. No call may be running on it.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_close(engine: *mut ftact_engine) {
+    if engine.is_null() {
+        return;
+    }
+    guard(|| {
+        drop(unsafe { Box::from_raw(engine) });
+        Ok(())
+    });
+}
+
+/// The model's sizes; `*out` is written only on success.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_info(
+    engine: *const ftact_engine,
+    out: *mut ftact_model_info,
+) -> i32 {
+    guard(|| {
+        let e = unsafe { engine_ref(engine)? };
+        if out.is_null() {
+            return Err(invalid("out is NULL"));
+        }
+        let o = unsafe { &mut *out };
+        check_size(
+            "ftact_model_info",
+            o.struct_size,
+            std::mem::size_of::<ftact_model_info>(),
+        )?;
+        *o = ftact_model_info {
+            struct_size: o.struct_size,
+            ..e.info
+        };
+        Ok(())
+    })
+}
+
+/// Sets the instruction (token ids). `act` is NOT_READY until a plan for it has completed.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_set_instruction_ids(
+    engine: *mut ftact_engine,
+    ids: *const i64,
+    n: usize,
+) -> i32 {
+    guard(|| {
+        let e = unsafe { engine_ref(engine)? };
+        let max = e.info.max_instruction_tokens as usize;
+        if n > max {
+            return Err(invalid(format!("too many instruction ids: {n}, the model takes at most {max} (max_instruction_tokens)")));
+        }
+        let ids = unsafe { in_slice("ids", ids, n)? }.unwrap_or(&[]);
+        e.eng.set_instruction_ids(ids)?;
+        Ok(())
+    })
+}
+
+/// Vision + VLM + plan on the observation's frames; publishes the plan for act.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_plan(
+    engine: *mut ftact_engine,
+    obs: *const ftact_observation,
+) -> i32 {
+    guard(|| {
+        let e = unsafe { engine_ref(engine)? };
+        let o = unsafe { obs_ref(obs)? };
+        let f = unsafe { e.frames(o)? };
+        let obs = Observation {
+            images: &f.0,
+            state: &[],
+            action_mask: None,
+            noise: None,
+            seed: o.seed,
+            ctrl_freq: None,
+        };
+        e.eng.plan(&obs)?;
+        Ok(())
+    })
+}
+
+fn write_info(out: &mut ftact_step_output, i: &ftact_model::engine::ActInfo) {
+    out.plan_seq = i.plan_seq;
+    out.plan_age_ms = i.plan_age_ms;
+    out.plan_ms = i.plan_ms;
+    out.act_ms = i.act_ms;
+}
+
+/// Samples an action chunk on the newest completed plan (wait-free hand-off; allocates nothing).
+#[no_mangle]
+pub unsafe extern "C" fn ftact_act(
+    engine: *mut ftact_engine,
+    obs: *const ftact_observation,
+    out: *mut ftact_step_output,
+) -> i32 {
+    guard(|| {
+        let e = unsafe { engine_ref(engine)? };
+        let o = unsafe { obs_ref(obs)? };
+        let out = unsafe { out_ref(out)? };
+        let a = unsafe { act_in(o)? };
+        let (wp, ac) = unsafe { outputs(e, out, &input_spans(&a))? };
+        let obs = Observation {
+            images: &[],
+            state: a.state,
+            action_mask: a.mask,
+            noise: a.noise,
+            seed: a.seed,
+            ctrl_freq: a.ctrl_freq,
+        };
+        let info = e.eng.act(&obs, wp, ac)?;
+        write_info(out, &info);
+        Ok(())
+    })
+}
+
+/// Plan, then act on that plan; every argument is checked first, and on failure the published
+/// plan is unchanged.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_step(
+    engine: *mut ftact_engine,
+    obs: *const ftact_observation,
+    out: *mut ftact_step_output,
+) -> i32 {
+    guard(|| {
+        let e = unsafe { engine_ref(engine)? };
+        let o = unsafe { obs_ref(obs)? };
+        let out = unsafe { out_ref(out)? };
+        let a = unsafe { act_in(o)? };
+        let (wp, ac) = unsafe { outputs(e, out, &input_spans(&a))? };
+        let f = unsafe { e.frames(o)? };
+        let obs = Observation {
+            images: &f.0,
+            state: a.state,
+            action_mask: a.mask,
+            noise: a.noise,
+            seed: a.seed,
+            ctrl_freq: a.ctrl_freq,
+        };
+        let info = e.eng.step(&obs, wp, ac)?;
+        drop(f);
+        write_info(out, &info);
+        Ok(())
+    })
+}
+
+/// The calling thread's last failure message (UTF-8, owned by the library, valid until this
+/// thread's next ftact call; "" if none; never NULL). `engine` may be NULL.
+#[no_mangle]
+pub extern "C" fn ftact_last_error(engine: *const ftact_engine) -> *const c_char {
+    let _ = engine;
+    catch_unwind(|| {
+        LAST.try_with(|l| l.borrow().as_ref().map(|c| c.as_ptr()))
+            .ok()
+            .flatten()
+    })
+    .ok()
+    .flatten()
+    .unwrap_or(c"".as_ptr())
+}

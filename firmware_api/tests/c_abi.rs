@@ -1,0 +1,55 @@
+//! The C test program tests/c/test_abi.c, built against the installed header and library:
+//! every fixture through ftact_step from raw frames against the float64 reference (and the
+//! pixel formats, padded strides, seeded noise), the misuse cases on the first fixture, and the
+//! same program linked statically (pkg-config --static, Libs.private).
+
+mod common;
+use common::*;
+use std::process::Command;
+
+#[test]
+fn c_program_matches_the_reference_and_refuses_misuse() {
+    let d = scratch("abi");
+    let exe = compile(
+        &[crate_dir().join("tests/c/test_abi.c")],
+        &d.join("test_abi"),
+        false,
+        &[],
+    );
+    let corrupt = corrupt_model(&d.join("corrupt"));
+    let missing = d.join("no-such-model");
+    for (i, name) in FIXTURES.iter().enumerate() {
+        let ex = d.join(format!("fx-{name}"));
+        export_fixture(name, &ex);
+        let mut c = Command::new(&exe);
+        c.arg(fixture(name).join("model")).arg(&ex);
+        if i == 0 {
+            c.arg(&corrupt).arg(&missing);
+        }
+        let out = run(&mut c);
+        assert!(out.contains("test_abi: 0 failed checks"), "{out}");
+    }
+}
+
+#[test]
+fn c_program_linked_statically() {
+    let d = scratch("abi-static");
+    let exe = compile(
+        &[crate_dir().join("tests/c/test_abi.c")],
+        &d.join("test_abi_static"),
+        true,
+        &[],
+    );
+    // no libftact.so among the needed libraries
+    let dyns = run(Command::new("readelf").arg("-d").arg(&exe));
+    assert!(
+        !dyns.contains("libftact"),
+        "the static build needs libftact.so:\n{dyns}"
+    );
+    let ex = d.join("fx");
+    export_fixture(FIXTURES[1], &ex);
+    let out = run(Command::new(&exe)
+        .arg(fixture(FIXTURES[1]).join("model"))
+        .arg(&ex));
+    assert!(out.contains("test_abi: 0 failed checks"), "{out}");
+}
