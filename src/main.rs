@@ -23,7 +23,7 @@ usage:
   ftact import-rdt --rdt DIR --into MODEL_DIR
   ftact convert --model IN --out OUT --weights f16|q8_0
   ftact inspect DIR
-  ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N]
+  ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
   ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16]
   ftact help
 ";
@@ -104,8 +104,13 @@ fn cmd_trace(mut a: Args) -> Result<(), String> {
     let inputs = PathBuf::from(a.need("--inputs")?);
     let out = PathBuf::from(a.need("--out")?);
     let threads = threads(&mut a)?;
+    let backend = match a.take("--backend")?.as_deref() {
+        None | Some("cpu") => trace::Backend::Cpu,
+        Some("wgpu") => trace::Backend::Wgpu,
+        Some(b) => return Err(format!("--backend: expected `cpu` or `wgpu`, found `{b}`")),
+    };
     a.done()?;
-    let summary = trace::run(&model, &inputs, &out, threads).map_err(|e| e.to_string())?;
+    let summary = trace::run_with(&model, &inputs, &out, threads, backend).map_err(|e| e.to_string())?;
     print!("{summary}");
     Ok(())
 }

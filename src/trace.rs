@@ -1,5 +1,9 @@
 //! `ftact trace` (DESIGN §3): one step from a safetensors file of inputs, writing every named
 //! intermediate. The parity tests compare its output with the float64 reference.
+//!
+//! `--backend wgpu` runs the text decoder, the plan and the action model on the GPU
+//! (`ftact_model::wgpu_backend`); the vision encoder (when the inputs hold pixels or frames),
+//! the embedding gather and the sampler update run on the CPU there. Same outputs, same names.
 
 use std::path::Path;
 
@@ -10,7 +14,7 @@ use ftact_model::st_write::{self, Data};
 use ftact_model::action::{ActionState, PlanMemory};
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::vision::VisionState;
-use ftact_model::{store, ModelDir, ModelError, Result};
+use ftact_model::{store, wgpu_backend, ModelDir, ModelError, Result};
 
 struct Rec(Vec<(String, Vec<usize>, Data)>);
 
@@ -39,8 +43,21 @@ fn grids(inp: &store::Store, merge: usize) -> Result<Vec<Grid>> {
     Ok(g)
 }
 
-/// Runs the trace and returns a human-readable summary (tensors written, the waypoints).
+/// Where the step runs (`--backend`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Cpu,
+    Wgpu,
+}
+
+/// Runs the trace on the CPU and returns a human-readable summary (tensors written, the waypoints).
+#[allow(dead_code)]
 pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Result<String> {
+    run_with(model_dir, inputs, out, threads, Backend::Cpu)
+}
+
+/// [`run`] on the chosen backend.
+pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, backend: Backend) -> Result<String> {
     let md = ModelDir::open(model_dir)?;
     let model = md.model()?;
     let cfg = &md.config;
@@ -131,6 +148,9 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
             prompt::build(cfg, &instr, &grids, &mut ids)?;
         }
     }
+    if backend == Backend::Wgpu {
+        return wgpu_trace(&model, &inp, out, ids, &grids, vision_embeds, outs);
+    }
     // The trace sizes its state for the prompt it was given (an engine sizes for the template).
     let mut st = PlanState::with_prompt_capacity(cfg, ids.len().max(cfg.max_prompt_len()), ctx.pool.n_threads());
     st.ids.extend_from_slice(&ids);
@@ -150,31 +170,7 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
     if let (Some(a), Some(am), Some(kv)) = (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
         outs.push(("plan_kv".into(), vec![a.depth, 2, t.kv_heads, pc.spatial_tokens, t.head_dim], Data::F32(st.plan_kv.clone())));
         let (h, ad) = (a.horizon, a.action_dim);
-        let want = |name: &str, shape: &[usize]| -> Result<Option<Vec<f32>>> {
-            match inp.read_f32(name)? {
-                None => Ok(None),
-                Some((s, v)) if s == shape => Ok(Some(v)),
-                Some((s, _)) => Err(bad(format!("`{name}`: expected shape {shape:?}, found {s:?}"))),
-            }
-        };
-        let state = want("state", &[ad])?.ok_or_else(|| bad(format!("`state` F32 [{ad}] is required with an action model")))?;
-        let mask = want("action_mask", &[ad])?.unwrap_or_else(|| vec![1.0; ad]);
-        let noise = match (want("noise", &[h, ad])?, inp.read_i64("seed")?) {
-            (Some(_), Some(_)) => return Err(bad("give `noise` or `seed`, not both".into())),
-            (Some(n), None) => n,
-            (None, Some((s, v))) if s == [1] => {
-                let mut n = vec![0f32; h * ad];
-                ftact_model::rng::Xoshiro256::seeded(v[0] as u64).normals(&mut n);
-                n
-            }
-            (None, Some((s, _))) => return Err(bad(format!("`seed`: expected shape [1], found {s:?}"))),
-            (None, None) => return Err(bad(format!("`noise` F32 [{h}, {ad}] or `seed` I64 [1] is required with an action model"))),
-        };
-        for (name, v) in [("state", &state), ("action_mask", &mask), ("noise", &noise)] {
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(bad(format!("`{name}`[{i}] is {} (must be finite)", v[i])));
-            }
-        }
+        let (state, mask, noise) = act_inputs(&inp, h, ad)?;
         let mut mem = PlanMemory::new(a, t, pc.spatial_tokens);
         am.plan_memory(&ctx, kv, a, t, pc.spatial_tokens, &st.plan_kv, &mut mem);
         let mut ast = ActionState::new(a, &a.sampler, pc.spatial_tokens, ctx.pool.n_threads())?;
@@ -185,14 +181,90 @@ pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Resul
         outs.push(("sampler_x".into(), vec![steps + 1, h, ad], Data::F32(ast.sampler_x.clone())));
         outs.push(("actions".into(), vec![h, ad], Data::F32(ast.actions.clone())));
     }
-    st_write::write_all(out, &outs)?;
-    let mut s = format!("wrote {} ({} tensors):\n", out.display(), outs.len());
-    for (n, shape, _) in &outs {
+    finish(out, &outs, &st.waypoints, "")
+}
+
+fn finish(out: &Path, outs: &[(String, Vec<usize>, Data)], waypoints: &[f32], note: &str) -> Result<String> {
+    st_write::write_all(out, outs)?;
+    let mut s = format!("wrote {} ({} tensors){note}:\n", out.display(), outs.len());
+    for (n, shape, _) in outs {
         s += &format!("  {n:16} {shape:?}\n");
     }
     s += "waypoints (x, y single arm | x, y left | x, y right):\n";
-    for w in st.waypoints.chunks_exact(6) {
+    for w in waypoints.chunks_exact(6) {
         s += &format!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}\n", w[0], w[1], w[2], w[3], w[4], w[5]);
     }
     Ok(s)
+}
+
+/// `state`, `action_mask` (ones when absent) and the initial noise (`noise` or `seed`), checked.
+fn act_inputs(inp: &store::Store, h: usize, ad: usize) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+    let want = |name: &str, shape: &[usize]| -> Result<Option<Vec<f32>>> {
+        match inp.read_f32(name)? {
+            None => Ok(None),
+            Some((s, v)) if s == shape => Ok(Some(v)),
+            Some((s, _)) => Err(bad(format!("`{name}`: expected shape {shape:?}, found {s:?}"))),
+        }
+    };
+    let state = want("state", &[ad])?.ok_or_else(|| bad(format!("`state` F32 [{ad}] is required with an action model")))?;
+    let mask = want("action_mask", &[ad])?.unwrap_or_else(|| vec![1.0; ad]);
+    let noise = match (want("noise", &[h, ad])?, inp.read_i64("seed")?) {
+        (Some(_), Some(_)) => return Err(bad("give `noise` or `seed`, not both".into())),
+        (Some(n), None) => n,
+        (None, Some((s, v))) if s == [1] => {
+            let mut n = vec![0f32; h * ad];
+            ftact_model::rng::Xoshiro256::seeded(v[0] as u64).normals(&mut n);
+            n
+        }
+        (None, Some((s, _))) => return Err(bad(format!("`seed`: expected shape [1], found {s:?}"))),
+        (None, None) => return Err(bad(format!("`noise` F32 [{h}, {ad}] or `seed` I64 [1] is required with an action model"))),
+    };
+    for (name, v) in [("state", &state), ("action_mask", &mask), ("noise", &noise)] {
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(bad(format!("`{name}`[{i}] is {} (must be finite)", v[i])));
+        }
+    }
+    Ok((state, mask, noise))
+}
+
+/// The plan and the act on the GPU (`--backend wgpu`); `outs` already holds what the CPU
+/// produced before the plan (pixel_values).
+fn wgpu_trace(
+    model: &ftact_model::Model,
+    inp: &store::Store,
+    out: &Path,
+    ids: Vec<i64>,
+    grids: &[Grid],
+    vision_embeds: Vec<f32>,
+    mut outs: Vec<(String, Vec<usize>, Data)>,
+) -> Result<String> {
+    let cfg = model.cfg;
+    let d = cfg.text.hidden;
+    let ctx = wgpu_backend::context().map_err(|e| ModelError::Unsupported { what: format!("--backend wgpu: {e}") })?;
+    let adapter = ctx.report().to_string();
+    // planned for the longest prompt of the template (or this one): shorter prompts are padded
+    let mut g = wgpu_backend::GpuStep::new(ctx, model, ids.len().max(cfg.max_prompt_len()))?;
+    let mut rec = Rec(Vec::new());
+    g.plan(model, &ids, grids, &vision_embeds, Some(&mut rec))?;
+    let l = ids.len();
+    let (pc, t) = (&cfg.ftact.plan, &cfg.text);
+    outs.push(("input_ids".into(), vec![l], Data::I64(ids)));
+    outs.push(("position_ids".into(), vec![3, l], Data::I64(g.pos.clone())));
+    outs.push(("vision_embeds".into(), vec![vision_embeds.len() / d, d], Data::F32(vision_embeds)));
+    outs.append(&mut rec.0);
+    outs.push(("latents".into(), vec![pc.latent_steps, d], Data::F32(g.latents_out.clone())));
+    outs.push(("spatial_hidden".into(), vec![pc.spatial_tokens, d], Data::F32(g.spatial_out.clone())));
+    outs.push(("waypoints".into(), vec![pc.spatial_tokens, 6], Data::F32(g.waypoints.clone())));
+    if let (Some(a), Some(_), Some(_)) = (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
+        outs.push(("plan_kv".into(), vec![a.depth, 2, t.kv_heads, pc.spatial_tokens, t.head_dim], Data::F32(g.plan_kv.clone())));
+        let (h, ad) = (a.horizon, a.action_dim);
+        let (state, mask, noise) = act_inputs(inp, h, ad)?;
+        g.act(&state, &mask, &noise, a.ctrl_freq)?;
+        let ts: Vec<f32> = g.sampler().map(|s| s.timesteps().iter().map(|&x| x as f32).collect()).unwrap_or_default();
+        outs.push(("sampler_timesteps".into(), vec![ts.len()], Data::F32(ts)));
+        outs.push(("sampler_x".into(), vec![g.sampler_x.len() / (h * ad), h, ad], Data::F32(g.sampler_x.clone())));
+        outs.push(("actions".into(), vec![h, ad], Data::F32(g.actions.clone())));
+    }
+    let wp = g.waypoints.clone();
+    finish(out, &outs, &wp, &format!(" on {adapter} (wgpu: text decoder, plan, action model; CPU: vision, embedding gather, sampler update)"))
 }

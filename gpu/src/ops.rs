@@ -115,14 +115,15 @@ impl Op {
         self.groups
     }
 
-    /// Sets the sequence position of the first query row (attention over the KV cache) or of
-    /// the first appended row (KV append) for the next run — the one parameter that changes
-    /// from step to step. Checked against the cache capacity.
+    /// Sets the sequence position of the first query row (attention over the KV cache), of
+    /// the first appended row (KV append) or extracted position (plan-KV extraction), or the
+    /// source offset of a copy, for the next run — the one parameter that changes from step
+    /// to step. Checked against the cache capacity (the source length for a copy).
     pub fn set_start(&self, start: usize) -> Result<(), GpuError> {
         let slot = self.start.ok_or(GpuError::Shape {
             op: "set_start",
             what: format!("{:?}", self.kernel),
-            expected: "an attention or KV-append op".into(),
+            expected: "an attention, KV-append, KV-extract or copy op".into(),
             found: "an op without a start position".into(),
         })?;
         if start > slot.max_start {
@@ -765,6 +766,7 @@ impl GpuContext {
 
     /// Plan-KV extraction: cache positions pos0 .. pos0 + count of one cache
     /// [kv_heads, cap, hd], each flattened head-major, to out[out_off + i * kv_heads * hd ..].
+    /// [`Op::set_start`] changes pos0 per step (up to cap − count).
     pub fn kv_extract_op(
         &self,
         cache: &GpuBuffer,
@@ -800,7 +802,104 @@ impl GpuContext {
             &p,
             &[&cache.buf, &out.buf],
             groups,
-            None,
+            Some(StartSlot {
+                word: 4,
+                max_start: cap - count,
+            }),
+        )
+    }
+
+    /// [`GpuContext::kv_append_op`] with keys from `k_src` and values from `v_src` (same
+    /// row stride; keys at k_off, values at v_off), for separately projected k and v.
+    pub fn kv_append_split_op(
+        &self,
+        k_src: &GpuBuffer,
+        v_src: &GpuBuffer,
+        k_off: usize,
+        v_off: usize,
+        src_stride: usize,
+        m: usize,
+        k_cache: &GpuBuffer,
+        v_cache: &GpuBuffer,
+        kv_heads: usize,
+        head_dim: usize,
+        cap: usize,
+        start: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "kv_append_split";
+        let row = kv_heads * head_dim;
+        if m == 0 || start + m > cap || src_stride < row {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "rows".into(),
+                expected: format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
+                found: format!("start {start} m {m} src_stride {src_stride}"),
+            });
+        }
+        need(OP, "k_src", k_src.len, k_off + (m - 1) * src_stride + row)?;
+        need(OP, "v_src", v_src.len, v_off + (m - 1) * src_stride + row)?;
+        need(OP, "k_cache", k_cache.len, kv_heads * cap * head_dim)?;
+        need(OP, "v_cache", v_cache.len, kv_heads * cap * head_dim)?;
+        distinct(OP, k_cache, v_cache, "k_cache and v_cache")?;
+        for s in [k_src, v_src] {
+            distinct(OP, s, k_cache, "sources and k_cache")?;
+            distinct(OP, s, v_cache, "sources and v_cache")?;
+        }
+        let groups = self.groups_linear(OP, (m * row).div_ceil(256))?;
+        let p = [m, kv_heads, head_dim, cap, start, src_stride, k_off, v_off].map(|v| v as u32);
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::KvAppendSplit,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&k_src.buf, &k_cache.buf, &v_cache.buf, &v_src.buf],
+            groups,
+            Some(StartSlot {
+                word: 4,
+                max_start: cap - m,
+            }),
+        )
+    }
+
+    /// dst[dst_off .. dst_off + len] = src[src_off .. src_off + len] (f32, src and dst
+    /// distinct). [`Op::set_start`] changes src_off per step (up to src.len − len).
+    pub fn copy_op(
+        &self,
+        src: &GpuBuffer,
+        src_off: usize,
+        dst: &GpuBuffer,
+        dst_off: usize,
+        len: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "copy";
+        if len == 0 {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "len".into(),
+                expected: "> 0".into(),
+                found: "0".into(),
+            });
+        }
+        need(OP, "src", src.len, src_off + len)?;
+        need(OP, "dst", dst.len, dst_off + len)?;
+        distinct(OP, src, dst, "src and dst")?;
+        let groups = self.groups_linear(OP, len.div_ceil(256))?;
+        let p = [len, 0, 0, 0, src_off, 0, dst_off, 0].map(|v| v as u32);
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::Copy,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&src.buf, &dst.buf],
+            groups,
+            Some(StartSlot {
+                word: 4,
+                max_start: src.len - len,
+            }),
         )
     }
 }

@@ -47,7 +47,11 @@ pub enum Kernel {
     Mrope,
     Attention,
     KvAppend,
+    /// KV append with keys and values from two buffers (q/k/v projected separately).
+    KvAppendSplit,
     KvExtract,
+    /// dst[dst_off + i] = src[src_off + i] (contiguous f32 copy; src_off settable per step).
+    Copy,
 }
 
 /// Cache key: the kernel, the weight format it decodes (None for kernels without weights) and
@@ -89,7 +93,14 @@ pub(crate) fn signature(k: Kernel) -> &'static [(u32, Bind)] {
             (5, ReadWrite),
         ],
         Kernel::KvAppend => &[(0, Uniform), (2, Read), (3, ReadWrite), (4, ReadWrite)],
-        Kernel::KvExtract => &[(0, Uniform), (5, Read), (6, ReadWrite)],
+        Kernel::KvAppendSplit => &[
+            (0, Uniform),
+            (2, Read),
+            (3, ReadWrite),
+            (4, ReadWrite),
+            (7, Read),
+        ],
+        Kernel::KvExtract | Kernel::Copy => &[(0, Uniform), (5, Read), (6, ReadWrite)],
     }
 }
 
@@ -108,7 +119,9 @@ fn entry(k: Kernel) -> &'static str {
         Kernel::Mrope => "mrope",
         Kernel::Attention => "attention",
         Kernel::KvAppend => "kv_append",
+        Kernel::KvAppendSplit => "kv_append_split",
         Kernel::KvExtract => "kv_extract",
+        Kernel::Copy => "copy_f32",
     }
 }
 
@@ -161,7 +174,9 @@ fn module_id(key: &PipelineKey) -> ModuleId {
         Kernel::Softmax => ModuleId::Softmax,
         Kernel::Mrope => ModuleId::Rope,
         Kernel::Attention => ModuleId::Attention,
-        Kernel::KvAppend | Kernel::KvExtract => ModuleId::Kv,
+        Kernel::KvAppend | Kernel::KvAppendSplit | Kernel::KvExtract | Kernel::Copy => {
+            ModuleId::Kv
+        }
     }
 }
 
@@ -213,7 +228,9 @@ pub(crate) fn all_keys(subgroup: bool) -> Vec<PipelineKey> {
         Kernel::Mrope,
         Kernel::Attention,
         Kernel::KvAppend,
+        Kernel::KvAppendSplit,
         Kernel::KvExtract,
+        Kernel::Copy,
     ] {
         keys.push(key(k, None, false));
     }

@@ -509,3 +509,61 @@ fn kv_append_and_plan_extraction() {
     }
     assert_eq!(got[..want.len()], want[..], "plan KV extraction");
 }
+
+#[test]
+fn kv_append_split_copy_and_moving_extraction() {
+    // The ops the GPU step adds (model/src/wgpu_backend.rs): keys and values from separate
+    // projections, a contiguous copy whose source offset moves per step, and plan-KV
+    // extraction at a position set per step. All exact.
+    let Some(ctx) = common::ctx() else { return };
+    let (kvh, hd, cap, m) = (3usize, 8usize, 30usize, 4usize);
+    let row = kvh * hd;
+    let kb = ctx.tensor("k cache", kvh * cap * hd).unwrap();
+    let vb = ctx.tensor("v cache", kvh * cap * hd).unwrap();
+    let ks = rand_vec(11, m * row);
+    let vs = rand_vec(12, m * row);
+    let ksb = ctx.tensor_from("k src", &ks).unwrap();
+    let vsb = ctx.tensor_from("v src", &vs).unwrap();
+    let app = ctx
+        .kv_append_split_op(&ksb, &vsb, 0, 0, row, m, &kb, &vb, kvh, hd, cap, 0)
+        .unwrap();
+    let out = ctx.tensor("plan", 2 * m * row).unwrap();
+    let ext = ctx.kv_extract_op(&kb, kvh, hd, cap, 0, m, &out, 0).unwrap();
+    let extv = ctx.kv_extract_op(&vb, kvh, hd, cap, 0, m, &out, m * row).unwrap();
+    for start in [0usize, 5, cap - m] {
+        app.set_start(start).unwrap();
+        ext.set_start(start).unwrap();
+        extv.set_start(start).unwrap();
+        ctx.run(&[&app, &ext, &extv]).unwrap();
+        let got = ctx.read(&out).unwrap();
+        // extraction flattens head-major per position: exactly the sources
+        assert_eq!(got[..m * row], ks[..], "keys at start {start}");
+        assert_eq!(got[m * row..2 * m * row], vs[..], "values at start {start}");
+        let kc = ctx.read(&kb).unwrap();
+        for r in 0..m {
+            for g in 0..kvh {
+                for d in 0..hd {
+                    assert_eq!(kc[(g * cap + start + r) * hd + d], ks[r * row + g * hd + d]);
+                }
+            }
+        }
+    }
+    assert!(ext.set_start(cap - m + 1).is_err(), "extraction past the cache");
+    assert!(app.set_start(cap - m + 1).is_err(), "append past the cache");
+
+    let src = rand_vec(13, 100);
+    let sb = ctx.tensor_from("src", &src).unwrap();
+    let dst0 = rand_vec(14, 50);
+    let db = ctx.tensor_from("dst", &dst0).unwrap();
+    let cp = ctx.copy_op(&sb, 3, &db, 7, 20).unwrap();
+    for off in [3usize, 0, 80] {
+        cp.set_start(off).unwrap();
+        ctx.run(&[&cp]).unwrap();
+        let got = ctx.read(&db).unwrap();
+        let mut want = dst0.clone();
+        want[7..27].copy_from_slice(&src[off..off + 20]);
+        assert_eq!(got[..50], want[..], "copy from {off}");
+    }
+    assert!(cp.set_start(81).is_err(), "copy past the source");
+    assert!(ctx.copy_op(&sb, 0, &db, 40, 20).is_err(), "copy past the destination");
+}

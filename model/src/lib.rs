@@ -24,6 +24,7 @@ pub mod synth;
 pub mod text;
 pub mod torch_zip;
 pub mod vision;
+pub mod wgpu_backend;
 
 use std::path::{Path, PathBuf};
 
