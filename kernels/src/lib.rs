@@ -141,7 +141,9 @@ impl Kernels {
         if m == 0 || n == 0 {
             return;
         }
-        let f: MatmulFn = self.mm[wtype_index(w.wtype)].f;
+        let v = self.mm[wtype_index(w.wtype)];
+        // The int8-activation choice is made on the whole m (row chunks may be smaller).
+        let f: MatmulFn = if m > v.int8_max_m { v.exact } else { v.f };
         let t = pool.n_threads().max(1);
         let n_chunks = t.min(n.div_ceil(COL_GRANULE)).max(1);
         // Rows are split only when columns alone cannot feed all threads; 8 rows keep the

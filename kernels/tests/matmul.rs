@@ -5,7 +5,7 @@
 
 mod common;
 use common::Rng;
-use ftact_kernels::matmul::{variants, Variant};
+use ftact_kernels::matmul::{q8_0_int8_reference, quantize_x_block, variants, Variant};
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{Kernels, WMat, WType};
 use ftact_quant::encode_mat;
@@ -44,6 +44,103 @@ fn tol(k: usize, abs_sum: f64) -> f64 {
 }
 
 const SENTINEL: f32 = -12345.5;
+
+/// Reference of the integer-dot q8_0 path, in f64 from exact integers: per x row i and W row j,
+/// (value, sum of |products| for the f32 tolerance, bound on |value - exact f32-activation result|).
+/// value = sum_b d_w[b]·d_x[b]·isum_b with isum_b the exact integer dot of the weights' int8 with
+/// the activations quantized by `quantize_x_block`. The int8-activation bound: per block
+/// |x - d_x·q| <= d_x/2 + |x|·2^-22 (round to nearest, plus the f32 rounding of x·(1/d_x)), so
+/// |value - exact| <= sum_b sum_{p in b} |w_p| · (d_x[b]/2 + |x_p|·2^-22).
+fn int_reference(x: &[f32], m: usize, k: usize, wb: &[u8], n: usize) -> Vec<(f64, f64, f64)> {
+    let wt = WType::Q8_0;
+    let rb = wt.row_bytes(k);
+    let nb = k.div_ceil(32);
+    let mut out = Vec::with_capacity(m * n);
+    for i in 0..m {
+        let xr = &x[i * k..(i + 1) * k];
+        let (mut qs, mut dx) = (vec![[0i8; 32]; nb], vec![0f32; nb]);
+        for b in 0..nb {
+            dx[b] = quantize_x_block(&xr[b * 32..(b * 32 + 32).min(k)], &mut qs[b]);
+        }
+        for j in 0..n {
+            let wr = &wb[j * rb..(j + 1) * rb];
+            let (mut s, mut a, mut bound) = (0f64, 0f64, 0f64);
+            for b in 0..nb {
+                let blk = &wr[b * 34..(b + 1) * 34];
+                let dw = half::f16::from_bits(u16::from_le_bytes([blk[0], blk[1]])).to_f32() as f64;
+                let isum: i64 = (0..32).map(|p| blk[2 + p] as i8 as i64 * qs[b][p] as i64).sum();
+                // the kernels sum partial int32 lanes in f32: the tolerance scales with the
+                // sum of |products|, not with |isum| (lanes may cancel)
+                let iabs: i64 = (0..32).map(|p| (blk[2 + p] as i8 as i64 * qs[b][p] as i64).abs()).sum();
+                s += dw * dx[b] as f64 * isum as f64;
+                a += (dw * dx[b] as f64).abs() * iabs as f64;
+                for p in b * 32..(b * 32 + 32).min(k) {
+                    let w = wt.get(wr, p).abs() as f64;
+                    bound += w * (dx[b] as f64 / 2.0 + xr[p].abs() as f64 * 2f64.powi(-22));
+                }
+            }
+            out.push((s, a, bound));
+        }
+    }
+    out
+}
+
+/// Worst |deviation from the exact result| / int8-activation bound seen by `check_int_variant`
+/// (f32 bits; printed at the end of the tests that use it).
+static WORST_BOUND_RATIO: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+
+/// An integer-dot variant (m <= v.int8_max_m): against the exact-integer reference `ri` within
+/// the f32 summation tolerance, and against the exact f32-activation reference `r` within the
+/// int8-activation bound (+ the f32 tolerance).
+fn check_int_variant(v: &Variant, x: &[f32], m: usize, k: usize, wb: &[u8], n: usize, ldy: usize, r: &[(f64, f64)], ri: &[(f64, f64, f64)]) {
+    let mut y = vec![SENTINEL; m * ldy];
+    // SAFETY: buffers sized for the contract; the variant was listed for this CPU.
+    unsafe { (v.f)(x.as_ptr(), m, k, wb.as_ptr(), n, y.as_mut_ptr(), ldy) };
+    for i in 0..m {
+        for j in 0..ldy {
+            let got = y[i * ldy + j];
+            if j >= n {
+                assert_eq!(got, SENTINEL, "{} {}: wrote padding y[{i},{j}] (m={m} k={k} n={n} ldy={ldy})", v.name, v.wtype);
+                continue;
+            }
+            let (want, a, bound) = ri[i * n + j];
+            let d = (got as f64 - want).abs();
+            assert!(
+                got.is_finite() && d <= tol(k, a),
+                "{} int8 path: y[{i},{j}] = {got}, int reference {want} (diff {d:e}, tol {:e}) m={m} k={k} n={n}",
+                v.name, tol(k, a)
+            );
+            let (exact, ea) = r[i * n + j];
+            let de = (got as f64 - exact).abs();
+            let lim = bound + tol(k, ea) + tol(k, a);
+            assert!(de <= lim, "{} int8 path: y[{i},{j}] = {got}, exact {exact} (diff {de:e} > int8 bound {lim:e}) m={m} k={k} n={n}", v.name);
+            if bound > 0.0 {
+                WORST_BOUND_RATIO.fetch_max(((de / bound) as f32).to_bits(), std::sync::atomic::Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+/// Every q8_0 variant to check: the listed ones plus the scalar integer reference.
+fn with_int_reference(wt: WType, mut vs: Vec<Variant>) -> Vec<Variant> {
+    if wt == WType::Q8_0 {
+        vs.push(q8_0_int8_reference());
+    }
+    vs
+}
+
+/// Runs `v` on the shape, through `check_int_variant` where it quantizes the activations.
+fn check_any(v: &Variant, x: &[f32], m: usize, k: usize, wb: &[u8], n: usize, ldy: usize, r: &[(f64, f64)], ri: &Option<Vec<(f64, f64, f64)>>) {
+    if m <= v.int8_max_m {
+        check_int_variant(v, x, m, k, wb, n, ldy, r, ri.as_ref().expect("q8_0 int reference"));
+    } else {
+        check_variant(v, x, m, k, wb, n, ldy, r);
+    }
+}
+
+fn int_ref_for(wt: WType, x: &[f32], m: usize, k: usize, wb: &[u8], n: usize) -> Option<Vec<(f64, f64, f64)>> {
+    (wt == WType::Q8_0).then(|| int_reference(x, m, k, wb, n))
+}
 
 /// Run variant `v` directly with row stride `ldy` and check against `r`; also that the padding
 /// columns n..ldy are untouched.
@@ -88,15 +185,20 @@ fn all_variants_edge_shapes() {
                     let buf = encode_at(wt, &wv, k, off);
                     let wb = &buf[off..];
                     let r = reference(&x, m, k, wb, wt, n);
+                    let ri = int_ref_for(wt, &x, m, k, wb, n);
                     let ldy = if (m + n) % 2 == 0 { n } else { n + 3 };
-                    for v in &vs {
-                        check_variant(v, &x, m, k, wb, n, ldy, &r);
+                    for v in &with_int_reference(wt, vs.clone()) {
+                        check_any(v, &x, m, k, wb, n, ldy, &r, &ri);
                     }
                 }
             }
         }
     }
     eprintln!("matmul variants run: {}", ran.join("; "));
+    eprintln!(
+        "q8_0 int8-activation path: worst |y - exact| / bound = {:.3} (bound: sum_b sum_p |w_p|·(d_x[b]/2 + |x_p|·2^-22))",
+        f32::from_bits(WORST_BOUND_RATIO.load(std::sync::atomic::Ordering::Relaxed))
+    );
     // The variants the CPU supports must all be there (a dispatch bug would otherwise hide them).
     for wt in WTYPES {
         let names: Vec<&str> = variants(wt).iter().map(|v| v.name).collect();
@@ -110,6 +212,16 @@ fn all_variants_edge_shapes() {
             if is_x86_feature_detected!("avx512f") {
                 assert!(names.contains(&"avx512"), "{wt}: {names:?}");
             }
+            if wt == WType::Q8_0 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
+                assert!(names.contains(&"avx2_i8"), "{wt}: {names:?}");
+                if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl") {
+                    assert!(names.contains(&"avx512vnni"), "{wt}: {names:?}");
+                }
+            }
+        }
+        #[cfg(target_arch = "aarch64")]
+        if wt == WType::Q8_0 && std::arch::is_aarch64_feature_detected!("dotprod") {
+            assert!(names.contains(&"neon_dotprod"), "{wt}: {names:?}");
         }
         let _ = &names;
     }
@@ -126,8 +238,9 @@ fn all_variants_larger_than_cache() {
         let buf = encode_at(wt, &wv, k, 1);
         let wb = &buf[1..];
         let r = reference(&x, m, k, wb, wt, n);
-        for v in variants(wt) {
-            check_variant(&v, &x, m, k, wb, n, n + 1, &r);
+        let ri = int_ref_for(wt, &x, m, k, wb, n);
+        for v in with_int_reference(wt, variants(wt)) {
+            check_any(&v, &x, m, k, wb, n, n + 1, &r, &ri);
         }
     }
 }
@@ -143,8 +256,9 @@ fn all_variants_prefill_blocking() {
         let buf = encode_at(wt, &wv, k, 3);
         let wb = &buf[3..];
         let r = reference(&x, m, k, wb, wt, n);
-        for v in variants(wt) {
-            check_variant(&v, &x, m, k, wb, n, n, &r);
+        let ri = int_ref_for(wt, &x, m, k, wb, n);
+        for v in with_int_reference(wt, variants(wt)) {
+            check_any(&v, &x, m, k, wb, n, n, &r, &ri);
         }
     }
 }
@@ -218,8 +332,9 @@ fn q8_0_variants_long_rows_and_padding() {
         let wb = &buf[off..];
         assert_eq!(wb.len(), n * k.div_ceil(32) * 34);
         let r = reference(&x, m, k, wb, wt, n);
-        for v in &vs {
-            check_variant(v, &x, m, k, wb, n, n + (m % 2), &r);
+        let ri = int_ref_for(wt, &x, m, k, wb, n);
+        for v in &with_int_reference(wt, vs.clone()) {
+            check_any(v, &x, m, k, wb, n, n + (m % 2), &r, &ri);
         }
     }
     eprintln!("q8_0 long-row variants run: {}", vs.iter().map(|v| v.name).collect::<Vec<_>>().join(", "));
@@ -244,6 +359,64 @@ fn row_into_every_format() {
                     assert!((out[p] - wv[r * k + p]).abs() <= tol, "{wt} row {r} col {p}: {} vs {}", out[p], wv[r * k + p]);
                 }
             }
+        }
+    }
+}
+
+/// Integer-valued blocks on power-of-two scales, each block holding a ±127 (so d = 2^e exactly
+/// for weights and activations): the activation quantization is lossless and every f32 product
+/// and partial sum is an exact integer multiple of the scales, so every integer-dot variant must
+/// agree *bit for bit* with the scalar integer reference and with the exact f32 path — this pins
+/// the int32 block dots and the quantizer, independently of summation order.
+#[test]
+fn q8_0_int8_variants_bit_exact_on_the_grid() {
+    let mut rng = Rng(0xB17_E4AC7);
+    let wt = WType::Q8_0;
+    let ints = |len: usize, scale: f32, rng: &mut Rng| -> Vec<f32> {
+        let mut v: Vec<f32> = (0..len).map(|_| (rng.f32() * 127.0).round() * scale).collect();
+        for b in (0..len).step_by(32) {
+            v[b] = if rng.f32() < 0.0 { -127.0 } else { 127.0 } * scale;
+        }
+        v
+    };
+    let ivs: Vec<Variant> = with_int_reference(wt, variants(wt)).into_iter().filter(|v| v.int8_max_m > 0).collect();
+    let exact = variants(wt)[0];
+    for &(m, k, n) in &[(1usize, 32usize, 7usize), (1, 1024, 33), (2, 96, 9), (3, 320, 5), (4, 1024, 17), (1, 4160, 3)] {
+        let x = ints(m * k, 0.03125, &mut rng); // 2^-5
+        let wv = ints(n * k, 0.0078125, &mut rng); // 2^-7
+        let buf = encode_at(wt, &wv, k, 1);
+        let wb = &buf[1..];
+        let mut want = vec![0f32; m * n];
+        // SAFETY: sizes match the contract.
+        unsafe { (exact.f)(x.as_ptr(), m, k, wb.as_ptr(), n, want.as_mut_ptr(), n) };
+        for v in &ivs {
+            let mut y = vec![f32::NAN; m * n];
+            // SAFETY: sizes match the contract; the variant was listed for this CPU.
+            unsafe { (v.f)(x.as_ptr(), m, k, wb.as_ptr(), n, y.as_mut_ptr(), n) };
+            assert_eq!(y, want, "{} m={m} k={k} n={n}", v.name);
+        }
+    }
+    eprintln!("q8_0 int8 variants bit-exact on the grid: {}", ivs.iter().map(|v| v.name).collect::<Vec<_>>().join(", "));
+}
+
+/// A NaN or Inf activation must not be lost by the activation quantization: the rows it touches
+/// come out NaN (the f32 path gives NaN or ±Inf); other rows are unaffected.
+#[test]
+fn q8_0_int8_variants_propagate_non_finite() {
+    let wt = WType::Q8_0;
+    let mut rng = Rng(77);
+    let (m, k, n) = (2usize, 100usize, 5usize);
+    let wv = rng.vec(n * k);
+    let buf = encode_at(wt, &wv, k, 0);
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut x = rng.vec(m * k);
+        x[k + 70] = bad; // row 1, padded last-but-one block
+        for v in with_int_reference(wt, variants(wt)).iter().filter(|v| v.int8_max_m >= m) {
+            let mut y = vec![0f32; m * n];
+            // SAFETY: sizes match the contract; the variant was listed for this CPU.
+            unsafe { (v.f)(x.as_ptr(), m, k, buf.as_ptr(), n, y.as_mut_ptr(), n) };
+            assert!(y[..n].iter().all(|v| v.is_finite()), "{}: row 0 {:?}", v.name, &y[..n]);
+            assert!(y[n..].iter().all(|v| v.is_nan()), "{} {bad}: row 1 {:?}", v.name, &y[n..]);
         }
     }
 }

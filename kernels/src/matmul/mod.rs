@@ -5,7 +5,10 @@
 //! int8 → f32 in registers and multiplied by its f16 scale, which gives exactly the dequantized
 //! weight `f16(d)·q` (an 8-bit × 11-bit product is exact in f32), so every variant computes the
 //! f32 product with the format's own grid and nothing else: activations stay f32 (no second
-//! quantization error, no activation buffer). See `kernels/README.md` for the trade-off.
+//! quantization error, no activation buffer). The integer-dot q8_0 variants (`simd_q8_int!`:
+//! `avx2_i8`, `avx512vnni`, `neon_dotprod`) instead quantize the activations to int8 per 32-block
+//! for m <= [`Q8_INT8_MAX_M`] (decode, where the widening path is instruction-bound) and use the
+//! exact path above that. See `kernels/README.md` for the trade-off and the measured accuracy.
 //!
 //! Design: a dot-product micro-kernel that needs no packing. Both x [m, k] and W [n, k] are
 //! contiguous along k, so a register tile of R rows of x × C rows of W keeps R·C vector
@@ -40,6 +43,15 @@ pub struct Variant {
     pub name: &'static str,
     pub wtype: WType,
     pub f: MatmulFn,
+    /// 0 for the exact variants (activations stay f32). Otherwise the integer-dot q8_0
+    /// variants: for `m <= int8_max_m` the activation rows are quantized to int8 per 32-block
+    /// ([`quantize_x_block`]) and multiplied with integer dot products (the result equals
+    /// [`q8_0_int8_reference`] up to f32 summation order); larger m take the exact f32 path.
+    pub int8_max_m: usize,
+    /// The exact (f32-activation) leaf `f` runs for m > `int8_max_m` (`f` itself for the exact
+    /// variants). `Kernels::matmul` decides on the whole m and calls this one for every row
+    /// chunk when m > `int8_max_m`, so a split into small row chunks cannot change the path.
+    pub exact: MatmulFn,
 }
 
 /// The scalar reference for `wtype`.
@@ -50,7 +62,61 @@ pub fn scalar_variant(wtype: WType) -> Variant {
         WType::BF16 => scalar::matmul_bf16,
         WType::Q8_0 => scalar::matmul_q8_0,
     };
-    Variant { name: "scalar", wtype, f }
+    Variant { name: "scalar", wtype, f, int8_max_m: 0, exact: f }
+}
+
+/// The scalar reference of the integer-dot q8_0 variants (not dispatched: it allocates, and
+/// quantizes the activations for every m): activations quantized per 32-block with
+/// [`quantize_x_block`], exact int32 dot per block, `y += (d_w · d_x) · isum` in f32, block order.
+pub fn q8_0_int8_reference() -> Variant {
+    Variant { name: "scalar_i8", wtype: WType::Q8_0, f: scalar::matmul_q8_0_i8, int8_max_m: usize::MAX, exact: scalar::matmul_q8_0 }
+}
+
+/// Rows of x up to which the integer-dot q8_0 variants quantize the activations (decode: the
+/// latent steps and the action sampler run m = 1); above it (prefill, vision: compute-bound and
+/// the largest share of the activation-quantization error) they run the exact f32-widening path.
+/// See `kernels/README.md` (measured accuracy and speed).
+pub const Q8_INT8_MAX_M: usize = 4;
+
+/// Quantizes up to 32 activations (`x.len() <= 32`; missing ones are zero: the padded last
+/// block) to int8 as llama.cpp's `quantize_row_q8_0` does for the activation side: `amax = max|x|`,
+/// `d = amax / 127`, `q = round(x · (1/d))` (0 when d = 0), except that the scale stays f32 (not
+/// rounded to f16) and rounding is to nearest-even (the SIMD conversion's rounding; ties only move
+/// q by one step either way). Returns d; a NaN or ±Inf in the block returns d = NaN (so the dot
+/// products with this block are NaN, as the f32 path would propagate them) with q = 0.
+/// The one quantizer of every integer variant and of the reference, so they agree bit for bit.
+#[inline(always)]
+pub fn quantize_x_block(x: &[f32], qs: &mut [i8; 32]) -> f32 {
+    // max |x| on the bit patterns: for non-negative floats integer order is float order, and
+    // NaN / Inf patterns (>= 0x7f80_0000) are above every finite one (a float max would drop NaN).
+    let mut amax_bits = 0u32;
+    for &v in x {
+        amax_bits = amax_bits.max(v.to_bits() & 0x7fff_ffff);
+    }
+    if amax_bits >= 0x7f80_0000 {
+        *qs = [0; 32];
+        return f32::NAN;
+    }
+    let d = f32::from_bits(amax_bits) / 127.0;
+    let id = if d != 0.0 { 1.0 / d } else { 0.0 };
+    for (p, q) in qs.iter_mut().enumerate() {
+        // |x · id| <= 127 (+ rounding): the saturating cast never clips a real value.
+        *q = if p < x.len() { (x[p] * id).round_ties_even() as i8 } else { 0 };
+    }
+    d
+}
+
+/// Blocks per k chunk of the integer variants' stack activation buffer: 128 · 32 = 4096
+/// activations per row; rows longer than that are processed chunk by chunk (y accumulated).
+pub(crate) const QXB: usize = 128;
+/// x rows quantized together (one register-tile height).
+pub(crate) const QXR: usize = 4;
+
+/// Stack buffer of the integer variants: `QXR` rows × `QXB` quantized blocks.
+#[repr(C, align(64))]
+pub(crate) struct XQuant {
+    pub(crate) qs: [[i8; 32]; QXR * QXB],
+    pub(crate) d: [f32; QXR * QXB],
 }
 
 /// All variants this CPU can run for `wtype`, scalar first, widest last.
@@ -390,3 +456,132 @@ macro_rules! simd_matmul_q8 {
     };
 }
 pub(crate) use simd_matmul_q8;
+
+/// Generates the integer-dot q8_0 tile and driver inside an ISA module from `zero`, `fma`,
+/// `hsum`, `mul`, `loadd` (f16 scale broadcast) of `simd_matmul!` plus `prefetch`, `W8` / `loadw8` (one
+/// 32-byte block of int8 weights, prepared once for all x rows), `idot` (int32 lanes whose sum is
+/// the exact dot of a weight block with 32 int8 activations), `cvt` (int32 → f32 lanes) and
+/// `splat`; `NI`/`NI1` W rows per tile (m > 1 / m = 1). `$fallback` is the exact driver used for
+/// m > [`Q8_INT8_MAX_M`].
+///
+/// Per (x row i, W row j, block b): `acc[i][j] += cvt(idot) · (d_w[j,b] · d_x[i,b])` in f32
+/// lanes; one horizontal sum per (i, j) at the end.
+macro_rules! simd_q8_int {
+    ($feat:literal, $fallback:path) => {
+        /// y[i, j] (+)= sum over `nb` blocks of x row i (quantized: `xq.qs/d[i*QXB + b]`) with
+        /// W row j (`w` at the chunk's first block of W row 0, rows `ldw` bytes apart).
+        #[target_feature(enable = $feat)]
+        unsafe fn tile_i8<const R: usize, const C: usize>(
+            xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, y: *mut f32, ldy: usize, accumulate: bool,
+        ) {
+            use $crate::matmul::{QB, QXB};
+            let mut acc = [[zero(); C]; R];
+            for b in 0..nb {
+                let mut wv = [loadw8(w.add(b * QB + 2)); C];
+                let mut dw = [zero(); C];
+                // Software prefetch one tile ahead (same block of the next C rows, C·ldw bytes
+                // on): W is one contiguous sweep, but read as C interleaved streams of one row
+                // each (2 KiB at k = 2048), too short for the hardware prefetcher to ramp up —
+                // without it the m = 1 product reached ~0.4 of triad though it computes at
+                // ~3× DRAM speed in cache. Prefetches past the end of W are harmless.
+                for j in 0..C {
+                    prefetch(w.add((j + C) * ldw + b * QB));
+                }
+                for j in 0..C {
+                    wv[j] = loadw8(w.add(j * ldw + b * QB + 2));
+                    dw[j] = loadd(w.add(j * ldw + b * QB));
+                }
+                for i in 0..R {
+                    let xp = xq.qs[i * QXB + b].as_ptr();
+                    let dx = splat(xq.d[i * QXB + b]);
+                    for j in 0..C {
+                        acc[i][j] = fma(cvt(idot(wv[j], xp)), mul(dw[j], dx), acc[i][j]);
+                    }
+                }
+            }
+            for i in 0..R {
+                for j in 0..C {
+                    let s = hsum(acc[i][j]);
+                    let yp = y.add(i * ldy + j);
+                    if accumulate {
+                        *yp += s;
+                    } else {
+                        *yp = s;
+                    }
+                }
+            }
+        }
+
+        #[target_feature(enable = $feat)]
+        unsafe fn row_strip_i8<const R: usize, const C: usize>(
+            xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, n: usize, y: *mut f32, ldy: usize, accumulate: bool,
+        ) {
+            let mut j = 0;
+            while j + C <= n {
+                tile_i8::<R, C>(xq, nb, w.add(j * ldw), ldw, y.add(j), ldy, accumulate);
+                j += C;
+            }
+            while j < n {
+                tile_i8::<R, 1>(xq, nb, w.add(j * ldw), ldw, y.add(j), ldy, accumulate);
+                j += 1;
+            }
+        }
+
+        /// Integer-dot q8_0 driver with the [`MatmulFn`] contract (exact `$fallback` for
+        /// m > `Q8_INT8_MAX_M`). x rows are quantized `QXR` at a time, k in chunks of `QXB`
+        /// blocks, into a stack buffer; W is streamed once per row group.
+        #[target_feature(enable = $feat)]
+        pub(crate) unsafe fn driver_i8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+            if m > $crate::matmul::Q8_INT8_MAX_M {
+                return $fallback(x, m, k, w, n, y, ldy);
+            }
+            driver_i8_all(x, m, k, w, n, y, ldy)
+        }
+
+        /// The integer path for any m (`driver_i8` without the fallback).
+        #[target_feature(enable = $feat)]
+        #[allow(dead_code)]
+        unsafe fn driver_i8_all(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+            use $crate::matmul::{QB, QK, QXB, QXR};
+            if k == 0 {
+                for i in 0..m {
+                    for j in 0..n {
+                        *y.add(i * ldy + j) = 0.0;
+                    }
+                }
+                return;
+            }
+            let ldw = $crate::WType::Q8_0.row_bytes(k);
+            let nbk = k.div_ceil(QK);
+            let mut xq = $crate::matmul::XQuant { qs: [[0i8; 32]; QXR * QXB], d: [0.0f32; QXR * QXB] };
+            let mut i0 = 0;
+            while i0 < m {
+                let r = QXR.min(m - i0);
+                let mut cb = 0;
+                while cb < nbk {
+                    let nb = QXB.min(nbk - cb);
+                    for i in 0..r {
+                        let xr = core::slice::from_raw_parts(x.add((i0 + i) * k), k);
+                        for b in 0..nb {
+                            let p0 = (cb + b) * QK;
+                            let xs = &xr[p0..(p0 + QK).min(k)];
+                            xq.d[i * QXB + b] = $crate::matmul::quantize_x_block(xs, &mut xq.qs[i * QXB + b]);
+                        }
+                    }
+                    let wp = w.add(cb * QB);
+                    let yp = y.add(i0 * ldy);
+                    let acc = cb > 0;
+                    match r {
+                        1 => row_strip_i8::<1, NI1>(&xq, nb, wp, ldw, n, yp, ldy, acc),
+                        2 => row_strip_i8::<2, NI>(&xq, nb, wp, ldw, n, yp, ldy, acc),
+                        3 => row_strip_i8::<3, NI>(&xq, nb, wp, ldw, n, yp, ldy, acc),
+                        _ => row_strip_i8::<4, NI>(&xq, nb, wp, ldw, n, yp, ldy, acc),
+                    }
+                    cb += nb;
+                }
+                i0 += r;
+            }
+        }
+    };
+}
+pub(crate) use simd_q8_int;

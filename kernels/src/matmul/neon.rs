@@ -2,6 +2,12 @@
 //! is still detected at run time for uniformity). Same algorithm as the scalar reference, see
 //! `mod.rs`; bf16 widens with `ushll #16`, f16 with `fcvtl` (`vcvt_f32_f16`, stable since
 //! Rust 1.94; the f16→f32 conversion is base ARMv8 and needs no FP16 extension).
+//!
+//! `neon_dotprod` (q8_0, where `is_aarch64_feature_detected!("dotprod")`): activations quantized
+//! to int8 per 32-block for m <= 4 and multiplied with `sdot` (signed × signed, 4 int32 lanes,
+//! two per block), the exact `neon` driver for larger m. `vdotq_s32` is still unstable in Rust
+//! 1.95 (`stdarch_neon_dotprod`), so `sdot` is emitted by inline `asm!` in a function compiled with
+//! `#[target_feature(enable = "neon,dotprod")]`.
 
 use super::{simd_matmul, simd_matmul_q8, MatmulFn, Variant, WT_BF16, WT_F16, WT_F32};
 use crate::WType;
@@ -9,8 +15,65 @@ use core::arch::aarch64::*;
 
 pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     if std::arch::is_aarch64_feature_detected!("neon") {
-        v.push(Variant { name: "neon", wtype, f: leaf(wtype) });
+        v.push(Variant { name: "neon", wtype, f: leaf(wtype), int8_max_m: 0, exact: leaf(wtype) });
+        if wtype == WType::Q8_0 && std::arch::is_aarch64_feature_detected!("dotprod") {
+            v.push(Variant { name: "neon_dotprod", wtype, f: dotprod::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: driver_q8 });
+        }
     }
+}
+
+mod dotprod {
+    use super::super::simd_q8_int;
+    use super::*;
+    const NI: usize = 4;
+    const NI1: usize = 4;
+    /// One block's 32 int8 weights.
+    type W8 = (int8x16_t, int8x16_t);
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn loadw8(p: *const u8) -> W8 {
+        unsafe { (core::ptr::read_unaligned(p as *const int8x16_t), core::ptr::read_unaligned(p.add(16) as *const int8x16_t)) }
+    }
+    /// `sdot acc.4s, a.16b, b.16b`: acc[l] += sum_{t<4} a[4l+t]·b[4l+t].
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn sdot(acc: int32x4_t, a: int8x16_t, b: int8x16_t) -> int32x4_t {
+        let mut acc = acc;
+        // SAFETY: register-only instruction of the dotprod extension, enabled on this function.
+        unsafe {
+            core::arch::asm!("sdot {acc:v}.4s, {a:v}.16b, {b:v}.16b", acc = inout(vreg) acc, a = in(vreg) a, b = in(vreg) b,
+                options(pure, nomem, nostack, preserves_flags));
+        }
+        acc
+    }
+    /// 4 int32 lanes summing to the exact dot of the block with 32 int8 activations.
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn idot(w: W8, x: *const i8) -> int32x4_t {
+        unsafe {
+            let x0 = core::ptr::read_unaligned(x as *const int8x16_t);
+            let x1 = core::ptr::read_unaligned(x.add(16) as *const int8x16_t);
+            sdot(sdot(vdupq_n_s32(0), w.0, x0), w.1, x1)
+        }
+    }
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    fn cvt(v: int32x4_t) -> V {
+        vcvtq_f32_s32(v)
+    }
+    /// `prfm pldl1keep` of the line holding `p` (a hint: never faults, any address).
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    fn prefetch(p: *const u8) {
+        // SAFETY: a prefetch hint reads nothing architecturally and cannot fault.
+        unsafe { core::arch::asm!("prfm pldl1keep, [{p}]", p = in(reg) p, options(nostack, readonly, preserves_flags)) }
+    }
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    fn splat(v: f32) -> V {
+        vdupq_n_f32(v)
+    }
+    simd_q8_int!("neon,dotprod", super::driver_q8);
 }
 
 type V = float32x4_t;

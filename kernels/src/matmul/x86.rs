@@ -2,6 +2,12 @@
 //! Same algorithm as the scalar reference, see `mod.rs`; bf16 widens by zero-extend + shift
 //! left 16, f16 by F16C `vcvtph2ps`, q8_0 by `vpmovsxbd` + `vcvtdq2ps` times the block scale
 //! (q8_0 tiles: AVX2 4×2 / 1×4, AVX-512 4×4 / 1×8, sized for the extra scale registers).
+//!
+//! Integer-dot q8_0 variants (activations quantized to int8 per 32-block for m <= 4, see
+//! `simd_q8_int!`): `avx2_i8` (`vpsignb` sign trick: |w| as u8 times sign(w)·x as i8 with
+//! `vpmaddubsw`, pairs summed by `vpmaddwd`; pair sums <= 2·128·127 never saturate) and
+//! `avx512vnni` (the same sign trick feeding `vpdpbusd` on ymm, AVX512-VNNI + VL); both fall back to
+//! the exact f32 drivers (AVX2 / AVX-512) for larger m.
 
 use super::Variant;
 use crate::WType;
@@ -11,15 +17,33 @@ pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     // shared across weight types; every AVX2 CPU (Intel since Haswell, AMD since Excavator)
     // has F16C, so nothing is lost.
     if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
-        v.push(Variant { name: "avx2", wtype, f: avx2::leaf(wtype) });
+        v.push(Variant { name: "avx2", wtype, f: avx2::leaf(wtype), int8_max_m: 0, exact: avx2::leaf(wtype) });
     }
     if is_x86_feature_detected!("avx512f") {
-        v.push(Variant { name: "avx512", wtype, f: avx512::leaf(wtype) });
+        v.push(Variant { name: "avx512", wtype, f: avx512::leaf(wtype), int8_max_m: 0, exact: avx512::leaf(wtype) });
+    }
+    if wtype == WType::Q8_0 {
+        // Integer-dot variants last: `Kernels::detect` takes the last one listed.
+        if has_avx2() {
+            v.push(Variant { name: "avx2_i8", wtype, f: avx2::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: avx2::leaf(wtype) });
+        }
+        if has_avx2()
+            && is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512bw")
+            && is_x86_feature_detected!("avx512vl")
+            && is_x86_feature_detected!("avx512vnni")
+        {
+            v.push(Variant { name: "avx512vnni", wtype, f: avx2::vnni::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: avx512::exact_q8 });
+        }
     }
 }
 
+fn has_avx2() -> bool {
+    is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c")
+}
+
 mod avx2 {
-    use super::super::{simd_matmul, simd_matmul_q8, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use super::super::{simd_matmul, simd_matmul_q8, simd_q8_int, MatmulFn, WT_BF16, WT_F16, WT_F32};
     use crate::WType;
     use core::arch::x86_64::*;
 
@@ -107,6 +131,65 @@ mod avx2 {
 
     simd_matmul!("avx2,fma,f16c");
     simd_matmul_q8!("avx2,fma,f16c");
+
+    // Integer-dot q8_0 (`avx2_i8`): 1 × 4 tile for m = 1, R × 2 for m = 2..4.
+    const NI: usize = 2;
+    const NI1: usize = 4;
+    /// One block's 32 int8 weights and their absolute values (as u8; |-128| = 128 is right).
+    type W8 = (__m256i, __m256i);
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn loadw8(p: *const u8) -> W8 {
+        unsafe {
+            let w = _mm256_loadu_si256(p as *const __m256i);
+            (w, _mm256_sign_epi8(w, w))
+        }
+    }
+    /// sign(w)·x as i8 (the activations are within ±127, so negating never overflows).
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn signed_x(w: W8, x: *const i8) -> __m256i {
+        unsafe { _mm256_sign_epi8(_mm256_loadu_si256(x as *const __m256i), w.0) }
+    }
+    /// 8 int32 lanes summing to the exact dot of the block with 32 int8 activations.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn idot(w: W8, x: *const i8) -> __m256i {
+        unsafe { _mm256_madd_epi16(_mm256_maddubs_epi16(w.1, signed_x(w, x)), _mm256_set1_epi16(1)) }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn cvt(v: __m256i) -> V {
+        _mm256_cvtepi32_ps(v)
+    }
+    /// Software prefetch of the cache line holding `p` into all levels (never faults).
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn prefetch(p: *const u8) {
+        _mm_prefetch::<_MM_HINT_T0>(p as *const i8)
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn splat(v: f32) -> V {
+        _mm256_set1_ps(v)
+    }
+    simd_q8_int!("avx2,fma,f16c", driver_q8);
+
+    /// `avx512vnni`: the AVX2 integer tile with `vpdpbusd` (ymm, AVX512-VNNI + VL) in place of
+    /// `vpmaddubsw` + `vpmaddwd`, 32 registers (4 × 4 tile for m = 2..4); exact AVX-512 driver
+    /// for larger m.
+    pub(crate) mod vnni {
+        use super::super::super::simd_q8_int;
+        use super::*;
+        const NI: usize = 4;
+        const NI1: usize = 4;
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+        #[inline]
+        unsafe fn idot(w: W8, x: *const i8) -> __m256i {
+            unsafe { _mm256_dpbusd_epi32(_mm256_setzero_si256(), w.1, signed_x(w, x)) }
+        }
+        simd_q8_int!("avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c", super::super::avx512::exact_q8);
+    }
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
         match w {
@@ -211,6 +294,15 @@ mod avx512 {
 
     simd_matmul!("avx512f");
     simd_matmul_q8!("avx512f");
+
+    /// The exact q8_0 driver, the m > 4 path of `avx512vnni`.
+    ///
+    /// # Safety
+    /// [`MatmulFn`] contract, AVX-512F CPU.
+    #[target_feature(enable = "avx512f")]
+    pub(crate) unsafe fn exact_q8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+        unsafe { driver_q8(x, m, k, w, n, y, ldy) }
+    }
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
         match w {
