@@ -358,3 +358,10 @@ pub fn varnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /*
         }
     }
 }
+
+/// Residual add: x[i] += y[i] over the shorter of the two (the blocks' `x += f(x)`).
+pub fn add_into(x: &mut [f32], y: &[f32]) {
+    for (a, b) in x.iter_mut().zip(y) {
+        *a += b;
+    }
+}

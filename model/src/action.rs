@@ -137,7 +137,7 @@ fn adaptor(ctx: &Ctx, l: &[Linear; 3], x: &[f32], m: usize, h1: &mut [f32], h2: 
 }
 
 /// cat(cos(t·f), sin(t·f)), f_i = exp(−ln(10000)·i/128), i < 128; computed in f64.
-fn sinusoid(t: f64, out: &mut [f32] /* f32 [256] */) {
+pub(crate) fn sinusoid(t: f64, out: &mut [f32] /* f32 [256] */) {
     let half = out.len() / 2;
     for i in 0..half {
         let f = (-(10000f64).ln() * i as f64 / half as f64).exp();
@@ -337,7 +337,7 @@ impl ActionModel<'_> {
                 norm(a.norm, a.norm_eps, &st.ff, blk.attn.k_norm, &mut st.k);
                 ops::attention_full(&ctx.pool, &st.q, d, seq, &st.k, &st.v, d, seq, heads, hd, &mut st.scores, &mut st.att);
                 blk.attn.proj.forward(ctx, &st.att, seq, &mut st.tmp);
-                add_into(&mut st.x, &st.tmp);
+                ops::add_into(&mut st.x, &st.tmp);
 
                 // cross-attention: K plan tokens then the state token
                 norm(a.norm, a.norm_eps, &st.x, blk.norm2, &mut st.nrm);
@@ -350,14 +350,14 @@ impl ActionModel<'_> {
                 st.mem_v[k * d..].copy_from_slice(&skv[d..]);
                 ops::attention_full(&ctx.pool, &st.q, d, seq, &st.mem_k, &st.mem_v, d, k + 1, heads, hd, &mut st.scores, &mut st.att);
                 blk.cross_attn.proj.forward(ctx, &st.att, seq, &mut st.tmp);
-                add_into(&mut st.x, &st.tmp);
+                ops::add_into(&mut st.x, &st.tmp);
 
                 // FFN
                 norm(a.norm, a.norm_eps, &st.x, blk.norm3, &mut st.nrm);
                 blk.ffn.fc1.forward(ctx, &st.nrm, seq, &mut st.ff);
                 ops::gelu_tanh(&mut st.ff);
                 blk.ffn.fc2.forward(ctx, &st.ff, seq, &mut st.tmp);
-                add_into(&mut st.x, &st.tmp);
+                ops::add_into(&mut st.x, &st.tmp);
             }
             let fl = &m.final_layer;
             norm(a.norm, a.norm_eps, &st.x[3 * d..], fl.norm_final, &mut st.nrm[..h * d]);
@@ -375,8 +375,3 @@ impl ActionModel<'_> {
     }
 }
 
-fn add_into(x: &mut [f32], y: &[f32]) {
-    for (p, q) in x.iter_mut().zip(y) {
-        *p += q;
-    }
-}

@@ -164,7 +164,7 @@ impl TextModel<'_> {
             let vc = &st.v_cache[layer_off..layer_off + nkv * cap];
             ops::attention(&ctx.pool, &st.q[..m * nq], m, c.heads, c.kv_heads, hd, kc, vc, cap, start, &mut st.scores, &mut st.att[..m * nq]);
             a.o_proj.forward(ctx, &st.att, m, &mut st.h);
-            add_into(&mut st.x[..m * d], &st.h[..m * d]);
+            ops::add_into(&mut st.x[..m * d], &st.h[..m * d]);
 
             let mlp = &layer.mlp;
             ops::rmsnorm(&st.x[..m * d], layer.post_attention_layernorm, c.rms_eps, &mut st.h[..m * d]);
@@ -172,14 +172,9 @@ impl TextModel<'_> {
             mlp.up_proj.forward(ctx, &st.h, m, &mut st.up);
             ops::silu_mul(&mut st.gate[..m * c.ffn], &st.up[..m * c.ffn]);
             mlp.down_proj.forward(ctx, &st.gate, m, &mut st.h);
-            add_into(&mut st.x[..m * d], &st.h[..m * d]);
+            ops::add_into(&mut st.x[..m * d], &st.h[..m * d]);
         }
         ops::rmsnorm(&st.x[..m * d], self.norm, c.rms_eps, &mut st.out[..m * d]);
     }
 }
 
-fn add_into(x: &mut [f32], y: &[f32]) {
-    for (a, b) in x.iter_mut().zip(y) {
-        *a += b;
-    }
-}

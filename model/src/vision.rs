@@ -257,13 +257,13 @@ impl VisionModel<'_> {
                 ops::attention_full(&ctx.pool, &st.q[r.clone()], ch, sg.len, &st.k[r.clone()], &st.v[r.clone()], ch, sg.len, heads, hd, &mut st.scores, &mut st.att[r]);
             }
             blk.attn.proj.forward(ctx, &st.att, n, &mut st.h);
-            add_into(&mut st.x, &st.h);
+            ops::add_into(&mut st.x, &st.h);
             ops::rmsnorm(&st.x, blk.norm2, 1e-6, &mut st.h);
             blk.mlp.gate_proj.forward(ctx, &st.h, n, &mut st.gate);
             blk.mlp.up_proj.forward(ctx, &st.h, n, &mut st.up);
             ops::silu_mul(&mut st.gate, &st.up);
             blk.mlp.down_proj.forward(ctx, &st.gate, n, &mut st.h);
-            add_into(&mut st.x, &st.h);
+            ops::add_into(&mut st.x, &st.h);
         }
         // PatchMerger: RMSNorm per patch, 4 rows of a merge unit concatenated (they are adjacent).
         ops::rmsnorm(&st.x, self.merger.ln_q, 1e-6, &mut st.m1);
@@ -278,8 +278,3 @@ impl VisionModel<'_> {
     }
 }
 
-fn add_into(x: &mut [f32], y: &[f32]) {
-    for (a, b) in x.iter_mut().zip(y) {
-        *a += b;
-    }
-}

@@ -74,15 +74,7 @@ fn elems<'a>(v: WVec<'a>, e0: usize, e1: usize) -> WVec<'a> {
     WVec { bytes: &v.bytes[e0 * s..e1 * s], wtype: v.wtype, len: e1 - e0 }
 }
 
-/// cat(cos(t·f), sin(t·f)), f_i = exp(−ln(10000)·i/128), in f64 (as `action::sinusoid`).
-fn sinusoid(t: f64, out: &mut [f32] /* f32 [256] */) {
-    let half = out.len() / 2;
-    for i in 0..half {
-        let f = (-(10000f64).ln() * i as f64 / half as f64).exp();
-        out[i] = (t * f).cos() as f32;
-        out[half + i] = (t * f).sin() as f32;
-    }
-}
+use crate::action::sinusoid;
 
 /// Uploads weights and plans ops into one list; keeps every weight alive.
 struct Builder<'c> {
