@@ -1,3 +1,6 @@
+//! The GPU backend's one error type (as `ModelError` is the model crate's): each variant names what was
+//! being done and carries what was expected and what was found.
+
 use std::fmt;
 
 /// Every failure of the GPU backend. Variants carry what was expected and what was found.

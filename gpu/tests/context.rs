@@ -1,3 +1,6 @@
+//! GPU context checks: adapter discovery (fail under FTACT_REQUIRE_GPU=1, skip otherwise), limits, and
+//! the refusals of bad uploads and shapes.
+
 mod common;
 
 use ftact_gpu::{GpuError, WFormat};
