@@ -19,7 +19,6 @@ use std::path::{Path, PathBuf};
 use common::*;
 use ftact_model::wgpu_backend::GpuError;
 use ftact_model::convert::{self, Target};
-use ftact_model::store::{self, StDType};
 
 const TOL: f64 = 1e-4;
 const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
@@ -67,45 +66,13 @@ fn trace_wgpu(model: &Path, inputs: &Path, out: &Path) {
 }
 
 /// Every F64 tensor of a safetensors file (the generator's float64 copies).
+/// The fixture's reference tensors as f64, by name.
 fn read_f64(path: &Path) -> BTreeMap<String, Vec<f64>> {
-    let st = store::open_file(path).unwrap_or_else(|e| panic!("{e}"));
-    let mut out = BTreeMap::new();
-    let names: Vec<String> = st.names().map(str::to_string).collect();
-    for n in names {
-        let t = st.info(&n).unwrap();
-        if t.dtype == StDType::F64 {
-            let v = st.bytes(t).chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
-            out.insert(n, v);
-        }
-    }
-    out
+    read_all(path).into_iter().map(|(n, (_, v))| (n, v)).collect()
 }
 
 fn compare(fx: &Path, out: &Path) -> Vec<String> {
-    let exp = read_all(&fx.join("expected.safetensors"));
-    let got = read_all(out);
-    let mut failures = Vec::new();
-    for name in ["input_ids", "position_ids", "sampler_timesteps"] {
-        let (es, ev) = &exp[name];
-        let (gs, gv) = got.get(name).unwrap_or_else(|| panic!("{name} missing from trace output"));
-        assert_eq!(es, gs, "{name} shape");
-        if ev != gv {
-            failures.push(format!("{name}: differs from the reference"));
-        }
-    }
-    for name in COMPARED {
-        let (es, ev) = exp.get(&format!("{name}.f64")).unwrap_or(&exp[*name]);
-        let (gs, gv) = got.get(*name).unwrap_or_else(|| panic!("{name} missing from trace output"));
-        assert_eq!(es, gs, "{name} shape");
-        let whole = rel_l2(gv, ev);
-        let row = *es.last().unwrap();
-        let worst = gv.chunks(row).zip(ev.chunks(row)).map(|(a, b)| rel_l2(a, b)).fold(0.0, f64::max);
-        eprintln!("  {name:15} {es:?}: rel L2 {whole:.2e}, worst row {worst:.2e}");
-        if !(whole <= TOL && worst <= TOL) {
-            failures.push(format!("{name}: rel L2 {whole:.3e}, worst row {worst:.3e} (tolerance {TOL:e})"));
-        }
-    }
-    failures
+    compare_trace(fx, out, COMPARED, TOL)
 }
 
 #[test]

@@ -59,31 +59,7 @@ fn compare(fx: &Path, out: &Path) -> Vec<String> {
 }
 
 fn compare_names(fx: &Path, out: &Path, compared: &[&str]) -> Vec<String> {
-    let exp = read_all(&fx.join("expected.safetensors"));
-    let got = read_all(out);
-    let mut failures = Vec::new();
-    for name in ["input_ids", "position_ids", "sampler_timesteps"] {
-        let (es, ev) = &exp[name];
-        let (gs, gv) = got.get(name).unwrap_or_else(|| panic!("{name} missing from trace output"));
-        assert_eq!(es, gs, "{name} shape");
-        if ev != gv {
-            failures.push(format!("{name}: differs from the reference"));
-        }
-    }
-    for name in compared {
-        // prefer the float64 copy of the reference when the generator wrote one
-        let (es, ev) = exp.get(&format!("{name}.f64")).unwrap_or(&exp[*name]);
-        let (gs, gv) = got.get(*name).unwrap_or_else(|| panic!("{name} missing from trace output"));
-        assert_eq!(es, gs, "{name} shape");
-        let whole = rel_l2(gv, ev);
-        let row = *es.last().unwrap();
-        let worst = gv.chunks(row).zip(ev.chunks(row)).map(|(a, b)| rel_l2(a, b)).fold(0.0, f64::max);
-        eprintln!("  {name:15} {es:?}: rel L2 {whole:.2e}, worst row {worst:.2e}");
-        if !(whole <= TOL && worst <= TOL) {
-            failures.push(format!("{name}: rel L2 {whole:.3e}, worst row {worst:.3e} (tolerance {TOL:e})"));
-        }
-    }
-    failures
+    compare_trace(fx, out, compared, TOL)
 }
 
 #[test]

@@ -44,13 +44,17 @@ pub fn raw_safetensors(path: &Path, entries: &[(&str, &str, Vec<usize>, [usize; 
     std::fs::write(path, f).unwrap();
 }
 
-/// Reads every tensor of a safetensors file as f64 (F32 and I64 tensors).
+/// Reads every tensor of a safetensors file as f64 (F64, F32 and I64 tensors).
 pub fn read_all(path: &Path) -> std::collections::BTreeMap<String, (Vec<usize>, Vec<f64>)> {
     let st = store::open_file(path).unwrap_or_else(|e| panic!("{e}"));
     let mut out = std::collections::BTreeMap::new();
     let names: Vec<String> = st.names().map(str::to_string).collect();
     for n in names {
-        if let Ok(Some((s, v))) = st.read_f32(&n) {
+        let t = st.info(&n).unwrap();
+        if t.dtype == store::StDType::F64 {
+            let v = st.bytes(t).chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+            out.insert(n, (t.shape.clone(), v));
+        } else if let Ok(Some((s, v))) = st.read_f32(&n) {
             out.insert(n, (s, v.into_iter().map(f64::from).collect()));
         } else if let Ok(Some((s, v))) = st.read_i64(&n) {
             out.insert(n, (s, v.into_iter().map(|x| x as f64).collect()));
@@ -73,4 +77,34 @@ pub fn rel_l2(a: &[f64], b: &[f64]) -> f64 {
 
 pub fn ftact_bin() -> &'static str {
     env!("CARGO_BIN_EXE_ftact")
+}
+
+/// Compares a trace output with a fixture's float64 reference: token ids, positions and sampler
+/// timesteps exactly; each of `compared` within relative L2 `tol` for the whole tensor and for
+/// every row (the last dimension), preferring the reference's `.f64` copies. Returns the failures.
+pub fn compare_trace(fx: &Path, out: &Path, compared: &[&str], tol: f64) -> Vec<String> {
+    let exp = read_all(&fx.join("expected.safetensors"));
+    let got = read_all(out);
+    let mut failures = Vec::new();
+    for name in ["input_ids", "position_ids", "sampler_timesteps"] {
+        let (es, ev) = &exp[name];
+        let (gs, gv) = got.get(name).unwrap_or_else(|| panic!("{name} missing from trace output"));
+        assert_eq!(es, gs, "{name} shape");
+        if ev != gv {
+            failures.push(format!("{name}: differs from the reference"));
+        }
+    }
+    for name in compared {
+        let (es, ev) = exp.get(&format!("{name}.f64")).unwrap_or(&exp[*name]);
+        let (gs, gv) = got.get(*name).unwrap_or_else(|| panic!("{name} missing from trace output"));
+        assert_eq!(es, gs, "{name} shape");
+        let whole = rel_l2(gv, ev);
+        let row = *es.last().unwrap();
+        let worst = gv.chunks(row).zip(ev.chunks(row)).map(|(a, b)| rel_l2(a, b)).fold(0.0, f64::max);
+        eprintln!("  {name:15} {es:?}: rel L2 {whole:.2e}, worst row {worst:.2e}");
+        if !(whole <= tol && worst <= tol) {
+            failures.push(format!("{name}: rel L2 {whole:.3e}, worst row {worst:.3e} (tolerance {tol:e})"));
+        }
+    }
+    failures
 }
