@@ -13,12 +13,10 @@
 
 mod common;
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use common::*;
 use ftact_model::wgpu_backend::GpuError;
-use ftact_model::convert::{self, Target};
 
 const TOL: f64 = 1e-4;
 const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
@@ -43,18 +41,6 @@ fn gpu_present() -> bool {
     }
 }
 
-fn fixtures() -> Vec<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&root)
-        .expect("tests/fixtures")
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join("expected.safetensors").exists() && p.join("model").is_dir())
-        .collect();
-    v.sort();
-    assert!(v.len() >= 5, "expected the 5 model fixtures in {}", root.display());
-    v
-}
-
 fn trace_wgpu(model: &Path, inputs: &Path, out: &Path) {
     let o = std::process::Command::new(ftact_bin())
         .args(["trace", "--backend", "wgpu", "--model", model.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--threads", "2"])
@@ -63,12 +49,6 @@ fn trace_wgpu(model: &Path, inputs: &Path, out: &Path) {
     assert!(o.status.success(), "wgpu trace of {} failed: {}", model.display(), String::from_utf8_lossy(&o.stderr));
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(s.contains("wgpu: text decoder, plan, action model"), "not traced on the GPU: {s}");
-}
-
-/// Every F64 tensor of a safetensors file (the generator's float64 copies).
-/// The fixture's reference tensors as f64, by name.
-fn read_f64(path: &Path) -> BTreeMap<String, Vec<f64>> {
-    read_all(path).into_iter().map(|(n, (_, v))| (n, v)).collect()
 }
 
 fn compare(fx: &Path, out: &Path) -> Vec<String> {
@@ -81,7 +61,7 @@ fn wgpu_trace_matches_the_float64_reference() {
         return;
     }
     let mut all = Vec::new();
-    for fx in fixtures() {
+    for fx in model_fixtures() {
         let name = fx.file_name().unwrap().to_string_lossy().to_string();
         let dir = scratch(&format!("gpu-parity-{name}"));
         for input in ["trace_embeds.safetensors", "trace_image.safetensors"] {
@@ -99,38 +79,7 @@ fn wgpu_converted_models_stay_within_twice_the_inherent_error() {
     if !gpu_present() {
         return;
     }
-    let mut failures = Vec::new();
-    let mut table = vec![format!("{:<40} {:<5} {:<6} {:<15} {:>10} {:>10} {:>7}", "fixture", "fmt", "input", "tensor", "inherent", "wgpu", "ratio")];
-    for fx in fixtures() {
-        let name = fx.file_name().unwrap().to_string_lossy().to_string();
-        let exp = read_f64(&fx.join("expected.safetensors"));
-        let qexp = read_f64(&fx.join("expected_quant.safetensors"));
-        let dir = scratch(&format!("gpu-quant-{name}"));
-        for t in [Target::Q8_0, Target::F16] {
-            let model = dir.join(t.name());
-            convert::convert(&fx.join("model"), &model, t, |_, _| {}).unwrap_or_else(|e| panic!("{name}: convert {}: {e}", t.name()));
-            for (input, tag) in [("trace_embeds.safetensors", ""), ("trace_image.safetensors", "image/")] {
-                let out = dir.join(format!("{}-{}.safetensors", t.name(), tag.trim_end_matches('/')));
-                trace_wgpu(&model, &fx.join(input), &out);
-                let got = read_all(&out);
-                for n in QUANT_COMPARED {
-                    let r = &exp[&format!("{n}.f64")];
-                    let q = &qexp[&format!("{}/{tag}{n}", t.name())];
-                    let g = &got[*n].1;
-                    assert_eq!(g.len(), r.len(), "{name} {n}");
-                    let inherent = rel_l2(q, r);
-                    let err = rel_l2(g, r);
-                    let bound = (2.0 * inherent).max(TOL);
-                    let path = if tag.is_empty() { "embeds" } else { "image" };
-                    let ratio = if inherent > 0.0 { format!("{:.2}", err / inherent) } else { "exact".into() };
-                    table.push(format!("{name:<40} {:<5} {path:<6} {n:<15} {inherent:>10.2e} {err:>10.2e} {ratio:>7}", t.name()));
-                    if !(err <= bound) {
-                        failures.push(format!("{name} {} {path} {n}: wgpu {err:.3e} > bound {bound:.3e} (inherent {inherent:.3e})", t.name()));
-                    }
-                }
-            }
-        }
-    }
+    let (table, failures) = check_converted("wgpu", QUANT_COMPARED, TOL, trace_wgpu);
     eprintln!("{}", table.join("\n"));
     assert!(failures.is_empty(), "wgpu accuracy failures:\n{}", failures.join("\n"));
 }

@@ -6,7 +6,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use common::*;
 use ftact_model::st_write::{self, Data};
@@ -15,13 +15,6 @@ use ftact_model::store;
 const TOL: f64 = 1e-4;
 const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
 
-fn fixtures() -> Vec<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&root).expect("tests/fixtures").filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("expected.safetensors").exists() && p.join("model").is_dir()).collect();
-    v.sort();
-    assert!(v.len() >= 4, "expected at least 4 fixtures in {}", root.display());
-    v
-}
 
 /// Trace inputs of the template path: one image source (`vision_embeds` or `pixel_values`) with
 /// its grid, the instruction ids, the robot state and mask, and `noise_source` (`seed` or `noise`).
@@ -65,7 +58,7 @@ fn compare_names(fx: &Path, out: &Path, compared: &[&str]) -> Vec<String> {
 #[test]
 fn plan_path_matches_the_float64_reference() {
     let mut all = Vec::new();
-    for fx in fixtures() {
+    for fx in model_fixtures() {
         let name = fx.file_name().unwrap().to_string_lossy().to_string();
         let dir = scratch(&format!("parity-{name}"));
         // full prompt given as input_ids, one thread
@@ -88,7 +81,7 @@ fn plan_path_matches_the_float64_reference() {
 fn raw_frames_match_the_float64_reference() {
     // `trace_image.safetensors`: the raw frame(s) at the model resolution and instruction ids
     let mut all = Vec::new();
-    for fx in fixtures() {
+    for fx in model_fixtures() {
         let name = fx.file_name().unwrap().to_string_lossy().to_string();
         let dir = scratch(&format!("frames-{name}"));
         let out = dir.join("img.safetensors");
@@ -113,7 +106,7 @@ fn raw_frames_match_the_float64_reference() {
 #[test]
 fn vision_encoder_matches_the_float64_reference() {
     let mut all = Vec::new();
-    for fx in fixtures() {
+    for fx in model_fixtures() {
         let name = fx.file_name().unwrap().to_string_lossy().to_string();
         let dir = scratch(&format!("vision-{name}"));
         let inp = dir.join("pv_in.safetensors");
@@ -131,7 +124,7 @@ fn vision_encoder_matches_the_float64_reference() {
 #[test]
 fn the_comparison_catches_a_wrong_answer() {
     // Guard against a comparison that cannot fail: perturb one latent row of a real trace.
-    let fx = &fixtures()[0];
+    let fx = &model_fixtures()[0];
     let dir = scratch("parity-neg");
     let out = dir.join("o.safetensors");
     trace(&fx.join("model"), &fx.join("trace_embeds.safetensors"), &out, "1");

@@ -7,6 +7,7 @@
 //! (FTACT_BENCH_THREADS: CPU threads, default 2). Prints "SKIPPED: no GPU adapter" without one.
 //! The vision encoder is not timed (it runs on the CPU in both backends).
 
+use ftact_benches::median;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -17,10 +18,6 @@ use ftact_model::prompt::Grid;
 use ftact_model::wgpu_backend::{self, GpuStep};
 use ftact_model::{store, ModelDir};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();

@@ -9,6 +9,7 @@
 //! FTACT_BENCH_THREADS sets T. The 3b q8_0 model (5.3 GB) is synthesized once under
 //! target/bench-models/3b-q8_0 straight in q8_0 (`convert::synth_converted`: no 20 GB f32 file).
 
+use ftact_benches::{median, triad};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -19,40 +20,12 @@ use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::Config;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 /// Buffers far beyond any cache (the VM reports a 480 MiB L3): 3 × 512 MB for the triad,
 /// ≥ 1 GB of weight copies cycled through for the matrix-vector products.
 const TRIAD_FLOATS: usize = 128 << 20;
 const STREAM_BYTES: usize = 1 << 30;
 
-/// STREAM triad a = b + s·c on `threads` threads, GB/s counted as 3 arrays (best of 5).
-fn triad(threads: usize) -> f64 {
-    let n = TRIAD_FLOATS;
-    let b = vec![1.0f32; n];
-    let c = vec![2.0f32; n];
-    let mut a = vec![0.0f32; n];
-    let mut best = f64::MAX;
-    for _ in 0..5 {
-        let t0 = Instant::now();
-        std::thread::scope(|s| {
-            let chunk = n.div_ceil(threads);
-            for ((ac, bc), cc) in a.chunks_mut(chunk).zip(b.chunks(chunk)).zip(c.chunks(chunk)) {
-                s.spawn(move || {
-                    for ((x, y), z) in ac.iter_mut().zip(bc).zip(cc) {
-                        *x = y + 3.0 * z;
-                    }
-                });
-            }
-        });
-        best = best.min(t0.elapsed().as_secs_f64());
-    }
-    std::hint::black_box(&a);
-    3.0 * (n * 4) as f64 / best / 1e9
-}
 
 fn fill(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed | 1;
@@ -76,7 +49,7 @@ fn anon_mb() -> f64 {
 fn kernels(t: usize) {
     let kern = Kernels::detect();
     let pool = ThreadPool::new(t);
-    let bw = triad(t);
+    let bw = triad(t, TRIAD_FLOATS);
     println!("ftact {} | threads T = {t} | STREAM triad {bw:.1} GB/s", kern.describe());
     println!("\nmatrix-vector (m = 1), weights streamed from DRAM (copies cycled over {} MB):", STREAM_BYTES >> 20);
     println!("{:>6} {:>6} {:>5} | {:>9} {:>10} | {:>8}", "k", "n", "W", "us/call", "W GB/s", "/ triad");

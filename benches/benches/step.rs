@@ -6,6 +6,7 @@
 //! `cargo bench -p ftact-benches --bench step [-- small|3b]` (FTACT_BENCH_THREADS overrides the
 //! thread count). Random weights are synthesized once under target/bench-models (3b: ~10 GB).
 
+use ftact_benches::{median, triad};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -14,35 +15,7 @@ use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::Config;
 use ftact_quant::WType;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
-/// STREAM triad a = b + s·c over 3 × 64 MB, GB/s (best of 5).
-fn triad(threads: usize) -> f64 {
-    let n = 16 << 20;
-    let b = vec![1.0f32; n];
-    let c = vec![2.0f32; n];
-    let mut a = vec![0.0f32; n];
-    let mut best = f64::MAX;
-    for _ in 0..5 {
-        let t0 = Instant::now();
-        std::thread::scope(|s| {
-            let chunk = n.div_ceil(threads);
-            for ((ac, bc), cc) in a.chunks_mut(chunk).zip(b.chunks(chunk)).zip(c.chunks(chunk)) {
-                s.spawn(move || {
-                    for ((x, y), z) in ac.iter_mut().zip(bc).zip(cc) {
-                        *x = y + 3.0 * z;
-                    }
-                });
-            }
-        });
-        best = best.min(t0.elapsed().as_secs_f64());
-    }
-    std::hint::black_box(&a);
-    3.0 * (n * 4) as f64 / best / 1e9
-}
 
 fn faer_gflops(threads: usize) -> f64 {
     let (m, k, n) = (256, 2048, 2048);
@@ -68,7 +41,7 @@ fn main() {
     let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
     let threads = std::env::var("FTACT_BENCH_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
     let t = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
-    let bw = triad(t);
+    let bw = triad(t, 128 << 20);
     let gf = faer_gflops(t);
     println!("machine, {t} thread(s): STREAM triad {bw:.1} GB/s; faer f32 matmul 256x2048x2048 {gf:.1} GFLOP/s");
     for (name, cj, fj) in PRESETS {

@@ -7,6 +7,7 @@
 //! `cargo bench -p ftact-benches --bench vision` (FTACT_BENCH_THREADS overrides the thread count).
 //! The random weights (1.3 GB) are written once under target/bench-models.
 
+use ftact_benches::median;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -17,10 +18,6 @@ use ftact_model::vision::{VisionModel, VisionState};
 use ftact_model::{store, Config};
 use ftact_quant::WType;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 fn main() {
     let cfg = Config::parse(include_str!("../../presets/3b/config.json"), include_str!("../../presets/3b/ftact.json")).expect("3b preset");

@@ -108,3 +108,64 @@ pub fn compare_trace(fx: &Path, out: &Path, compared: &[&str], tol: f64) -> Vec<
     }
     failures
 }
+
+/// The model fixtures (a `model/` directory and `expected.safetensors`), sorted.
+pub fn model_fixtures() -> Vec<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&root)
+        .expect("tests/fixtures")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("expected.safetensors").exists() && p.join("model").is_dir())
+        .collect();
+    v.sort();
+    assert!(v.len() >= 5, "expected the 5 model fixtures in {}", root.display());
+    v
+}
+
+/// Every tensor of a safetensors file as f64, by name.
+pub fn read_f64(path: &Path) -> std::collections::BTreeMap<String, Vec<f64>> {
+    read_all(path).into_iter().map(|(n, (_, v))| (n, v)).collect()
+}
+
+/// Converts every model fixture to q8_0 and f16, traces each from both trace inputs with
+/// `trace(model, inputs, out)`, and bounds the error vs the float64 reference of each of `names`
+/// by max(2 × the format's inherent error, `floor`) (the inherent error: the reference computed
+/// with the weights quantized and dequantized, `expected_quant.safetensors`). Returns a table of
+/// the figures and the failures.
+pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&Path, &Path, &Path)) -> (Vec<String>, Vec<String>) {
+    use ftact_model::convert::{self, Target};
+    let mut failures = Vec::new();
+    let mut table = vec![format!("{:<40} {:<5} {:<6} {:<15} {:>10} {:>10} {:>10} {:>7}", "fixture", "fmt", "input", "tensor", "inherent", label, "vs q-ref", "ratio")];
+    for fx in model_fixtures() {
+        let name = fx.file_name().unwrap().to_string_lossy().to_string();
+        let exp = read_f64(&fx.join("expected.safetensors"));
+        let qexp = read_f64(&fx.join("expected_quant.safetensors"));
+        let dir = scratch(&format!("{label}-quant-{name}"));
+        for t in [Target::Q8_0, Target::F16] {
+            let model = dir.join(t.name());
+            convert::convert(&fx.join("model"), &model, t, |_, _| {}).unwrap_or_else(|e| panic!("{name}: convert {}: {e}", t.name()));
+            for (input, tag) in [("trace_embeds.safetensors", ""), ("trace_image.safetensors", "image/")] {
+                let out = dir.join(format!("{}-{}.safetensors", t.name(), tag.trim_end_matches('/')));
+                trace(&model, &fx.join(input), &out);
+                let got = read_all(&out);
+                for n in names {
+                    let r = &exp[&format!("{n}.f64")];
+                    let q = &qexp[&format!("{}/{tag}{n}", t.name())];
+                    let g = &got[*n].1;
+                    assert_eq!(g.len(), r.len(), "{name} {n}");
+                    let inherent = rel_l2(q, r);
+                    let err = rel_l2(g, r);
+                    let vs_q = rel_l2(g, q);
+                    let bound = (2.0 * inherent).max(floor);
+                    let path = if tag.is_empty() { "embeds" } else { "image" };
+                    let ratio = if inherent > 0.0 { format!("{:.2}", err / inherent) } else { "exact".into() };
+                    table.push(format!("{name:<40} {:<5} {path:<6} {n:<15} {inherent:>10.2e} {err:>10.2e} {vs_q:>10.2e} {ratio:>7}", t.name()));
+                    if !(err <= bound) {
+                        failures.push(format!("{name} {} {path} {n}: {label} {err:.3e} > bound {bound:.3e} (inherent {inherent:.3e})", t.name()));
+                    }
+                }
+            }
+        }
+    }
+    (table, failures)
+}
