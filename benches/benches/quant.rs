@@ -1,7 +1,7 @@
 //! Quantized weights: (1) matrix-vector (m = 1: latent steps, action sampler) at Qwen2.5-VL-3B
 //! shapes with f16 and q8_0 weights, reported as effective GB/s of weights streamed next to a
 //! STREAM-triad bandwidth measured in the same run with the same threads (the ratio is the
-//! figure that matters: target ≥ 0.8); (2) the many-token matmul (m = 256: prefill, vision) in
+//! figure that matters: target ≥ 0.8; both are the best of 5 passes, STREAM's convention); (2) the many-token matmul (m = 256: prefill, vision) in
 //! GOP/s next to the f32 kernel; (3) the `3b` preset in q8_0: open() time and anonymous RSS
 //! (`/proc/self/smaps_rollup`) after open and after the first step, next to the engine's scratch.
 //!
@@ -65,19 +65,20 @@ fn kernels(t: usize) {
                 all.extend_from_slice(&one);
             }
             let mut y = vec![0f32; n];
-            let mut ts = Vec::new();
-            for rep in 0..4 {
+            // Best of 5 passes after a warm-up, as STREAM (and `triad`) report the best rate: on
+            // a shared machine a pass can lose a third of its bandwidth to a neighbour.
+            let mut s = f64::INFINITY;
+            for rep in 0..6 {
                 let t0 = Instant::now();
                 for c in 0..copies {
                     let w = WMat { bytes: &all[c * one.len()..(c + 1) * one.len()], wtype, rows: n, cols: k };
                     kern.matmul(&pool, &x, 1, w, &mut y);
                 }
                 if rep > 0 {
-                    ts.push(t0.elapsed().as_secs_f64() / copies as f64);
+                    s = s.min(t0.elapsed().as_secs_f64() / copies as f64);
                 }
             }
             std::hint::black_box(&y);
-            let s = median(ts);
             let gbs = one.len() as f64 / s / 1e9;
             println!("{k:>6} {n:>6} {:>5} | {:>9.1} {gbs:>10.1} | {:>8.2}", wtype.name(), s * 1e6, gbs / bw);
         }

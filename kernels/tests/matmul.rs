@@ -319,12 +319,13 @@ fn kernels_matmul_degenerate() {
 
 #[test]
 fn q8_0_variants_long_rows_and_padding() {
-    // k multiples of 32 far beyond L2 (11008: the 3B down_proj), the 3B vision FFN width 3420
+    // k multiples of 32 far beyond L2 (11008: the 3B down_proj; 16448: more blocks than one
+    // activation chunk), the 3B vision FFN width 3420
     // and the patch embed 1176 (padded last block), odd n, m = 1 and odd m, odd byte offsets.
     let mut rng = Rng(0x51_0A_D5);
     let wt = WType::Q8_0;
     let vs = variants(wt);
-    for &(m, k, n) in &[(1usize, 11008usize, 301usize), (3, 11008, 33), (1, 3420, 67), (7, 3420, 9), (13, 1176, 33), (1, 2048, 1025), (9, 2080, 5)] {
+    for &(m, k, n) in &[(1usize, 11008usize, 301usize), (3, 11008, 33), (1, 3420, 67), (7, 3420, 9), (13, 1176, 33), (1, 2048, 1025), (9, 2080, 5), (1, 16448, 17), (2, 4128, 9)] {
         let x = rng.vec(m * k);
         let wv = rng.vec(n * k);
         let off = 1 + (m + n) % 3;
@@ -381,7 +382,7 @@ fn q8_0_int8_variants_bit_exact_on_the_grid() {
     };
     let ivs: Vec<Variant> = with_int_reference(wt, variants(wt)).into_iter().filter(|v| v.int8_max_m > 0).collect();
     let exact = variants(wt)[0];
-    for &(m, k, n) in &[(1usize, 32usize, 7usize), (1, 1024, 33), (2, 96, 9), (3, 320, 5), (4, 1024, 17), (1, 4160, 3)] {
+    for &(m, k, n) in &[(1usize, 32usize, 7usize), (1, 1024, 33), (2, 96, 9), (3, 320, 5), (4, 1024, 17), (1, 4160, 3), (1, 16416, 9), (1, 96, 8), (1, 352, 23)] {
         let x = ints(m * k, 0.03125, &mut rng); // 2^-5
         let wv = ints(n * k, 0.0078125, &mut rng); // 2^-7
         let buf = encode_at(wt, &wv, k, 1);

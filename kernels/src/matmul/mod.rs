@@ -106,11 +106,15 @@ pub fn quantize_x_block(x: &[f32], qs: &mut [i8; 32]) -> f32 {
     d
 }
 
-/// Blocks per k chunk of the integer variants' stack activation buffer: 128 · 32 = 4096
-/// activations per row; rows longer than that are processed chunk by chunk (y accumulated).
+/// Blocks per k chunk and x row of the integer variants' stack activation buffer: 128 · 32 = 4096
+/// activations for each of `QXR` rows, or `QXR · QXB` blocks (16384 activations) for a single
+/// row; longer rows are processed chunk by chunk (y accumulated).
 pub(crate) const QXB: usize = 128;
 /// x rows quantized together (one register-tile height).
 pub(crate) const QXR: usize = 4;
+/// Software prefetch distance (bytes ahead in each row stream) of the integer variants' m = 1
+/// streams.
+pub(crate) const STREAM_PREFETCH: usize = 1024;
 
 /// Stack buffer of the integer variants: `QXR` rows × `QXB` quantized blocks.
 #[repr(C, align(64))]
@@ -170,7 +174,7 @@ macro_rules! simd_matmul {
         /// Register tile: y[i, j] (+)= sum_{p<kc} x[i*ldx + p] * W[j*ldw + p], i < R, j < C.
         #[target_feature(enable = $feat)]
         unsafe fn tile<const R: usize, const C: usize, const WT: u8>(
-            x: *const f32, ldx: usize, w: *const u8, ldw: usize, kc: usize, y: *mut f32, ldy: usize, accumulate: bool,
+            x: *const f32, ldx: usize, w: *const u8, ldw: usize, kc: usize, y: *mut f32, ys: usize, ldy: usize, accumulate: bool,
         ) {
             let ws = $crate::matmul::wsize(WT);
             let mut acc = [[zero(); C]; R];
@@ -197,11 +201,11 @@ macro_rules! simd_matmul {
                     let j = 4 * jq;
                     let s4 = hsum4(acc[i][j], acc[i][j + 1], acc[i][j + 2], acc[i][j + 3]);
                     for jj in 0..4 {
-                        finish::<WT>(s4[jj], x.add(i * ldx), w.add((j + jj) * ldw * ws), p, kc, y.add(i * ldy + j + jj), accumulate);
+                        finish::<WT>(s4[jj], x.add(i * ldx), w.add((j + jj) * ldw * ws), p, kc, y.add(i * ldy + (j + jj) * ys), accumulate);
                     }
                 }
                 for j in (C / 4) * 4..C {
-                    finish::<WT>(hsum(acc[i][j]), x.add(i * ldx), w.add(j * ldw * ws), p, kc, y.add(i * ldy + j), accumulate);
+                    finish::<WT>(hsum(acc[i][j]), x.add(i * ldx), w.add(j * ldw * ws), p, kc, y.add(i * ldy + j * ys), accumulate);
                 }
             }
             /// Adds the scalar k tail [p, kc) (same decode as the reference) and stores.
@@ -227,11 +231,28 @@ macro_rules! simd_matmul {
             let ws = $crate::matmul::wsize(WT);
             let mut j = j0;
             while j + C <= j1 {
-                tile::<R, C, WT>(x, ldx, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
+                tile::<R, C, WT>(x, ldx, w.add((j * k + kb) * ws), k, kc, y.add(j), 1, ldy, accumulate);
                 j += C;
             }
             while j < j1 {
-                tile::<R, 1, WT>(x, ldx, w.add((j * k + kb) * ws), k, kc, y.add(j), ldy, accumulate);
+                tile::<R, 1, WT>(x, ldx, w.add((j * k + kb) * ws), k, kc, y.add(j), 1, ldy, accumulate);
+                j += 1;
+            }
+        }
+
+        /// m = 1 against the n W rows as C long streams: tile rows `r + t · (n / C)` (t < C),
+        /// so each stream walks consecutive rows (a few long sequential streams for the hardware
+        /// prefetcher, as in `simd_q8_int!`), then the remaining rows.
+        #[target_feature(enable = $feat)]
+        unsafe fn streams<const C: usize, const WT: u8>(x: *const f32, k: usize, w: *const u8, n: usize, y: *mut f32) {
+            let ws = $crate::matmul::wsize(WT);
+            let step = n / C;
+            for r in 0..step {
+                tile::<1, C, WT>(x, k, w.add(r * k * ws), step * k, k, y.add(r), step, 0, false);
+            }
+            let mut j = C * step;
+            while j < n {
+                tile::<1, 1, WT>(x, k, w.add(j * k * ws), k, k, y.add(j), 1, 0, false);
                 j += 1;
             }
         }
@@ -246,6 +267,9 @@ macro_rules! simd_matmul {
                     }
                 }
                 return;
+            }
+            if m == 1 {
+                return streams::<NR1, WT>(x, k, w, n, y);
             }
             let ws = $crate::matmul::wsize(WT);
             // Few rows: no reuse of W to block for, stream it once with the whole k.
@@ -472,20 +496,19 @@ macro_rules! simd_q8_int {
         /// W row j (`w` at the chunk's first block of W row 0, rows `ldw` bytes apart).
         #[target_feature(enable = $feat)]
         unsafe fn tile_i8<const R: usize, const C: usize>(
-            xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, y: *mut f32, ldy: usize, accumulate: bool,
+            xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, pf: usize, y: *mut f32, ys: usize, ldy: usize,
+            accumulate: bool,
         ) {
             use $crate::matmul::{QB, QXB};
             let mut acc = [[zero(); C]; R];
             for b in 0..nb {
                 let mut wv = [loadw8(w.add(b * QB + 2)); C];
                 let mut dw = [zero(); C];
-                // Software prefetch one tile ahead (same block of the next C rows, C·ldw bytes
-                // on): W is one contiguous sweep, but read as C interleaved streams of one row
-                // each (2 KiB at k = 2048), too short for the hardware prefetcher to ramp up —
-                // without it the m = 1 product reached ~0.4 of triad though it computes at
-                // ~3× DRAM speed in cache. Prefetches past the end of W are harmless.
+                // Software prefetch `pf` bytes ahead in each of the C row streams (the next
+                // tile of adjacent rows, or further along a long stream): without it the m = 1
+                // product reached ~0.4 of triad. Prefetches past the end of W are harmless.
                 for j in 0..C {
-                    prefetch(w.add((j + C) * ldw + b * QB));
+                    prefetch(w.add(j * ldw + b * QB + pf));
                 }
                 for j in 0..C {
                     wv[j] = loadw8(w.add(j * ldw + b * QB + 2));
@@ -502,7 +525,7 @@ macro_rules! simd_q8_int {
             for i in 0..R {
                 for j in 0..C {
                     let s = hsum(acc[i][j]);
-                    let yp = y.add(i * ldy + j);
+                    let yp = y.add(i * ldy + j * ys);
                     if accumulate {
                         *yp += s;
                     } else {
@@ -512,18 +535,34 @@ macro_rules! simd_q8_int {
             }
         }
 
+        /// R x rows against the n W rows: tiles of C adjacent rows, then single rows.
         #[target_feature(enable = $feat)]
         unsafe fn row_strip_i8<const R: usize, const C: usize>(
             xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, n: usize, y: *mut f32, ldy: usize, accumulate: bool,
         ) {
             let mut j = 0;
             while j + C <= n {
-                tile_i8::<R, C>(xq, nb, w.add(j * ldw), ldw, y.add(j), ldy, accumulate);
+                tile_i8::<R, C>(xq, nb, w.add(j * ldw), ldw, C * ldw, y.add(j), 1, ldy, accumulate);
                 j += C;
             }
             while j < n {
-                tile_i8::<R, 1>(xq, nb, w.add(j * ldw), ldw, y.add(j), ldy, accumulate);
+                tile_i8::<R, 1>(xq, nb, w.add(j * ldw), ldw, ldw, y.add(j), 1, ldy, accumulate);
                 j += 1;
+            }
+        }
+
+        /// m = 1 against the n W rows as C long streams: tile rows `r + t · (n / C)` (t < C)
+        /// for r < n / C, so each stream walks consecutive rows — a few long sequential streams
+        /// the hardware prefetcher follows, where tiles of adjacent short rows (2 KiB at
+        /// k = 2048) end every stream after one row (~0.75 of triad) — then the remaining rows.
+        #[target_feature(enable = $feat)]
+        unsafe fn streams_i8<const C: usize>(xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, n: usize, y: *mut f32, accumulate: bool) {
+            let step = n / C;
+            for r in 0..step {
+                tile_i8::<1, C>(xq, nb, w.add(r * ldw), step * ldw, $crate::matmul::STREAM_PREFETCH, y.add(r), step, 0, accumulate);
+            }
+            for j in C * step..n {
+                tile_i8::<1, 1>(xq, nb, w.add(j * ldw), ldw, $crate::matmul::STREAM_PREFETCH, y.add(j), 1, 0, accumulate);
             }
         }
 
@@ -557,22 +596,25 @@ macro_rules! simd_q8_int {
             let mut i0 = 0;
             while i0 < m {
                 let r = QXR.min(m - i0);
+                // Blocks per row and k chunk: the whole buffer for one row (whole rows up to
+                // 16384 weights, so the m = 1 streams never jump between chunks), QXB for more.
+                let cap = if r == 1 { QXR * QXB } else { QXB };
                 let mut cb = 0;
                 while cb < nbk {
-                    let nb = QXB.min(nbk - cb);
+                    let nb = cap.min(nbk - cb);
                     for i in 0..r {
                         let xr = core::slice::from_raw_parts(x.add((i0 + i) * k), k);
                         for b in 0..nb {
                             let p0 = (cb + b) * QK;
                             let xs = &xr[p0..(p0 + QK).min(k)];
-                            xq.d[i * QXB + b] = $crate::matmul::quantize_x_block(xs, &mut xq.qs[i * QXB + b]);
+                            xq.d[i * cap + b] = $crate::matmul::quantize_x_block(xs, &mut xq.qs[i * cap + b]);
                         }
                     }
                     let wp = w.add(cb * QB);
                     let yp = y.add(i0 * ldy);
                     let acc = cb > 0;
                     match r {
-                        1 => row_strip_i8::<1, NI1>(&xq, nb, wp, ldw, n, yp, ldy, acc),
+                        1 => streams_i8::<NI1>(&xq, nb, wp, ldw, n, yp, acc),
                         2 => row_strip_i8::<2, NI>(&xq, nb, wp, ldw, n, yp, ldy, acc),
                         3 => row_strip_i8::<3, NI>(&xq, nb, wp, ldw, n, yp, ldy, acc),
                         _ => row_strip_i8::<4, NI>(&xq, nb, wp, ldw, n, yp, ldy, acc),

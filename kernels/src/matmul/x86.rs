@@ -6,11 +6,13 @@
 //! Integer-dot q8_0 variants (activations quantized to int8 per 32-block for m <= 4, see
 //! `simd_q8_int!`): `avx2_i8` (`vpsignb` sign trick: |w| as u8 times sign(w)·x as i8 with
 //! `vpmaddubsw`, pairs summed by `vpmaddwd`; pair sums <= 2·128·127 never saturate) and
-//! `avx512vnni` (the same sign trick feeding `vpdpbusd` on ymm, AVX512-VNNI + VL); both fall back to
-//! the exact f32 drivers (AVX2 / AVX-512) for larger m.
+//! `avx512vnni` (`x86/vnni.rs`: offset weights feeding `vpdpbusd` on ymm, AVX512-VNNI + VL); both
+//! fall back to the exact f32 drivers (AVX2 / AVX-512) for larger m.
 
 use super::Variant;
 use crate::WType;
+
+mod vnni;
 
 pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     // F16C is required for every AVX2 variant (not only f16) because the generated tile code is
@@ -33,7 +35,7 @@ pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
             && is_x86_feature_detected!("avx512vl")
             && is_x86_feature_detected!("avx512vnni")
         {
-            v.push(Variant { name: "avx512vnni", wtype, f: avx2::vnni::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: avx512::exact_q8 });
+            v.push(Variant { name: "avx512vnni", wtype, f: vnni::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: avx512::exact_q8 });
         }
     }
 }
@@ -174,22 +176,6 @@ mod avx2 {
         _mm256_set1_ps(v)
     }
     simd_q8_int!("avx2,fma,f16c", driver_q8);
-
-    /// `avx512vnni`: the AVX2 integer tile with `vpdpbusd` (ymm, AVX512-VNNI + VL) in place of
-    /// `vpmaddubsw` + `vpmaddwd`, 32 registers (4 × 4 tile for m = 2..4); exact AVX-512 driver
-    /// for larger m.
-    pub(crate) mod vnni {
-        use super::super::super::simd_q8_int;
-        use super::*;
-        const NI: usize = 4;
-        const NI1: usize = 4;
-        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
-        #[inline]
-        unsafe fn idot(w: W8, x: *const i8) -> __m256i {
-            unsafe { _mm256_dpbusd_epi32(_mm256_setzero_si256(), w.1, signed_x(w, x)) }
-        }
-        simd_q8_int!("avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c", super::super::avx512::exact_q8);
-    }
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
         match w {
