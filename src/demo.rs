@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ftact_model::engine::{Engine, Observation, Options};
+use ftact_model::engine::{Backend, Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 
 use crate::png_io::{self, Rgb};
@@ -61,7 +61,7 @@ fn summary(actions: &[f32], h: usize, a: usize) -> String {
     s
 }
 
-pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps: usize, threads: usize, out: &Path) -> Result<(), String> {
+pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps: usize, threads: usize, backend: Backend, out: &Path) -> Result<(), String> {
     let dir = match model {
         Some(d) => d,
         None => {
@@ -74,7 +74,7 @@ pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps:
         }
     };
     let t0 = std::time::Instant::now();
-    let opts = Options { plan_threads: threads, act_threads: threads, ..Options::default() };
+    let opts = Options { plan_threads: threads, act_threads: threads, backend, ..Options::default() };
     let eng = Engine::open(&dir, &opts).map_err(|e| e.to_string())?;
     let c = eng.config().clone();
     println!("opened {} in {:.0} ms ({:.1} MB scratch; {})", dir.display(), t0.elapsed().as_secs_f64() * 1e3, eng.scratch_bytes() as f64 / 1e6, eng.describe());
@@ -136,10 +136,11 @@ pub struct RunArgs {
     pub overlay: Option<PathBuf>,
     pub json: bool,
     pub threads: usize,
+    pub backend: Backend,
 }
 
 pub fn run(r: RunArgs) -> Result<(), String> {
-    let opts = Options { plan_threads: r.threads, act_threads: r.threads, ..Options::default() };
+    let opts = Options { plan_threads: r.threads, act_threads: r.threads, backend: r.backend, ..Options::default() };
     let eng = Engine::open(&r.model, &opts).map_err(|e| e.to_string())?;
     let c = eng.config().clone();
     let imgs: Vec<Rgb> = r.images.iter().map(|p| png_io::read_rgb(p)).collect::<Result<_, _>>()?;

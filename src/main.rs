@@ -10,6 +10,7 @@ mod trace;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use ftact_model::engine::Backend;
 use ftact_model::Config;
 use ftact_quant::WType;
 
@@ -18,8 +19,9 @@ ftact — on-robot inference for Fast-ThinkAct-style VLA policies
 
 usage:
   ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--steps N] [--threads N] [--out OUT.png]
+             [--backend cpu|wgpu]
   ftact run --model DIR --image FRAME.png [--image ...] --instruction-ids 1,2,3 --state 0.1,0.2,...
-            [--seed N] [--overlay OUT.png] [--json] [--threads N]
+            [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
   ftact import-rdt --rdt DIR --into MODEL_DIR
   ftact convert --model IN --out OUT --weights f16|q8_0
   ftact inspect DIR
@@ -92,6 +94,15 @@ fn main() -> ExitCode {
     }
 }
 
+/// `--backend cpu|wgpu` (default cpu).
+fn backend(a: &mut Args) -> Result<Backend, String> {
+    match a.take("--backend")?.as_deref() {
+        None | Some("cpu") => Ok(Backend::Cpu),
+        Some("wgpu") => Ok(Backend::Wgpu),
+        Some(b) => Err(format!("--backend: expected `cpu` or `wgpu`, found `{b}`")),
+    }
+}
+
 fn threads(a: &mut Args) -> Result<usize, String> {
     match a.take("--threads")? {
         None => Ok(0),
@@ -104,11 +115,7 @@ fn cmd_trace(mut a: Args) -> Result<(), String> {
     let inputs = PathBuf::from(a.need("--inputs")?);
     let out = PathBuf::from(a.need("--out")?);
     let threads = threads(&mut a)?;
-    let backend = match a.take("--backend")?.as_deref() {
-        None | Some("cpu") => trace::Backend::Cpu,
-        Some("wgpu") => trace::Backend::Wgpu,
-        Some(b) => return Err(format!("--backend: expected `cpu` or `wgpu`, found `{b}`")),
-    };
+    let backend = backend(&mut a)?;
     a.done()?;
     let summary = trace::run_with(&model, &inputs, &out, threads, backend).map_err(|e| e.to_string())?;
     print!("{summary}");
@@ -125,8 +132,9 @@ fn cmd_demo(mut a: Args) -> Result<(), String> {
     };
     let out = PathBuf::from(a.take("--out")?.unwrap_or_else(|| "ftact-demo.png".into()));
     let threads = threads(&mut a)?;
+    let backend = backend(&mut a)?;
     a.done()?;
-    demo::demo(&preset, model, image, steps, threads, &out)
+    demo::demo(&preset, model, image, steps, threads, backend, &out)
 }
 
 fn list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>, String> {
@@ -160,8 +168,9 @@ fn cmd_run(mut a: Args) -> Result<(), String> {
         None => false,
     };
     let threads = threads(&mut a)?;
+    let backend = backend(&mut a)?;
     a.done()?;
-    demo::run(demo::RunArgs { model, images, instruction, state, seed, overlay, json, threads })
+    demo::run(demo::RunArgs { model, images, instruction, state, seed, overlay, json, threads, backend })
 }
 
 fn cmd_import_rdt(mut a: Args) -> Result<(), String> {

@@ -43,12 +43,8 @@ fn grids(inp: &store::Store, merge: usize) -> Result<Vec<Grid>> {
     Ok(g)
 }
 
-/// Where the step runs (`--backend`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Backend {
-    Cpu,
-    Wgpu,
-}
+/// Where the step runs (`--backend`): the engine's choice, one enum.
+pub use ftact_model::engine::Backend;
 
 /// Runs the trace on the CPU and returns a human-readable summary (tensors written, the waypoints).
 #[allow(dead_code)]
@@ -240,7 +236,7 @@ fn wgpu_trace(
 ) -> Result<String> {
     let cfg = model.cfg;
     let d = cfg.text.hidden;
-    let ctx = wgpu_backend::context().map_err(|e| ModelError::Unsupported { what: format!("--backend wgpu: {e}") })?;
+    let ctx = wgpu_backend::context().map_err(|e| ModelError::Backend { what: format!("--backend wgpu: {e}") })?;
     let adapter = ctx.report().to_string();
     // planned for the longest prompt of the template (or this one): shorter prompts are padded
     let mut g = wgpu_backend::GpuStep::new(ctx, model, ids.len().max(cfg.max_prompt_len()))?;

@@ -1,6 +1,7 @@
 //! The CLI's user paths: `ftact demo` from nothing (its model is synthesized into a fresh cache),
 //! `ftact run` on PNG frames of every colour type (converted to RGB8 as documented in
-//! src/png_io.rs) and clear refusals of files that are not PNGs.
+//! src/png_io.rs), clear refusals of files that are not PNGs, and `--backend wgpu` agreeing with
+//! the CPU (llvmpipe in CI; skipped, saying so, without an adapter unless FTACT_REQUIRE_GPU=1).
 
 mod common;
 
@@ -92,4 +93,45 @@ fn run_converts_png_colour_types() {
         .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("state has 2 values") && e.contains("action_dim is 7"), "{e}");
+}
+
+#[test]
+fn run_on_the_wgpu_backend_agrees_with_the_cpu() {
+    let model = tiny_model("run-model-wgpu", ftact_quant::WType::F32);
+    let dir = scratch("run-wgpu");
+    let (w, h) = (64u32, 48u32);
+    let rgb: Vec<u8> = (0..(w * h * 3) as usize).map(|i| (i * 13 % 251) as u8).collect();
+    let p = dir.join("frame.png");
+    write_png(&p, w, h, png::ColorType::Rgb, png::BitDepth::Eight, &rgb);
+    let run = |backend: &str| {
+        Command::new(ftact_bin())
+            .args(["run", "--model", model.to_str().unwrap(), "--image", p.to_str().unwrap(), "--instruction-ids", "20,21,22"])
+            .args(["--state", "0.1,0.2,0.3,0.4,0.5,0.6,0.7", "--seed", "9", "--json", "--backend", backend])
+            .output()
+            .unwrap()
+    };
+    let o = run("nope");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--backend") && e.contains("`nope`"), "{e}");
+    let gpu = run("wgpu");
+    if !gpu.status.success() {
+        let e = String::from_utf8_lossy(&gpu.stderr);
+        assert!(e.contains("FTACT_BACKEND_WGPU"), "a failing wgpu open must name the backend: {e}");
+        assert!(std::env::var("FTACT_REQUIRE_GPU").as_deref() != Ok("1"), "FTACT_REQUIRE_GPU=1 but: {e}");
+        eprintln!("SKIPPED: no GPU adapter ({e})");
+        return;
+    }
+    let cpu = run("cpu");
+    assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
+    let (jg, jc): (serde_json::Value, serde_json::Value) = (serde_json::from_slice(&gpu.stdout).unwrap(), serde_json::from_slice(&cpu.stdout).unwrap());
+    for key in ["waypoints", "actions"] {
+        let flat = |j: &serde_json::Value| -> Vec<f64> { j[key].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect() };
+        let (g, c) = (flat(&jg), flat(&jc));
+        assert_eq!(g.len(), c.len(), "{key}");
+        let num: f64 = g.iter().zip(&c).map(|(a, b)| (a - b) * (a - b)).sum();
+        let den: f64 = c.iter().map(|b| b * b).sum();
+        let rel = (num / den.max(1e-30)).sqrt();
+        assert!(rel <= 1e-4, "{key}: wgpu vs cpu relative L2 {rel:.2e}");
+        eprintln!("{key}: wgpu vs cpu relative L2 {rel:.2e}");
+    }
 }

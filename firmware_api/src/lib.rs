@@ -22,7 +22,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 use std::sync::{Mutex, MutexGuard, Once, TryLockError};
 
-use ftact_model::engine::{Engine, Observation, Options};
+use ftact_model::engine::{Backend, Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::ModelError;
 
@@ -191,6 +191,7 @@ fn status_of(e: &ModelError) -> i32 {
         ModelError::Busy { .. } => FTACT_E_BUSY,
         ModelError::Numeric { .. } => FTACT_E_NUMERIC,
         ModelError::Unsupported { .. } => FTACT_E_UNSUPPORTED,
+        ModelError::Backend { .. } => FTACT_E_BACKEND,
     }
 }
 
@@ -570,13 +571,11 @@ pub unsafe extern "C" fn ftact_open(
             )?;
             o
         };
-        match opt.backend {
-            FTACT_BACKEND_CPU => {}
-            FTACT_BACKEND_WGPU => {
-                return Err(Fail { status: FTACT_E_BACKEND, msg: "backend FTACT_BACKEND_WGPU is not built into this library (only FTACT_BACKEND_CPU is)".into() })
-            }
+        let backend = match opt.backend {
+            FTACT_BACKEND_CPU => Backend::Cpu,
+            FTACT_BACKEND_WGPU => Backend::Wgpu,
             b => return Err(invalid(format!("options->backend {b} is not a FTACT_BACKEND_* value"))),
-        }
+        };
         if opt.flags & !FTACT_FLAG_MLOCK != 0 {
             return Err(invalid(format!(
                 "options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1)",
@@ -600,6 +599,7 @@ pub unsafe extern "C" fn ftact_open(
                 opt.max_frame_height as usize
             },
             mlock: opt.flags & FTACT_FLAG_MLOCK != 0,
+            backend,
         };
         #[allow(unused_mut)]
         let mut eng = Engine::open(Path::new(dir), &o)?;

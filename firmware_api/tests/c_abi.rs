@@ -1,7 +1,9 @@
 //! The C test program tests/c/test_abi.c, built against the installed header and library:
 //! every fixture through ftact_step from raw frames against the float64 reference (and the
 //! pixel formats, padded strides, seeded noise), the misuse cases on the first fixture, and the
-//! same program linked statically (pkg-config --static, Libs.private).
+//! same program linked statically (pkg-config --static, Libs.private), and the reference checks
+//! again with `FTACT_BACKEND_WGPU` (on Mesa's llvmpipe in CI; skipped, saying so, where there is
+//! no adapter unless FTACT_REQUIRE_GPU=1).
 
 mod common;
 use common::*;
@@ -27,7 +29,7 @@ fn c_program_matches_the_reference_and_refuses_misuse() {
             c.arg(&corrupt).arg(&missing);
         }
         let out = run(&mut c);
-        assert!(out.contains("test_abi: 0 failed checks"), "{out}");
+        assert!(out.contains("test_abi (cpu backend): 0 failed checks"), "{out}");
     }
 }
 
@@ -51,5 +53,25 @@ fn c_program_linked_statically() {
     let out = run(Command::new(&exe)
         .arg(fixture(FIXTURES[1]).join("model"))
         .arg(&ex));
-    assert!(out.contains("test_abi: 0 failed checks"), "{out}");
+    assert!(out.contains("test_abi (cpu backend): 0 failed checks"), "{out}");
+}
+
+#[test]
+fn c_program_on_the_wgpu_backend() {
+    if let Err(e) = ftact_model::wgpu_backend::context() {
+        if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
+            panic!("FTACT_REQUIRE_GPU=1 but: {e}");
+        }
+        eprintln!("SKIPPED: no GPU adapter ({e})");
+        return;
+    }
+    let d = scratch("abi-wgpu");
+    let exe = compile(&[crate_dir().join("tests/c/test_abi.c")], &d.join("test_abi"), false, &[]);
+    for name in FIXTURES {
+        let ex = d.join(format!("fx-{name}"));
+        export_fixture(name, &ex);
+        let out = run(Command::new(&exe).arg(fixture(name).join("model")).arg(&ex).env("FTACT_TEST_BACKEND", "wgpu"));
+        assert!(out.contains("test_abi (wgpu backend): 0 failed checks"), "{name}:\n{out}");
+        eprintln!("{name} (wgpu): {}", out.lines().find(|l| l.contains("rel L2")).unwrap_or(""));
+    }
 }

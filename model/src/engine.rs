@@ -23,7 +23,19 @@ use crate::plan::{self, PlanState, Recorder};
 use crate::prompt::{self, Grid};
 use crate::rng::Xoshiro256;
 use crate::vision::VisionState;
+use crate::wgpu_backend::{self, GpuAct, GpuStep};
 use crate::{Config, Model, ModelDir};
+
+/// Where a step runs (the C ABI's `FTACT_BACKEND_*`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Backend {
+    /// the CPU kernels (run-time dispatched SIMD)
+    #[default]
+    Cpu,
+    /// wgpu (Vulkan / Metal / DX12): the planner and the actor each get their own device
+    /// context, so an act is never queued behind a running plan's GPU work
+    Wgpu,
+}
 
 /// Open options (the C ABI's `ftact_options`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -37,11 +49,12 @@ pub struct Options {
     pub max_frame_height: usize,
     /// lock the mapped weights in RAM; open fails if it cannot
     pub mlock: bool,
+    pub backend: Backend,
 }
 
 impl Default for Options {
     fn default() -> Options {
-        Options { plan_threads: 0, act_threads: 0, max_frame_width: 1920, max_frame_height: 1080, mlock: false }
+        Options { plan_threads: 0, act_threads: 0, max_frame_width: 1920, max_frame_height: 1080, mlock: false, backend: Backend::Cpu }
     }
 }
 
@@ -108,6 +121,8 @@ struct PlanSide {
     has_instruction: bool,
     back: usize, // the slot the planner owns
     next_seq: u64,
+    /// the wgpu backend's plan side (text decoder, plan, plan memory on the device)
+    gpu: Option<GpuStep>,
 }
 
 struct ActSide {
@@ -116,6 +131,10 @@ struct ActSide {
     noise: Vec<f32>, // f32 [H, A] drawn from the seed
     ones: Vec<f32>,  // f32 [A]
     front: usize,    // the slot the actor owns
+    /// the wgpu backend's act side (its own device context)
+    gpu: Option<GpuAct>,
+    /// seq of the plan whose memory `gpu` holds (0: none)
+    gpu_seq: u64,
 }
 
 const FRESH: usize = 4;
@@ -135,6 +154,7 @@ pub struct Engine {
     instruction: AtomicU64,
     hook: Option<Hook>,
     scratch: usize,
+    backend: Backend,
     md: Box<ModelDir>,
 }
 
@@ -215,6 +235,18 @@ impl Engine {
             + slots.iter().map(|s| unsafe { &*s.get() }.mem.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
         let mut prompt = Vec::with_capacity(c.max_prompt_len());
         prompt.clear();
+        let (gpu_plan, gpu_act) = match opts.backend {
+            Backend::Cpu => (None, None),
+            Backend::Wgpu => {
+                let no_dev = |e: wgpu_backend::GpuError| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU: {e}") };
+                let plan = GpuStep::new_plan(wgpu_backend::context().map_err(no_dev)?, &model, c.max_prompt_len())?;
+                let act = match &model.action {
+                    Some(_) => Some(GpuAct::new(wgpu_backend::context().map_err(no_dev)?, &model)?),
+                    None => None,
+                };
+                (Some(plan), act)
+            }
+        };
         Ok(Engine {
             model,
             planner: Mutex::new(PlanSide {
@@ -229,13 +261,15 @@ impl Engine {
                 has_instruction: false,
                 back: 0,
                 next_seq: 1,
+                gpu: gpu_plan,
             }),
-            actor: Mutex::new(ActSide { ctx: act_ctx, state, noise, ones, front: 2 }),
+            actor: Mutex::new(ActSide { ctx: act_ctx, state, noise, ones, front: 2, gpu: gpu_act, gpu_seq: 0 }),
             slots,
             middle: AtomicUsize::new(1),
             instruction: AtomicU64::new(0),
             hook: None,
             scratch,
+            backend: opts.backend,
             md,
         })
     }
@@ -251,7 +285,21 @@ impl Engine {
 
     /// The kernel variants in use.
     pub fn describe(&self) -> String {
-        self.actor.try_lock().map(|a| a.ctx.kernels.describe()).unwrap_or_default()
+        self.actor
+            .try_lock()
+            .map(|a| match &a.gpu {
+                Some(g) => {
+                    let r = g.context().report();
+                    format!("wgpu {} ({}, {}); vision on the CPU: {}", r.name, r.backend, r.device_type, a.ctx.kernels.describe())
+                }
+                None => a.ctx.kernels.describe(),
+            })
+            .unwrap_or_default()
+    }
+
+    /// The backend the engine was opened with.
+    pub fn backend(&self) -> Backend {
+        self.backend
     }
 
     /// Test hook: called with the stage name after "vision", "prefill", "latents", "spatial".
@@ -336,22 +384,42 @@ impl Engine {
         if let Some(h) = &self.hook {
             h("vision");
         }
-        p.plan.ids.clear();
-        p.plan.ids.extend_from_slice(&p.prompt);
         let mut rec = HookRec(&self.hook);
-        let pt = plan::run(&m.text, &m.plan, c, &p.ctx, &mut p.plan, &p.grids, &p.embeds, Some(&mut rec))?;
-        if let Some(i) = p.plan.waypoints.iter().position(|x| !x.is_finite()) {
-            return Err(ModelError::Numeric { what: format!("waypoint value {i} is {}", p.plan.waypoints[i]) });
-        }
         // SAFETY: slot `back` belongs to the planner, whose lock the caller holds.
         let slot = unsafe { &mut *self.slots[p.back].get() };
-        if let (Some(am), Some(kv), Some(a), Some(mem)) = (&m.action, &m.plan.kv_proj, &c.ftact.action, slot.mem.as_mut()) {
-            am.plan_memory(&p.ctx, kv, a, &c.text, c.ftact.plan.spatial_tokens, &p.plan.plan_kv, mem);
+        let pt = match p.gpu.as_mut() {
+            Some(g) => {
+                // The recorder makes the GPU plan read the prefill states back: only with a hook.
+                let r: Option<&mut dyn Recorder> = if self.hook.is_some() { Some(&mut rec) } else { None };
+                let pt = g.plan(m, &p.prompt, &p.grids, &p.embeds, r)?;
+                if let Some(mem) = slot.mem.as_mut() {
+                    g.read_memory(mem)?;
+                }
+                pt
+            }
+            None => {
+                p.plan.ids.clear();
+                p.plan.ids.extend_from_slice(&p.prompt);
+                let pt = plan::run(&m.text, &m.plan, c, &p.ctx, &mut p.plan, &p.grids, &p.embeds, Some(&mut rec))?;
+                if let (Some(am), Some(kv), Some(a), Some(mem)) = (&m.action, &m.plan.kv_proj, &c.ftact.action, slot.mem.as_mut()) {
+                    am.plan_memory(&p.ctx, kv, a, &c.text, c.ftact.plan.spatial_tokens, &p.plan.plan_kv, mem);
+                }
+                pt
+            }
+        };
+        let waypoints: &[f32] = match &p.gpu {
+            Some(g) => &g.waypoints,
+            None => &p.plan.waypoints,
+        };
+        if let Some(i) = waypoints.iter().position(|x| !x.is_finite()) {
+            return Err(ModelError::Numeric { what: format!("waypoint value {i} is {}", waypoints[i]) });
+        }
+        if let Some(mem) = &slot.mem {
             if mem.k.iter().chain(&mem.v).any(|x| !x.is_finite()) {
                 return Err(ModelError::Numeric { what: "plan memory (projected plan KV) is not finite".into() });
             }
         }
-        slot.waypoints.copy_from_slice(&p.plan.waypoints);
+        slot.waypoints.copy_from_slice(waypoints);
         slot.seq = p.next_seq;
         slot.instruction = self.instruction.load(Ordering::Acquire);
         slot.times = StageTimes { vision_ms, prefill_ms: pt.prefill_ms, latents_ms: pt.latents_ms, spatial_ms: pt.spatial_ms, action_ms: 0.0 };
@@ -418,11 +486,25 @@ impl Engine {
                 Some(f) if f > 0.0 => f,
                 _ => cfg.ctrl_freq,
             };
-            am.act(&a.ctx, cfg, k, st, mem, obs.state, mask, noise, freq);
-            if let Some(i) = st.actions.iter().position(|x| !x.is_finite()) {
-                return Err(ModelError::Numeric { what: format!("action value {i} is {}", st.actions[i]) });
+            let out: &[f32] = match a.gpu.as_mut() {
+                Some(g) => {
+                    if a.gpu_seq != slot.seq {
+                        a.gpu_seq = 0;
+                        g.load_memory(mem)?;
+                        a.gpu_seq = slot.seq;
+                    }
+                    g.act(obs.state, mask, noise, freq)?;
+                    &g.actions
+                }
+                None => {
+                    am.act(&a.ctx, cfg, k, st, mem, obs.state, mask, noise, freq);
+                    &st.actions
+                }
+            };
+            if let Some(i) = out.iter().position(|x| !x.is_finite()) {
+                return Err(ModelError::Numeric { what: format!("action value {i} is {}", out[i]) });
             }
-            actions[..st.actions.len()].copy_from_slice(&st.actions);
+            actions[..out.len()].copy_from_slice(out);
         }
         waypoints[..k * 6].copy_from_slice(&slot.waypoints);
         let act_ms = t0.elapsed().as_secs_f32() * 1e3;

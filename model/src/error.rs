@@ -31,6 +31,8 @@ pub enum ModelError {
     Numeric { what: String },
     /// The model needs something this build does not do.
     Unsupported { what: String },
+    /// The selected backend cannot run: no device, the model does not fit it, or it failed.
+    Backend { what: String },
 }
 
 impl ModelError {
@@ -64,6 +66,7 @@ impl fmt::Display for ModelError {
             ModelError::Busy { what } => write!(f, "busy: {what}"),
             ModelError::Numeric { what } => write!(f, "non-finite result: {what}"),
             ModelError::Unsupported { what } => write!(f, "unsupported: {what}"),
+            ModelError::Backend { what } => write!(f, "backend: {what}"),
         }
     }
 }

@@ -31,7 +31,8 @@ use ftact_gpu::{Act, AttentionFull, AttentionShape, GpuBuffer, GpuWeight, Op, Re
 pub use ftact_gpu::{GpuContext, GpuError};
 use ftact_kernels::{ops, WMat, WVec};
 
-use crate::config::{Activation, Config, NormKind, WaypointOutput};
+use crate::action::PlanMemory;
+use crate::config::{ActionConfig, Activation, Config, NormKind, WaypointOutput};
 use crate::error::{ModelError, Result};
 use crate::linear::Linear;
 use crate::plan::{PlanTimes, Recorder};
@@ -46,7 +47,7 @@ pub fn context() -> std::result::Result<GpuContext, GpuError> {
 }
 
 fn gerr(e: GpuError) -> ModelError {
-    ModelError::Unsupported { what: format!("wgpu backend: {e}") }
+    ModelError::Backend { what: format!("wgpu: {e}") }
 }
 
 trait G<T> {
@@ -227,6 +228,202 @@ fn text_forward(bld: &Builder, cfg: &Config, layers: &[GLayer], norm: usize, b: 
     Ok(())
 }
 
+/// The plan memory on the device: per action block, the keys (k-normed) and values the
+/// cross-attention reads — the K plan tokens, then the state token (written by each act's
+/// prelude).
+struct MemBufs {
+    k: Vec<GpuBuffer>, // per block f32 [K+1, D]
+    v: Vec<GpuBuffer>, // per block f32 [K+1, D]
+}
+
+fn mem_bufs(bld: &Builder, a: &ActionConfig, k: usize) -> Result<MemBufs> {
+    let t = |l: &str| bld.tensor(l, (k + 1) * a.hidden);
+    Ok(MemBufs { k: (0..a.depth).map(|_| t("memory keys")).collect::<Result<_>>()?, v: (0..a.depth).map(|_| t("memory values")).collect::<Result<_>>()? })
+}
+
+/// Plans the plan-memory projection (`ActionModel::plan_memory`) into `spatial`: per block b,
+/// `plan.kv_proj` of the cached plan KV of VLM layer b (`flat[2b]` keys, `flat[2b+1]` values,
+/// f32 [K, kv_heads*hd]), the keys normed per head with the block's cross-attention k_norm.
+fn plan_memory_ops(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, flat: &[GpuBuffer], mem: &MemBufs, spatial: &mut Stage) -> Result<()> {
+    let (Some(am), Some(kvp)) = (&model.action, &model.plan.kv_proj) else {
+        return Err(ModelError::Unsupported { what: "wgpu backend: plan memory without an action model and plan.kv_proj".into() });
+    };
+    let kvk = bld.lin("plan.kv_proj.k", &kvp.k)?;
+    let kvv = bld.lin("plan.kv_proj.v", &kvp.v)?;
+    let rawk = bld.tensor("plan keys (raw)", k * a.hidden)?; // f32 [K, D]
+    for (bi, blk) in am.model.blocks.iter().enumerate() {
+        let ckn = bld.vec(&format!("action.model.blocks.{bi}.cross_attn.k_norm.weight"), blk.cross_attn.k_norm)?;
+        bld.linear(&mut spatial.ops, kvk, &flat[2 * bi], &rawk, k)?;
+        bld.norm(&mut spatial.ops, a.norm, &rawk, ckn, a.norm_eps, &mem.k[bi], k * a.heads)?;
+        bld.linear(&mut spatial.ops, kvv, &flat[2 * bi + 1], &mem.v[bi], k)?;
+    }
+    Ok(())
+}
+
+/// Uploads the action model and plans the act: the prelude (state token, its key / value into
+/// row K of each block's memory, the freq token) and one model evaluation per sampler step.
+fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: &MemBufs) -> Result<ActGpu> {
+    let Some(am) = &model.action else {
+        return Err(ModelError::Unsupported { what: "wgpu backend: the model has no action model".into() });
+    };
+    let (da, h, ad, heads) = (a.hidden, a.horizon, a.action_dim, a.heads);
+    let hda = da / heads;
+    let seq = h + 3;
+    let (nk, eps) = (a.norm, a.norm_eps);
+    let ctx = bld.ctx;
+    let t = |l: &str, n: usize| ctx.tensor(l, n.max(1)).g();
+    let x = t("act x", seq * da)?;            // f32 [H+3, D] token stream
+    let nrm = t("act nrm", seq * da)?;        // f32 [H+3, D]
+    let qt = t("act q (raw)", seq * da)?;     // f32 [H+3, D]
+    let kt = t("act k (raw)", seq * da)?;     // f32 [H+3, D]
+    let q = t("act q", seq * da)?;            // f32 [H+3, D] (q-normed)
+    let kk = t("act k", seq * da)?;           // f32 [H+3, D] (k-normed)
+    let v = t("act v", seq * da)?;            // f32 [H+3, D]
+    let att = t("act att", seq * da)?;        // f32 [H+3, D]
+    let tmp = t("act tmp", seq * da)?;        // f32 [H+3, D]
+    let ff = t("act ff", seq * da)?;          // f32 [H+3, D]
+    let xh = t("act x (last H)", h * da)?;    // f32 [H, D]
+    let a1 = t("adaptor h1", h * da)?;        // f32 [H, D]
+    let a2 = t("adaptor h2", h * da)?;        // f32 [H, D]
+    let adout = t("adaptor out", h * da)?;    // f32 [H, D]
+    let s = t("state token", da)?;            // f32 [D]
+    let e1 = t("embedder hidden", da)?;       // f32 [D]
+    let tbuf = t("t token", da)?;             // f32 [D]
+    let freq_tok = t("freq token", da)?;      // f32 [D]
+    let kvtmp = t("state kv", 2 * da)?;       // f32 [2D]
+    let skn = t("state key (normed)", da)?;   // f32 [D]
+    let outb = t("act out", h * ad)?;         // f32 [H, A]
+    let sin_f = t("sin ctrl_freq", 256)?;
+    let sin_t = t("sin t", 256)?;
+    let s_in = t("state in", 2 * ad)?;
+    let ad_in = t("adaptor in", h * 2 * ad)?;
+    let m = &am.model;
+    let sa: Vec<(usize, Option<usize>)> =
+        (0..3).map(|i| bld.lin(&format!("action.state_adaptor.{}", 2 * i), &am.state_adaptor[i])).collect::<Result<_>>()?;
+    let mut prelude = Vec::new();
+    let mut step = Vec::new();
+    // the state token
+    bld.linear(&mut prelude, sa[0], &s_in, &a1, 1)?;
+    prelude.push(ctx.act_op(Act::GeluTanh, &a1, da).g()?);
+    bld.linear(&mut prelude, sa[1], &a1, &a2, 1)?;
+    prelude.push(ctx.act_op(Act::GeluTanh, &a2, da).g()?);
+    bld.linear(&mut prelude, sa[2], &a2, &s, 1)?;
+    // the freq token
+    let f0 = bld.lin("action.model.freq_embedder.mlp.0", &m.freq_embedder.mlp0)?;
+    let f2 = bld.lin("action.model.freq_embedder.mlp.2", &m.freq_embedder.mlp2)?;
+    bld.linear(&mut prelude, f0, &sin_f, &e1, 1)?;
+    prelude.push(ctx.act_op(Act::Silu, &e1, da).g()?);
+    bld.linear(&mut prelude, f2, &e1, &freq_tok, 1)?;
+    // t token, the H action tokens, the sequence
+    let t0 = bld.lin("action.model.t_embedder.mlp.0", &m.t_embedder.mlp0)?;
+    let t2 = bld.lin("action.model.t_embedder.mlp.2", &m.t_embedder.mlp2)?;
+    bld.linear(&mut step, t0, &sin_t, &e1, 1)?;
+    step.push(ctx.act_op(Act::Silu, &e1, da).g()?);
+    bld.linear(&mut step, t2, &e1, &tbuf, 1)?;
+    bld.linear(&mut step, sa[0], &ad_in, &a1, h)?;
+    step.push(ctx.act_op(Act::GeluTanh, &a1, h * da).g()?);
+    bld.linear(&mut step, sa[1], &a1, &a2, h)?;
+    step.push(ctx.act_op(Act::GeluTanh, &a2, h * da).g()?);
+    bld.linear(&mut step, sa[2], &a2, &adout, h)?;
+    step.push(ctx.copy_op(&tbuf, 0, &x, 0, da).g()?);
+    step.push(ctx.copy_op(&freq_tok, 0, &x, da, da).g()?);
+    step.push(ctx.copy_op(&s, 0, &x, 2 * da, da).g()?);
+    step.push(ctx.copy_op(&adout, 0, &x, 3 * da, h * da).g()?);
+    let pe = bld.vec("action.model.x_pos_embed", m.x_pos_embed)?;
+    step.push(ctx.add_bias_op(&x, &bld.weights[pe], 1).g()?);
+    for (bi, blk) in m.blocks.iter().enumerate() {
+        let p = format!("action.model.blocks.{bi}");
+        let n1 = bld.vec(&format!("{p}.norm1.weight"), blk.norm1)?;
+        let n2 = bld.vec(&format!("{p}.norm2.weight"), blk.norm2)?;
+        let n3 = bld.vec(&format!("{p}.norm3.weight"), blk.norm3)?;
+        let qkv = &blk.attn.qkv;
+        let part = |i: usize| Linear { weight: rows_of(qkv.weight, i, da), bias: qkv.bias.map(|b| elems(b, i * da, (i + 1) * da)) };
+        let wq = bld.lin(&format!("{p}.attn.qkv[q]"), &part(0))?;
+        let wk = bld.lin(&format!("{p}.attn.qkv[k]"), &part(1))?;
+        let wv = bld.lin(&format!("{p}.attn.qkv[v]"), &part(2))?;
+        let aqn = bld.vec(&format!("{p}.attn.q_norm.weight"), blk.attn.q_norm)?;
+        let akn = bld.vec(&format!("{p}.attn.k_norm.weight"), blk.attn.k_norm)?;
+        let proj = bld.lin(&format!("{p}.attn.proj"), &blk.attn.proj)?;
+        let cq = bld.lin(&format!("{p}.cross_attn.q"), &blk.cross_attn.q)?;
+        let ckv = bld.lin(&format!("{p}.cross_attn.kv"), &blk.cross_attn.kv)?;
+        let cproj = bld.lin(&format!("{p}.cross_attn.proj"), &blk.cross_attn.proj)?;
+        let cqn = bld.vec(&format!("{p}.cross_attn.q_norm.weight"), blk.cross_attn.q_norm)?;
+        let ckn = bld.vec(&format!("{p}.cross_attn.k_norm.weight"), blk.cross_attn.k_norm)?;
+        let fc1 = bld.lin(&format!("{p}.ffn.fc1"), &blk.ffn.fc1)?;
+        let fc2 = bld.lin(&format!("{p}.ffn.fc2"), &blk.ffn.fc2)?;
+        let (memk, memv) = (&mem.k[bi], &mem.v[bi]);
+        // state token's key / value (act prelude)
+        bld.linear(&mut prelude, ckv, &s, &kvtmp, 1)?;
+        bld.norm(&mut prelude, nk, &kvtmp, ckn, eps, &skn, heads)?;
+        prelude.push(ctx.copy_op(&skn, 0, memk, k * da, da).g()?);
+        prelude.push(ctx.copy_op(&kvtmp, da, memv, k * da, da).g()?);
+        // self-attention with per-head q/k norms
+        bld.norm(&mut step, nk, &x, n1, eps, &nrm, seq)?;
+        bld.linear(&mut step, wq, &nrm, &qt, seq)?;
+        bld.linear(&mut step, wk, &nrm, &kt, seq)?;
+        bld.linear(&mut step, wv, &nrm, &v, seq)?;
+        bld.norm(&mut step, nk, &qt, aqn, eps, &q, seq * heads)?;
+        bld.norm(&mut step, nk, &kt, akn, eps, &kk, seq * heads)?;
+        fn full<'b>(q: &'b GpuBuffer, kb: &'b GpuBuffer, vb: &'b GpuBuffer, seq: usize, da: usize, n: usize, heads: usize, hda: usize) -> AttentionFull<'b> {
+            AttentionFull {
+            q,
+            q_off: 0,
+            q_stride: da,
+            m: seq,
+            k: kb,
+            k_off: 0,
+            v: vb,
+            v_off: 0,
+            kv_stride: da,
+            n,
+            heads,
+            head_dim: hda,
+        }
+        }
+        step.push(ctx.attention_full_op(full(&q, &kk, &v, seq, da, seq, heads, hda), &att).g()?);
+        bld.linear(&mut step, proj, &att, &tmp, seq)?;
+        step.push(ctx.add_op(&x, &tmp, seq * da).g()?);
+        // cross-attention to the K plan tokens + the state token
+        bld.norm(&mut step, nk, &x, n2, eps, &nrm, seq)?;
+        bld.linear(&mut step, cq, &nrm, &qt, seq)?;
+        bld.norm(&mut step, nk, &qt, cqn, eps, &q, seq * heads)?;
+        step.push(ctx.attention_full_op(full(&q, memk, memv, seq, da, k + 1, heads, hda), &att).g()?);
+        bld.linear(&mut step, cproj, &att, &tmp, seq)?;
+        step.push(ctx.add_op(&x, &tmp, seq * da).g()?);
+        // FFN
+        bld.norm(&mut step, nk, &x, n3, eps, &nrm, seq)?;
+        bld.linear(&mut step, fc1, &nrm, &ff, seq)?;
+        step.push(ctx.act_op(Act::GeluTanh, &ff, seq * da).g()?);
+        bld.linear(&mut step, fc2, &ff, &tmp, seq)?;
+        step.push(ctx.add_op(&x, &tmp, seq * da).g()?);
+    }
+    let fl = &m.final_layer;
+    let nf = bld.vec("action.model.final_layer.norm_final.weight", fl.norm_final)?;
+    let ff1 = bld.lin("action.model.final_layer.ffn_final.fc1", &fl.fc1)?;
+    let ff2 = bld.lin("action.model.final_layer.ffn_final.fc2", &fl.fc2)?;
+    step.push(ctx.copy_op(&x, 3 * da, &xh, 0, h * da).g()?);
+    bld.norm(&mut step, nk, &xh, nf, eps, &nrm, h)?;
+    bld.linear(&mut step, ff1, &nrm, &ff, h)?;
+    step.push(ctx.act_op(Act::GeluTanh, &ff, h * da).g()?);
+    bld.linear(&mut step, ff2, &ff, &outb, h)?;
+    let sampler = Sampler::new(&a.sampler, h * ad)?;
+    Ok(ActGpu {
+        sampler,
+        rb_out: ctx.readback(&outb, h * ad).g()?,
+        sin_f,
+        sin_t,
+        s_in,
+        ad_in,
+        prelude,
+        step,
+        sin_host: vec![0.0; 256],
+        s_in_host: vec![0.0; 2 * ad],
+        ad_in_host: vec![0.0; h * 2 * ad],
+        out_host: vec![0.0; h * ad],
+        sample: vec![0.0; h * ad],
+    })
+}
+
 /// The action model's device side (present with an `action` section).
 struct ActGpu {
     sampler: Sampler,
@@ -280,6 +477,10 @@ pub struct GpuStep {
     rb_wp: Readback,
     rb_flat: Vec<Readback>,
     act: Option<ActGpu>,
+    /// the plan memory (with an action model) and its readbacks (K rows of keys, of values)
+    #[allow(dead_code)] // kept beside the ops that bind it
+    mem: Option<MemBufs>,
+    rb_mem: Vec<[Readback; 2]>,
     // host inputs / results
     x_host: Vec<f32>,        // f32 [rows, d]
     pos_host: Vec<i64>,      // i64 [3, rows] (i64: prompt::rope_index's type)
@@ -303,8 +504,19 @@ pub struct GpuStep {
 
 impl GpuStep {
     /// Uploads `model`'s weights (except the embedding table and the vision tower) to `ctx` and
-    /// plans every op for prompts of up to `rows` tokens.
+    /// plans every op for prompts of up to `rows` tokens: the plan and, with an action model,
+    /// the act on the same device (the trace).
     pub fn new(ctx: GpuContext, model: &Model, rows: usize) -> Result<GpuStep> {
+        GpuStep::build(ctx, model, rows, true)
+    }
+
+    /// The plan side only (the engine's planner): everything up to the plan memory, which
+    /// [`GpuStep::read_memory`] reads back for a [`GpuAct`] on another device context.
+    pub fn new_plan(ctx: GpuContext, model: &Model, rows: usize) -> Result<GpuStep> {
+        GpuStep::build(ctx, model, rows, false)
+    }
+
+    fn build(ctx: GpuContext, model: &Model, rows: usize, with_act: bool) -> Result<GpuStep> {
         let cfg = model.cfg;
         let c = &cfg.text;
         let pc = &cfg.ftact.plan;
@@ -421,184 +633,20 @@ impl GpuStep {
             }
         }
 
-        // Action model.
-        let act = match (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
-            (Some(a), Some(am), Some(kvp)) => {
-                let (da, h, ad, heads) = (a.hidden, a.horizon, a.action_dim, a.heads);
-                let hda = da / heads;
-                let seq = h + 3;
-                let (nk, eps) = (a.norm, a.norm_eps);
-                let cx: &GpuContext = &ctx;
-                let t = |l: &str, n: usize| cx.tensor(l, n.max(1)).g();
-                let x = t("act x", seq * da)?;            // f32 [H+3, D] token stream
-                let nrm = t("act nrm", seq * da)?;        // f32 [H+3, D]
-                let qt = t("act q (raw)", seq * da)?;     // f32 [H+3, D]
-                let kt = t("act k (raw)", seq * da)?;     // f32 [H+3, D]
-                let q = t("act q", seq * da)?;            // f32 [H+3, D] (q-normed)
-                let kk = t("act k", seq * da)?;           // f32 [H+3, D] (k-normed)
-                let v = t("act v", seq * da)?;            // f32 [H+3, D]
-                let att = t("act att", seq * da)?;        // f32 [H+3, D]
-                let tmp = t("act tmp", seq * da)?;        // f32 [H+3, D]
-                let ff = t("act ff", seq * da)?;          // f32 [H+3, D]
-                let xh = t("act x (last H)", h * da)?;    // f32 [H, D]
-                let a1 = t("adaptor h1", h * da)?;        // f32 [H, D]
-                let a2 = t("adaptor h2", h * da)?;        // f32 [H, D]
-                let adout = t("adaptor out", h * da)?;    // f32 [H, D]
-                let s = t("state token", da)?;            // f32 [D]
-                let e1 = t("embedder hidden", da)?;       // f32 [D]
-                let tbuf = t("t token", da)?;             // f32 [D]
-                let freq_tok = t("freq token", da)?;      // f32 [D]
-                let kvtmp = t("state kv", 2 * da)?;       // f32 [2D]
-                let skn = t("state key (normed)", da)?;   // f32 [D]
-                let rawk = t("plan keys (raw)", k * da)?; // f32 [K, D]
-                let outb = t("act out", h * ad)?;         // f32 [H, A]
-                let sin_f = t("sin ctrl_freq", 256)?;
-                let sin_t = t("sin t", 256)?;
-                let s_in = t("state in", 2 * ad)?;
-                let ad_in = t("adaptor in", h * 2 * ad)?;
-                let m = &am.model;
-                let sa: Vec<(usize, Option<usize>)> =
-                    (0..3).map(|i| bld.lin(&format!("action.state_adaptor.{}", 2 * i), &am.state_adaptor[i])).collect::<Result<_>>()?;
-                let kvk = bld.lin("plan.kv_proj.k", &kvp.k)?;
-                let kvv = bld.lin("plan.kv_proj.v", &kvp.v)?;
-                let mut prelude = Vec::new();
-                let mut step = Vec::new();
-                // the state token
-                bld.linear(&mut prelude, sa[0], &s_in, &a1, 1)?;
-                prelude.push(ctx.act_op(Act::GeluTanh, &a1, da).g()?);
-                bld.linear(&mut prelude, sa[1], &a1, &a2, 1)?;
-                prelude.push(ctx.act_op(Act::GeluTanh, &a2, da).g()?);
-                bld.linear(&mut prelude, sa[2], &a2, &s, 1)?;
-                // the freq token
-                let f0 = bld.lin("action.model.freq_embedder.mlp.0", &m.freq_embedder.mlp0)?;
-                let f2 = bld.lin("action.model.freq_embedder.mlp.2", &m.freq_embedder.mlp2)?;
-                bld.linear(&mut prelude, f0, &sin_f, &e1, 1)?;
-                prelude.push(ctx.act_op(Act::Silu, &e1, da).g()?);
-                bld.linear(&mut prelude, f2, &e1, &freq_tok, 1)?;
-                // t token, the H action tokens, the sequence
-                let t0 = bld.lin("action.model.t_embedder.mlp.0", &m.t_embedder.mlp0)?;
-                let t2 = bld.lin("action.model.t_embedder.mlp.2", &m.t_embedder.mlp2)?;
-                bld.linear(&mut step, t0, &sin_t, &e1, 1)?;
-                step.push(ctx.act_op(Act::Silu, &e1, da).g()?);
-                bld.linear(&mut step, t2, &e1, &tbuf, 1)?;
-                bld.linear(&mut step, sa[0], &ad_in, &a1, h)?;
-                step.push(ctx.act_op(Act::GeluTanh, &a1, h * da).g()?);
-                bld.linear(&mut step, sa[1], &a1, &a2, h)?;
-                step.push(ctx.act_op(Act::GeluTanh, &a2, h * da).g()?);
-                bld.linear(&mut step, sa[2], &a2, &adout, h)?;
-                step.push(ctx.copy_op(&tbuf, 0, &x, 0, da).g()?);
-                step.push(ctx.copy_op(&freq_tok, 0, &x, da, da).g()?);
-                step.push(ctx.copy_op(&s, 0, &x, 2 * da, da).g()?);
-                step.push(ctx.copy_op(&adout, 0, &x, 3 * da, h * da).g()?);
-                let pe = bld.vec("action.model.x_pos_embed", m.x_pos_embed)?;
-                step.push(ctx.add_bias_op(&x, &bld.weights[pe], 1).g()?);
-                for (bi, blk) in m.blocks.iter().enumerate() {
-                    let p = format!("action.model.blocks.{bi}");
-                    let n1 = bld.vec(&format!("{p}.norm1.weight"), blk.norm1)?;
-                    let n2 = bld.vec(&format!("{p}.norm2.weight"), blk.norm2)?;
-                    let n3 = bld.vec(&format!("{p}.norm3.weight"), blk.norm3)?;
-                    let qkv = &blk.attn.qkv;
-                    let part = |i: usize| Linear { weight: rows_of(qkv.weight, i, da), bias: qkv.bias.map(|b| elems(b, i * da, (i + 1) * da)) };
-                    let wq = bld.lin(&format!("{p}.attn.qkv[q]"), &part(0))?;
-                    let wk = bld.lin(&format!("{p}.attn.qkv[k]"), &part(1))?;
-                    let wv = bld.lin(&format!("{p}.attn.qkv[v]"), &part(2))?;
-                    let aqn = bld.vec(&format!("{p}.attn.q_norm.weight"), blk.attn.q_norm)?;
-                    let akn = bld.vec(&format!("{p}.attn.k_norm.weight"), blk.attn.k_norm)?;
-                    let proj = bld.lin(&format!("{p}.attn.proj"), &blk.attn.proj)?;
-                    let cq = bld.lin(&format!("{p}.cross_attn.q"), &blk.cross_attn.q)?;
-                    let ckv = bld.lin(&format!("{p}.cross_attn.kv"), &blk.cross_attn.kv)?;
-                    let cproj = bld.lin(&format!("{p}.cross_attn.proj"), &blk.cross_attn.proj)?;
-                    let cqn = bld.vec(&format!("{p}.cross_attn.q_norm.weight"), blk.cross_attn.q_norm)?;
-                    let ckn = bld.vec(&format!("{p}.cross_attn.k_norm.weight"), blk.cross_attn.k_norm)?;
-                    let fc1 = bld.lin(&format!("{p}.ffn.fc1"), &blk.ffn.fc1)?;
-                    let fc2 = bld.lin(&format!("{p}.ffn.fc2"), &blk.ffn.fc2)?;
-                    let memk = t("memory keys", (k + 1) * da)?; // f32 [K+1, D] k-normed
-                    let memv = t("memory values", (k + 1) * da)?; // f32 [K+1, D]
-                    // plan memory (spatial stage): K plan tokens of VLM layer bi
-                    bld.linear(&mut spatial.ops, kvk, &flat[2 * bi], &rawk, k)?;
-                    bld.norm(&mut spatial.ops, nk, &rawk, ckn, eps, &memk, k * heads)?;
-                    bld.linear(&mut spatial.ops, kvv, &flat[2 * bi + 1], &memv, k)?;
-                    // state token's key / value (act prelude)
-                    bld.linear(&mut prelude, ckv, &s, &kvtmp, 1)?;
-                    bld.norm(&mut prelude, nk, &kvtmp, ckn, eps, &skn, heads)?;
-                    prelude.push(ctx.copy_op(&skn, 0, &memk, k * da, da).g()?);
-                    prelude.push(ctx.copy_op(&kvtmp, da, &memv, k * da, da).g()?);
-                    // self-attention with per-head q/k norms
-                    bld.norm(&mut step, nk, &x, n1, eps, &nrm, seq)?;
-                    bld.linear(&mut step, wq, &nrm, &qt, seq)?;
-                    bld.linear(&mut step, wk, &nrm, &kt, seq)?;
-                    bld.linear(&mut step, wv, &nrm, &v, seq)?;
-                    bld.norm(&mut step, nk, &qt, aqn, eps, &q, seq * heads)?;
-                    bld.norm(&mut step, nk, &kt, akn, eps, &kk, seq * heads)?;
-                    fn full<'b>(q: &'b GpuBuffer, kb: &'b GpuBuffer, vb: &'b GpuBuffer, seq: usize, da: usize, n: usize, heads: usize, hda: usize) -> AttentionFull<'b> {
-                        AttentionFull {
-                        q,
-                        q_off: 0,
-                        q_stride: da,
-                        m: seq,
-                        k: kb,
-                        k_off: 0,
-                        v: vb,
-                        v_off: 0,
-                        kv_stride: da,
-                        n,
-                        heads,
-                        head_dim: hda,
-                    }
-                    }
-                    step.push(ctx.attention_full_op(full(&q, &kk, &v, seq, da, seq, heads, hda), &att).g()?);
-                    bld.linear(&mut step, proj, &att, &tmp, seq)?;
-                    step.push(ctx.add_op(&x, &tmp, seq * da).g()?);
-                    // cross-attention to the K plan tokens + the state token
-                    bld.norm(&mut step, nk, &x, n2, eps, &nrm, seq)?;
-                    bld.linear(&mut step, cq, &nrm, &qt, seq)?;
-                    bld.norm(&mut step, nk, &qt, cqn, eps, &q, seq * heads)?;
-                    step.push(ctx.attention_full_op(full(&q, &memk, &memv, seq, da, k + 1, heads, hda), &att).g()?);
-                    bld.linear(&mut step, cproj, &att, &tmp, seq)?;
-                    step.push(ctx.add_op(&x, &tmp, seq * da).g()?);
-                    // FFN
-                    bld.norm(&mut step, nk, &x, n3, eps, &nrm, seq)?;
-                    bld.linear(&mut step, fc1, &nrm, &ff, seq)?;
-                    step.push(ctx.act_op(Act::GeluTanh, &ff, seq * da).g()?);
-                    bld.linear(&mut step, fc2, &ff, &tmp, seq)?;
-                    step.push(ctx.add_op(&x, &tmp, seq * da).g()?);
-                }
-                let fl = &m.final_layer;
-                let nf = bld.vec("action.model.final_layer.norm_final.weight", fl.norm_final)?;
-                let ff1 = bld.lin("action.model.final_layer.ffn_final.fc1", &fl.fc1)?;
-                let ff2 = bld.lin("action.model.final_layer.ffn_final.fc2", &fl.fc2)?;
-                step.push(ctx.copy_op(&x, 3 * da, &xh, 0, h * da).g()?);
-                bld.norm(&mut step, nk, &xh, nf, eps, &nrm, h)?;
-                bld.linear(&mut step, ff1, &nrm, &ff, h)?;
-                step.push(ctx.act_op(Act::GeluTanh, &ff, h * da).g()?);
-                bld.linear(&mut step, ff2, &ff, &outb, h)?;
-                let sampler = Sampler::new(&a.sampler, h * ad)?;
-                let steps = sampler.steps();
-                Some((
-                    ActGpu {
-                        sampler,
-                        rb_out: ctx.readback(&outb, h * ad).g()?,
-                        sin_f,
-                        sin_t,
-                        s_in,
-                        ad_in,
-                        prelude,
-                        step,
-                        sin_host: vec![0.0; 256],
-                        s_in_host: vec![0.0; 2 * ad],
-                        ad_in_host: vec![0.0; h * 2 * ad],
-                        out_host: vec![0.0; h * ad],
-                        sample: vec![0.0; h * ad],
-                    },
-                    (steps + 1) * h * ad,
-                    h * ad,
-                ))
+        // Plan memory (projected in the spatial stage) and, with `with_act`, the action model.
+        let (mem, act) = match (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
+            (Some(a), Some(_), Some(_)) => {
+                let mem = mem_bufs(&bld, a, k)?;
+                plan_memory_ops(&mut bld, model, a, k, &flat, &mem, &mut spatial)?;
+                let act = if with_act { Some(build_act(&mut bld, model, a, k, &mem)?) } else { None };
+                (Some(mem), act)
             }
-            _ => None,
+            _ => (None, None),
         };
-        let (act, sx_len, act_len) = match act {
-            Some((a, s, n)) => (Some(a), s, n),
-            None => (None, 0, 0),
+        let (sx_len, act_len) = act.as_ref().map_or((0, 0), |a| ((a.sampler.steps() + 1) * a.sample.len(), a.sample.len()));
+        let rb_mem = match (&mem, &cfg.ftact.action) {
+            (Some(mb), Some(a)) => mb.k.iter().zip(&mb.v).map(|(kb, vb)| Ok([ctx.readback(kb, k * a.hidden).g()?, ctx.readback(vb, k * a.hidden).g()?])).collect::<Result<Vec<_>>>()?,
+            _ => Vec::new(),
         };
         let rb_flat = flat.iter().map(|f| ctx.readback(f, k * nkv)).collect::<std::result::Result<Vec<_>, _>>().g()?;
         Ok(GpuStep {
@@ -630,6 +678,8 @@ impl GpuStep {
             latents,
             spatial,
             act,
+            mem,
+            rb_mem,
             x_host: vec![0.0; rows * d],
             pos_host: vec![0; 3 * rows],
             pos_i32: vec![0; 3 * rows],
@@ -769,49 +819,128 @@ impl GpuStep {
         Ok(times)
     }
 
+    /// Reads the plan memory of the last [`GpuStep::plan`] back into `mem` (keys and values of
+    /// the K plan tokens per action block, f32 [N, K, D] each, as the CPU's `plan_memory`).
+    pub fn read_memory(&self, mem: &mut PlanMemory) -> Result<()> {
+        let n = self.rb_mem.len();
+        if n == 0 || !mem.k.len().is_multiple_of(n) || mem.k.len() != mem.v.len() {
+            return Err(ModelError::input(format!("wgpu read_memory: {n} planned blocks, memory of {} / {} values", mem.k.len(), mem.v.len())));
+        }
+        let per = mem.k.len() / n;
+        for (b, [rk, rv]) in self.rb_mem.iter().enumerate() {
+            let (ks, vs) = (&mut mem.k[b * per..(b + 1) * per], &mut mem.v[b * per..(b + 1) * per]);
+            self.ctx.run_and_read(&[], &mut [(rk, ks), (rv, vs)]).g()?;
+        }
+        Ok(())
+    }
+
     /// One act on the plan memory of the last [`GpuStep::plan`]: `noise` f32 [H, A], `state`
     /// and `mask` f32 [A]. Results in `sampler_x` and `actions`. Err(Unsupported) without an
     /// action model.
     pub fn act(&mut self, state: &[f32], mask: &[f32], noise: &[f32], ctrl_freq: f32) -> Result<f32> {
-        let t0 = Instant::now();
-        let a = self.act.as_mut().ok_or_else(|| ModelError::Unsupported { what: "wgpu backend: the model has no action model".into() })?;
-        let ad = state.len();
-        let chunk = a.sample.len();
-        if mask.len() != ad || noise.len() != chunk || a.s_in_host.len() != 2 * ad {
-            return Err(ModelError::input(format!("wgpu act: state/mask of {} / {} values, noise of {}; expected {} / {} / {chunk}", ad, mask.len(), noise.len(), a.s_in_host.len() / 2, a.s_in_host.len() / 2)));
-        }
-        a.s_in_host[..ad].copy_from_slice(state);
-        a.s_in_host[ad..].copy_from_slice(mask);
-        self.ctx.write(&a.s_in, &a.s_in_host).g()?;
-        sinusoid(ctrl_freq as f64, &mut a.sin_host);
-        self.ctx.write(&a.sin_f, &a.sin_host).g()?;
-        let prelude: Vec<&Op> = a.prelude.iter().collect();
-        self.ctx.run(&prelude).g()?;
-        let step: Vec<&Op> = a.step.iter().collect();
-        a.sample.copy_from_slice(noise);
-        a.sampler.reset();
-        let steps = a.sampler.steps();
-        let h = chunk / ad.max(1);
-        for i in 0..steps {
-            self.sampler_x[i * chunk..(i + 1) * chunk].copy_from_slice(&a.sample);
-            sinusoid(a.sampler.timestep(i), &mut a.sin_host);
-            self.ctx.write(&a.sin_t, &a.sin_host).g()?;
-            for r in 0..h {
-                a.ad_in_host[r * 2 * ad..r * 2 * ad + ad].copy_from_slice(&a.sample[r * ad..(r + 1) * ad]);
-                a.ad_in_host[r * 2 * ad + ad..(r + 1) * 2 * ad].copy_from_slice(mask);
-            }
-            self.ctx.write(&a.ad_in, &a.ad_in_host).g()?;
-            self.ctx.run_and_read(&step, &mut [(&a.rb_out, &mut a.out_host[..])]).g()?;
-            a.sampler.step(i, &a.out_host, &mut a.sample);
-        }
-        self.sampler_x[steps * chunk..].copy_from_slice(&a.sample);
-        for r in 0..h {
-            for c in 0..ad {
-                self.actions[r * ad + c] = a.sample[r * ad + c] * mask[c];
-            }
-        }
-        Ok(ms(t0))
+        let a = self.act.as_mut().ok_or_else(|| ModelError::Unsupported { what: "wgpu backend: no action model planned on this device".into() })?;
+        run_act(&self.ctx, a, state, mask, noise, ctrl_freq, &mut self.sampler_x, &mut self.actions)
     }
+}
+
+/// The act on its own device context (the engine's actor): the action model's weights, the
+/// plan memory loaded from the newest plan, and the planned act. Plans on another context never
+/// hold up its submissions (DESIGN §4: act never waits on a running plan).
+pub struct GpuAct {
+    ctx: GpuContext,
+    _weights: Vec<GpuWeight>,
+    mem: MemBufs,
+    act: ActGpu,
+    kd: usize, // K·D: values per block of the loaded memory
+    /// f32 [S+1, H, A]
+    pub sampler_x: Vec<f32>,
+    /// f32 [H, A]
+    pub actions: Vec<f32>,
+}
+
+impl GpuAct {
+    /// Uploads the action model to `ctx` and plans the act. Err(Unsupported) without one.
+    pub fn new(ctx: GpuContext, model: &Model) -> Result<GpuAct> {
+        let cfg = model.cfg;
+        let (Some(a), Some(_)) = (&cfg.ftact.action, &model.action) else {
+            return Err(ModelError::Unsupported { what: "wgpu backend: the model has no action model".into() });
+        };
+        let k = cfg.ftact.plan.spatial_tokens;
+        let mut bld = Builder { ctx: &ctx, weights: Vec::new() };
+        let mem = mem_bufs(&bld, a, k)?;
+        let act = build_act(&mut bld, model, a, k, &mem)?;
+        let chunk = act.sample.len();
+        let steps = act.sampler.steps();
+        let weights = bld.weights;
+        Ok(GpuAct { ctx, _weights: weights, mem, act, kd: k * a.hidden, sampler_x: vec![0.0; (steps + 1) * chunk], actions: vec![0.0; chunk] })
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// Uploads a plan's memory (`PlanMemory` k / v, f32 [N, K, D]) into rows 0..K of every
+    /// block's memory; queued before the next act's submissions.
+    pub fn load_memory(&self, mem: &PlanMemory) -> Result<()> {
+        let n = self.mem.k.len();
+        if mem.k.len() != n * self.kd || mem.v.len() != n * self.kd {
+            return Err(ModelError::input(format!("wgpu load_memory: {} / {} values, expected {n} blocks x {}", mem.k.len(), mem.v.len(), self.kd)));
+        }
+        for b in 0..n {
+            self.ctx.write(&self.mem.k[b], &mem.k[b * self.kd..(b + 1) * self.kd]).g()?;
+            self.ctx.write(&self.mem.v[b], &mem.v[b * self.kd..(b + 1) * self.kd]).g()?;
+        }
+        Ok(())
+    }
+
+    /// One act on the loaded memory: `noise` f32 [H, A], `state` and `mask` f32 [A]; results
+    /// in `sampler_x` and `actions`. Returns the act's milliseconds.
+    pub fn act(&mut self, state: &[f32], mask: &[f32], noise: &[f32], ctrl_freq: f32) -> Result<f32> {
+        run_act(&self.ctx, &mut self.act, state, mask, noise, ctrl_freq, &mut self.sampler_x, &mut self.actions)
+    }
+}
+
+/// The act's host loop: the prelude, then per sampler step the t sinusoid and adaptor input
+/// up, one submission, the model output [H, A] back, and the CPU sampler update.
+#[allow(clippy::too_many_arguments)]
+fn run_act(ctx: &GpuContext, a: &mut ActGpu, state: &[f32], mask: &[f32], noise: &[f32], ctrl_freq: f32, sampler_x: &mut [f32], actions: &mut [f32]) -> Result<f32> {
+    let t0 = Instant::now();
+    let ad = state.len();
+    let chunk = a.sample.len();
+    if mask.len() != ad || noise.len() != chunk || a.s_in_host.len() != 2 * ad {
+        return Err(ModelError::input(format!("wgpu act: state/mask of {} / {} values, noise of {}; expected {} / {} / {chunk}", ad, mask.len(), noise.len(), a.s_in_host.len() / 2, a.s_in_host.len() / 2)));
+    }
+    a.s_in_host[..ad].copy_from_slice(state);
+    a.s_in_host[ad..].copy_from_slice(mask);
+    ctx.write(&a.s_in, &a.s_in_host).g()?;
+    sinusoid(ctrl_freq as f64, &mut a.sin_host);
+    ctx.write(&a.sin_f, &a.sin_host).g()?;
+    let prelude: Vec<&Op> = a.prelude.iter().collect();
+    ctx.run(&prelude).g()?;
+    let step: Vec<&Op> = a.step.iter().collect();
+    a.sample.copy_from_slice(noise);
+    a.sampler.reset();
+    let steps = a.sampler.steps();
+    let h = chunk / ad.max(1);
+    for i in 0..steps {
+        sampler_x[i * chunk..(i + 1) * chunk].copy_from_slice(&a.sample);
+        sinusoid(a.sampler.timestep(i), &mut a.sin_host);
+        ctx.write(&a.sin_t, &a.sin_host).g()?;
+        for r in 0..h {
+            a.ad_in_host[r * 2 * ad..r * 2 * ad + ad].copy_from_slice(&a.sample[r * ad..(r + 1) * ad]);
+            a.ad_in_host[r * 2 * ad + ad..(r + 1) * 2 * ad].copy_from_slice(mask);
+        }
+        ctx.write(&a.ad_in, &a.ad_in_host).g()?;
+        ctx.run_and_read(&step, &mut [(&a.rb_out, &mut a.out_host[..])]).g()?;
+        a.sampler.step(i, &a.out_host, &mut a.sample);
+    }
+    sampler_x[steps * chunk..].copy_from_slice(&a.sample);
+    for r in 0..h {
+        for c in 0..ad {
+            actions[r * ad + c] = a.sample[r * ad + c] * mask[c];
+        }
+    }
+    Ok(ms(t0))
 }
 
 fn rows_of(w: WMat, part: usize, n: usize) -> WMat {

@@ -133,11 +133,18 @@ static void *fresh_thread_error(void *arg) {
     return NULL;
 }
 
+/* FTACT_TEST_BACKEND=wgpu runs every engine of the program on the GPU backend. */
+static uint32_t test_backend(void) {
+    const char *b = getenv("FTACT_TEST_BACKEND");
+    return b && strcmp(b, "wgpu") == 0 ? FTACT_BACKEND_WGPU : FTACT_BACKEND_CPU;
+}
+
 static ftact_engine *open_engine(const char *dir, uint32_t threads) {
     ftact_options o;
     ftact_options_init(&o);
     o.plan_threads = threads;
     o.act_threads = threads;
+    o.backend = test_backend();
     ftact_engine *e = NULL;
     REQUIRE_OK(ftact_open(dir, &o, &e));
     return e;
@@ -428,8 +435,15 @@ static void misuse_checks(ftact_engine *e, const char *model_dir, const char *co
         ftact_engine *out = sentinel;
         ftact_options op;
         ftact_options_init(&op);
+        /* the GPU backend opens where there is an adapter, else it names the backend's problem */
         op.backend = FTACT_BACKEND_WGPU;
-        expect_status(ftact_open(model_dir, &op, &out), FTACT_E_BACKEND, "not built", "WGPU backend");
+        int32_t gs = ftact_open(model_dir, &op, &out);
+        if (gs == FTACT_OK) {
+            ftact_close(out);
+            out = sentinel;
+        } else {
+            expect_status(gs, FTACT_E_BACKEND, "FTACT_BACKEND_WGPU", "WGPU backend without an adapter");
+        }
         op.backend = 9;
         expect_status(ftact_open(model_dir, &op, &out), FTACT_E_INVALID_ARGUMENT, "backend", "unknown backend");
         ftact_options_init(&op);
@@ -520,6 +534,6 @@ int main(int argc, char **argv) {
     if (argc == 5) misuse_checks(e, argv[1], argv[3], argv[4], &good);
     ftact_close(e);
     free_fixture(&fx);
-    printf("test_abi: %d failed checks\n", failures);
+    printf("test_abi (%s backend): %d failed checks\n", test_backend() == FTACT_BACKEND_WGPU ? "wgpu" : "cpu", failures);
     return failures ? 1 : 0;
 }

@@ -83,6 +83,10 @@ int main(int argc, char **argv) {
     fx = load_fixture(argv[2]);
     ftact_options op;
     ftact_options_init(&op);
+    /* FTACT_TEST_BACKEND=wgpu: the same checks on the GPU backend (planner and actor on their
+       own device contexts, so the acts below must still complete beside a parked plan) */
+    const char *tb = getenv("FTACT_TEST_BACKEND");
+    if (tb && strcmp(tb, "wgpu") == 0) op.backend = FTACT_BACKEND_WGPU;
     op.plan_threads = 2;
     op.act_threads = 1;
     REQUIRE_OK(ftact_open(argv[1], &op, &eng));
