@@ -58,11 +58,7 @@ fn c_program_linked_statically() {
 
 #[test]
 fn c_program_on_the_wgpu_backend() {
-    if let Err(e) = ftact_model::wgpu_backend::context() {
-        if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
-            panic!("FTACT_REQUIRE_GPU=1 but: {e}");
-        }
-        eprintln!("SKIPPED: no GPU adapter ({e})");
+    if !gpu_available() {
         return;
     }
     let d = scratch("abi-wgpu");

@@ -15,11 +15,7 @@ fn plan_beside_act_through_the_c_abi() {
 
 #[test]
 fn plan_beside_act_on_the_wgpu_backend() {
-    if let Err(e) = ftact_model::wgpu_backend::context() {
-        if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
-            panic!("FTACT_REQUIRE_GPU=1 but: {e}");
-        }
-        eprintln!("SKIPPED: no GPU adapter ({e})");
+    if !gpu_available() {
         return;
     }
     dual_rate("dual-wgpu", Some("wgpu"));

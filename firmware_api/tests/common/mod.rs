@@ -280,3 +280,18 @@ pub fn tiny_model(dir: &Path) -> PathBuf {
     std::fs::write(dir.join("ftact.json"), ft_s).unwrap();
     dir.to_path_buf()
 }
+
+/// Whether the wgpu backend has an adapter. Without one the GPU tests are skipped, saying so —
+/// except under FTACT_REQUIRE_GPU=1 (CI, with Mesa's llvmpipe installed), where they fail.
+pub fn gpu_available() -> bool {
+    match ftact_model::wgpu_backend::context() {
+        Ok(_) => true,
+        Err(e) => {
+            if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
+                panic!("FTACT_REQUIRE_GPU=1 but: {e}");
+            }
+            eprintln!("SKIPPED: no GPU adapter ({e})");
+            false
+        }
+    }
+}
