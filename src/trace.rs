@@ -67,6 +67,11 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
         )));
     }
     let ctx = Ctx::new(threads);
+    // --backend wgpu: one device context for the vision tower and the step
+    let gctx = match backend {
+        Backend::Wgpu => Some(wgpu_backend::context().map_err(|e| ModelError::Backend { what: format!("--backend wgpu: {e}") })?),
+        Backend::Cpu => None,
+    };
     let mut outs: Vec<(String, Vec<usize>, Data)> = Vec::new();
     let (grids, vision_embeds) = match sources[0] {
         "vision_embeds" => {
@@ -85,9 +90,7 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             if pshape.len() != 2 || pshape[1] != pdim {
                 return Err(bad(format!("`pixel_values`: expected shape [patches, {pdim}], found {pshape:?}")));
             }
-            let mut vs = VisionState::new(vc, &grids, ctx.pool.n_threads())?;
-            let mut v = vec![0f32; vs.tokens() * d];
-            model.vision.forward(&ctx, vc, &mut vs, &pv, &mut v)?;
+            let v = vision(&model, &ctx, gctx.as_ref(), &grids, &pv)?;
             outs.push(("pixel_values".into(), pshape, Data::F32(pv)));
             (grids, v)
         }
@@ -120,9 +123,7 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
                 pre.pixel_values(i, &f, &mut pv[i * per..(i + 1) * per])?;
             }
             let grids = vec![Grid { t: 1, h: oh / vc.patch, w: ow / vc.patch }; n];
-            let mut vs = VisionState::new(vc, &grids, ctx.pool.n_threads())?;
-            let mut v = vec![0f32; vs.tokens() * d];
-            model.vision.forward(&ctx, vc, &mut vs, &pv, &mut v)?;
+            let v = vision(&model, &ctx, gctx.as_ref(), &grids, &pv)?;
             outs.push(("pixel_values".into(), vec![n * pre.patches(), pre.row_len()], Data::F32(pv)));
             (grids, v)
         }
@@ -144,8 +145,8 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             prompt::build(cfg, &instr, &grids, &mut ids)?;
         }
     }
-    if backend == Backend::Wgpu {
-        return wgpu_trace(&model, &inp, out, ids, &grids, vision_embeds, outs);
+    if let Some(g) = gctx {
+        return wgpu_trace(&model, g, &inp, out, ids, &grids, vision_embeds, outs);
     }
     // The trace sizes its state for the prompt it was given (an engine sizes for the template).
     let mut st = PlanState::with_prompt_capacity(cfg, ids.len().max(cfg.max_prompt_len()), ctx.pool.n_threads());
@@ -223,10 +224,32 @@ fn act_inputs(inp: &store::Store, h: usize, ad: usize) -> Result<(Vec<f32>, Vec<
     Ok((state, mask, noise))
 }
 
+/// The vision tower's image tokens from pixel_values f32 [patches, 1176]: on the GPU context
+/// when given (`--backend wgpu`), else on the CPU.
+fn vision(model: &ftact_model::Model, ctx: &Ctx, gctx: Option<&wgpu_backend::GpuContext>, grids: &[Grid], pv: &[f32]) -> Result<Vec<f32>> {
+    let vc = &model.cfg.vision;
+    match gctx {
+        Some(g) => {
+            let gv = ftact_model::wgpu_vision::GpuVision::new(g, &model.vision, vc, grids)?;
+            let mut v = vec![0f32; gv.tokens() * gv.out_hidden()];
+            gv.forward(g, pv, &mut v)?;
+            Ok(v)
+        }
+        None => {
+            let mut vs = VisionState::new(vc, grids, ctx.pool.n_threads())?;
+            let mut v = vec![0f32; vs.tokens() * model.cfg.text.hidden];
+            model.vision.forward(ctx, vc, &mut vs, pv, &mut v)?;
+            Ok(v)
+        }
+    }
+}
+
 /// The plan and the act on the GPU (`--backend wgpu`); `outs` already holds what the CPU
 /// produced before the plan (pixel_values).
+#[allow(clippy::too_many_arguments)]
 fn wgpu_trace(
     model: &ftact_model::Model,
+    ctx: wgpu_backend::GpuContext,
     inp: &store::Store,
     out: &Path,
     ids: Vec<i64>,
@@ -236,7 +259,6 @@ fn wgpu_trace(
 ) -> Result<String> {
     let cfg = model.cfg;
     let d = cfg.text.hidden;
-    let ctx = wgpu_backend::context().map_err(|e| ModelError::Backend { what: format!("--backend wgpu: {e}") })?;
     let adapter = ctx.report().to_string();
     // planned for the longest prompt of the template (or this one): shorter prompts are padded
     let mut g = wgpu_backend::GpuStep::new(ctx, model, ids.len().max(cfg.max_prompt_len()))?;
@@ -262,5 +284,5 @@ fn wgpu_trace(
         outs.push(("actions".into(), vec![h, ad], Data::F32(g.actions.clone())));
     }
     let wp = g.waypoints.clone();
-    finish(out, &outs, &wp, &format!(" on {adapter} (wgpu: text decoder, plan, action model; CPU: vision, embedding gather, sampler update)"))
+    finish(out, &outs, &wp, &format!(" on {adapter} (wgpu: vision tower, text decoder, plan, action model; CPU: preprocessing, embedding gather, sampler update)"))
 }

@@ -2,7 +2,7 @@
 //! reference: every fixture under tests/fixtures with a `model/` directory, traced from
 //! `trace_embeds.safetensors` (full `input_ids`, image tokens given) and from
 //! `trace_image.safetensors` (raw frames through the template; the vision encoder runs on the
-//! CPU, the prompt is shorter than the planned one, so the padded prefill is exercised), must
+//! GPU too, the prompt is shorter than the planned one, so the padded prefill is exercised), must
 //! match `expected.safetensors` (the `.f64` copies where present) within relative L2 1e-4 for
 //! each whole tensor and every row, as tests/parity.rs requires of the CPU. Converted models
 //! (q8_0, f16) must stay within 2× the format's inherent error (floor 1e-4), as
@@ -16,29 +16,14 @@ mod common;
 use std::path::Path;
 
 use common::*;
-use ftact_model::wgpu_backend::GpuError;
 
 const TOL: f64 = 1e-4;
-const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
+const COMPARED: &[&str] = &["vision_embeds", "prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
 const QUANT_COMPARED: &[&str] = &["latents", "spatial_hidden", "waypoints", "plan_kv", "actions"];
 
-/// True when a GPU adapter is present; false (test skipped) when there is none and
-/// FTACT_REQUIRE_GPU is not 1.
+/// True when a GPU adapter is present (see [`gpu_context`]).
 fn gpu_present() -> bool {
-    match ftact_model::wgpu_backend::context() {
-        Ok(c) => {
-            eprintln!("GPU adapter: {}", c.report());
-            true
-        }
-        Err(e @ GpuError::NoAdapter { .. }) => {
-            if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
-                panic!("FTACT_REQUIRE_GPU=1 but: {e}");
-            }
-            eprintln!("SKIPPED: no GPU adapter ({e})");
-            false
-        }
-        Err(e) => panic!("GPU context creation failed: {e}"),
-    }
+    gpu_context().is_some()
 }
 
 fn trace_wgpu(model: &Path, inputs: &Path, out: &Path) {
@@ -48,7 +33,7 @@ fn trace_wgpu(model: &Path, inputs: &Path, out: &Path) {
         .unwrap();
     assert!(o.status.success(), "wgpu trace of {} failed: {}", model.display(), String::from_utf8_lossy(&o.stderr));
     let s = String::from_utf8_lossy(&o.stdout);
-    assert!(s.contains("wgpu: text decoder, plan, action model"), "not traced on the GPU: {s}");
+    assert!(s.contains("wgpu: vision tower, text decoder, plan, action model"), "not traced on the GPU: {s}");
 }
 
 fn compare(fx: &Path, out: &Path) -> Vec<String> {

@@ -1,6 +1,6 @@
 //! Device/context creation, buffers, readback and submission.
 
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crate::block_on::block_on;
@@ -55,6 +55,8 @@ impl std::fmt::Display for AdapterReport {
 pub struct GpuBuffer {
     pub(crate) buf: wgpu::Buffer,
     pub(crate) len: usize,
+    /// [`GpuContext`] id of the context that created it.
+    pub(crate) ctx: u64,
 }
 
 impl GpuBuffer {
@@ -84,6 +86,8 @@ pub struct Readback {
     pub(crate) len: usize,
     /// 0 = pending, 1 = mapped, 2 = failed; written by the map callback.
     pub(crate) state: Arc<AtomicU8>,
+    /// [`GpuContext`] id of the context that planned it.
+    pub(crate) ctx: u64,
 }
 
 impl Readback {
@@ -104,6 +108,9 @@ pub struct GpuContext {
     report: AdapterReport,
     /// First error the device reported outside an error scope (checked after each run).
     uncaptured: Arc<Mutex<Option<String>>>,
+    /// Unique per context in the process; stamped into its buffers and ops, so that one of
+    /// another context is refused (wgpu ids are per instance and would alias, or panic).
+    pub(crate) id: u64,
 }
 
 impl GpuContext {
@@ -166,6 +173,7 @@ impl GpuContext {
             max_compute_workgroup_storage_size: limits.max_compute_workgroup_storage_size,
             pipelines: pipelines.len(),
         };
+        static NEXT_ID: AtomicU64 = AtomicU64::new(1);
         Ok(GpuContext {
             device,
             queue,
@@ -173,6 +181,7 @@ impl GpuContext {
             limits,
             report,
             uncaptured,
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
         })
     }
 
@@ -231,6 +240,7 @@ impl GpuContext {
         Ok(GpuBuffer {
             buf: self.storage(label, len as u64 * 4)?,
             len,
+            ctx: self.id,
         })
     }
 
@@ -308,6 +318,7 @@ impl GpuContext {
     }
 
     fn write_words(&self, t: &GpuBuffer, bytes: &[u8], op: &'static str) -> Result<(), GpuError> {
+        self.check_owner(op, t)?;
         if bytes.len() / 4 > t.len {
             return Err(GpuError::Shape {
                 op,
@@ -324,6 +335,7 @@ impl GpuContext {
 
     /// Plans the readback of `t`'s first `len` elements (setup only).
     pub fn readback(&self, t: &GpuBuffer, len: usize) -> Result<Readback, GpuError> {
+        self.check_owner("readback", t)?;
         if len > t.len {
             return Err(GpuError::Shape {
                 op: "readback",
@@ -343,6 +355,7 @@ impl GpuContext {
             staging,
             len,
             state: Arc::new(AtomicU8::new(0)),
+            ctx: self.id,
         })
     }
 
@@ -359,6 +372,56 @@ impl GpuContext {
         ops: &[&Op],
         reads: &mut [(&Readback, &mut [f32])],
     ) -> Result<(), GpuError> {
+        self.submit(ops.iter().copied(), reads)
+    }
+
+    /// [`GpuContext::run`] over an owned op list (`&[Op]`), so a caller that keeps its planned
+    /// ops in a `Vec<Op>` submits them without building a `Vec<&Op>` per run.
+    pub fn run_list(&self, ops: &[Op]) -> Result<(), GpuError> {
+        self.submit(ops.iter(), &mut [])
+    }
+
+    /// [`GpuContext::run_and_read`] over an owned op list (`&[Op]`).
+    pub fn run_list_and_read(
+        &self,
+        ops: &[Op],
+        reads: &mut [(&Readback, &mut [f32])],
+    ) -> Result<(), GpuError> {
+        self.submit(ops.iter(), reads)
+    }
+
+    /// True when `op` was planned on this context.
+    pub fn owns(&self, op: &Op) -> bool {
+        op.ctx() == self.id
+    }
+
+    /// Err unless `t` was created by this context.
+    pub(crate) fn check_owner(&self, op: &'static str, t: &GpuBuffer) -> Result<(), GpuError> {
+        if t.ctx != self.id {
+            return Err(GpuError::Shape {
+                op,
+                what: "buffer".into(),
+                expected: "a buffer of this context".into(),
+                found: "a buffer of another context".into(),
+            });
+        }
+        Ok(())
+    }
+
+    fn submit<'o>(
+        &self,
+        ops: impl Iterator<Item = &'o Op> + Clone,
+        reads: &mut [(&Readback, &mut [f32])],
+    ) -> Result<(), GpuError> {
+        // An op planned on another context would be a device mismatch inside wgpu.
+        if ops.clone().any(|op| !self.owns(op)) || reads.iter().any(|(rb, _)| rb.ctx != self.id) {
+            return Err(GpuError::Shape {
+                op: "run",
+                what: "ops / readbacks".into(),
+                expected: "ops and readbacks planned on this context".into(),
+                found: "one planned on another context".into(),
+            });
+        }
         for (rb, out) in reads.iter() {
             if out.len() > rb.len {
                 return Err(GpuError::Shape {

@@ -1,8 +1,9 @@
 //! ftact's GPU backend, foundation layer: a wgpu device/context ([`GpuContext`]), buffers
 //! ([`GpuBuffer`], [`GpuWeight`], [`Readback`]), a pipeline cache compiled when the context is
 //! created, and hand-written WGSL kernels for every op family of the step (matmul / matvec over
-//! f32, f16, bf16 and q8_0 weights, RMSNorm / var-norm, M-RoPE, activations, softmax, causal and
-//! non-causal attention, KV-cache append and plan-KV extraction).
+//! f32, f16, bf16 and q8_0 weights, RMSNorm / var-norm, M-RoPE (also strided, in place on a fused
+//! qkv), activations, softmax, causal, non-causal and block-diagonal (segment-table) attention,
+//! KV-cache append, plan-KV extraction and the row gather of the ViT's window permutation).
 //!
 //! # Plan once, run many
 //! Everything a step needs is created at setup: buffers ([`GpuContext::tensor`],
@@ -26,7 +27,7 @@ mod pipelines;
 
 pub use context::{AdapterReport, GpuBuffer, GpuContext, GpuWeight, Readback};
 pub use error::GpuError;
-pub use ops::{Act, AttentionFull, AttentionShape, MatmulKernel, Op, RopeTable};
+pub use ops::{Act, AttentionFull, AttentionShape, IndexTable, MatmulKernel, Op, RopeTable, SegmentTable};
 pub use pipelines::{Kernel, PipelineKey};
 
 /// Storage format of weights on the GPU: the raw little-endian bytes of the model file.

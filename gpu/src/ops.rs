@@ -86,6 +86,30 @@ pub struct RopeTable {
     pub npos: usize,
 }
 
+/// A row-index table for [`GpuContext::gather_rows_op`]: u32 [rows] on the device, built on the
+/// CPU at setup (the ViT's window permutation and its inverse).
+#[derive(Clone, Debug)]
+pub struct IndexTable {
+    pub(crate) buf: GpuBuffer,
+    /// Entries (destination rows of a gather).
+    pub rows: usize,
+    /// 1 + the largest entry: the source needs at least this many rows.
+    pub src_rows: usize,
+}
+
+/// Segments of rows for [`GpuContext::attention_segments_op`]: consecutive runs that partition
+/// 0..rows, stored per row as u32 [rows, 2] = (start, len) of the run holding the row.
+#[derive(Clone, Debug)]
+pub struct SegmentTable {
+    pub(crate) buf: GpuBuffer,
+    /// Rows covered (= query rows of the attention).
+    pub rows: usize,
+    /// Number of segments.
+    pub segments: usize,
+    /// Length of the longest segment.
+    pub longest: usize,
+}
+
 #[derive(Clone, Copy, Debug)]
 struct StartSlot {
     word: u64,
@@ -103,6 +127,7 @@ pub struct Op {
     queue: wgpu::Queue,
     groups: [u32; 3],
     start: Option<StartSlot>,
+    ctx: u64,
 }
 
 impl Op {
@@ -137,6 +162,11 @@ impl Op {
         self.queue
             .write_buffer(&self.params, slot.word * 4, &(start as u32).to_le_bytes());
         Ok(())
+    }
+
+    /// Id of the context that planned it.
+    pub(crate) fn ctx(&self) -> u64 {
+        self.ctx
     }
 
     pub(crate) fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
@@ -254,6 +284,7 @@ impl GpuContext {
             queue: self.queue.clone(),
             groups,
             start,
+            ctx: self.id,
         })
     }
 
@@ -530,6 +561,37 @@ impl GpuContext {
         sections: [usize; 3],
         table: &RopeTable,
     ) -> Result<Op, GpuError> {
+        self.mrope_strided_op(
+            x,
+            0,
+            heads * head_dim,
+            m,
+            heads,
+            head_dim,
+            pos,
+            sections,
+            table,
+        )
+    }
+
+    /// [`GpuContext::mrope_op`] on rows that start at x[off + r * stride] (f32 elements), so the
+    /// q or k column block of a fused qkv [m, 3 * heads * head_dim] is rotated in place
+    /// (off = 0 or heads * head_dim, stride = 3 * heads * head_dim). The ViT's 2-D rotary
+    /// (`ops::mrope` with sections [hd/4, hd/4, 0], pos = (row, col, 0), inv_freq = cat(f, f))
+    /// is this op with a table built from that inv_freq.
+    #[allow(clippy::too_many_arguments)]
+    pub fn mrope_strided_op(
+        &self,
+        x: &GpuBuffer,
+        off: usize,
+        stride: usize,
+        m: usize,
+        heads: usize,
+        head_dim: usize,
+        pos: &GpuBuffer,
+        sections: [usize; 3],
+        table: &RopeTable,
+    ) -> Result<Op, GpuError> {
         const OP: &str = "mrope";
         let half = head_dim / 2;
         if sections.iter().sum::<usize>() != half || head_dim % 2 != 0 || table.half != half {
@@ -545,10 +607,30 @@ impl GpuContext {
                 ),
             });
         }
-        need(OP, "x [m, heads, head_dim]", x.len, m * heads * head_dim)?;
+        let width = heads * head_dim;
+        if m == 0 || stride < width {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "rows / stride".into(),
+                expected: format!("m > 0, stride >= heads * head_dim = {width}"),
+                found: format!("m {m}, stride {stride}"),
+            });
+        }
+        need(OP, "x [m, stride]", x.len, off + (m - 1) * stride + width)?;
         need(OP, "pos [3, m]", pos.len, 3 * m)?;
+        fits_u32(OP, "x extent", off + (m - 1) * stride + width)?;
         let groups = self.groups_linear(OP, (m * heads * half).div_ceil(256))?;
-        let p = [m, heads, head_dim, table.npos, sections[0], sections[1]].map(|v| v as u32);
+        let p = [
+            m,
+            heads,
+            head_dim,
+            table.npos,
+            sections[0],
+            sections[1],
+            off,
+            stride,
+        ]
+        .map(|v| v as u32);
         self.plan(
             PipelineKey {
                 kernel: Kernel::Mrope,
@@ -640,35 +722,60 @@ impl GpuContext {
         )
     }
 
-    /// Non-causal attention (`ops::attention_full`): out [m, heads * hd].
-    pub fn attention_full_op(&self, a: AttentionFull<'_>, out: &GpuBuffer) -> Result<Op, GpuError> {
-        const OP: &str = "attention_full";
+    /// Checks a non-causal attention's operands (keys up to row `n_rows`) and builds its
+    /// parameter block (`attention.wgsl`'s Params).
+    fn attention_full_params(
+        &self,
+        op: &'static str,
+        a: &AttentionFull<'_>,
+        n_rows: usize,
+        out: &GpuBuffer,
+    ) -> Result<Vec<u32>, GpuError> {
         let width = a.heads * a.head_dim;
         if a.m == 0
             || a.n == 0
+            || a.heads == 0
             || a.head_dim == 0
             || a.head_dim > 256
             || a.q_stride < width
             || a.kv_stride < width
         {
             return Err(GpuError::Shape {
-                op: OP,
+                op,
                 what: "shape".into(),
-                expected: "m, n > 0, 0 < head_dim <= 256, strides >= heads * head_dim".into(),
+                expected: "m, n, heads > 0, 0 < head_dim <= 256, strides >= heads * head_dim"
+                    .into(),
                 found: format!(
-                    "m {} n {} hd {} q_stride {} kv_stride {}",
-                    a.m, a.n, a.head_dim, a.q_stride, a.kv_stride
+                    "m {} n {} heads {} hd {} q_stride {} kv_stride {}",
+                    a.m, a.n, a.heads, a.head_dim, a.q_stride, a.kv_stride
                 ),
             });
         }
-        need(OP, "q", a.q.len, a.q_off + (a.m - 1) * a.q_stride + width)?;
-        need(OP, "k", a.k.len, a.k_off + (a.n - 1) * a.kv_stride + width)?;
-        need(OP, "v", a.v.len, a.v_off + (a.n - 1) * a.kv_stride + width)?;
-        need(OP, "out", out.len, a.m * width)?;
+        need(op, "q", a.q.len, a.q_off + (a.m - 1) * a.q_stride + width)?;
+        need(
+            op,
+            "k",
+            a.k.len,
+            a.k_off + (n_rows - 1) * a.kv_stride + width,
+        )?;
+        need(
+            op,
+            "v",
+            a.v.len,
+            a.v_off + (n_rows - 1) * a.kv_stride + width,
+        )?;
+        need(op, "out", out.len, a.m * width)?;
         for b in [a.q, a.k, a.v] {
-            distinct(OP, b, out, "inputs and out")?;
+            distinct(op, b, out, "inputs and out")?;
         }
-        let groups = self.groups_linear(OP, a.heads * a.m)?;
+        for (what, v) in [
+            ("q extent", a.q_off + (a.m - 1) * a.q_stride + width),
+            ("k extent", a.k_off + (n_rows - 1) * a.kv_stride + width),
+            ("v extent", a.v_off + (n_rows - 1) * a.kv_stride + width),
+            ("out extent", a.m * width),
+        ] {
+            fits_u32(op, what, v)?;
+        }
         let p = [
             a.m,
             a.heads,
@@ -689,6 +796,14 @@ impl GpuContext {
         let mut p = p.to_vec();
         p.push((1.0 / (a.head_dim as f32).sqrt()).to_bits());
         p.push(0);
+        Ok(p)
+    }
+
+    /// Non-causal attention (`ops::attention_full`): out [m, heads * hd].
+    pub fn attention_full_op(&self, a: AttentionFull<'_>, out: &GpuBuffer) -> Result<Op, GpuError> {
+        const OP: &str = "attention_full";
+        let p = self.attention_full_params(OP, &a, a.n.max(1), out)?;
+        let groups = self.groups_linear(OP, a.heads * a.m)?;
         self.plan(
             PipelineKey {
                 kernel: Kernel::Attention,
@@ -697,6 +812,87 @@ impl GpuContext {
             },
             &p,
             &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf],
+            groups,
+            None,
+        )
+    }
+
+    /// The segment table of `segments` = [(start, len)], consecutive runs partitioning
+    /// 0..rows in order (setup): the windows of the ViT in window order, or its images.
+    pub fn segment_table(
+        &self,
+        segments: &[(usize, usize)],
+        rows: usize,
+    ) -> Result<SegmentTable, GpuError> {
+        const OP: &str = "segment_table";
+        let mut next = 0usize;
+        let mut per_row = Vec::with_capacity(2 * rows);
+        let mut longest = 0;
+        for (i, &(start, len)) in segments.iter().enumerate() {
+            if start != next || len == 0 || start + len > rows {
+                return Err(GpuError::Shape {
+                    op: OP,
+                    what: format!("segment {i}"),
+                    expected: format!("start {next}, 0 < len, start + len <= rows {rows}"),
+                    found: format!("start {start}, len {len}"),
+                });
+            }
+            let (s32, l32) = (fits_u32(OP, "start", start)?, fits_u32(OP, "len", len)?);
+            for _ in 0..len {
+                per_row.push(s32 as i32);
+                per_row.push(l32 as i32);
+            }
+            longest = longest.max(len);
+            next = start + len;
+        }
+        if next != rows || rows == 0 {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "rows covered".into(),
+                expected: format!("segments covering all {rows} rows (rows > 0)"),
+                found: next.to_string(),
+            });
+        }
+        let buf = self.tensor("segment table", 2 * rows)?;
+        self.write_i32(&buf, &per_row)?;
+        Ok(SegmentTable {
+            buf,
+            rows,
+            segments: segments.len(),
+            longest,
+        })
+    }
+
+    /// Block-diagonal non-causal attention in one dispatch: query row r (r < `a.m` =
+    /// `table.rows`) attends to the key/value rows of its segment only — for each segment,
+    /// `ops::attention_full` over the segment's rows of q, k and v (offsets and strides as
+    /// [`GpuContext::attention_full_op`]; `a.n` = key rows present, >= `table.rows`).
+    /// out [m, heads * hd].
+    pub fn attention_segments_op(
+        &self,
+        a: AttentionFull<'_>,
+        table: &SegmentTable,
+        out: &GpuBuffer,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "attention_segments";
+        if table.rows != a.m || a.n < table.rows {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "segment table".into(),
+                expected: format!("a table of m = {} rows, n >= m", a.m),
+                found: format!("a table of {} rows, n = {}", table.rows, a.n),
+            });
+        }
+        let p = self.attention_full_params(OP, &a, table.rows, out)?;
+        let groups = self.groups_linear(OP, a.heads * a.m)?;
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::AttentionSegments,
+                format: None,
+                aligned: false,
+            },
+            &p,
+            &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf, &table.buf.buf],
             groups,
             None,
         )
@@ -900,6 +1096,83 @@ impl GpuContext {
                 word: 4,
                 max_start: src.len - len,
             }),
+        )
+    }
+
+    /// The index table of `idx` (setup): entry i is the source row of destination row i.
+    pub fn index_table(&self, idx: &[usize]) -> Result<IndexTable, GpuError> {
+        const OP: &str = "index_table";
+        if idx.is_empty() {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "entries".into(),
+                expected: "> 0".into(),
+                found: "0".into(),
+            });
+        }
+        let words = idx
+            .iter()
+            .map(|&i| {
+                if i > i32::MAX as usize {
+                    Err(GpuError::Shape {
+                        op: OP,
+                        what: "index".into(),
+                        expected: format!("<= {}", i32::MAX),
+                        found: i.to_string(),
+                    })
+                } else {
+                    Ok(i as i32)
+                }
+            })
+            .collect::<Result<Vec<i32>, GpuError>>()?;
+        let buf = self.tensor("index table", idx.len())?;
+        self.write_i32(&buf, &words)?;
+        Ok(IndexTable {
+            buf,
+            rows: idx.len(),
+            src_rows: idx.iter().max().map_or(0, |&m| m + 1),
+        })
+    }
+
+    /// dst[i, :] = src[idx[i], :] for the `table.rows` rows of the table, rows of `width` f32
+    /// (src [≥ table.src_rows, width], dst [≥ table.rows, width], distinct).
+    pub fn gather_rows_op(
+        &self,
+        src: &GpuBuffer,
+        table: &IndexTable,
+        width: usize,
+        dst: &GpuBuffer,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "gather_rows";
+        if width == 0 {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "width".into(),
+                expected: "> 0".into(),
+                found: "0".into(),
+            });
+        }
+        need(OP, "src [src_rows, width]", src.len, table.src_rows * width)?;
+        need(OP, "dst [rows, width]", dst.len, table.rows * width)?;
+        distinct(OP, src, dst, "src and dst")?;
+        fits_u32(OP, "src_rows * width", table.src_rows * width)?;
+        let len = table.rows * width;
+        let groups = self.groups_linear(OP, len.div_ceil(256))?;
+        self.plan(
+            PipelineKey {
+                kernel: Kernel::GatherRows,
+                format: None,
+                aligned: false,
+            },
+            &[
+                fits_u32(OP, "rows", table.rows)?,
+                fits_u32(OP, "width", width)?,
+                fits_u32(OP, "rows * width", len)?,
+                0,
+            ],
+            &[&src.buf, &table.buf.buf, &dst.buf],
+            groups,
+            None,
         )
     }
 }

@@ -27,6 +27,7 @@ const SOFTMAX: &str = include_str!("shaders/softmax.wgsl");
 const ROPE: &str = include_str!("shaders/rope.wgsl");
 const ATTENTION: &str = include_str!("shaders/attention.wgsl");
 const KV: &str = include_str!("shaders/kv.wgsl");
+const GATHER: &str = include_str!("shaders/gather.wgsl");
 
 /// One compute entry point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -46,12 +47,17 @@ pub enum Kernel {
     Softmax,
     Mrope,
     Attention,
+    /// Block-diagonal non-causal attention: each query row attends to its segment of rows
+    /// (a per-row (start, len) table; the ViT's windows / whole images in one dispatch).
+    AttentionSegments,
     KvAppend,
     /// KV append with keys and values from two buffers (q/k/v projected separately).
     KvAppendSplit,
     KvExtract,
     /// dst[dst_off + i] = src[src_off + i] (contiguous f32 copy; src_off settable per step).
     Copy,
+    /// dst[i, :] = src[idx[i], :] (row gather by a u32 index table; the window permutation).
+    GatherRows,
 }
 
 /// Cache key: the kernel, the weight format it decodes (None for kernels without weights) and
@@ -92,6 +98,15 @@ pub(crate) fn signature(k: Kernel) -> &'static [(u32, Bind)] {
             (4, Read),
             (5, ReadWrite),
         ],
+        Kernel::AttentionSegments => &[
+            (0, Uniform),
+            (2, Read),
+            (3, Read),
+            (4, Read),
+            (5, ReadWrite),
+            (6, Read),
+        ],
+        Kernel::GatherRows => &[(0, Uniform), (2, Read), (3, Read), (4, ReadWrite)],
         Kernel::KvAppend => &[(0, Uniform), (2, Read), (3, ReadWrite), (4, ReadWrite)],
         Kernel::KvAppendSplit => &[
             (0, Uniform),
@@ -118,10 +133,12 @@ fn entry(k: Kernel) -> &'static str {
         Kernel::Softmax => "softmax",
         Kernel::Mrope => "mrope",
         Kernel::Attention => "attention",
+        Kernel::AttentionSegments => "attention_seg",
         Kernel::KvAppend => "kv_append",
         Kernel::KvAppendSplit => "kv_append_split",
         Kernel::KvExtract => "kv_extract",
         Kernel::Copy => "copy_f32",
+        Kernel::GatherRows => "gather_rows",
     }
 }
 
@@ -161,6 +178,7 @@ enum ModuleId {
     Rope,
     Attention,
     Kv,
+    Gather,
 }
 
 fn module_id(key: &PipelineKey) -> ModuleId {
@@ -173,10 +191,11 @@ fn module_id(key: &PipelineKey) -> ModuleId {
         Kernel::AddBias | Kernel::Act(_) | Kernel::SiluMul | Kernel::Add => ModuleId::Act(f),
         Kernel::Softmax => ModuleId::Softmax,
         Kernel::Mrope => ModuleId::Rope,
-        Kernel::Attention => ModuleId::Attention,
+        Kernel::Attention | Kernel::AttentionSegments => ModuleId::Attention,
         Kernel::KvAppend | Kernel::KvAppendSplit | Kernel::KvExtract | Kernel::Copy => {
             ModuleId::Kv
         }
+        Kernel::GatherRows => ModuleId::Gather,
     }
 }
 
@@ -192,6 +211,7 @@ fn module_source(id: ModuleId) -> String {
         ModuleId::Rope => ROPE.to_string(),
         ModuleId::Attention => ATTENTION.to_string(),
         ModuleId::Kv => KV.to_string(),
+        ModuleId::Gather => GATHER.to_string(),
     }
 }
 
@@ -227,10 +247,12 @@ pub(crate) fn all_keys(subgroup: bool) -> Vec<PipelineKey> {
         Kernel::Softmax,
         Kernel::Mrope,
         Kernel::Attention,
+        Kernel::AttentionSegments,
         Kernel::KvAppend,
         Kernel::KvAppendSplit,
         Kernel::KvExtract,
         Kernel::Copy,
+        Kernel::GatherRows,
     ] {
         keys.push(key(k, None, false));
     }

@@ -24,6 +24,7 @@ use crate::prompt::{self, Grid};
 use crate::rng::Xoshiro256;
 use crate::vision::VisionState;
 use crate::wgpu_backend::{self, GpuAct, GpuStep};
+use crate::wgpu_vision::GpuVision;
 use crate::{Config, Model, ModelDir};
 
 /// Where a step runs (the C ABI's `FTACT_BACKEND_*`).
@@ -121,8 +122,9 @@ struct PlanSide {
     has_instruction: bool,
     back: usize, // the slot the planner owns
     next_seq: u64,
-    /// the wgpu backend's plan side (text decoder, plan, plan memory on the device)
+    /// the wgpu backend's plan side (vision tower, text decoder, plan, plan memory on the device)
     gpu: Option<GpuStep>,
+    gpu_vision: Option<GpuVision>, // planned on `gpu`'s context
 }
 
 struct ActSide {
@@ -235,16 +237,17 @@ impl Engine {
             + slots.iter().map(|s| unsafe { &*s.get() }.mem.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
         let mut prompt = Vec::with_capacity(c.max_prompt_len());
         prompt.clear();
-        let (gpu_plan, gpu_act) = match opts.backend {
-            Backend::Cpu => (None, None),
+        let (gpu_plan, gpu_vision, gpu_act) = match opts.backend {
+            Backend::Cpu => (None, None, None),
             Backend::Wgpu => {
                 let no_dev = |e: wgpu_backend::GpuError| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU: {e}") };
                 let plan = GpuStep::new_plan(wgpu_backend::context().map_err(no_dev)?, &model, c.max_prompt_len())?;
+                let vision = GpuVision::new(plan.context(), &model.vision, vc, &grids)?;
                 let act = match &model.action {
                     Some(_) => Some(GpuAct::new(wgpu_backend::context().map_err(no_dev)?, &model)?),
                     None => None,
                 };
-                (Some(plan), act)
+                (Some(plan), Some(vision), act)
             }
         };
         Ok(Engine {
@@ -262,6 +265,7 @@ impl Engine {
                 back: 0,
                 next_seq: 1,
                 gpu: gpu_plan,
+                gpu_vision,
             }),
             actor: Mutex::new(ActSide { ctx: act_ctx, state, noise, ones, front: 2, gpu: gpu_act, gpu_seq: 0 }),
             slots,
@@ -290,7 +294,7 @@ impl Engine {
             .map(|a| match &a.gpu {
                 Some(g) => {
                     let r = g.context().report();
-                    format!("wgpu {} ({}, {}); vision on the CPU: {}", r.name, r.backend, r.device_type, a.ctx.kernels.describe())
+                    format!("wgpu {} ({}, {}); preprocessing and sampler updates on the CPU: {}", r.name, r.backend, r.device_type, a.ctx.kernels.describe())
                 }
                 None => a.ctx.kernels.describe(),
             })
@@ -379,7 +383,10 @@ impl Engine {
         for (i, f) in obs.images.iter().enumerate() {
             p.pre.pixel_values(i, f, &mut p.pixel_values[i * per..(i + 1) * per])?;
         }
-        m.vision.forward(&p.ctx, &c.vision, &mut p.vision, &p.pixel_values, &mut p.embeds)?;
+        match (&p.gpu, &p.gpu_vision) {
+            (Some(g), Some(gv)) => gv.forward(g.context(), &p.pixel_values, &mut p.embeds)?,
+            _ => m.vision.forward(&p.ctx, &c.vision, &mut p.vision, &p.pixel_values, &mut p.embeds)?,
+        }
         let vision_ms = t0.elapsed().as_secs_f32() * 1e3;
         if let Some(h) = &self.hook {
             h("vision");

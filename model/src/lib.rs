@@ -25,6 +25,7 @@ pub mod text;
 pub mod torch_zip;
 pub mod vision;
 pub mod wgpu_backend;
+pub mod wgpu_vision;
 
 use std::path::{Path, PathBuf};
 

@@ -91,40 +91,29 @@ impl<'a> VisionModel<'a> {
 
 /// A contiguous run of patch rows (in window order) that attend to each other.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-struct Segment {
-    start: usize,
-    len: usize,
+pub struct Segment {
+    pub start: usize,
+    pub len: usize,
 }
 
-/// Scratch of the vision tower for a fixed list of image grids (the engine's are the model
-/// resolution × the template's image count), with the window permutation precomputed.
-pub struct VisionState {
-    pub grids: Vec<Grid>,
-    pub n: usize,             // patches over all images
-    cell_perm: Vec<usize>,    // [n/4] merged cell (original order) at each window-order slot
-    windows: Vec<Segment>,    // window segments, in window order
-    images: Vec<Segment>,     // one segment per image (full-attention blocks)
-    pos: Vec<i64>,            // i64 [3, n] rotary positions (row, col, 0) in window order
-    inv_freq: Vec<f64>,       // f64 [hd/2] = cat(f, f), f = 1/θ^(2j/(hd/2)), j < hd/4
-    x: Vec<f32>,              // f32 [n, c] residual stream (window order)
-    h: Vec<f32>,              // f32 [n, c]
-    qkv: Vec<f32>,            // f32 [n, 3c]
-    q: Vec<f32>,              // f32 [n, heads, hd]
-    k: Vec<f32>,              // f32 [n, heads, hd]
-    v: Vec<f32>,              // f32 [n, heads, hd]
-    att: Vec<f32>,            // f32 [n, c]
-    gate: Vec<f32>,           // f32 [n, ffn]
-    up: Vec<f32>,             // f32 [n, ffn]
-    m1: Vec<f32>,             // f32 [n/4, 4c]
-    m2: Vec<f32>,             // f32 [n/4, 4c]
-    merged: Vec<f32>,         // f32 [n/4, out] (window order)
-    scores: Vec<f32>,         // f32 [threads, longest segment]
+/// The window order of a list of image grids (DESIGN §1.1): which merged cell goes to each
+/// window-order slot, the attention segments (windows; whole images for the full-attention
+/// blocks) and the 2-D rotary positions. Shared by the CPU forward ([`VisionState`]) and the GPU
+/// plan (`wgpu_vision`), so both reorder identically.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WindowPlan {
+    pub n: usize,              // patches over all images
+    pub cell_perm: Vec<usize>, // [n/4] merged cell (original order) at each window-order slot
+    pub windows: Vec<Segment>, // window segments (patch rows), in window order
+    pub images: Vec<Segment>,  // one segment (patch rows) per image (full-attention blocks)
+    pub pos: Vec<i64>,         // i64 [3, n] rotary positions (row, col, 0) in window order
+    pub inv_freq: Vec<f64>,    // f64 [hd/2] = cat(f, f), f = 1/θ^(2j/(hd/2)), j < hd/4
 }
 
-impl VisionState {
-    /// Checks the grids (still images: t = 1, h and w multiples of the merge size) and sizes
-    /// everything for them.
-    pub fn new(c: &VisionConfig, grids: &[Grid], threads: usize) -> Result<VisionState> {
+impl WindowPlan {
+    /// Checks the grids (still images: t = 1, h and w multiples of the merge size) and builds
+    /// the window order for them.
+    pub fn new(c: &VisionConfig, grids: &[Grid]) -> Result<WindowPlan> {
         let mg = c.merge;
         let w = c.window / (c.merge * c.patch); // merged cells per window side
         let mut cell_perm = Vec::new();
@@ -176,6 +165,41 @@ impl VisionState {
         let mut f = vec![0f64; hd / 4];
         ops::rope_inv_freq(hd / 2, c.rope_theta, &mut f);
         let inv_freq = [f.as_slice(), f.as_slice()].concat();
+        Ok(WindowPlan { n, cell_perm, windows, images, pos, inv_freq })
+    }
+}
+
+/// Scratch of the vision tower for a fixed list of image grids (the engine's are the model
+/// resolution × the template's image count), with the window permutation precomputed.
+pub struct VisionState {
+    pub grids: Vec<Grid>,
+    pub n: usize,             // patches over all images
+    cell_perm: Vec<usize>,    // [n/4] merged cell (original order) at each window-order slot
+    windows: Vec<Segment>,    // window segments, in window order
+    images: Vec<Segment>,     // one segment per image (full-attention blocks)
+    pos: Vec<i64>,            // i64 [3, n] rotary positions (row, col, 0) in window order
+    inv_freq: Vec<f64>,       // f64 [hd/2] = cat(f, f), f = 1/θ^(2j/(hd/2)), j < hd/4
+    x: Vec<f32>,              // f32 [n, c] residual stream (window order)
+    h: Vec<f32>,              // f32 [n, c]
+    qkv: Vec<f32>,            // f32 [n, 3c]
+    q: Vec<f32>,              // f32 [n, heads, hd]
+    k: Vec<f32>,              // f32 [n, heads, hd]
+    v: Vec<f32>,              // f32 [n, heads, hd]
+    att: Vec<f32>,            // f32 [n, c]
+    gate: Vec<f32>,           // f32 [n, ffn]
+    up: Vec<f32>,             // f32 [n, ffn]
+    m1: Vec<f32>,             // f32 [n/4, 4c]
+    m2: Vec<f32>,             // f32 [n/4, 4c]
+    merged: Vec<f32>,         // f32 [n/4, out] (window order)
+    scores: Vec<f32>,         // f32 [threads, longest segment]
+}
+
+impl VisionState {
+    /// Checks the grids (still images: t = 1, h and w multiples of the merge size) and sizes
+    /// everything for them.
+    pub fn new(c: &VisionConfig, grids: &[Grid], threads: usize) -> Result<VisionState> {
+        let mg = c.merge;
+        let WindowPlan { n, cell_perm, windows, images, pos, inv_freq } = WindowPlan::new(c, grids)?;
         let longest = windows.iter().chain(&images).map(|s| s.len).max().unwrap_or(0);
         let (ch, cells) = (c.hidden, n / (mg * mg));
         Ok(VisionState {

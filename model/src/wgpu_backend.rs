@@ -6,8 +6,8 @@
 //! each sampler step reads back the model output [H, A] and writes the next adaptor input
 //! [H, 2A] — a few hundred bytes each way.
 //!
-//! What is not on the GPU: the vision encoder (the caller runs it on the CPU and passes the image
-//! tokens), the embedding gather (rows are widened on the host from the mmap and uploaded), the
+//! The vision encoder is `crate::wgpu_vision` (planned by the caller on this step's context, its
+//! image tokens passed to [`GpuStep::plan`]). What is not on the GPU: the embedding gather (rows are widened on the host from the mmap and uploaded), the
 //! M-RoPE position computation (`prompt::rope_index`, integers) and the sinusoids of t and
 //! ctrl_freq (256 floats computed in f64 on the host, as the CPU model does).
 //!
@@ -46,11 +46,12 @@ pub fn context() -> std::result::Result<GpuContext, GpuError> {
     GpuContext::new()
 }
 
-fn gerr(e: GpuError) -> ModelError {
+pub(crate) fn gerr(e: GpuError) -> ModelError {
     ModelError::Backend { what: format!("wgpu: {e}") }
 }
 
-trait G<T> {
+/// `.g()`: a GPU result as a model result.
+pub(crate) trait G<T> {
     fn g(self) -> Result<T>;
 }
 impl<T> G<T> for std::result::Result<T, GpuError> {
@@ -59,7 +60,7 @@ impl<T> G<T> for std::result::Result<T, GpuError> {
     }
 }
 
-fn wformat(name: &str, wtype: ftact_kernels::WType) -> Result<WFormat> {
+pub(crate) fn wformat(name: &str, wtype: ftact_kernels::WType) -> Result<WFormat> {
     WFormat::from_name(wtype.name()).ok_or_else(|| ModelError::Unsupported { what: format!("wgpu backend: `{name}` has weight type {}", wtype.name()) })
 }
 
@@ -78,26 +79,26 @@ fn elems<'a>(v: WVec<'a>, e0: usize, e1: usize) -> WVec<'a> {
 use crate::action::sinusoid;
 
 /// Uploads weights and plans ops into one list; keeps every weight alive.
-struct Builder<'c> {
-    ctx: &'c GpuContext,
-    weights: Vec<GpuWeight>,
+pub(crate) struct Builder<'c> {
+    pub(crate) ctx: &'c GpuContext,
+    pub(crate) weights: Vec<GpuWeight>,
 }
 
 impl Builder<'_> {
-    fn mat(&mut self, name: &str, w: WMat) -> Result<usize> {
+    pub(crate) fn mat(&mut self, name: &str, w: WMat) -> Result<usize> {
         let f = wformat(name, w.wtype)?;
         let g = self.ctx.upload_weight(name, w.bytes, f, w.rows, w.cols).g()?;
         self.weights.push(g);
         Ok(self.weights.len() - 1)
     }
-    fn vec(&mut self, name: &str, v: WVec) -> Result<usize> {
+    pub(crate) fn vec(&mut self, name: &str, v: WVec) -> Result<usize> {
         let f = wformat(name, v.wtype)?;
         let g = self.ctx.upload_vector(name, v.bytes, f, v.len).g()?;
         self.weights.push(g);
         Ok(self.weights.len() - 1)
     }
     /// A Linear as (weight, bias) handles.
-    fn lin(&mut self, name: &str, l: &Linear) -> Result<(usize, Option<usize>)> {
+    pub(crate) fn lin(&mut self, name: &str, l: &Linear) -> Result<(usize, Option<usize>)> {
         let w = self.mat(&format!("{name}.weight"), l.weight)?;
         let b = match l.bias {
             Some(b) => Some(self.vec(&format!("{name}.bias"), b)?),
@@ -105,18 +106,18 @@ impl Builder<'_> {
         };
         Ok((w, b))
     }
-    fn tensor(&self, label: &str, len: usize) -> Result<GpuBuffer> {
+    pub(crate) fn tensor(&self, label: &str, len: usize) -> Result<GpuBuffer> {
         self.ctx.tensor(label, len.max(1)).g()
     }
     /// y[m, n] = x · Wᵀ (+ b)
-    fn linear(&self, ops: &mut Vec<Op>, l: (usize, Option<usize>), x: &GpuBuffer, y: &GpuBuffer, m: usize) -> Result<()> {
+    pub(crate) fn linear(&self, ops: &mut Vec<Op>, l: (usize, Option<usize>), x: &GpuBuffer, y: &GpuBuffer, m: usize) -> Result<()> {
         ops.push(self.ctx.matmul_op(&self.weights[l.0], x, y, m).g()?);
         if let Some(b) = l.1 {
             ops.push(self.ctx.add_bias_op(y, &self.weights[b], m).g()?);
         }
         Ok(())
     }
-    fn norm(&self, ops: &mut Vec<Op>, kind: NormKind, x: &GpuBuffer, w: usize, eps: f32, out: &GpuBuffer, m: usize) -> Result<()> {
+    pub(crate) fn norm(&self, ops: &mut Vec<Op>, kind: NormKind, x: &GpuBuffer, w: usize, eps: f32, out: &GpuBuffer, m: usize) -> Result<()> {
         let w = &self.weights[w];
         ops.push(match kind {
             NormKind::Rms => self.ctx.rmsnorm_op(x, w, eps, out, m),

@@ -169,3 +169,24 @@ pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&
     }
     (table, failures)
 }
+
+/// The GPU context, or None (test skipped, saying so) when there is no adapter and
+/// FTACT_REQUIRE_GPU is not 1 (CI sets it, with Mesa's llvmpipe installed: there the GPU tests
+/// fail instead). Any other context error fails.
+pub fn gpu_context() -> Option<ftact_model::wgpu_backend::GpuContext> {
+    use ftact_model::wgpu_backend::GpuError;
+    match ftact_model::wgpu_backend::context() {
+        Ok(c) => {
+            eprintln!("GPU adapter: {}", c.report());
+            Some(c)
+        }
+        Err(e @ GpuError::NoAdapter { .. }) => {
+            if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
+                panic!("FTACT_REQUIRE_GPU=1 but: {e}");
+            }
+            eprintln!("SKIPPED: no GPU adapter ({e})");
+            None
+        }
+        Err(e) => panic!("GPU context creation failed: {e}"),
+    }
+}

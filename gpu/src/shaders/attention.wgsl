@@ -8,6 +8,10 @@
 // kv_row_stride = hd; a fused [n, 3 * heads * hd] qkv buffer is kv_head_stride = hd,
 // kv_row_stride = 3 * heads * hd. Positions are processed 128 at a time with an online softmax
 // (running max / sum, the accumulator rescaled per chunk); f32 throughout; hd <= 256.
+// attention_seg (block-diagonal, non-causal; the ViT's windows and per-image full attention):
+// query row r attends to the key rows seg[2r] .. seg[2r] + seg[2r + 1] (binding 6, u32 [m, 2],
+// the segment of rows that contains r), i.e. k_off and v_off are shifted by seg[2r] rows; one
+// dispatch covers every window of every image.
 struct Params {
     m: u32, n_heads: u32, group: u32, hd: u32,
     causal: u32, start: u32, n_kv: u32, q_off: u32,
@@ -49,17 +53,11 @@ fn a_sum(t: u32, v: f32) -> f32 {
     return r;
 }
 
-@compute @workgroup_size(128)
-fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
-             @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = wid.x + wid.y * nwg.x;
-    let valid = id < p.n_heads * p.m;
-    let h = id / max(p.m, 1u);
-    let r = id % max(p.m, 1u);
+// One (head h, query row r) of either entry: `len` key rows from element offsets kb / vb
+// (already including the head's and the segment's base). `len` must be uniform over the
+// workgroup (the chunk loop holds barriers).
+fn attend(t: u32, valid: bool, h: u32, r: u32, len: u32, kb: u32, vb: u32) {
     let hd = p.hd;
-    let len = select(p.n_kv, p.start + r + 1u, p.causal != 0u);
-    let kb = p.k_off + (h / p.group) * p.kv_head_stride;
-    let vb = p.v_off + (h / p.group) * p.kv_head_stride;
     let qb = p.q_off + r * p.q_stride + h * hd;
     for (var d = t; d < hd; d += AWG) { qs[d] = select(0.0, q[qb + d], valid); }
     workgroupBarrier();
@@ -101,4 +99,34 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
         if (t < hd) { out[ob + t] = o0 * inv; }
         if (t + AWG < hd) { out[ob + t + AWG] = o1 * inv; }
     }
+}
+
+@compute @workgroup_size(128)
+fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+             @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = wid.x + wid.y * nwg.x;
+    let valid = id < p.n_heads * p.m;
+    let h = id / max(p.m, 1u);
+    let r = id % max(p.m, 1u);
+    let len = select(p.n_kv, p.start + r + 1u, p.causal != 0u);
+    let kb = p.k_off + (h / p.group) * p.kv_head_stride;
+    let vb = p.v_off + (h / p.group) * p.kv_head_stride;
+    attend(t, valid, h, r, len, kb, vb);
+}
+
+@group(0) @binding(6) var<storage, read> seg: array<u32>;
+var<workgroup> wseg: vec2<u32>;
+
+@compute @workgroup_size(128)
+fn attention_seg(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                 @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = wid.x + wid.y * nwg.x;
+    let valid = id < p.n_heads * p.m;
+    let h = id / max(p.m, 1u);
+    let r = id % max(p.m, 1u);
+    if (t == 0u) { wseg = vec2<u32>(seg[2u * r], seg[2u * r + 1u]); }
+    let sg = workgroupUniformLoad(&wseg);   // (start, len), uniform over the workgroup
+    let kb = p.k_off + (h / p.group) * p.kv_head_stride + sg.x * p.kv_row_stride;
+    let vb = p.v_off + (h / p.group) * p.kv_head_stride + sg.x * p.kv_row_stride;
+    attend(t, valid, h, r, sg.y, kb, vb);
 }

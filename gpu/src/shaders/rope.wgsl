@@ -1,9 +1,13 @@
 // Multimodal RoPE (rotate_half) in place on x [m, heads, hd]; 1-D RoPE is sections [hd/2, 0, 0].
+// Row r, head h starts at x[off + r * stride + h * hd] (off = 0, stride = heads * hd for a
+// contiguous [m, heads, hd]; the q or k column block of a fused qkv [m, 3 * heads * hd] with
+// off = 0 or heads * hd, stride = 3 * heads * hd).
 // Frequency i < hd/2 belongs to section s (consecutive lengths s0, s1, s2) and rotates by
-// pos[s * m + r] (pos: i32 [3, m]). cos/sin come from a table [npos, hd/2, 2] computed on the
-// CPU exactly as ops::mrope does (angle in f64, rounded to f32), so large positions keep full
-// accuracy; a position outside the table yields NaN. One thread per (r, head, i).
-struct Params { m: u32, heads: u32, hd: u32, npos: u32, s0: u32, s1: u32, pad0: u32, pad1: u32 }
+// pos[s * m + r] (pos: i32 [3, m]). The ViT's 2-D rotary is sections [hd/4, hd/4, 0] over a table
+// built from cat(f, f) (row position, column position). cos/sin come from a table [npos, hd/2, 2]
+// computed on the CPU exactly as ops::mrope does (angle in f64, rounded to f32), so large
+// positions keep full accuracy; a position outside the table yields NaN. One thread per (r, head, i).
+struct Params { m: u32, heads: u32, hd: u32, npos: u32, s0: u32, s1: u32, off: u32, stride: u32 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read_write> x: array<f32>;
 @group(0) @binding(3) var<storage, read> pos: array<i32>;
@@ -18,6 +22,7 @@ fn mrope(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: ve
     let i = id % half;
     let rh = id / half;          // r * heads + h
     let r = rh / p.heads;
+    let h = rh % p.heads;
     var s = 2u;
     if (i < p.s0) { s = 0u; } else if (i < p.s0 + p.s1) { s = 1u; }
     let ps = pos[s * p.m + r];
@@ -28,7 +33,7 @@ fn mrope(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: ve
         c = table[ti];
         sn = table[ti + 1u];
     }
-    let b = rh * p.hd;
+    let b = p.off + r * p.stride + h * p.hd;
     let x1 = x[b + i];
     let x2 = x[b + i + half];
     x[b + i] = x1 * c - x2 * sn;
