@@ -78,6 +78,13 @@ pub struct GpuWeight {
     pub cols: usize,
 }
 
+impl GpuWeight {
+    /// Bytes of device memory the weight occupies.
+    pub fn bytes(&self) -> u64 {
+        self.buf.size()
+    }
+}
+
 /// A staging buffer planned at setup for reading one device buffer back.
 #[derive(Debug)]
 pub struct Readback {

@@ -186,9 +186,6 @@ impl Stage {
         }
         Ok(())
     }
-    fn refs(&self) -> Vec<&Op> {
-        self.ops.iter().collect()
-    }
 }
 
 /// Plans one causal forward of `m` tokens (inputs in `b.x[..m*d]`, positions in `pos` i32
@@ -486,6 +483,7 @@ pub struct GpuStep {
     x_host: Vec<f32>,        // f32 [rows, d]
     pos_host: Vec<i64>,      // i64 [3, rows] (i64: prompt::rope_index's type)
     pos_i32: Vec<i32>,       // i32 [3, rows]
+    tail_pos_host: Vec<i32>, // i32 [3, nb + K]
     /// f32 [L, d] post-norm prefill hidden states (read back only when recording)
     pub prefill_hidden: Vec<f32>,
     pub latents_out: Vec<f32>,   // f32 [M, d]
@@ -650,6 +648,7 @@ impl GpuStep {
             _ => Vec::new(),
         };
         let rb_flat = flat.iter().map(|f| ctx.readback(f, k * nkv)).collect::<std::result::Result<Vec<_>, _>>().g()?;
+        uploaded(&ctx, &bld.weights)?;
         Ok(GpuStep {
             rb_prefill: ctx.readback(&text.out, rows * d).g()?,
             rb_latents: ctx.readback(&latents_buf, m_steps * d).g()?,
@@ -684,6 +683,7 @@ impl GpuStep {
             x_host: vec![0.0; rows * d],
             pos_host: vec![0; 3 * rows],
             pos_i32: vec![0; 3 * rows],
+            tail_pos_host: vec![0; 3 * tail],
             prefill_hidden: Vec::with_capacity(rows * d),
             latents_out: vec![0.0; m_steps * d],
             spatial_out: vec![0.0; k * d],
@@ -766,38 +766,38 @@ impl GpuStep {
             self.ctx.write_i32(b, &[q, q, q]).g()?;
         }
         let tail = self.nb + self.k;
-        let mut tp = vec![0i32; 3 * tail];
+        let tp = &mut self.tail_pos_host;
         for j in 0..tail {
             let q = (p + 1 + (self.m_steps + j) as i64) as i32;
             for a in 0..3 {
                 tp[a * tail + j] = q;
             }
         }
-        self.ctx.write_i32(&self.pos_tail, &tp).g()?;
+        self.ctx.write_i32(&self.pos_tail, tp).g()?;
         self.latents.set(l)?;
         self.spatial.set(l)?;
 
         // prefill
         if let Some(r) = rec.as_deref_mut() {
             self.prefill_hidden.resize(self.rows * d, 0.0);
-            self.ctx.run_and_read(&self.prefill.refs(), &mut [(&self.rb_prefill, &mut self.prefill_hidden[..])]).g()?;
+            self.ctx.run_list_and_read(&self.prefill.ops, &mut [(&self.rb_prefill, &mut self.prefill_hidden[..])]).g()?;
             r.f32("prefill_hidden", &[l, d], &self.prefill_hidden[..l * d]);
             r.stage("prefill");
         } else {
-            self.ctx.run(&self.prefill.refs()).g()?;
+            self.ctx.run_list(&self.prefill.ops).g()?;
             self.ctx.wait().g()?;
         }
         times.prefill_ms = ms(t0);
         let t0 = Instant::now();
-        self.ctx.run_and_read(&self.latents.refs(), &mut [(&self.rb_latents, &mut self.latents_out[..])]).g()?;
+        self.ctx.run_list_and_read(&self.latents.ops, &mut [(&self.rb_latents, &mut self.latents_out[..])]).g()?;
         times.latents_ms = ms(t0);
         if let Some(r) = rec.as_deref_mut() {
             r.stage("latents");
         }
         let t0 = Instant::now();
         {
-            let mut reads: Vec<(&Readback, &mut [f32])> = vec![(&self.rb_spatial, &mut self.spatial_out[..]), (&self.rb_wp, &mut self.waypoints[..])];
-            self.ctx.run_and_read(&self.spatial.refs(), &mut reads).g()?;
+            let mut reads: [(&Readback, &mut [f32]); 2] = [(&self.rb_spatial, &mut self.spatial_out[..]), (&self.rb_wp, &mut self.waypoints[..])];
+            self.ctx.run_list_and_read(&self.spatial.ops, &mut reads).g()?;
         }
         // plan KV: [N, 2, kv_heads, K, hd] from the flat [K, kv_heads*hd] copies
         let (k, kvh, hd) = (self.k, self.kvh, self.hd);
@@ -873,6 +873,7 @@ impl GpuAct {
         let chunk = act.sample.len();
         let steps = act.sampler.steps();
         let weights = bld.weights;
+        uploaded(&ctx, &weights)?;
         Ok(GpuAct { ctx, _weights: weights, mem, act, kd: k * a.hidden, sampler_x: vec![0.0; (steps + 1) * chunk], actions: vec![0.0; chunk] })
     }
 
@@ -916,9 +917,7 @@ fn run_act(ctx: &GpuContext, a: &mut ActGpu, state: &[f32], mask: &[f32], noise:
     ctx.write(&a.s_in, &a.s_in_host).g()?;
     sinusoid(ctrl_freq as f64, &mut a.sin_host);
     ctx.write(&a.sin_f, &a.sin_host).g()?;
-    let prelude: Vec<&Op> = a.prelude.iter().collect();
-    ctx.run(&prelude).g()?;
-    let step: Vec<&Op> = a.step.iter().collect();
+    ctx.run_list(&a.prelude).g()?;
     a.sample.copy_from_slice(noise);
     a.sampler.reset();
     let steps = a.sampler.steps();
@@ -932,7 +931,7 @@ fn run_act(ctx: &GpuContext, a: &mut ActGpu, state: &[f32], mask: &[f32], noise:
             a.ad_in_host[r * 2 * ad + ad..(r + 1) * 2 * ad].copy_from_slice(mask);
         }
         ctx.write(&a.ad_in, &a.ad_in_host).g()?;
-        ctx.run_and_read(&step, &mut [(&a.rb_out, &mut a.out_host[..])]).g()?;
+        ctx.run_list_and_read(&a.step, &mut [(&a.rb_out, &mut a.out_host[..])]).g()?;
         a.sampler.step(i, &a.out_host, &mut a.sample);
     }
     sampler_x[steps * chunk..].copy_from_slice(&a.sample);
@@ -942,6 +941,15 @@ fn run_act(ctx: &GpuContext, a: &mut ActGpu, state: &[f32], mask: &[f32], noise:
         }
     }
     Ok(ms(t0))
+}
+
+/// Waits for the queued weight uploads, so that a model that does not fit the device (out of
+/// memory, or any other device error while uploading) is refused at open, not at the first step.
+pub(crate) fn uploaded(ctx: &GpuContext, weights: &[GpuWeight]) -> Result<()> {
+    ctx.wait().map_err(|e| {
+        let mb = weights.iter().map(|w| w.bytes()).sum::<u64>() as f64 / 1e6;
+        ModelError::Backend { what: format!("wgpu: uploading {mb:.1} MB of weights to {} failed (does the model fit the device?): {e}", ctx.report().name) }
+    })
 }
 
 fn rows_of(w: WMat, part: usize, n: usize) -> WMat {

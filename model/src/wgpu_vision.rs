@@ -201,6 +201,7 @@ impl GpuVision {
         pl.push(ctx.gather_rows_op(&merged, &inv, d, &out))?;
 
         let rb_out = ctx.readback(&out, tokens * d).g()?;
+        crate::wgpu_backend::uploaded(ctx, &pl.b.weights)?;
         Ok(GpuVision {
             grids: grids.to_vec(),
             n,
