@@ -7,8 +7,15 @@
 //! the same way (f64, rounded to f32 as the action model's outputs are); every intermediate sample
 //! must be within relative L2 1e-5 and the timesteps exact.
 //!
+//! The device sampler (`sampler.wgsl`'s `sampler_step`, f32 arithmetic, the coefficients of
+//! `Sampler::device_step`) runs the same cases on the GPU (llvmpipe in CI) against the same
+//! references and tolerance (f32 arithmetic with x − σ·m evaluated as (x − m) + (1 − σ)·m: the
+//! direct form loses up to 2.6e-4 to cancellation in the near-noise epsilon cases).
+//!
 //! The generator is single-threaded, so "every thread count" holds trivially: a sampler run and
 //! the noise it starts from depend only on (config, seed), never on threads.
+
+mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -193,6 +200,49 @@ fn samplers_match_diffusers_step_for_step() {
         assert!(rows.iter().flatten().zip(again.iter().flatten()).all(|(a, b)| a.to_bits() == b.to_bits()), "{}: rerun differs", k.name);
     }
     println!("worst over all cases: {worst_all:.2e}");
+    assert!(failed.is_empty(), "{}", failed.join("\n"));
+}
+
+#[test]
+fn device_sampler_matches_diffusers_step_for_step() {
+    use ftact_model::wgpu_backend::SamplerStep;
+    let Some(ctx) = common::gpu_context() else { return };
+    let (len, cases) = cases();
+    let t = |l: &str| ctx.tensor(l, len).unwrap();
+    let (x, out) = (t("x"), t("out"));
+    let hist = ctx.tensor("hist", len).unwrap();
+    let rb = ctx.readback(&x, len).unwrap();
+    let mut failed = Vec::new();
+    let mut worst_all = 0f64;
+    for k in &cases {
+        let cfg = cfg_of(&k.c);
+        let s = Sampler::new(&cfg, len).unwrap_or_else(|e| panic!("{}: {e}", k.name));
+        let ops: Vec<_> = (0..s.steps())
+            .map(|i| {
+                let (kind, eps, clip, c) = s.device_step(i);
+                ctx.sampler_step_op(&x, &out, &hist, len, SamplerStep { kind, eps, clip, c }).unwrap()
+            })
+            .collect();
+        let mut xh: Vec<f32> = k.x[..len].iter().map(|&v| v as f32).collect();
+        let mut m = vec![0f32; len];
+        ctx.write(&x, &xh).unwrap();
+        let mut worst = (0f64, 0usize);
+        for (i, op) in ops.iter().enumerate() {
+            model_fn(&xh, s.timestep(i), k.f, &mut m);
+            ctx.write(&out, &m).unwrap();
+            ctx.run_and_read(&[op], &mut [(&rb, &mut xh[..])]).unwrap();
+            let e = rel_l2(&xh, &k.x[(i + 1) * len..(i + 2) * len]);
+            if !(e <= worst.0) {
+                worst = (e, i + 1);
+            }
+        }
+        println!("{:38} device: worst rel L2 {:.2e} (sample {} of {})", k.name, worst.0, worst.1, cfg.steps);
+        if !(worst.0 <= TOL) {
+            failed.push(format!("{}: device sample {} off by rel L2 {:.3e} > {TOL}", k.name, worst.1, worst.0));
+        }
+        worst_all = worst_all.max(worst.0);
+    }
+    println!("device sampler, worst over all {} cases: {worst_all:.2e}", cases.len());
     assert!(failed.is_empty(), "{}", failed.join("\n"));
 }
 

@@ -388,6 +388,16 @@ impl GpuContext {
         self.submit(ops.iter(), &mut [])
     }
 
+    /// [`GpuContext::run_and_read`] over any sequence of ops (e.g. chained lists, a list
+    /// repeated per sampler step), recorded in order into one pass, one submit; no allocation.
+    pub fn run_iter_and_read<'o>(
+        &self,
+        ops: impl Iterator<Item = &'o Op> + Clone,
+        reads: &mut [(&Readback, &mut [f32])],
+    ) -> Result<(), GpuError> {
+        self.submit(ops, reads)
+    }
+
     /// [`GpuContext::run_and_read`] over an owned op list (`&[Op]`).
     pub fn run_list_and_read(
         &self,

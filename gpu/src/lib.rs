@@ -27,7 +27,7 @@ mod pipelines;
 
 pub use context::{AdapterReport, GpuBuffer, GpuContext, GpuWeight, Readback};
 pub use error::GpuError;
-pub use ops::{Act, AttentionFull, AttentionShape, IndexTable, MatmulKernel, Op, RopeTable, SegmentTable};
+pub use ops::{Act, AttentionFull, AttentionShape, IndexTable, MatmulKernel, Op, RopeTable, SamplerStep, SegmentTable};
 pub use pipelines::{Kernel, PipelineKey};
 
 /// Storage format of weights on the GPU: the raw little-endian bytes of the model file.

@@ -6,6 +6,18 @@ use crate::error::GpuError;
 use crate::pipelines::{signature, Kernel, PipelineKey};
 use crate::WFormat;
 
+/// The coefficients of one planned sampler step (`GpuContext::sampler_step_op`, formulas in
+/// `shaders/sampler.wgsl`): kind 0 dpmsolver++ first order, 1 second order, 2 DDIM (eta 0),
+/// 3 flow Euler; `eps`: the model predicts epsilon; `clip`: clamp the x0 prediction to ±1 (DDIM);
+/// `c`: the six coefficients (f64, rounded to f32 for the shader).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SamplerStep {
+    pub kind: u32,
+    pub eps: bool,
+    pub clip: bool,
+    pub c: [f64; 6],
+}
+
 /// Unary activations (in place).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Act {
@@ -1057,6 +1069,60 @@ impl GpuContext {
                 max_start: cap - m,
             }),
         )
+    }
+
+    /// One action-sampler update in place on `x` (f32 [len]) from the model output `out`
+    /// (f32 [len]) and the dpmsolver++ history `hist` (f32 [len]: the last x0 prediction; read
+    /// and written by the dpmsolver++ kinds only), with the coefficients of one planned step
+    /// (`sampler.wgsl`).
+    pub fn sampler_step_op(
+        &self,
+        x: &GpuBuffer,
+        out: &GpuBuffer,
+        hist: &GpuBuffer,
+        len: usize,
+        step: SamplerStep,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "sampler_step";
+        need(OP, "x", x.len, len)?;
+        need(OP, "out", out.len, len)?;
+        need(OP, "hist", hist.len, len)?;
+        distinct(OP, x, out, "x and out")?;
+        distinct(OP, x, hist, "x and hist")?;
+        distinct(OP, out, hist, "out and hist")?;
+        if step.kind > 3 || step.c.iter().any(|c| !c.is_finite()) {
+            return Err(GpuError::Shape {
+                op: OP,
+                what: "step".into(),
+                expected: "kind 0..=3 with finite coefficients".into(),
+                found: format!("kind {} coefficients {:?}", step.kind, step.c),
+            });
+        }
+        let groups = self.groups_linear(OP, len.div_ceil(256))?;
+        let mut p = vec![fits_u32(OP, "len", len)?, step.kind, step.eps as u32 | (step.clip as u32) << 1, 0];
+        p.extend(step.c.iter().map(|&c| (c as f32).to_bits()));
+        p.extend([0, 0]);
+        let key = PipelineKey { kernel: Kernel::SamplerStep, format: None, aligned: false };
+        self.plan(key, &p, &[&x.buf, &out.buf, &hist.buf], groups, None)
+    }
+
+    /// dst[r, :] = cat(x[r, :], mask) for r < rows: x f32 [rows, a], mask f32 [a], dst f32
+    /// [rows, 2a] (the action adaptor's input).
+    pub fn adaptor_in_op(&self, x: &GpuBuffer, mask: &GpuBuffer, dst: &GpuBuffer, rows: usize, a: usize) -> Result<Op, GpuError> {
+        const OP: &str = "adaptor_in";
+        need(OP, "x [rows, a]", x.len, rows * a)?;
+        need(OP, "mask [a]", mask.len, a)?;
+        need(OP, "dst [rows, 2a]", dst.len, rows * 2 * a)?;
+        distinct(OP, x, dst, "x and dst")?;
+        distinct(OP, mask, dst, "mask and dst")?;
+        distinct(OP, x, mask, "x and mask")?;
+        let len = rows * 2 * a;
+        let groups = self.groups_linear(OP, len.div_ceil(256))?;
+        let mut p = [0u32; 12];
+        p[0] = fits_u32(OP, "len", len)?;
+        p[3] = fits_u32(OP, "a", a)?;
+        let key = PipelineKey { kernel: Kernel::AdaptorIn, format: None, aligned: false };
+        self.plan(key, &p, &[&dst.buf, &x.buf, &mask.buf], groups, None)
     }
 
     /// dst[dst_off .. dst_off + len] = src[src_off .. src_off + len] (f32, src and dst

@@ -28,6 +28,7 @@ const ROPE: &str = include_str!("shaders/rope.wgsl");
 const ATTENTION: &str = include_str!("shaders/attention.wgsl");
 const KV: &str = include_str!("shaders/kv.wgsl");
 const GATHER: &str = include_str!("shaders/gather.wgsl");
+const SAMPLER: &str = include_str!("shaders/sampler.wgsl");
 
 /// One compute entry point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -58,6 +59,10 @@ pub enum Kernel {
     Copy,
     /// dst[i, :] = src[idx[i], :] (row gather by a u32 index table; the window permutation).
     GatherRows,
+    /// One diffusers scheduler update of the action sample (coefficients per planned step).
+    SamplerStep,
+    /// dst[r, :] = cat(x[r, :], mask): the action adaptor's input.
+    AdaptorIn,
 }
 
 /// Cache key: the kernel, the weight format it decodes (None for kernels without weights) and
@@ -107,6 +112,7 @@ pub(crate) fn signature(k: Kernel) -> &'static [(u32, Bind)] {
             (6, Read),
         ],
         Kernel::GatherRows => &[(0, Uniform), (2, Read), (3, Read), (4, ReadWrite)],
+        Kernel::SamplerStep | Kernel::AdaptorIn => &[(0, Uniform), (2, ReadWrite), (3, Read), (4, ReadWrite)],
         Kernel::KvAppend => &[(0, Uniform), (2, Read), (3, ReadWrite), (4, ReadWrite)],
         Kernel::KvAppendSplit => &[
             (0, Uniform),
@@ -139,6 +145,8 @@ fn entry(k: Kernel) -> &'static str {
         Kernel::KvExtract => "kv_extract",
         Kernel::Copy => "copy_f32",
         Kernel::GatherRows => "gather_rows",
+        Kernel::SamplerStep => "sampler_step",
+        Kernel::AdaptorIn => "adaptor_in",
     }
 }
 
@@ -179,6 +187,7 @@ enum ModuleId {
     Attention,
     Kv,
     Gather,
+    Sampler,
 }
 
 fn module_id(key: &PipelineKey) -> ModuleId {
@@ -196,6 +205,7 @@ fn module_id(key: &PipelineKey) -> ModuleId {
             ModuleId::Kv
         }
         Kernel::GatherRows => ModuleId::Gather,
+        Kernel::SamplerStep | Kernel::AdaptorIn => ModuleId::Sampler,
     }
 }
 
@@ -212,6 +222,7 @@ fn module_source(id: ModuleId) -> String {
         ModuleId::Attention => ATTENTION.to_string(),
         ModuleId::Kv => KV.to_string(),
         ModuleId::Gather => GATHER.to_string(),
+        ModuleId::Sampler => SAMPLER.to_string(),
     }
 }
 
@@ -253,6 +264,8 @@ pub(crate) fn all_keys(subgroup: bool) -> Vec<PipelineKey> {
         Kernel::KvExtract,
         Kernel::Copy,
         Kernel::GatherRows,
+        Kernel::SamplerStep,
+        Kernel::AdaptorIn,
     ] {
         keys.push(key(k, None, false));
     }

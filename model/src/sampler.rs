@@ -375,6 +375,27 @@ impl Sampler {
         self.last = Some(i);
     }
 
+    /// Step i of a whole run (steps 0..steps() in order, as the engine runs them) as the
+    /// device kernel takes it (`shaders/sampler.wgsl`): (kind, epsilon prediction, clip, six
+    /// coefficients) — kind 0/1 dpmsolver++ first / second order [1/α_s0, 1 − σ_s0, a, b, ½·b/r0],
+    /// 2 DDIM [1/√ᾱ, 1 − √(1−ᾱ), √ᾱ_prev, √(1−ᾱ_prev−σ²), 1/√(1−ᾱ), √ᾱ], 3 flow [dt]; from the
+    /// values [`Sampler::step`] uses, in f64 (1 − σ for the cancellation-free x − σ·m).
+    pub fn device_step(&self, i: usize) -> (u32, bool, bool, [f64; 6]) {
+        let eps = self.prediction == Prediction::Epsilon;
+        match &self.plan {
+            Plan::Dpm(p) => {
+                let c = p[i];
+                let kind = if c.order2 && i > 0 { 1 } else { 0 };
+                (kind, eps, false, [1.0 / c.alpha_s0, 1.0 - c.sigma_s0, c.a, c.b, 0.5 * c.b * c.inv_r0, 0.0])
+            }
+            Plan::Ddim(p) => {
+                let c = p[i];
+                (2, eps, self.clip, [1.0 / c.sqrt_a, 1.0 - c.sqrt_b, c.sqrt_a_prev, c.sqrt_dir, 1.0 / c.sqrt_b, c.sqrt_a])
+            }
+            Plan::Flow(d) => (3, false, false, [d[i], 0.0, 0.0, 0.0, 0.0, 0.0]),
+        }
+    }
+
     /// Heap bytes held (tables and history).
     pub fn bytes(&self) -> usize {
         let plan = match &self.plan {

@@ -2,14 +2,15 @@
 //! with M-RoPE over a device KV cache, the M latent one-token forwards feeding the post-norm
 //! hidden state back on the device, bridge + spatial tokens in one forward, the waypoint MLP,
 //! plan-KV extraction and its projection into every action block's memory) and the RDT action
-//! model (DESIGN §1.3). The sampler update stays on the CPU ([`Sampler`] on host f32 buffers):
-//! each sampler step reads back the model output [H, A] and writes the next adaptor input
-//! [H, 2A] — a few hundred bytes each way.
+//! model with its sampler (DESIGN §1.3, §1.4): the scheduler update of every step runs on the
+//! device too (`sampler.wgsl`, coefficients from [`Sampler::device_step`]), so a whole act is one
+//! submission that reads back only the trajectory [S+1, H, A].
 //!
 //! The vision encoder is `crate::wgpu_vision` (planned by the caller on this step's context, its
-//! image tokens passed to [`GpuStep::plan`]). What is not on the GPU: the embedding gather (rows are widened on the host from the mmap and uploaded), the
-//! M-RoPE position computation (`prompt::rope_index`, integers) and the sinusoids of t and
-//! ctrl_freq (256 floats computed in f64 on the host, as the CPU model does).
+//! image tokens passed to [`GpuStep::plan`]). What is not on the GPU: the embedding gather (rows
+//! are widened on the host from the mmap and uploaded), the M-RoPE position computation
+//! (`prompt::rope_index`, integers) and the sinusoids of t (all steps, at open) and ctrl_freq
+//! (256 floats computed in f64 on the host, as the CPU model does).
 //!
 //! Plan once, run many: [`GpuStep::new`] uploads every weight, creates every buffer (activations,
 //! the KV cache, the plan memory, sampler I/O), plans every op (pipelines come from the context's
@@ -28,7 +29,7 @@ use std::time::Instant;
 
 use ftact_gpu::{Act, AttentionFull, AttentionShape, GpuBuffer, GpuWeight, Op, Readback, RopeTable, WFormat};
 /// Re-exported so that users of this module (the CLI, tests) need no direct ftact-gpu dependency.
-pub use ftact_gpu::{GpuContext, GpuError};
+pub use ftact_gpu::{GpuContext, GpuError, SamplerStep};
 use ftact_kernels::{ops, WMat, WVec};
 
 use crate::action::PlanMemory;
@@ -404,40 +405,67 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
     bld.linear(&mut step, ff1, &nrm, &ff, h)?;
     step.push(ctx.act_op(Act::GeluTanh, &ff, h * da).g()?);
     bld.linear(&mut step, ff2, &ff, &outb, h)?;
+    // The sampler on the device: per step i, the t sinusoid (precomputed), the trajectory row,
+    // the adaptor input, the model, then the scheduler update — the whole act in one submit.
     let sampler = Sampler::new(&a.sampler, h * ad)?;
+    let steps = sampler.steps();
+    let chunk = h * ad;
+    let mut sin_host = vec![0f32; steps * 256];
+    for i in 0..steps {
+        sinusoid(sampler.timestep(i), &mut sin_host[i * 256..(i + 1) * 256]);
+    }
+    let sin_all = ctx.tensor_from("sin t (all steps)", &sin_host).g()?; // f32 [S, 256]
+    let xs = t("sample", chunk)?; // f32 [H, A]
+    let hist = t("x0 history", chunk)?; // f32 [H, A]
+    let mask_buf = t("mask", ad)?; // f32 [A]
+    let traj = t("sampler_x", (steps + 1) * chunk)?; // f32 [S+1, H, A]
+    let mut pre = Vec::with_capacity(steps);
+    let mut post = Vec::with_capacity(steps);
+    for i in 0..steps {
+        pre.push(vec![
+            ctx.copy_op(&sin_all, i * 256, &sin_t, 0, 256).g()?,
+            ctx.copy_op(&xs, 0, &traj, i * chunk, chunk).g()?,
+            ctx.adaptor_in_op(&xs, &mask_buf, &ad_in, h, ad).g()?,
+        ]);
+        let (kind, eps, clip, c) = sampler.device_step(i);
+        post.push(ctx.sampler_step_op(&xs, &outb, &hist, chunk, SamplerStep { kind, eps, clip, c }).g()?);
+    }
+    let fin = vec![ctx.copy_op(&xs, 0, &traj, steps * chunk, chunk).g()?];
     Ok(ActGpu {
         sampler,
-        rb_out: ctx.readback(&outb, h * ad).g()?,
+        rb_traj: ctx.readback(&traj, (steps + 1) * chunk).g()?,
         sin_f,
-        sin_t,
         s_in,
-        ad_in,
+        xs,
+        mask: mask_buf,
         prelude,
+        pre,
         step,
+        post,
+        fin,
         sin_host: vec![0.0; 256],
         s_in_host: vec![0.0; 2 * ad],
-        ad_in_host: vec![0.0; h * 2 * ad],
-        out_host: vec![0.0; h * ad],
-        sample: vec![0.0; h * ad],
+        chunk,
     })
 }
 
 /// The action model's device side (present with an `action` section).
 struct ActGpu {
-    sampler: Sampler,
-    sin_f: GpuBuffer,  // f32 [256]  sinusoid(ctrl_freq)
-    sin_t: GpuBuffer,  // f32 [256]  sinusoid(t) of the current step
-    s_in: GpuBuffer,   // f32 [2A]   cat(state, mask)
-    ad_in: GpuBuffer,  // f32 [H, 2A] cat(x_i, mask)
-    prelude: Vec<Op>,  // state token, its per-block key/value, freq token
-    step: Vec<Op>,     // one model evaluation: [H+3] tokens → out [H, A]
-    rb_out: Readback,  // out f32 [H, A]
+    sampler: Sampler,       // timesteps and step count (the update itself runs on the device)
+    sin_f: GpuBuffer,       // f32 [256]  sinusoid(ctrl_freq)
+    s_in: GpuBuffer,        // f32 [2A]   cat(state, mask)
+    xs: GpuBuffer,          // f32 [H, A] the sample: the noise in, the actions (unmasked) out
+    mask: GpuBuffer,        // f32 [A]
+    prelude: Vec<Op>,       // state token, its per-block key/value, freq token
+    pre: Vec<Vec<Op>>,      // per step: sin_t ← its row, sampler_x[i] ← x, adaptor input
+    step: Vec<Op>,          // one model evaluation: [H+3] tokens → out [H, A]
+    post: Vec<Op>,          // per step: the scheduler update of x (and the x0 history)
+    fin: Vec<Op>,           // sampler_x[S] ← x
+    rb_traj: Readback,      // sampler_x f32 [S+1, H, A]
     // host side
-    sin_host: Vec<f32>,      // f32 [256]
-    s_in_host: Vec<f32>,     // f32 [2A]
-    ad_in_host: Vec<f32>,    // f32 [H, 2A]
-    out_host: Vec<f32>,      // f32 [H, A]
-    sample: Vec<f32>,        // f32 [H, A]
+    sin_host: Vec<f32>,     // f32 [256]
+    s_in_host: Vec<f32>,    // f32 [2A]
+    chunk: usize,           // H·A
 }
 
 /// Everything of the step on the GPU, built once by [`GpuStep::new`].
@@ -491,7 +519,8 @@ pub struct GpuStep {
     pub waypoints: Vec<f32>,     // f32 [K, 6]
     /// f32 [N, 2, kv_heads, K, hd] (the trace's layout)
     pub plan_kv: Vec<f32>,
-    flat_host: Vec<f32>,         // f32 [K, kv_heads*hd]
+    flat_host: Vec<f32>,         // f32 [N, 2, K, kv_heads*hd] the plan KV as cached
+    mem_host: Vec<f32>,          // f32 [N, 2, K, D] the plan memory (keys, values per block)
     /// f32 [S+1, H, A]
     pub sampler_x: Vec<f32>,
     /// f32 [H, A]
@@ -642,11 +671,12 @@ impl GpuStep {
             }
             _ => (None, None),
         };
-        let (sx_len, act_len) = act.as_ref().map_or((0, 0), |a| ((a.sampler.steps() + 1) * a.sample.len(), a.sample.len()));
+        let (sx_len, act_len) = act.as_ref().map_or((0, 0), |a| ((a.sampler.steps() + 1) * a.chunk, a.chunk));
         let rb_mem = match (&mem, &cfg.ftact.action) {
             (Some(mb), Some(a)) => mb.k.iter().zip(&mb.v).map(|(kb, vb)| Ok([ctx.readback(kb, k * a.hidden).g()?, ctx.readback(vb, k * a.hidden).g()?])).collect::<Result<Vec<_>>>()?,
             _ => Vec::new(),
         };
+        let rb_mem_len = 2 * rb_mem.len() * k * cfg.ftact.action.as_ref().map_or(0, |a| a.hidden);
         let rb_flat = flat.iter().map(|f| ctx.readback(f, k * nkv)).collect::<std::result::Result<Vec<_>, _>>().g()?;
         uploaded(&ctx, &bld.weights)?;
         Ok(GpuStep {
@@ -689,7 +719,8 @@ impl GpuStep {
             spatial_out: vec![0.0; k * d],
             waypoints: vec![0.0; k * 6],
             plan_kv: vec![0.0; n_kv_layers * 2 * k * nkv],
-            flat_host: vec![0.0; k * nkv],
+            flat_host: vec![0.0; n_kv_layers * 2 * k * nkv],
+            mem_host: vec![0.0; rb_mem_len],
             sampler_x: vec![0.0; sx_len],
             actions: vec![0.0; act_len],
             pos: Vec::with_capacity(3 * rows),
@@ -795,20 +826,37 @@ impl GpuStep {
             r.stage("latents");
         }
         let t0 = Instant::now();
+        // One submit: the spatial forward, the waypoints, the plan memory (read back for an
+        // actor on another context) and, for a trace, the plan KV.
         {
-            let mut reads: [(&Readback, &mut [f32]); 2] = [(&self.rb_spatial, &mut self.spatial_out[..]), (&self.rb_wp, &mut self.waypoints[..])];
+            let per_flat = self.flat_host.len() / (2 * self.n_kv_layers).max(1);
+            let per_mem = self.mem_host.len() / (2 * self.rb_mem.len()).max(1);
+            let mut reads: Vec<(&Readback, &mut [f32])> = Vec::with_capacity(2 + self.rb_flat.len() + 2 * self.rb_mem.len());
+            reads.push((&self.rb_spatial, &mut self.spatial_out[..]));
+            reads.push((&self.rb_wp, &mut self.waypoints[..]));
+            for (rb, out) in self.rb_mem.iter().flatten().zip(self.mem_host.chunks_mut(per_mem.max(1))) {
+                reads.push((rb, out));
+            }
+            if rec.is_some() {
+                for (rb, out) in self.rb_flat.iter().zip(self.flat_host.chunks_mut(per_flat.max(1))) {
+                    reads.push((rb, out));
+                }
+            }
             self.ctx.run_list_and_read(&self.spatial.ops, &mut reads).g()?;
         }
-        // plan KV: [N, 2, kv_heads, K, hd] from the flat [K, kv_heads*hd] copies
-        let (k, kvh, hd) = (self.k, self.kvh, self.hd);
-        for b in 0..self.n_kv_layers {
-            for kind in 0..2 {
-                self.ctx.run_and_read(&[], &mut [(&self.rb_flat[2 * b + kind], &mut self.flat_host[..])]).g()?;
-                for g in 0..kvh {
-                    for j in 0..k {
-                        let dst = (((b * 2 + kind) * kvh + g) * k + j) * hd;
-                        let src = (j * kvh + g) * hd;
-                        self.plan_kv[dst..dst + hd].copy_from_slice(&self.flat_host[src..src + hd]);
+        // plan KV (traces): [N, 2, kv_heads, K, hd] from the flat [K, kv_heads*hd] copies
+        if rec.is_some() {
+            let (k, kvh, hd) = (self.k, self.kvh, self.hd);
+            let per_flat = k * kvh * hd;
+            for b in 0..self.n_kv_layers {
+                for kind in 0..2 {
+                    let flat = &self.flat_host[(2 * b + kind) * per_flat..(2 * b + kind + 1) * per_flat];
+                    for g in 0..kvh {
+                        for j in 0..k {
+                            let dst = (((b * 2 + kind) * kvh + g) * k + j) * hd;
+                            let src = (j * kvh + g) * hd;
+                            self.plan_kv[dst..dst + hd].copy_from_slice(&flat[src..src + hd]);
+                        }
                     }
                 }
             }
@@ -820,17 +868,18 @@ impl GpuStep {
         Ok(times)
     }
 
-    /// Reads the plan memory of the last [`GpuStep::plan`] back into `mem` (keys and values of
-    /// the K plan tokens per action block, f32 [N, K, D] each, as the CPU's `plan_memory`).
+    /// Copies the plan memory of the last [`GpuStep::plan`] (read back in its spatial submit)
+    /// into `mem` (keys and values of the K plan tokens per action block, f32 [N, K, D] each, as
+    /// the CPU's `plan_memory`).
     pub fn read_memory(&self, mem: &mut PlanMemory) -> Result<()> {
         let n = self.rb_mem.len();
-        if n == 0 || !mem.k.len().is_multiple_of(n) || mem.k.len() != mem.v.len() {
-            return Err(ModelError::input(format!("wgpu read_memory: {n} planned blocks, memory of {} / {} values", mem.k.len(), mem.v.len())));
+        if n == 0 || mem.k.len() * 2 != self.mem_host.len() || mem.k.len() != mem.v.len() {
+            return Err(ModelError::input(format!("wgpu read_memory: {n} planned blocks ({} values), memory of {} / {} values", self.mem_host.len(), mem.k.len(), mem.v.len())));
         }
         let per = mem.k.len() / n;
-        for (b, [rk, rv]) in self.rb_mem.iter().enumerate() {
-            let (ks, vs) = (&mut mem.k[b * per..(b + 1) * per], &mut mem.v[b * per..(b + 1) * per]);
-            self.ctx.run_and_read(&[], &mut [(rk, ks), (rv, vs)]).g()?;
+        for b in 0..n {
+            mem.k[b * per..(b + 1) * per].copy_from_slice(&self.mem_host[2 * b * per..(2 * b + 1) * per]);
+            mem.v[b * per..(b + 1) * per].copy_from_slice(&self.mem_host[(2 * b + 1) * per..(2 * b + 2) * per]);
         }
         Ok(())
     }
@@ -870,7 +919,7 @@ impl GpuAct {
         let mut bld = Builder { ctx: &ctx, weights: Vec::new() };
         let mem = mem_bufs(&bld, a, k)?;
         let act = build_act(&mut bld, model, a, k, &mem)?;
-        let chunk = act.sample.len();
+        let chunk = act.chunk;
         let steps = act.sampler.steps();
         let weights = bld.weights;
         uploaded(&ctx, &weights)?;
@@ -908,36 +957,25 @@ impl GpuAct {
 fn run_act(ctx: &GpuContext, a: &mut ActGpu, state: &[f32], mask: &[f32], noise: &[f32], ctrl_freq: f32, sampler_x: &mut [f32], actions: &mut [f32]) -> Result<f32> {
     let t0 = Instant::now();
     let ad = state.len();
-    let chunk = a.sample.len();
+    let chunk = a.chunk;
     if mask.len() != ad || noise.len() != chunk || a.s_in_host.len() != 2 * ad {
         return Err(ModelError::input(format!("wgpu act: state/mask of {} / {} values, noise of {}; expected {} / {} / {chunk}", ad, mask.len(), noise.len(), a.s_in_host.len() / 2, a.s_in_host.len() / 2)));
     }
     a.s_in_host[..ad].copy_from_slice(state);
     a.s_in_host[ad..].copy_from_slice(mask);
     ctx.write(&a.s_in, &a.s_in_host).g()?;
+    ctx.write(&a.mask, mask).g()?;
+    ctx.write(&a.xs, noise).g()?;
     sinusoid(ctrl_freq as f64, &mut a.sin_host);
     ctx.write(&a.sin_f, &a.sin_host).g()?;
-    ctx.run_list(&a.prelude).g()?;
-    a.sample.copy_from_slice(noise);
-    a.sampler.reset();
     let steps = a.sampler.steps();
-    let h = chunk / ad.max(1);
-    for i in 0..steps {
-        sampler_x[i * chunk..(i + 1) * chunk].copy_from_slice(&a.sample);
-        sinusoid(a.sampler.timestep(i), &mut a.sin_host);
-        ctx.write(&a.sin_t, &a.sin_host).g()?;
-        for r in 0..h {
-            a.ad_in_host[r * 2 * ad..r * 2 * ad + ad].copy_from_slice(&a.sample[r * ad..(r + 1) * ad]);
-            a.ad_in_host[r * 2 * ad + ad..(r + 1) * 2 * ad].copy_from_slice(mask);
-        }
-        ctx.write(&a.ad_in, &a.ad_in_host).g()?;
-        ctx.run_list_and_read(&a.step, &mut [(&a.rb_out, &mut a.out_host[..])]).g()?;
-        a.sampler.step(i, &a.out_host, &mut a.sample);
-    }
-    sampler_x[steps * chunk..].copy_from_slice(&a.sample);
-    for r in 0..h {
-        for c in 0..ad {
-            actions[r * ad + c] = a.sample[r * ad + c] * mask[c];
+    let (pre, step, post) = (&a.pre, &a.step, &a.post);
+    let ops = a.prelude.iter().chain((0..steps).flat_map(move |i| pre[i].iter().chain(step.iter()).chain(std::iter::once(&post[i])))).chain(a.fin.iter());
+    ctx.run_iter_and_read(ops, &mut [(&a.rb_traj, &mut sampler_x[..(steps + 1) * chunk])]).g()?;
+    let last = &sampler_x[steps * chunk..(steps + 1) * chunk];
+    for (r, row) in last.chunks_exact(ad.max(1)).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            actions[r * ad + c] = v * mask[c];
         }
     }
     Ok(ms(t0))
