@@ -26,7 +26,7 @@ usage:
   ftact convert --model IN --out OUT --weights f16|q8_0
   ftact inspect DIR
   ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
-  ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16]
+  ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16|f16|q8_0]
   ftact help
 ";
 
@@ -208,13 +208,20 @@ fn cmd_synth(mut a: Args) -> Result<(), String> {
         None => 0,
         Some(s) => s.parse().map_err(|_| format!("--seed: expected an unsigned integer, found `{s}`"))?,
     };
-    let wtype = match a.take("--dtype")?.as_deref() {
-        None | Some("f32") => WType::F32,
-        Some("bf16") => WType::BF16,
-        Some(o) => return Err(format!("--dtype: expected f32 or bf16, found `{o}`")),
-    };
+    let dtype = a.take("--dtype")?;
     a.done()?;
-    synth(&preset, &out, seed, wtype)
+    match dtype.as_deref() {
+        None | Some("f32") => synth(&preset, &out, seed, WType::F32),
+        Some("bf16") => synth(&preset, &out, seed, WType::BF16),
+        // straight into the converted format (the 3b preset in q8_0 is 5.3 GB; no 20 GB f32 file first)
+        Some(t @ ("q8_0" | "f16")) => {
+            let (_, c, f) = PRESETS.iter().find(|p| p.0 == preset).ok_or_else(|| format!("unknown preset `{preset}` (expected tiny, small or 3b)"))?;
+            let cfg = Config::parse(c, f).map_err(|e| format!("preset `{preset}`: {e}"))?;
+            let target = ftact_model::convert::Target::parse(t).ok_or_else(|| format!("--dtype `{t}`"))?;
+            ftact_model::convert::synth_converted(&cfg, c, f, &out, seed, target, |_, _| {}).map_err(|e| e.to_string())
+        }
+        Some(o) => Err(format!("--dtype: expected f32, bf16, f16 or q8_0, found `{o}`")),
+    }
 }
 
 pub(crate) fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result<(), String> {

@@ -8,7 +8,8 @@
 //! included; the wgpu times include the read-backs the engine does: image tokens, waypoints,
 //! plan memory).
 //!
-//! `cargo bench -p ftact-benches --bench gpu_step [-- MODEL_DIR INPUTS.safetensors]`
+//! `cargo bench -p ftact-benches --bench gpu_step [-- MODEL_DIR [INPUTS.safetensors]]` (a model
+//! directory alone: the engine table only; `tools/device/bench_3b.sh` runs it on the 3b preset)
 //! (FTACT_BENCH_THREADS: CPU threads, default 2). Prints "SKIPPED: no GPU adapter" without one.
 
 use ftact_benches::median;
@@ -26,11 +27,13 @@ use ftact_model::{store, ModelDir};
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/f32_hub_cfg4_gqa2_1img");
+    let threads: usize = std::env::var("FTACT_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(2);
     let (model_dir, inputs) = match args.as_slice() {
         [m, i, ..] => (PathBuf::from(m), PathBuf::from(i)),
+        // a model directory alone (e.g. a synthesized 3b preset): the engine table only
+        [m] => return engine_stages(std::path::Path::new(m), threads, 3),
         _ => (root.join("model"), root.join("trace_embeds.safetensors")),
     };
-    let threads: usize = std::env::var("FTACT_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(2);
     let md = ModelDir::open(&model_dir).expect("model");
     let model = md.model().expect("weights");
     let cfg = &md.config;

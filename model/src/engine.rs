@@ -294,7 +294,7 @@ impl Engine {
             .map(|a| match &a.gpu {
                 Some(g) => {
                     let r = g.context().report();
-                    format!("wgpu {} ({}, {}); preprocessing and sampler updates on the CPU: {}", r.name, r.backend, r.device_type, a.ctx.kernels.describe())
+                    format!("wgpu {} ({}, {}); preprocessing and the embedding gather on the CPU: {}", r.name, r.backend, r.device_type, a.ctx.kernels.describe())
                 }
                 None => a.ctx.kernels.describe(),
             })
