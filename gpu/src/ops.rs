@@ -1135,6 +1135,32 @@ impl GpuContext {
         dst_off: usize,
         len: usize,
     ) -> Result<Op, GpuError> {
+        self.copy(src, src_off, dst, dst_off, len, false)
+    }
+
+    /// [`GpuContext::copy_op`] whose [`Op::set_start`] changes dst_off instead (up to
+    /// dst.len − len): rows copied to a position known only per step (image tokens into the
+    /// prompt).
+    pub fn copy_to_op(
+        &self,
+        src: &GpuBuffer,
+        src_off: usize,
+        dst: &GpuBuffer,
+        dst_off: usize,
+        len: usize,
+    ) -> Result<Op, GpuError> {
+        self.copy(src, src_off, dst, dst_off, len, true)
+    }
+
+    fn copy(
+        &self,
+        src: &GpuBuffer,
+        src_off: usize,
+        dst: &GpuBuffer,
+        dst_off: usize,
+        len: usize,
+        settable_dst: bool,
+    ) -> Result<Op, GpuError> {
         const OP: &str = "copy";
         if len == 0 {
             return Err(GpuError::Shape {
@@ -1158,9 +1184,16 @@ impl GpuContext {
             &p,
             &[&src.buf, &dst.buf],
             groups,
-            Some(StartSlot {
-                word: 4,
-                max_start: src.len - len,
+            Some(if settable_dst {
+                StartSlot {
+                    word: 6,
+                    max_start: dst.len - len,
+                }
+            } else {
+                StartSlot {
+                    word: 4,
+                    max_start: src.len - len,
+                }
             }),
         )
     }

@@ -241,8 +241,11 @@ impl Engine {
             Backend::Cpu => (None, None, None),
             Backend::Wgpu => {
                 let no_dev = |e: wgpu_backend::GpuError| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU: {e}") };
-                let plan = GpuStep::new_plan(wgpu_backend::context().map_err(no_dev)?, &model, c.max_prompt_len())?;
-                let vision = GpuVision::new(plan.context(), &model.vision, vc, &grids)?;
+                // The vision tower and the plan on one context: image tokens stay on the device.
+                let ctx = wgpu_backend::context().map_err(no_dev)?;
+                let vision = GpuVision::new(&ctx, &model.vision, vc, &grids)?;
+                let tokens: Vec<usize> = grids.iter().map(|g| g.tokens(vc.merge)).collect();
+                let plan = GpuStep::new_plan_with_vision(ctx, &model, c.max_prompt_len(), vision.output(), &tokens)?;
                 let act = match &model.action {
                     Some(_) => Some(GpuAct::new(wgpu_backend::context().map_err(no_dev)?, &model)?),
                     None => None,
@@ -384,7 +387,11 @@ impl Engine {
             p.pre.pixel_values(i, f, &mut p.pixel_values[i * per..(i + 1) * per])?;
         }
         match (&p.gpu, &p.gpu_vision) {
-            (Some(g), Some(gv)) => gv.forward(g.context(), &p.pixel_values, &mut p.embeds)?,
+            // one submit; waited for only so that the stage times stay apart
+            (Some(g), Some(gv)) => {
+                gv.run(g.context(), &p.pixel_values)?;
+                g.context().wait().map_err(|e| ModelError::Backend { what: format!("wgpu vision: {e}") })?;
+            }
             _ => m.vision.forward(&p.ctx, &c.vision, &mut p.vision, &p.pixel_values, &mut p.embeds)?,
         }
         let vision_ms = t0.elapsed().as_secs_f32() * 1e3;
@@ -398,7 +405,7 @@ impl Engine {
             Some(g) => {
                 // The recorder makes the GPU plan read the prefill states back: only with a hook.
                 let r: Option<&mut dyn Recorder> = if self.hook.is_some() { Some(&mut rec) } else { None };
-                let pt = g.plan(m, &p.prompt, &p.grids, &p.embeds, r)?;
+                let pt = g.plan_device_vision(m, &p.prompt, &p.grids, r)?;
                 if let Some(mem) = slot.mem.as_mut() {
                     g.read_memory(mem)?;
                 }

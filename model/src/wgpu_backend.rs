@@ -495,6 +495,8 @@ pub struct GpuStep {
     #[allow(dead_code)] // kept beside the ops that bind it
     flat: Vec<GpuBuffer>,    // per (layer b < N, k|v) f32 [K, kv_heads*hd]: the plan KV as cached
     prefill: Stage,
+    /// image copies at the front of `prefill` (device vision tower), one per image
+    n_img_copies: usize,
     latents: Stage,
     spatial: Stage,
     rb_prefill: Readback,
@@ -535,16 +537,23 @@ impl GpuStep {
     /// plans every op for prompts of up to `rows` tokens: the plan and, with an action model,
     /// the act on the same device (the trace).
     pub fn new(ctx: GpuContext, model: &Model, rows: usize) -> Result<GpuStep> {
-        GpuStep::build(ctx, model, rows, true)
+        GpuStep::build(ctx, model, rows, true, None)
     }
 
     /// The plan side only (the engine's planner): everything up to the plan memory, which
     /// [`GpuStep::read_memory`] reads back for a [`GpuAct`] on another device context.
     pub fn new_plan(ctx: GpuContext, model: &Model, rows: usize) -> Result<GpuStep> {
-        GpuStep::build(ctx, model, rows, false)
+        GpuStep::build(ctx, model, rows, false, None)
     }
 
-    fn build(ctx: GpuContext, model: &Model, rows: usize, with_act: bool) -> Result<GpuStep> {
+    /// [`GpuStep::new_plan`] fed by a vision tower on the same context: `vision_out` is its
+    /// output (f32 [tokens, d], images in order, `tokens[i]` rows for image i), copied into the
+    /// prompt's image rows on the device by [`GpuStep::plan_device_vision`].
+    pub fn new_plan_with_vision(ctx: GpuContext, model: &Model, rows: usize, vision_out: &GpuBuffer, tokens: &[usize]) -> Result<GpuStep> {
+        GpuStep::build(ctx, model, rows, false, Some((vision_out, tokens)))
+    }
+
+    fn build(ctx: GpuContext, model: &Model, rows: usize, with_act: bool, vision: Option<(&GpuBuffer, &[usize])>) -> Result<GpuStep> {
         let cfg = model.cfg;
         let c = &cfg.text;
         let pc = &cfg.ftact.plan;
@@ -612,6 +621,17 @@ impl GpuStep {
 
         // Prefill: rows tokens at 0.
         let mut prefill = Stage::new();
+        // Image tokens from the device vision tower: one copy per image, into the prompt rows
+        // found per step (`plan_device_vision` sets each op's destination).
+        let mut n_img_copies = 0;
+        if let Some((vout, tokens)) = vision {
+            let mut off = 0;
+            for &n in tokens {
+                prefill.ops.push(ctx.copy_to_op(vout, off * d, &text.x, 0, n * d).g()?);
+                off += n;
+            }
+            n_img_copies = tokens.len();
+        }
         text_forward(&bld, cfg, &layers, norm, &text, cap, &mut prefill, rows, &pos_pre, 0, None)?;
 
         // Latents: z_1 = out[L-1]; each forward's output row is z_{m+1}.
@@ -705,6 +725,7 @@ impl GpuStep {
             wp_buf,
             flat,
             prefill,
+            n_img_copies,
             latents,
             spatial,
             act,
@@ -746,7 +767,24 @@ impl GpuStep {
     /// `image_embeds` (f32 [n_img_tokens, d], prompt order): results in `latents_out`,
     /// `spatial_out`, `waypoints`, `plan_kv` (and, when `rec` is given, `prefill_hidden`); the
     /// plan memory of every action block stays on the device for [`GpuStep::act`].
-    pub fn plan(&mut self, model: &Model, ids: &[i64], grids: &[Grid], image_embeds: &[f32], mut rec: Option<&mut dyn Recorder>) -> Result<PlanTimes> {
+    pub fn plan(&mut self, model: &Model, ids: &[i64], grids: &[Grid], image_embeds: &[f32], rec: Option<&mut dyn Recorder>) -> Result<PlanTimes> {
+        if self.n_img_copies > 0 {
+            return Err(ModelError::input("wgpu plan: this step takes its image tokens from the device vision tower (plan_device_vision)"));
+        }
+        self.plan_impl(model, ids, grids, Some(image_embeds), rec)
+    }
+
+    /// [`GpuStep::plan`] with the image tokens of the vision tower this step was planned with
+    /// ([`GpuStep::new_plan_with_vision`]), run on the same context before this call: they are
+    /// copied into the prompt's image rows on the device, in the prefill's submission.
+    pub fn plan_device_vision(&mut self, model: &Model, ids: &[i64], grids: &[Grid], rec: Option<&mut dyn Recorder>) -> Result<PlanTimes> {
+        if self.n_img_copies != grids.len() {
+            return Err(ModelError::input(format!("wgpu plan: planned for {} images from the device vision tower, {} given", self.n_img_copies, grids.len())));
+        }
+        self.plan_impl(model, ids, grids, None, rec)
+    }
+
+    fn plan_impl(&mut self, model: &Model, ids: &[i64], grids: &[Grid], image_embeds: Option<&[f32]>, mut rec: Option<&mut dyn Recorder>) -> Result<PlanTimes> {
         let cfg = model.cfg;
         let d = self.d;
         let l = ids.len();
@@ -755,25 +793,35 @@ impl GpuStep {
             return Err(ModelError::input(format!("prompt of {l} tokens: the wgpu backend was planned for 1..={} tokens", self.rows)));
         }
         let n_img: usize = grids.iter().map(|g| g.tokens(cfg.vision.merge)).sum();
-        if image_embeds.len() != n_img * d {
-            return Err(ModelError::input(format!(
-                "the prompt's <|image_pad|> tokens need {n_img} image token rows of width {d}, found {} values",
-                image_embeds.len()
-            )));
+        if let Some(e) = image_embeds {
+            if e.len() != n_img * d {
+                return Err(ModelError::input(format!("the prompt's <|image_pad|> tokens need {n_img} image token rows of width {d}, found {} values", e.len())));
+            }
         }
         let mut times = PlanTimes::default();
         let t0 = Instant::now();
-        // inputs: embeddings (pads zero), positions (pads 0)
+        // inputs: embeddings (pads zero; image rows zero when the device copies them), positions (pads 0)
         self.x_host.fill(0.0);
-        let mut img_row = 0;
+        let (mut img_row, mut block) = (0, 0);
         for (i, &id) in ids.iter().enumerate() {
             let dst = &mut self.x_host[i * d..(i + 1) * d];
             if id == cfg.tokens.image {
-                dst.copy_from_slice(&image_embeds[img_row * d..(img_row + 1) * d]);
+                match image_embeds {
+                    Some(e) => dst.copy_from_slice(&e[img_row * d..(img_row + 1) * d]),
+                    // the first row of an image's run: that image's copy lands here
+                    None if i == 0 || ids[i - 1] != cfg.tokens.image => {
+                        self.prefill.ops[block].set_start(i * d).g()?;
+                        block += 1;
+                    }
+                    None => {}
+                }
                 img_row += 1;
             } else {
                 model.text.embed(id, dst);
             }
+        }
+        if image_embeds.is_none() && block != self.n_img_copies {
+            return Err(ModelError::input(format!("wgpu plan: the prompt has {block} image runs, the step was planned for {}", self.n_img_copies)));
         }
         self.pos.clear();
         self.pos.resize(3 * l, 0);
