@@ -7,7 +7,7 @@
 //! `simd_q8_int!`): `avx2_i8` (`vpsignb` sign trick: |w| as u8 times sign(w)·x as i8 with
 //! `vpmaddubsw`, pairs summed by `vpmaddwd`; pair sums <= 2·128·127 never saturate) and
 //! `avx512vnni` (`x86/vnni.rs`: offset weights feeding `vpdpbusd` on ymm, AVX512-VNNI + VL); both
-//! fall back to the exact f32 drivers (AVX2 / AVX-512) for larger m.
+//! fall back to the exact f32 drivers for larger m (the AVX-512 one wherever AVX-512F is present).
 
 use super::Variant;
 use crate::WType;
@@ -27,7 +27,11 @@ pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     if wtype == WType::Q8_0 {
         // Integer-dot variants last: `Kernels::detect` takes the last one listed.
         if has_avx2() {
-            v.push(Variant { name: "avx2_i8", wtype, f: avx2::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: avx2::leaf(wtype) });
+            // On AVX-512F CPUs without VNNI (this is then the dispatched q8_0 variant), m > 4
+            // (prefill, vision) takes the AVX-512 exact driver, not the AVX2 one.
+            let (f, exact): (super::MatmulFn, super::MatmulFn) =
+                if is_x86_feature_detected!("avx512f") { (avx2::driver_i8_x512, avx512::exact_q8) } else { (avx2::driver_i8, avx2::leaf(wtype)) };
+            v.push(Variant { name: "avx2_i8", wtype, f, int8_max_m: super::Q8_INT8_MAX_M, exact });
         }
         if has_avx2()
             && is_x86_feature_detected!("avx512f")
@@ -176,6 +180,21 @@ mod avx2 {
         _mm256_set1_ps(v)
     }
     simd_q8_int!("avx2,fma,f16c", driver_q8);
+
+    /// `avx2_i8` where AVX-512F is present: the integer path for m <= 4, the AVX-512 exact
+    /// driver above.
+    ///
+    /// # Safety
+    /// [`MatmulFn`] contract; AVX2 + FMA + F16C and AVX-512F CPU.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub(super) unsafe fn driver_i8_x512(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+        unsafe {
+            if m > super::super::Q8_INT8_MAX_M {
+                return super::avx512::exact_q8(x, m, k, w, n, y, ldy);
+            }
+            driver_i8_all(x, m, k, w, n, y, ldy)
+        }
+    }
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
         match w {
