@@ -270,19 +270,9 @@ impl GpuContext {
     ) -> Result<GpuWeight, GpuError> {
         let expected = format
             .matrix_bytes(rows, cols)
-            .ok_or_else(|| GpuError::Shape {
-                op: "upload_weight",
-                what: format!("{label} size"),
-                expected: "< 2^64 bytes".into(),
-                found: format!("[{rows}, {cols}]"),
-            })?;
+            .ok_or_else(|| GpuError::shape("upload_weight", format!("{label} size"), "< 2^64 bytes", format!("[{rows}, {cols}]")))?;
         if bytes.len() != expected {
-            return Err(GpuError::Shape {
-                op: "upload_weight",
-                what: format!("{label} bytes ({format} [{rows}, {cols}])"),
-                expected: expected.to_string(),
-                found: bytes.len().to_string(),
-            });
+            return Err(GpuError::shape("upload_weight", format!("{label} bytes ({format} [{rows}, {cols}])"), expected.to_string(), bytes.len()));
         }
         let buf = self.storage(label, bytes.len() as u64)?;
         self.write_bytes(&buf, bytes);
@@ -303,12 +293,7 @@ impl GpuContext {
         len: usize,
     ) -> Result<GpuWeight, GpuError> {
         if format == WFormat::Q8_0 {
-            return Err(GpuError::Shape {
-                op: "upload_vector",
-                what: label.into(),
-                expected: "F32, F16 or BF16".into(),
-                found: "Q8_0".into(),
-            });
+            return Err(GpuError::shape("upload_vector", label, "F32, F16 or BF16", "Q8_0"));
         }
         self.upload_weight(label, bytes, format, 1, len)
     }
@@ -327,12 +312,7 @@ impl GpuContext {
     fn write_words(&self, t: &GpuBuffer, bytes: &[u8], op: &'static str) -> Result<(), GpuError> {
         self.check_owner(op, t)?;
         if bytes.len() / 4 > t.len {
-            return Err(GpuError::Shape {
-                op,
-                what: "elements".into(),
-                expected: format!("<= {}", t.len),
-                found: (bytes.len() / 4).to_string(),
-            });
+            return Err(GpuError::shape(op, "elements", format!("<= {}", t.len), (bytes.len() / 4).to_string()));
         }
         if !bytes.is_empty() {
             self.queue.write_buffer(&t.buf, 0, bytes);
@@ -344,12 +324,7 @@ impl GpuContext {
     pub fn readback(&self, t: &GpuBuffer, len: usize) -> Result<Readback, GpuError> {
         self.check_owner("readback", t)?;
         if len > t.len {
-            return Err(GpuError::Shape {
-                op: "readback",
-                what: "elements".into(),
-                expected: format!("<= {}", t.len),
-                found: len.to_string(),
-            });
+            return Err(GpuError::shape("readback", "elements", format!("<= {}", t.len), len));
         }
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
@@ -415,12 +390,7 @@ impl GpuContext {
     /// Err unless `t` was created by this context.
     pub(crate) fn check_owner(&self, op: &'static str, t: &GpuBuffer) -> Result<(), GpuError> {
         if t.ctx != self.id {
-            return Err(GpuError::Shape {
-                op,
-                what: "buffer".into(),
-                expected: "a buffer of this context".into(),
-                found: "a buffer of another context".into(),
-            });
+            return Err(GpuError::shape(op, "buffer", "a buffer of this context", "a buffer of another context"));
         }
         Ok(())
     }
@@ -432,21 +402,11 @@ impl GpuContext {
     ) -> Result<(), GpuError> {
         // An op planned on another context would be a device mismatch inside wgpu.
         if ops.clone().any(|op| !self.owns(op)) || reads.iter().any(|(rb, _)| rb.ctx != self.id) {
-            return Err(GpuError::Shape {
-                op: "run",
-                what: "ops / readbacks".into(),
-                expected: "ops and readbacks planned on this context".into(),
-                found: "one planned on another context".into(),
-            });
+            return Err(GpuError::shape("run", "ops / readbacks", "ops and readbacks planned on this context", "one planned on another context"));
         }
         for (rb, out) in reads.iter() {
             if out.len() > rb.len {
-                return Err(GpuError::Shape {
-                    op: "run_and_read",
-                    what: "output slice".into(),
-                    expected: format!("<= {}", rb.len),
-                    found: out.len().to_string(),
-                });
+                return Err(GpuError::shape("run_and_read", "output slice", format!("<= {}", rb.len), out.len().to_string()));
             }
         }
         let mut enc = self

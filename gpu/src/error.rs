@@ -36,6 +36,13 @@ pub enum GpuError {
     Map { message: String },
 }
 
+impl GpuError {
+    /// [`GpuError::Shape`]: op `op`'s `what` was expected to be `expected` and is `found`.
+    pub(crate) fn shape(op: &'static str, what: impl Into<String>, expected: impl Into<String>, found: impl ToString) -> GpuError {
+        GpuError::Shape { op, what: what.into(), expected: expected.into(), found: found.to_string() }
+    }
+}
+
 impl fmt::Display for GpuError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {

@@ -157,19 +157,9 @@ impl Op {
     /// source offset of a copy, for the next run — the one parameter that changes from step
     /// to step. Checked against the cache capacity (the source length for a copy).
     pub fn set_start(&self, start: usize) -> Result<(), GpuError> {
-        let slot = self.start.ok_or(GpuError::Shape {
-            op: "set_start",
-            what: format!("{:?}", self.kernel),
-            expected: "an attention, KV-append, KV-extract or copy op".into(),
-            found: "an op without a start position".into(),
-        })?;
+        let slot = self.start.ok_or(GpuError::shape("set_start", format!("{:?}", self.kernel), "an attention, KV-append, KV-extract or copy op", "an op without a start position"))?;
         if start > slot.max_start {
-            return Err(GpuError::Shape {
-                op: "set_start",
-                what: "start + rows".into(),
-                expected: format!("start <= {}", slot.max_start),
-                found: start.to_string(),
-            });
+            return Err(GpuError::shape("set_start", "start + rows", format!("start <= {}", slot.max_start), start));
         }
         self.queue
             .write_buffer(&self.params, slot.word * 4, &(start as u32).to_le_bytes());
@@ -190,45 +180,25 @@ impl Op {
 
 fn need(op: &'static str, what: &str, have: usize, want: usize) -> Result<(), GpuError> {
     if have < want {
-        return Err(GpuError::Shape {
-            op,
-            what: what.to_string(),
-            expected: format!(">= {want} elements"),
-            found: have.to_string(),
-        });
+        return Err(GpuError::shape(op, what, format!(">= {want} elements"), have));
     }
     Ok(())
 }
 
 fn fits_u32(op: &'static str, what: &str, v: usize) -> Result<u32, GpuError> {
-    u32::try_from(v).map_err(|_| GpuError::Shape {
-        op,
-        what: what.to_string(),
-        expected: "< 2^32".into(),
-        found: v.to_string(),
-    })
+    u32::try_from(v).map_err(|_| GpuError::shape(op, what, "< 2^32", v))
 }
 
 fn distinct(op: &'static str, a: &GpuBuffer, b: &GpuBuffer, what: &str) -> Result<(), GpuError> {
     if a.buf == b.buf {
-        return Err(GpuError::Shape {
-            op,
-            what: what.to_string(),
-            expected: "distinct buffers".into(),
-            found: "the same buffer".into(),
-        });
+        return Err(GpuError::shape(op, what, "distinct buffers", "the same buffer"));
     }
     Ok(())
 }
 
 fn vector(op: &'static str, w: &GpuWeight) -> Result<usize, GpuError> {
     if w.rows != 1 || w.format == WFormat::Q8_0 {
-        return Err(GpuError::Shape {
-            op,
-            what: "weight vector".into(),
-            expected: "an F32/F16/BF16 vector (rows = 1)".into(),
-            found: format!("{} [{}, {}]", w.format, w.rows, w.cols),
-        });
+        return Err(GpuError::shape(op, "weight vector", "an F32/F16/BF16 vector (rows = 1)", format!("{} [{}, {}]", w.format, w.rows, w.cols)));
     }
     Ok(w.cols)
 }
@@ -239,12 +209,7 @@ impl GpuContext {
         let x = g.clamp(1, maxd);
         let y = g.div_ceil(maxd).max(1);
         if y > maxd {
-            return Err(GpuError::Shape {
-                op,
-                what: "workgroups".into(),
-                expected: format!("<= {}", maxd * maxd),
-                found: g.to_string(),
-            });
+            return Err(GpuError::shape(op, "workgroups", format!("<= {}", maxd * maxd), g));
         }
         Ok([x as u32, y as u32, 1])
     }
@@ -349,12 +314,7 @@ impl GpuContext {
         let groups = if kernel == Kernel::Matmul {
             let g = [n.div_ceil(64).max(1), m.div_ceil(64).max(1), 1];
             if g[0] > maxd || g[1] > maxd {
-                return Err(GpuError::Shape {
-                    op: OP,
-                    what: "tiles".into(),
-                    expected: format!("<= {maxd} per dimension"),
-                    found: format!("{g:?}"),
-                });
+                return Err(GpuError::shape(OP, "tiles", format!("<= {maxd} per dimension"), format!("{g:?}")));
             }
             [g[0] as u32, g[1] as u32, 1]
         } else {
@@ -607,26 +567,16 @@ impl GpuContext {
         const OP: &str = "mrope";
         let half = head_dim / 2;
         if sections.iter().sum::<usize>() != half || head_dim % 2 != 0 || table.half != half {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "sections / table".into(),
-                expected: format!(
-                    "even head_dim, sections summing to {half}, a table of {half} frequencies"
-                ),
-                found: format!(
-                    "head_dim {head_dim}, sections {sections:?}, table {}",
-                    table.half
-                ),
-            });
+            return Err(GpuError::shape(
+                OP,
+                "sections / table",
+                format!("even head_dim, sections summing to {half}, a table of {half} frequencies"),
+                format!("head_dim {head_dim}, sections {sections:?}, table {}", table.half),
+            ));
         }
         let width = heads * head_dim;
         if m == 0 || stride < width {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "rows / stride".into(),
-                expected: format!("m > 0, stride >= heads * head_dim = {width}"),
-                found: format!("m {m}, stride {stride}"),
-            });
+            return Err(GpuError::shape(OP, "rows / stride", format!("m > 0, stride >= heads * head_dim = {width}"), format!("m {m}, stride {stride}")));
         }
         need(OP, "x [m, stride]", x.len, off + (m - 1) * stride + width)?;
         need(OP, "pos [3, m]", pos.len, 3 * m)?;
@@ -684,13 +634,12 @@ impl GpuContext {
             || m > cap
             || start + m > cap
         {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "shape".into(),
-                expected: "n_heads % kv_heads == 0, 0 < head_dim <= 256, 0 < start + m <= cap"
-                    .into(),
-                found: format!("{s:?}, start {start}"),
-            });
+            return Err(GpuError::shape(
+                OP,
+                "shape",
+                "n_heads % kv_heads == 0, 0 < head_dim <= 256, 0 < start + m <= cap",
+                format!("{s:?}, start {start}"),
+            ));
         }
         need(OP, "q", q.len, m * n_heads * hd)?;
         need(OP, "k_cache", k_cache.len, kv_heads * cap * hd)?;
@@ -752,16 +701,12 @@ impl GpuContext {
             || a.q_stride < width
             || a.kv_stride < width
         {
-            return Err(GpuError::Shape {
+            return Err(GpuError::shape(
                 op,
-                what: "shape".into(),
-                expected: "m, n, heads > 0, 0 < head_dim <= 256, strides >= heads * head_dim"
-                    .into(),
-                found: format!(
-                    "m {} n {} heads {} hd {} q_stride {} kv_stride {}",
-                    a.m, a.n, a.heads, a.head_dim, a.q_stride, a.kv_stride
-                ),
-            });
+                "shape",
+                "m, n, heads > 0, 0 < head_dim <= 256, strides >= heads * head_dim",
+                format!("m {} n {} heads {} hd {} q_stride {} kv_stride {}", a.m, a.n, a.heads, a.head_dim, a.q_stride, a.kv_stride),
+            ));
         }
         need(op, "q", a.q.len, a.q_off + (a.m - 1) * a.q_stride + width)?;
         need(
@@ -842,12 +787,7 @@ impl GpuContext {
         let mut longest = 0;
         for (i, &(start, len)) in segments.iter().enumerate() {
             if start != next || len == 0 || start + len > rows {
-                return Err(GpuError::Shape {
-                    op: OP,
-                    what: format!("segment {i}"),
-                    expected: format!("start {next}, 0 < len, start + len <= rows {rows}"),
-                    found: format!("start {start}, len {len}"),
-                });
+                return Err(GpuError::shape(OP, format!("segment {i}"), format!("start {next}, 0 < len, start + len <= rows {rows}"), format!("start {start}, len {len}")));
             }
             let (s32, l32) = (fits_u32(OP, "start", start)?, fits_u32(OP, "len", len)?);
             for _ in 0..len {
@@ -858,12 +798,7 @@ impl GpuContext {
             next = start + len;
         }
         if next != rows || rows == 0 {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "rows covered".into(),
-                expected: format!("segments covering all {rows} rows (rows > 0)"),
-                found: next.to_string(),
-            });
+            return Err(GpuError::shape(OP, "rows covered", format!("segments covering all {rows} rows (rows > 0)"), next));
         }
         let buf = self.tensor("segment table", 2 * rows)?;
         self.write_i32(&buf, &per_row)?;
@@ -888,12 +823,7 @@ impl GpuContext {
     ) -> Result<Op, GpuError> {
         const OP: &str = "attention_segments";
         if table.rows != a.m || a.n < table.rows {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "segment table".into(),
-                expected: format!("a table of m = {} rows, n >= m", a.m),
-                found: format!("a table of {} rows, n = {}", table.rows, a.n),
-            });
+            return Err(GpuError::shape(OP, "segment table", format!("a table of m = {} rows, n >= m", a.m), format!("a table of {} rows, n = {}", table.rows, a.n)));
         }
         let p = self.attention_full_params(OP, &a, table.rows, out)?;
         let groups = self.groups_linear(OP, a.heads * a.m)?;
@@ -930,12 +860,7 @@ impl GpuContext {
         const OP: &str = "kv_append";
         let row = kv_heads * head_dim;
         if m == 0 || start + m > cap || src_stride < row {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "rows".into(),
-                expected: format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
-                found: format!("start {start} m {m} src_stride {src_stride}"),
-            });
+            return Err(GpuError::shape(OP, "rows", format!("0 < start + m <= cap {cap}, src_stride >= {row}"), format!("start {start} m {m} src_stride {src_stride}")));
         }
         need(
             OP,
@@ -989,12 +914,7 @@ impl GpuContext {
         const OP: &str = "kv_extract";
         let row = kv_heads * head_dim;
         if count == 0 || pos0 + count > cap {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "positions".into(),
-                expected: format!("0 < pos0 + count <= cap {cap}"),
-                found: format!("pos0 {pos0} count {count}"),
-            });
+            return Err(GpuError::shape(OP, "positions", format!("0 < pos0 + count <= cap {cap}"), format!("pos0 {pos0} count {count}")));
         }
         need(OP, "cache", cache.len, kv_heads * cap * head_dim)?;
         need(OP, "out", out.len, out_off + count * row)?;
@@ -1037,12 +957,7 @@ impl GpuContext {
         const OP: &str = "kv_append_split";
         let row = kv_heads * head_dim;
         if m == 0 || start + m > cap || src_stride < row {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "rows".into(),
-                expected: format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
-                found: format!("start {start} m {m} src_stride {src_stride}"),
-            });
+            return Err(GpuError::shape(OP, "rows", format!("0 < start + m <= cap {cap}, src_stride >= {row}"), format!("start {start} m {m} src_stride {src_stride}")));
         }
         need(OP, "k_src", k_src.len, k_off + (m - 1) * src_stride + row)?;
         need(OP, "v_src", v_src.len, v_off + (m - 1) * src_stride + row)?;
@@ -1091,12 +1006,7 @@ impl GpuContext {
         distinct(OP, x, hist, "x and hist")?;
         distinct(OP, out, hist, "out and hist")?;
         if step.kind > 3 || step.c.iter().any(|c| !c.is_finite()) {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "step".into(),
-                expected: "kind 0..=3 with finite coefficients".into(),
-                found: format!("kind {} coefficients {:?}", step.kind, step.c),
-            });
+            return Err(GpuError::shape(OP, "step", "kind 0..=3 with finite coefficients", format!("kind {} coefficients {:?}", step.kind, step.c)));
         }
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
         let mut p = vec![fits_u32(OP, "len", len)?, step.kind, step.eps as u32 | (step.clip as u32) << 1, 0];
@@ -1163,12 +1073,7 @@ impl GpuContext {
     ) -> Result<Op, GpuError> {
         const OP: &str = "copy";
         if len == 0 {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "len".into(),
-                expected: "> 0".into(),
-                found: "0".into(),
-            });
+            return Err(GpuError::shape(OP, "len", "> 0", "0"));
         }
         need(OP, "src", src.len, src_off + len)?;
         need(OP, "dst", dst.len, dst_off + len)?;
@@ -1202,23 +1107,13 @@ impl GpuContext {
     pub fn index_table(&self, idx: &[usize]) -> Result<IndexTable, GpuError> {
         const OP: &str = "index_table";
         if idx.is_empty() {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "entries".into(),
-                expected: "> 0".into(),
-                found: "0".into(),
-            });
+            return Err(GpuError::shape(OP, "entries", "> 0", "0"));
         }
         let words = idx
             .iter()
             .map(|&i| {
                 if i > i32::MAX as usize {
-                    Err(GpuError::Shape {
-                        op: OP,
-                        what: "index".into(),
-                        expected: format!("<= {}", i32::MAX),
-                        found: i.to_string(),
-                    })
+                    Err(GpuError::shape(OP, "index", format!("<= {}", i32::MAX), i))
                 } else {
                     Ok(i as i32)
                 }
@@ -1244,12 +1139,7 @@ impl GpuContext {
     ) -> Result<Op, GpuError> {
         const OP: &str = "gather_rows";
         if width == 0 {
-            return Err(GpuError::Shape {
-                op: OP,
-                what: "width".into(),
-                expected: "> 0".into(),
-                found: "0".into(),
-            });
+            return Err(GpuError::shape(OP, "width", "> 0", "0"));
         }
         need(OP, "src [src_rows, width]", src.len, table.src_rows * width)?;
         need(OP, "dst [rows, width]", dst.len, table.rows * width)?;
