@@ -116,6 +116,30 @@ static inline void free_fixture(fixture *fx) {
     free(fx->ref_actions);
 }
 
+/* The observation of fixture `fx` on `images` (its state, mask, explicit noise and seed). */
+static inline ftact_observation fixture_obs(const fixture *fx, const ftact_image *images) {
+    ftact_observation o;
+    memset(&o, 0, sizeof o);
+    o.struct_size = sizeof o;
+    o.images = images;
+    o.n_images = fx->n_images;
+    o.state = fx->state;
+    o.n_state = fx->n_state;
+    o.action_mask = fx->mask;
+    o.n_action_mask = fx->n_mask;
+    o.noise = fx->noise;
+    o.n_noise = fx->n_noise;
+    o.seed = fx->seed;
+    return o;
+}
+
+/* FTACT_TEST_BACKEND=wgpu runs a test program's engines on the GPU backend (the Rust harness
+   sets it where an adapter exists). */
+static inline uint32_t test_backend(void) {
+    const char *b = getenv("FTACT_TEST_BACKEND");
+    return b && strcmp(b, "wgpu") == 0 ? FTACT_BACKEND_WGPU : FTACT_BACKEND_CPU;
+}
+
 static inline double rel_l2(const float *got, const double *ref, size_t n) {
     double num = 0, den = 0;
     for (size_t i = 0; i < n; i++) {

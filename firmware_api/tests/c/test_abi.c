@@ -18,21 +18,7 @@ static ftact_model_info info;
 static size_t K6, HA;
 static ftact_image imgs[8];
 
-static ftact_observation make_obs(const ftact_image *images) {
-    ftact_observation o;
-    memset(&o, 0, sizeof o);
-    o.struct_size = sizeof o;
-    o.images = images;
-    o.n_images = fx.n_images;
-    o.state = fx.state;
-    o.n_state = fx.n_state;
-    o.action_mask = fx.mask;
-    o.n_action_mask = fx.n_mask;
-    o.noise = fx.noise;
-    o.n_noise = fx.n_noise;
-    o.seed = fx.seed;
-    return o;
-}
+static ftact_observation make_obs(const ftact_image *images) { return fixture_obs(&fx, images); }
 
 typedef struct result {
     float wp[1024], ac[1024];
@@ -131,12 +117,6 @@ static void *fresh_thread_error(void *arg) {
     const char *m = ftact_last_error(NULL);
     *(int *)arg = (m != NULL && m[0] == 0);
     return NULL;
-}
-
-/* FTACT_TEST_BACKEND=wgpu runs every engine of the program on the GPU backend. */
-static uint32_t test_backend(void) {
-    const char *b = getenv("FTACT_TEST_BACKEND");
-    return b && strcmp(b, "wgpu") == 0 ? FTACT_BACKEND_WGPU : FTACT_BACKEND_CPU;
 }
 
 static ftact_engine *open_engine(const char *dir, uint32_t threads) {

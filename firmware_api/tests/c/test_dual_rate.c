@@ -20,20 +20,7 @@ static uint8_t *pixels_b;
 static atomic_int stop_flag, plans_done;
 static int planner_errors;
 
-static ftact_observation obs_for(const ftact_image *im) {
-    ftact_observation o;
-    memset(&o, 0, sizeof o);
-    o.struct_size = sizeof o;
-    o.images = im;
-    o.n_images = fx.n_images;
-    o.state = fx.state;
-    o.n_state = fx.n_state;
-    o.action_mask = fx.mask;
-    o.n_action_mask = fx.n_mask;
-    o.noise = fx.noise;
-    o.n_noise = fx.n_noise;
-    return o;
-}
+static ftact_observation obs_for(const ftact_image *im) { return fixture_obs(&fx, im); }
 
 typedef struct res {
     float wp[1024], ac[1024];
@@ -83,10 +70,9 @@ int main(int argc, char **argv) {
     fx = load_fixture(argv[2]);
     ftact_options op;
     ftact_options_init(&op);
-    /* FTACT_TEST_BACKEND=wgpu: the same checks on the GPU backend (planner and actor on their
-       own device contexts, so the acts below must still complete beside a parked plan) */
-    const char *tb = getenv("FTACT_TEST_BACKEND");
-    if (tb && strcmp(tb, "wgpu") == 0) op.backend = FTACT_BACKEND_WGPU;
+    /* on the GPU backend the planner and actor have their own device contexts, so the acts
+       below must still complete beside a parked plan */
+    op.backend = test_backend();
     op.plan_threads = 2;
     op.act_threads = 1;
     REQUIRE_OK(ftact_open(argv[1], &op, &eng));
