@@ -21,11 +21,6 @@ const TOL: f64 = 1e-4;
 const COMPARED: &[&str] = &["vision_embeds", "prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
 const QUANT_COMPARED: &[&str] = &["latents", "spatial_hidden", "waypoints", "plan_kv", "actions"];
 
-/// True when a GPU adapter is present (see [`gpu_context`]).
-fn gpu_present() -> bool {
-    gpu_context().is_some()
-}
-
 fn trace_wgpu(model: &Path, inputs: &Path, out: &Path) {
     let o = std::process::Command::new(ftact_bin())
         .args(["trace", "--backend", "wgpu", "--model", model.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--threads", "2"])
@@ -42,7 +37,7 @@ fn compare(fx: &Path, out: &Path) -> Vec<String> {
 
 #[test]
 fn wgpu_trace_matches_the_float64_reference() {
-    if !gpu_present() {
+    if gpu_context().is_none() {
         return;
     }
     let mut all = Vec::new();
@@ -61,7 +56,7 @@ fn wgpu_trace_matches_the_float64_reference() {
 
 #[test]
 fn wgpu_converted_models_stay_within_twice_the_inherent_error() {
-    if !gpu_present() {
+    if gpu_context().is_none() {
         return;
     }
     let (table, failures) = check_converted("wgpu", QUANT_COMPARED, TOL, trace_wgpu);

@@ -110,33 +110,44 @@ struct Slot {
     times: StageTimes,
 }
 
+/// What runs a plan: the CPU model's scratch, or the wgpu step (only what the backend uses is
+/// allocated).
+enum Planner {
+    Cpu {
+        vision: VisionState,
+        plan: PlanState,
+        embeds: Vec<f32>, // f32 [n_img_tokens, d]
+    },
+    /// vision tower, text decoder, plan and plan memory on one device context; the image tokens
+    /// stay on the device
+    Wgpu { step: GpuStep, vision: GpuVision },
+}
+
+/// What runs an act (absent without an action model).
+enum Actor {
+    Cpu(ActionState),
+    /// the action model on its own device context; `seq`: the plan whose memory it holds (0: none)
+    Wgpu { act: GpuAct, seq: u64 },
+}
+
 struct PlanSide {
     ctx: Ctx,
     pre: Preprocessor,
-    vision: VisionState,
-    plan: PlanState,
+    run: Planner,
     pixel_values: Vec<f32>, // f32 [n_images * patches, 1176]
-    embeds: Vec<f32>,       // f32 [n_img_tokens, d]
     grids: Vec<Grid>,       // the model resolution, once per image block
     prompt: Vec<i64>,       // i64 [L] built by set_instruction_ids
     has_instruction: bool,
     back: usize, // the slot the planner owns
     next_seq: u64,
-    /// the wgpu backend's plan side (vision tower, text decoder, plan, plan memory on the device)
-    gpu: Option<GpuStep>,
-    gpu_vision: Option<GpuVision>, // planned on `gpu`'s context
 }
 
 struct ActSide {
     ctx: Ctx,
-    state: Option<ActionState>,
+    run: Option<Actor>,
     noise: Vec<f32>, // f32 [H, A] drawn from the seed
     ones: Vec<f32>,  // f32 [A]
     front: usize,    // the slot the actor owns
-    /// the wgpu backend's act side (its own device context)
-    gpu: Option<GpuAct>,
-    /// seq of the plan whose memory `gpu` holds (0: none)
-    gpu_seq: u64,
 }
 
 const FRESH: usize = 4;
@@ -212,15 +223,29 @@ impl Engine {
         let n_img = c.n_images();
         let grids = vec![Grid { t: 1, h: f.image_height / vc.patch, w: f.image_width / vc.patch }; n_img];
         let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
-        let vision = VisionState::new(vc, &grids, plan_ctx.pool.n_threads())?;
         let pixel_values = vec![0f32; n_img * pre.patches() * pre.row_len()];
-        let embeds = vec![0f32; vision.tokens() * c.text.hidden];
-        let plan = PlanState::new(c, plan_ctx.pool.n_threads());
-        let (state, noise, ones, mems) = match &f.action {
+        let no_dev = |e: wgpu_backend::GpuError| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU: {e}") };
+        let run = match opts.backend {
+            Backend::Cpu => {
+                let vision = VisionState::new(vc, &grids, plan_ctx.pool.n_threads())?;
+                let embeds = vec![0f32; vision.tokens() * c.text.hidden];
+                Planner::Cpu { plan: PlanState::new(c, plan_ctx.pool.n_threads()), vision, embeds }
+            }
+            Backend::Wgpu => {
+                let ctx = wgpu_backend::context().map_err(no_dev)?;
+                let vision = GpuVision::new(&ctx, &model.vision, vc, &grids)?;
+                let tokens: Vec<usize> = grids.iter().map(|g| g.tokens(vc.merge)).collect();
+                Planner::Wgpu { step: GpuStep::new_plan_with_vision(ctx, &model, c.max_prompt_len(), vision.output(), &tokens)?, vision }
+            }
+        };
+        let (actor, noise, ones, mems) = match &f.action {
             Some(a) => {
-                let st = ActionState::new(a, &a.sampler, k, act_ctx.pool.n_threads())?;
+                let actor = match opts.backend {
+                    Backend::Cpu => Actor::Cpu(ActionState::new(a, &a.sampler, k, act_ctx.pool.n_threads())?),
+                    Backend::Wgpu => Actor::Wgpu { act: GpuAct::new(wgpu_backend::context().map_err(no_dev)?, &model)?, seq: 0 },
+                };
                 let mems = [PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k)];
-                (Some(st), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))
+                (Some(actor), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))
             }
             None => (None, Vec::new(), Vec::new(), None),
         };
@@ -229,48 +254,34 @@ impl Engine {
             UnsafeCell::new(Slot { seq: 0, instruction: 0, waypoints: vec![0.0; k * 6], mem, done: None, plan_ms: 0.0, times: StageTimes::default() })
         };
         let slots = [mk(mems[0].take()), mk(mems[1].take()), mk(mems[2].take())];
+        // Host scratch only (the wgpu backend's device buffers are not counted).
         let scratch = pre.bytes()
-            + vision.bytes()
-            + plan.bytes()
-            + 4 * (pixel_values.len() + embeds.len() + noise.len())
-            + state.as_ref().map_or(0, |s| s.bytes())
+            + match &run {
+                Planner::Cpu { vision, plan, embeds } => vision.bytes() + plan.bytes() + 4 * embeds.len(),
+                Planner::Wgpu { .. } => 0,
+            }
+            + 4 * (pixel_values.len() + noise.len())
+            + match &actor {
+                Some(Actor::Cpu(st)) => st.bytes(),
+                _ => 0,
+            }
             + slots.iter().map(|s| unsafe { &*s.get() }.mem.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
         let mut prompt = Vec::with_capacity(c.max_prompt_len());
         prompt.clear();
-        let (gpu_plan, gpu_vision, gpu_act) = match opts.backend {
-            Backend::Cpu => (None, None, None),
-            Backend::Wgpu => {
-                let no_dev = |e: wgpu_backend::GpuError| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU: {e}") };
-                // The vision tower and the plan on one context: image tokens stay on the device.
-                let ctx = wgpu_backend::context().map_err(no_dev)?;
-                let vision = GpuVision::new(&ctx, &model.vision, vc, &grids)?;
-                let tokens: Vec<usize> = grids.iter().map(|g| g.tokens(vc.merge)).collect();
-                let plan = GpuStep::new_plan_with_vision(ctx, &model, c.max_prompt_len(), vision.output(), &tokens)?;
-                let act = match &model.action {
-                    Some(_) => Some(GpuAct::new(wgpu_backend::context().map_err(no_dev)?, &model)?),
-                    None => None,
-                };
-                (Some(plan), Some(vision), act)
-            }
-        };
         Ok(Engine {
             model,
             planner: Mutex::new(PlanSide {
                 ctx: plan_ctx,
                 pre,
-                vision,
-                plan,
+                run,
                 pixel_values,
-                embeds,
                 grids,
                 prompt,
                 has_instruction: false,
                 back: 0,
                 next_seq: 1,
-                gpu: gpu_plan,
-                gpu_vision,
             }),
-            actor: Mutex::new(ActSide { ctx: act_ctx, state, noise, ones, front: 2, gpu: gpu_act, gpu_seq: 0 }),
+            actor: Mutex::new(ActSide { ctx: act_ctx, run: actor, noise, ones, front: 2 }),
             slots,
             middle: AtomicUsize::new(1),
             instruction: AtomicU64::new(0),
@@ -294,12 +305,12 @@ impl Engine {
     pub fn describe(&self) -> String {
         self.actor
             .try_lock()
-            .map(|a| match &a.gpu {
-                Some(g) => {
+            .map(|a| match &a.run {
+                Some(Actor::Wgpu { act: g, .. }) => {
                     let r = g.context().report();
                     format!("wgpu {} ({}, {}); preprocessing and the embedding gather on the CPU: {}", r.name, r.backend, r.device_type, a.ctx.kernels.describe())
                 }
-                None => a.ctx.kernels.describe(),
+                _ => a.ctx.kernels.describe(),
             })
             .unwrap_or_default()
     }
@@ -386,13 +397,13 @@ impl Engine {
         for (i, f) in obs.images.iter().enumerate() {
             p.pre.pixel_values(i, f, &mut p.pixel_values[i * per..(i + 1) * per])?;
         }
-        match (&p.gpu, &p.gpu_vision) {
+        match &mut p.run {
             // one submit; waited for only so that the stage times stay apart
-            (Some(g), Some(gv)) => {
-                gv.run(g.context(), &p.pixel_values)?;
-                g.context().wait().map_err(|e| ModelError::Backend { what: format!("wgpu vision: {e}") })?;
+            Planner::Wgpu { step, vision } => {
+                vision.run(step.context(), &p.pixel_values)?;
+                step.context().wait().map_err(|e| ModelError::Backend { what: format!("wgpu vision: {e}") })?;
             }
-            _ => m.vision.forward(&p.ctx, &c.vision, &mut p.vision, &p.pixel_values, &mut p.embeds)?,
+            Planner::Cpu { vision, embeds, .. } => m.vision.forward(&p.ctx, &c.vision, vision, &p.pixel_values, embeds)?,
         }
         let vision_ms = t0.elapsed().as_secs_f32() * 1e3;
         if let Some(h) = &self.hook {
@@ -401,29 +412,25 @@ impl Engine {
         let mut rec = HookRec(&self.hook);
         // SAFETY: slot `back` belongs to the planner, whose lock the caller holds.
         let slot = unsafe { &mut *self.slots[p.back].get() };
-        let pt = match p.gpu.as_mut() {
-            Some(g) => {
+        let (pt, waypoints): (_, &[f32]) = match &mut p.run {
+            Planner::Wgpu { step, .. } => {
                 // The recorder makes the GPU plan read the prefill states back: only with a hook.
                 let r: Option<&mut dyn Recorder> = if self.hook.is_some() { Some(&mut rec) } else { None };
-                let pt = g.plan_device_vision(m, &p.prompt, &p.grids, r)?;
+                let pt = step.plan_device_vision(m, &p.prompt, &p.grids, r)?;
                 if let Some(mem) = slot.mem.as_mut() {
-                    g.read_memory(mem)?;
+                    step.read_memory(mem)?;
                 }
-                pt
+                (pt, &step.waypoints)
             }
-            None => {
-                p.plan.ids.clear();
-                p.plan.ids.extend_from_slice(&p.prompt);
-                let pt = plan::run(&m.text, &m.plan, c, &p.ctx, &mut p.plan, &p.grids, &p.embeds, Some(&mut rec))?;
+            Planner::Cpu { plan: st, embeds, .. } => {
+                st.ids.clear();
+                st.ids.extend_from_slice(&p.prompt);
+                let pt = plan::run(&m.text, &m.plan, c, &p.ctx, st, &p.grids, embeds, Some(&mut rec))?;
                 if let (Some(am), Some(kv), Some(a), Some(mem)) = (&m.action, &m.plan.kv_proj, &c.ftact.action, slot.mem.as_mut()) {
-                    am.plan_memory(&p.ctx, kv, a, &c.text, c.ftact.plan.spatial_tokens, &p.plan.plan_kv, mem);
+                    am.plan_memory(&p.ctx, kv, a, &c.text, c.ftact.plan.spatial_tokens, &st.plan_kv, mem);
                 }
-                pt
+                (pt, &st.waypoints)
             }
-        };
-        let waypoints: &[f32] = match &p.gpu {
-            Some(g) => &g.waypoints,
-            None => &p.plan.waypoints,
         };
         if let Some(i) = waypoints.iter().position(|x| !x.is_finite()) {
             return Err(ModelError::Numeric { what: format!("waypoint value {i} is {}", waypoints[i]) });
@@ -487,7 +494,7 @@ impl Engine {
         let c = &self.md.config;
         let k = c.ftact.plan.spatial_tokens;
         let mut times = slot.times;
-        if let (Some(am), Some(cfg), Some(st), Some(mem)) = (&self.model.action, &c.ftact.action, a.state.as_mut(), slot.mem.as_ref()) {
+        if let (Some(am), Some(cfg), Some(run), Some(mem)) = (&self.model.action, &c.ftact.action, a.run.as_mut(), slot.mem.as_ref()) {
             let noise: &[f32] = match obs.noise {
                 Some(n) => n,
                 None => {
@@ -500,17 +507,17 @@ impl Engine {
                 Some(f) if f > 0.0 => f,
                 _ => cfg.ctrl_freq,
             };
-            let out: &[f32] = match a.gpu.as_mut() {
-                Some(g) => {
-                    if a.gpu_seq != slot.seq {
-                        a.gpu_seq = 0;
-                        g.load_memory(mem)?;
-                        a.gpu_seq = slot.seq;
+            let out: &[f32] = match run {
+                Actor::Wgpu { act, seq } => {
+                    if *seq != slot.seq {
+                        *seq = 0;
+                        act.load_memory(mem)?;
+                        *seq = slot.seq;
                     }
-                    g.act(obs.state, mask, noise, freq)?;
-                    &g.actions
+                    act.act(obs.state, mask, noise, freq)?;
+                    &act.actions
                 }
-                None => {
+                Actor::Cpu(st) => {
                     am.act(&a.ctx, cfg, k, st, mem, obs.state, mask, noise, freq);
                     &st.actions
                 }

@@ -195,7 +195,7 @@ impl Stage {
 fn text_forward(bld: &Builder, cfg: &Config, layers: &[GLayer], norm: usize, b: &TextBufs, cap: usize, st: &mut Stage, m: usize, pos: &GpuBuffer, start0: usize, rule: Option<(i64, i64)>) -> Result<()> {
     let c = &cfg.text;
     let (d, hd) = (c.hidden, c.head_dim);
-    let (nq, nkv) = (c.heads * hd, c.kv_heads * hd);
+    let nkv = c.kv_heads * hd;
     let ctx = bld.ctx;
     for (l, ly) in layers.iter().enumerate() {
         st.ops.push(ctx.rmsnorm_op(&b.x, &bld.weights[ly.ln1], c.rms_eps, &b.h, m).g()?);
@@ -213,7 +213,6 @@ fn text_forward(bld: &Builder, cfg: &Config, layers: &[GLayer], norm: usize, b: 
         if let Some((ra, rb)) = rule {
             st.rule(ra, rb);
         }
-        let _ = nq;
         bld.linear(&mut st.ops, ly.o, &b.att, &b.h, m)?;
         st.ops.push(ctx.add_op(&b.x, &b.h, m * d).g()?);
         st.ops.push(ctx.rmsnorm_op(&b.x, &bld.weights[ly.ln2], c.rms_eps, &b.h, m).g()?);
@@ -469,6 +468,7 @@ struct ActGpu {
 }
 
 /// Everything of the step on the GPU, built once by [`GpuStep::new`].
+/// Buffers that only planned ops use are not fields: an op's bind group keeps them alive.
 pub struct GpuStep {
     ctx: GpuContext,
     _weights: Vec<GpuWeight>,
@@ -486,14 +486,6 @@ pub struct GpuStep {
     pos_pre: GpuBuffer,      // i32 [3, rows]
     pos_lat: Vec<GpuBuffer>, // per latent step i32 [3]
     pos_tail: GpuBuffer,     // i32 [3, nb + K]
-    #[allow(dead_code)] // kept beside the ops that bind it
-    latents_buf: GpuBuffer,  // f32 [M, d]
-    #[allow(dead_code)] // kept beside the ops that bind it
-    spatial_buf: GpuBuffer,  // f32 [K, d]
-    #[allow(dead_code)] // kept beside the ops that bind it
-    wp_buf: GpuBuffer,       // f32 [K, 6]
-    #[allow(dead_code)] // kept beside the ops that bind it
-    flat: Vec<GpuBuffer>,    // per (layer b < N, k|v) f32 [K, kv_heads*hd]: the plan KV as cached
     prefill: Stage,
     /// image copies at the front of `prefill` (device vision tower), one per image
     n_img_copies: usize,
@@ -505,13 +497,10 @@ pub struct GpuStep {
     rb_wp: Readback,
     rb_flat: Vec<Readback>,
     act: Option<ActGpu>,
-    /// the plan memory (with an action model) and its readbacks (K rows of keys, of values)
-    #[allow(dead_code)] // kept beside the ops that bind it
-    mem: Option<MemBufs>,
+    /// readbacks of the plan memory (with an action model): K rows of keys, of values per block
     rb_mem: Vec<[Readback; 2]>,
     // host inputs / results
     x_host: Vec<f32>,        // f32 [rows, d]
-    pos_host: Vec<i64>,      // i64 [3, rows] (i64: prompt::rope_index's type)
     pos_i32: Vec<i32>,       // i32 [3, rows]
     tail_pos_host: Vec<i32>, // i32 [3, nb + K]
     /// f32 [L, d] post-norm prefill hidden states (read back only when recording)
@@ -720,19 +709,13 @@ impl GpuStep {
             pos_pre,
             pos_lat,
             pos_tail,
-            latents_buf,
-            spatial_buf,
-            wp_buf,
-            flat,
             prefill,
             n_img_copies,
             latents,
             spatial,
             act,
-            mem,
             rb_mem,
             x_host: vec![0.0; rows * d],
-            pos_host: vec![0; 3 * rows],
             pos_i32: vec![0; 3 * rows],
             tail_pos_host: vec![0; 3 * tail],
             prefill_hidden: Vec::with_capacity(rows * d),
@@ -837,7 +820,6 @@ impl GpuStep {
                 self.pos_i32[a * self.rows + i] = self.pos[a * l + i] as i32;
             }
         }
-        let _ = &self.pos_host;
         self.ctx.write(&self.text.x, &self.x_host).g()?;
         self.ctx.write_i32(&self.pos_pre, &self.pos_i32).g()?;
         for (m, b) in self.pos_lat.iter().enumerate() {
