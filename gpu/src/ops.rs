@@ -1016,12 +1016,12 @@ impl GpuContext {
         self.plan(key, &p, &[&x.buf, &out.buf, &hist.buf], groups, None)
     }
 
-    /// dst[r, :] = cat(x[r, :], mask) for r < rows: x f32 [rows, a], mask f32 [a], dst f32
-    /// [rows, 2a] (the action adaptor's input).
-    pub fn adaptor_in_op(&self, x: &GpuBuffer, mask: &GpuBuffer, dst: &GpuBuffer, rows: usize, a: usize) -> Result<Op, GpuError> {
+    /// dst[r, :] = cat(x[r, :], mask) for r < rows: x f32 [rows, a], the mask f32 [a] at
+    /// `mask[mask_off..]`, dst f32 [rows, 2a] (the action adaptor's input).
+    pub fn adaptor_in_op(&self, x: &GpuBuffer, mask: &GpuBuffer, mask_off: usize, dst: &GpuBuffer, rows: usize, a: usize) -> Result<Op, GpuError> {
         const OP: &str = "adaptor_in";
         need(OP, "x [rows, a]", x.len, rows * a)?;
-        need(OP, "mask [a]", mask.len, a)?;
+        need(OP, "mask [a]", mask.len, mask_off + a)?;
         need(OP, "dst [rows, 2a]", dst.len, rows * 2 * a)?;
         distinct(OP, x, dst, "x and dst")?;
         distinct(OP, mask, dst, "mask and dst")?;
@@ -1030,6 +1030,7 @@ impl GpuContext {
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
         let mut p = [0u32; 12];
         p[0] = fits_u32(OP, "len", len)?;
+        p[1] = fits_u32(OP, "mask_off", mask_off)?;
         p[3] = fits_u32(OP, "a", a)?;
         let key = PipelineKey { kernel: Kernel::AdaptorIn, format: None, aligned: false };
         self.plan(key, &p, &[&dst.buf, &x.buf, &mask.buf], groups, None)

@@ -13,11 +13,13 @@ fn adaptor_input_is_cat_of_sample_and_mask() {
     let Some(ctx) = ctx() else { return };
     for &(rows, a) in &[(1usize, 1usize), (3, 7), (64, 14), (65, 3), (300, 1)] {
         let x = rand_vec((rows * a) as u64, rows * a);
-        let mask = rand_vec(a as u64 + 99, a);
+        let off = rows % 3; // the mask inside a longer buffer, as in the act's cat(state, mask)
+        let mut mask = rand_vec(a as u64 + 99, off + a);
         let (xb, mb) = (ctx.tensor_from("x", &x).unwrap(), ctx.tensor_from("mask", &mask).unwrap());
         let db = ctx.tensor("dst", rows * 2 * a + 3).unwrap();
         ctx.write(&db, &vec![f32::NAN; rows * 2 * a + 3]).unwrap();
-        let op = ctx.adaptor_in_op(&xb, &mb, &db, rows, a).unwrap();
+        let op = ctx.adaptor_in_op(&xb, &mb, off, &db, rows, a).unwrap();
+        mask.drain(..off);
         ctx.run(&[&op]).unwrap();
         let got = ctx.read(&db).unwrap();
         for r in 0..rows {
@@ -44,6 +46,8 @@ fn bad_sampler_steps_are_refused() {
     assert!(e.contains("x"), "{e}");
     let e = ctx.sampler_step_op(&x, &x, &hist, 8, ok).unwrap_err().to_string();
     assert!(e.contains("x and out"), "{e}");
-    let e = ctx.adaptor_in_op(&x, &out, &hist, 2, 4).unwrap_err().to_string();
-    assert!(e.contains("mask") || e.contains("dst"), "{e}");
+    let e = ctx.adaptor_in_op(&x, &out, 0, &hist, 2, 4).unwrap_err().to_string();
+    assert!(e.contains("dst"), "{e}");
+    let e = ctx.adaptor_in_op(&x, &out, 5, &hist, 1, 4).unwrap_err().to_string();
+    assert!(e.contains("mask"), "{e}");
 }

@@ -416,7 +416,6 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
     let sin_all = ctx.tensor_from("sin t (all steps)", &sin_host).g()?; // f32 [S, 256]
     let xs = t("sample", chunk)?; // f32 [H, A]
     let hist = t("x0 history", chunk)?; // f32 [H, A]
-    let mask_buf = t("mask", ad)?; // f32 [A]
     let traj = t("sampler_x", (steps + 1) * chunk)?; // f32 [S+1, H, A]
     let mut pre = Vec::with_capacity(steps);
     let mut post = Vec::with_capacity(steps);
@@ -424,7 +423,7 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
         pre.push(vec![
             ctx.copy_op(&sin_all, i * 256, &sin_t, 0, 256).g()?,
             ctx.copy_op(&xs, 0, &traj, i * chunk, chunk).g()?,
-            ctx.adaptor_in_op(&xs, &mask_buf, &ad_in, h, ad).g()?,
+            ctx.adaptor_in_op(&xs, &s_in, ad, &ad_in, h, ad).g()?,
         ]);
         let (kind, eps, clip, c) = sampler.device_step(i);
         post.push(ctx.sampler_step_op(&xs, &outb, &hist, chunk, SamplerStep { kind, eps, clip, c }).g()?);
@@ -436,7 +435,6 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
         sin_f,
         s_in,
         xs,
-        mask: mask_buf,
         prelude,
         pre,
         step,
@@ -454,7 +452,6 @@ struct ActGpu {
     sin_f: GpuBuffer,       // f32 [256]  sinusoid(ctrl_freq)
     s_in: GpuBuffer,        // f32 [2A]   cat(state, mask)
     xs: GpuBuffer,          // f32 [H, A] the sample: the noise in, the actions (unmasked) out
-    mask: GpuBuffer,        // f32 [A]
     prelude: Vec<Op>,       // state token, its per-block key/value, freq token
     pre: Vec<Vec<Op>>,      // per step: sin_t ← its row, sampler_x[i] ← x, adaptor input
     step: Vec<Op>,          // one model evaluation: [H+3] tokens → out [H, A]
@@ -994,7 +991,6 @@ fn run_act(ctx: &GpuContext, a: &mut ActGpu, state: &[f32], mask: &[f32], noise:
     a.s_in_host[..ad].copy_from_slice(state);
     a.s_in_host[ad..].copy_from_slice(mask);
     ctx.write(&a.s_in, &a.s_in_host).g()?;
-    ctx.write(&a.mask, mask).g()?;
     ctx.write(&a.xs, noise).g()?;
     sinusoid(ctrl_freq as f64, &mut a.sin_host);
     ctx.write(&a.sin_f, &a.sin_host).g()?;

@@ -17,7 +17,8 @@
 // x − σ·m cancels catastrophically in f32 (2.6e-4 off the float64 reference in the near-noise
 // cases of tests/sampler.rs), while x − m is then exact (Sterbenz) and (1 − σ)·m is small.
 //
-// adaptor_in: dst[r, :] = cat(x[r, :], mask) for r < rows (dst [rows, 2a]).
+// adaptor_in: dst[r, :] = cat(x[r, :], mask) for r < rows (dst [rows, 2a]); the mask is read at
+// an offset (the act's cat(state, mask) input holds it).
 struct Params { len: u32, kind: u32, flags: u32, a: u32, c: array<vec4<u32>, 2> }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read_write> x: array<f32>;
@@ -56,7 +57,7 @@ fn sampler_step(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
 }
 
 // adaptor_in reuses the bindings: x (2) is dst [rows, 2a] here, m (3) the sample [rows, a] and
-// h (4) the mask [a]; len = rows · 2a.
+// h (4) holds the mask [a] at offset `kind`; len = rows · 2a.
 @compute @workgroup_size(256)
 fn adaptor_in(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = idx(wid, nwg, l);
@@ -64,5 +65,5 @@ fn adaptor_in(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wi
     let w = 2u * p.a;
     let r = i / w;
     let c = i % w;
-    if (c < p.a) { x[i] = m[r * p.a + c]; } else { x[i] = h[c - p.a]; }
+    if (c < p.a) { x[i] = m[r * p.a + c]; } else { x[i] = h[p.kind + c - p.a]; }
 }
