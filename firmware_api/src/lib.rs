@@ -329,6 +329,23 @@ struct ActIn<'a> {
     ctrl_freq: Option<f32>,
 }
 
+impl<'a> ActIn<'a> {
+    /// The engine's observation of these act inputs and `images` (empty for an act).
+    fn observation<'f>(&self, images: &'f [Frame<'f>]) -> Observation<'f>
+    where
+        'a: 'f,
+    {
+        Observation {
+            images,
+            state: self.state,
+            action_mask: self.mask,
+            noise: self.noise,
+            seed: self.seed,
+            ctrl_freq: self.ctrl_freq,
+        }
+    }
+}
+
 unsafe fn obs_ref<'a>(o: *const ftact_observation) -> R<&'a ftact_observation> {
     if o.is_null() {
         return Err(invalid("obs is NULL"));
@@ -736,15 +753,7 @@ pub unsafe extern "C" fn ftact_act(
         let out = unsafe { out_ref(out)? };
         let a = unsafe { act_in(o)? };
         let (wp, ac) = unsafe { outputs(e, out, &input_spans(&a))? };
-        let obs = Observation {
-            images: &[],
-            state: a.state,
-            action_mask: a.mask,
-            noise: a.noise,
-            seed: a.seed,
-            ctrl_freq: a.ctrl_freq,
-        };
-        let info = e.eng.act(&obs, wp, ac)?;
+        let info = e.eng.act(&a.observation(&[]), wp, ac)?;
         write_info(out, &info);
         Ok(())
     })
@@ -765,15 +774,7 @@ pub unsafe extern "C" fn ftact_step(
         let a = unsafe { act_in(o)? };
         let (wp, ac) = unsafe { outputs(e, out, &input_spans(&a))? };
         let f = unsafe { e.frames(o)? };
-        let obs = Observation {
-            images: &f.0,
-            state: a.state,
-            action_mask: a.mask,
-            noise: a.noise,
-            seed: a.seed,
-            ctrl_freq: a.ctrl_freq,
-        };
-        let info = e.eng.step(&obs, wp, ac)?;
+        let info = e.eng.step(&a.observation(&f.0), wp, ac)?;
         drop(f);
         write_info(out, &info);
         Ok(())
