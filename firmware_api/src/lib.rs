@@ -617,6 +617,7 @@ pub unsafe extern "C" fn ftact_open(
             },
             mlock: opt.flags & FTACT_FLAG_MLOCK != 0,
             backend,
+            max_memory_bytes: 0,
         };
         #[allow(unused_mut)]
         let mut eng = Engine::open(Path::new(dir), &o)?;

@@ -51,11 +51,60 @@ pub struct Options {
     /// lock the mapped weights in RAM; open fails if it cannot
     pub mlock: bool,
     pub backend: Backend,
+    /// the most bytes of scratch (activations, KV cache, frame and sampler buffers) the engine
+    /// may allocate at open; 0: [`default_memory_limit`] (half of physical memory). Checked
+    /// against an upper bound computed from the configuration before anything is allocated.
+    pub max_memory_bytes: u64,
 }
+
+/// Largest thread count of either pool (`plan_threads`, `act_threads`).
+pub const MAX_THREADS: usize = 256;
+/// Largest `max_frame_width` / `max_frame_height` (a 16K frame).
+pub const MAX_FRAME_SIDE: usize = 16384;
 
 impl Default for Options {
     fn default() -> Options {
-        Options { plan_threads: 0, act_threads: 0, max_frame_width: 1920, max_frame_height: 1080, mlock: false, backend: Backend::Cpu }
+        Options { plan_threads: 0, act_threads: 0, max_frame_width: 1920, max_frame_height: 1080, mlock: false, backend: Backend::Cpu, max_memory_bytes: 0 }
+    }
+}
+
+/// Half of physical memory (sysconf), or 4 GiB where the OS does not say.
+pub fn default_memory_limit() -> u64 {
+    // SAFETY: sysconf has no preconditions
+    let (pages, page) = unsafe { (libc::sysconf(libc::_SC_PHYS_PAGES), libc::sysconf(libc::_SC_PAGESIZE)) };
+    match (u64::try_from(pages), u64::try_from(page)) {
+        (Ok(n), Ok(p)) if n > 0 && p > 0 => n.saturating_mul(p) / 2,
+        _ => 4 << 30,
+    }
+}
+
+impl Options {
+    /// Every bound on a caller's options, before anything is allocated.
+    pub fn check(&self) -> Result<()> {
+        for (name, v, max) in [
+            ("plan_threads", self.plan_threads, MAX_THREADS),
+            ("act_threads", self.act_threads, MAX_THREADS),
+            ("max_frame_width", self.max_frame_width, MAX_FRAME_SIDE),
+            ("max_frame_height", self.max_frame_height, MAX_FRAME_SIDE),
+        ] {
+            if v > max {
+                return Err(ModelError::Input { what: format!("options.{name} = {v} is more than the bound {max}") });
+            }
+        }
+        for (name, v) in [("max_frame_width", self.max_frame_width), ("max_frame_height", self.max_frame_height)] {
+            if v == 0 {
+                return Err(ModelError::Input { what: format!("options.{name} = 0; the largest input frame must be at least 1 pixel") });
+            }
+        }
+        Ok(())
+    }
+    /// The memory limit in force (`max_memory_bytes`, or the default).
+    pub fn memory_limit(&self) -> u64 {
+        if self.max_memory_bytes == 0 {
+            default_memory_limit()
+        } else {
+            self.max_memory_bytes
+        }
     }
 }
 
@@ -207,6 +256,7 @@ impl Recorder for HookRec<'_> {
 
 impl Engine {
     pub fn open(dir: &Path, opts: &Options) -> Result<Engine> {
+        opts.check()?;
         let md = Box::new(ModelDir::open(dir)?);
         if opts.mlock {
             md.store.mlock()?;
