@@ -201,7 +201,7 @@ fn ftact_json_fields_are_checked() {
         (Box::new(|v| v["image"]["height"] = json!(50)), vec!["`image.height`", "multiple of 28"]),
         (Box::new(|v| v["image"]["width"] = json!("56")), vec!["`image.width`", "expected an integer"]),
         (Box::new(|v| { v["plan"].as_object_mut().unwrap().remove("latent_steps"); }), vec!["`plan.latent_steps`", "missing"]),
-        (Box::new(|v| v["plan"]["spatial_tokens"] = json!(0)), vec!["`plan.spatial_tokens`", ">= 1"]),
+        (Box::new(|v| v["plan"]["spatial_tokens"] = json!(0)), vec!["`plan.spatial_tokens`", "0 is out of range: expected an integer in [1, 256]"]),
         (Box::new(|v| v["plan"]["waypoint_head"]["activation"] = json!("tanh")), vec!["`plan.waypoint_head.activation`", "tanh"]),
         (Box::new(|v| v["plan"]["waypoint_head"]["output"] = json!("softmax")), vec!["`plan.waypoint_head.output`"]),
         (Box::new(|v| v["plan"]["bridge_token_ids"] = json!([1, 9999])), vec!["`plan.bridge_token_ids[1]`", "9999"]),

@@ -6,6 +6,15 @@
 //! only would otherwise run with the other). Rope settings come from `rope_parameters` (5.x),
 //! else from `rope_scaling` + `rope_theta` (4.x). ftact.json is strict: every field of the
 //! DESIGN §2 table is read and anything else is refused.
+//!
+//! Hostile files: both are parsed with [`crate::json`] (a key repeated inside one object is
+//! refused), every size and count is bounded by [`bounds`] (generous for real checkpoints: the
+//! 3B's sizes ×16 or more) before anything derived from it is computed or allocated, sums and
+//! products of file values use checked arithmetic, and numbers narrowed to f32 must stay
+//! finite and, for epsilons, normal. After [`Config::parse`] succeeds, every product of two or
+//! three configured sizes fits in a u64 many times over, which is what lets the accessors below
+//! use plain arithmetic; the engine's memory budget ([`crate::budget`]) then decides whether
+//! the model fits the machine.
 
 use serde_json::{Map, Value};
 
@@ -13,6 +22,63 @@ use crate::error::{ModelError, Result};
 
 const CFG: &str = "config.json";
 const FT: &str = "ftact.json";
+
+/// Upper bounds of every size and count a model directory may configure (README, "Bounds").
+/// The Qwen2.5-VL-3B / RDT-1B values are in the comments; each bound is at least 16× them.
+pub mod bounds {
+    /// text `hidden_size` (3B: 2048); also vision `hidden_size` and `action.hidden_size`
+    pub const HIDDEN: usize = 32768;
+    /// `num_hidden_layers` (36), vision `depth` (32)
+    pub const LAYERS: usize = 1024;
+    /// attention heads of any tower (16; RDT 32)
+    pub const HEADS: usize = 256;
+    /// hidden_size / num_attention_heads (128)
+    pub const HEAD_DIM: usize = 2048;
+    /// `intermediate_size` of the decoder (11008) and the ViT (3420)
+    pub const FFN: usize = 262144;
+    /// `vocab_size` (151936)
+    pub const VOCAB: usize = 1 << 22;
+    /// vision `patch_size` (14)
+    pub const PATCH: usize = 256;
+    /// vision `spatial_merge_size` (2)
+    pub const MERGE: usize = 16;
+    /// vision `temporal_patch_size` (2)
+    pub const TEMPORAL_PATCH: usize = 16;
+    /// vision `window_size` (112)
+    pub const WINDOW: usize = 8192;
+    /// `image.height`, `image.width` (224 in the presets)
+    pub const IMAGE_SIDE: usize = 8192;
+    /// entries of `prompt.template` (21)
+    pub const TEMPLATE: usize = 8192;
+    /// image blocks (-1) in the template (1)
+    pub const IMAGES: usize = 16;
+    /// `prompt.max_instruction_tokens` (64)
+    pub const INSTRUCTION_TOKENS: usize = 8192;
+    /// the longest prompt: template text + max instruction + every image block (~340)
+    pub const PROMPT_TOKENS: usize = 65536;
+    /// `plan.latent_steps` (6)
+    pub const LATENT_STEPS: usize = 256;
+    /// `plan.spatial_tokens` (5)
+    pub const SPATIAL_TOKENS: usize = 256;
+    /// `plan.bridge_token_ids` (0)
+    pub const BRIDGE_TOKENS: usize = 1024;
+    /// `plan.waypoint_head.hidden` (1024)
+    pub const WAYPOINT_HIDDEN: usize = 65536;
+    /// `action.horizon` (64)
+    pub const HORIZON: usize = 4096;
+    /// `action.action_dim` (128)
+    pub const ACTION_DIM: usize = 4096;
+    /// `action.sampler.steps` (5)
+    pub const SAMPLER_STEPS: usize = 1024;
+    /// `action.sampler.train_timesteps` (1000)
+    pub const TRAIN_TIMESTEPS: usize = 100_000;
+    /// `action.ctrl_freq`, Hz (25); also `vision_config.tokens_per_second` (2)
+    pub const CTRL_FREQ: f64 = 1e6;
+    /// `rope_theta` of either tower (1e6 / 1e4); at least 1
+    pub const ROPE_THETA: f64 = 1e12;
+    /// `rms_norm_eps`, `action.norm_eps` (1e-6): at most this, and a normal f32 above zero
+    pub const EPS: f64 = 1.0;
+}
 
 /// The Qwen2.5 text decoder's shape.
 #[derive(Clone, Debug, PartialEq)]
@@ -167,11 +233,11 @@ pub struct Config {
 
 impl Config {
     pub fn parse(config_json: &str, ftact_json: &str) -> Result<Config> {
-        let cfg: Value = serde_json::from_str(config_json).map_err(|e| ModelError::config(CFG, "(file)", format!("not valid JSON: {e}")))?;
+        let cfg: Value = crate::json::parse_str(config_json).map_err(|e| ModelError::config(CFG, "(file)", format!("not valid JSON: {e}")))?;
         let cfg = cfg.as_object().ok_or_else(|| ModelError::config(CFG, "(file)", "not a JSON object"))?;
         let (text, tokens) = parse_text(cfg)?;
         let vision = parse_vision(cfg)?;
-        let ft: Value = serde_json::from_str(ftact_json).map_err(|e| ModelError::config(FT, "(file)", format!("not valid JSON: {e}")))?;
+        let ft: Value = crate::json::parse_str(ftact_json).map_err(|e| ModelError::config(FT, "(file)", format!("not valid JSON: {e}")))?;
         let ftact = parse_ftact(&ft)?;
         let c = Config { text, vision, tokens, ftact };
         c.check()?;
@@ -182,7 +248,8 @@ impl Config {
     fn check(&self) -> Result<()> {
         let t = &self.text;
         let f = &self.ftact;
-        let vocab = t.vocab as i64;
+        // vocab <= bounds::VOCAB, so it fits an i64
+        let vocab = i64::try_from(t.vocab).unwrap_or(i64::MAX);
         let special = [self.tokens.image, self.tokens.video, self.tokens.vision_start, self.tokens.vision_end];
         for (i, &id) in f.template.iter().enumerate() {
             if id >= 0 && (id >= vocab || special.contains(&id)) {
@@ -218,13 +285,36 @@ impl Config {
                 format!("expected the text hidden_size {}, found {}", t.hidden, self.vision.out_hidden),
             ));
         }
+        // both bounded (PATCH, MERGE), so the product cannot wrap
         let unit = self.vision.patch * self.vision.merge;
         for (name, v) in [("image.height", f.image_height), ("image.width", f.image_width)] {
             if v % unit != 0 {
                 return Err(ModelError::config(FT, name, format!("{v} is not a multiple of patch_size x spatial_merge_size = {unit}")));
             }
         }
-        Ok(())
+        let n_img = self.n_images();
+        if n_img > bounds::IMAGES {
+            return Err(ModelError::config(FT, "prompt.template", format!("{n_img} image blocks (-1), more than the bound {}", bounds::IMAGES)));
+        }
+        let per_image = self.tokens_per_image();
+        let prompt = (f.template.len() - n_img - 1)
+            .checked_add(f.max_instruction_tokens)
+            .and_then(|x| per_image.checked_add(2).and_then(|b| b.checked_mul(n_img)).and_then(|b| x.checked_add(b)));
+        match prompt {
+            Some(p) if p <= bounds::PROMPT_TOKENS => Ok(()),
+            _ => Err(ModelError::config(
+                FT,
+                "prompt",
+                format!(
+                    "the longest prompt (template text + max_instruction_tokens {} + {n_img} image block(s) of {per_image} tokens at image {}x{}) is {}, more than the bound {} tokens",
+                    f.max_instruction_tokens,
+                    f.image_height,
+                    f.image_width,
+                    prompt.map_or("beyond usize".to_string(), |p| p.to_string()),
+                    bounds::PROMPT_TOKENS
+                ),
+            )),
+        }
     }
 
     /// Image tokens one frame produces: (H/patch/merge) * (W/patch/merge).
@@ -282,19 +372,31 @@ fn json_eq(a: &Value, b: &Value) -> bool {
     }
 }
 
-fn want_usize(file: &'static str, field: &str, v: Option<&Value>) -> Result<usize> {
+/// An integer in `min..=max`; the message names the field, the value and the range.
+fn want_int(file: &'static str, field: &str, v: Option<&Value>, min: usize, max: usize) -> Result<usize> {
     let v = v.ok_or_else(|| ModelError::config(file, field, "missing"))?;
-    v.as_u64()
-        .and_then(|x| usize::try_from(x).ok())
-        .ok_or_else(|| ModelError::config(file, field, format!("expected a non-negative integer, found {v}")))
+    let n = v.as_u64().ok_or_else(|| ModelError::config(file, field, format!("expected an integer in [{min}, {max}], found {v}")))?;
+    match usize::try_from(n) {
+        Ok(n) if (min..=max).contains(&n) => Ok(n),
+        _ => Err(ModelError::config(file, field, format!("{n} is out of range: expected an integer in [{min}, {max}]"))),
+    }
 }
 
-fn want_pos(file: &'static str, field: &str, v: Option<&Value>) -> Result<usize> {
-    let n = want_usize(file, field, v)?;
-    if n == 0 {
-        return Err(ModelError::config(file, field, "expected an integer >= 1, found 0"));
+fn want_pos(file: &'static str, field: &str, v: Option<&Value>, max: usize) -> Result<usize> {
+    want_int(file, field, v, 1, max)
+}
+
+/// A positive float in `(0, max]` that stays a normal, finite number when narrowed to f32
+/// (1e300 would become Inf, 1e-300 zero, both passing an f64 "> 0" check).
+fn narrow_f32(file: &'static str, field: &str, x: f64, max: f64) -> Result<f32> {
+    if !(x > 0.0 && x <= max) {
+        return Err(ModelError::config(file, field, format!("{x:?} is out of range: expected a number in (0, {max:?}]")));
     }
-    Ok(n)
+    let y = x as f32;
+    if !y.is_normal() {
+        return Err(ModelError::config(file, field, format!("{x:?} is not representable as a normal f32 (it becomes {y:?}); the smallest accepted is {:e}", f32::MIN_POSITIVE)));
+    }
+    Ok(y)
 }
 
 fn want_f64(file: &'static str, field: &str, v: Option<&Value>) -> Result<f64> {
@@ -313,14 +415,14 @@ fn want_str<'a>(file: &'static str, field: &str, v: Option<&'a Value>) -> Result
 }
 
 fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
-    let u = |k: &str| -> Result<usize> { want_pos(CFG, k, text_key(cfg, k)?) };
-    let hidden = u("hidden_size")?;
-    let layers = u("num_hidden_layers")?;
-    let heads = u("num_attention_heads")?;
-    let kv_heads = u("num_key_value_heads")?;
-    let ffn = u("intermediate_size")?;
-    let vocab = u("vocab_size")?;
-    let rms_eps = want_f64(CFG, "rms_norm_eps", text_key(cfg, "rms_norm_eps")?)?;
+    let u = |k: &str, max: usize| -> Result<usize> { want_pos(CFG, k, text_key(cfg, k)?, max) };
+    let hidden = u("hidden_size", bounds::HIDDEN)?;
+    let layers = u("num_hidden_layers", bounds::LAYERS)?;
+    let heads = u("num_attention_heads", bounds::HEADS)?;
+    let kv_heads = u("num_key_value_heads", bounds::HEADS)?;
+    let ffn = u("intermediate_size", bounds::FFN)?;
+    let vocab = u("vocab_size", bounds::VOCAB)?;
+    let rms_eps = narrow_f32(CFG, "rms_norm_eps", want_f64(CFG, "rms_norm_eps", text_key(cfg, "rms_norm_eps")?)?, bounds::EPS)?;
     if let Some(act) = text_key(cfg, "hidden_act")? {
         if act.as_str() != Some("silu") {
             return Err(ModelError::config(CFG, "hidden_act", format!("only `silu` (Qwen2.5) is supported, found {act}")));
@@ -330,6 +432,9 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
         return Err(ModelError::config(CFG, "num_attention_heads", format!("{heads} does not divide hidden_size {hidden}")));
     }
     let head_dim = hidden / heads;
+    if head_dim > bounds::HEAD_DIM {
+        return Err(ModelError::config(CFG, "num_attention_heads", format!("head_dim = hidden_size / num_attention_heads = {head_dim}, more than the bound {}", bounds::HEAD_DIM)));
+    }
     if let Some(hd) = text_key(cfg, "head_dim")? {
         if !hd.is_null() && hd.as_u64() != Some(head_dim as u64) {
             return Err(ModelError::config(CFG, "head_dim", format!("expected hidden_size / num_attention_heads = {head_dim}, found {hd}")));
@@ -366,18 +471,25 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
         (Some(a), _) => want_f64(CFG, &theta_field, Some(a))?,
         (None, b) => want_f64(CFG, "rope_theta", b)?,
     };
-    if rope_theta <= 0.0 {
-        return Err(ModelError::config(CFG, "rope_theta", format!("expected > 0, found {rope_theta}")));
+    if !(1.0..=bounds::ROPE_THETA).contains(&rope_theta) {
+        return Err(ModelError::config(CFG, "rope_theta", format!("{rope_theta:?} is out of range: expected a number in [1, {:e}]", bounds::ROPE_THETA)));
     }
     let sec_field = format!("{rope_field}.mrope_section");
     let sec = rope
         .get("mrope_section")
         .and_then(Value::as_array)
         .ok_or_else(|| ModelError::config(CFG, sec_field.clone(), "missing or not a list"))?;
-    let sec: Vec<usize> = sec.iter().map(|v| v.as_u64().map(|x| x as usize)).collect::<Option<_>>().unwrap_or_default();
-    if sec.len() != 3 || sec.iter().sum::<usize>() != head_dim / 2 {
-        return Err(ModelError::config(CFG, sec_field, format!("expected 3 integers summing to head_dim/2 = {}, found {sec:?}", head_dim / 2)));
-    }
+    // each entry at most head_dim/2 (so the sum cannot wrap), summing to exactly head_dim/2
+    let half = head_dim / 2;
+    let parsed: Option<Vec<usize>> = sec.iter().map(|v| v.as_u64().and_then(|x| usize::try_from(x).ok()).filter(|&x| x <= half)).collect();
+    let sum = parsed.as_ref().and_then(|p| p.iter().try_fold(0usize, |a, &b| a.checked_add(b)));
+    let sec = match parsed {
+        Some(p) if p.len() == 3 && sum == Some(half) => p,
+        _ => {
+            let found: Vec<String> = sec.iter().map(|v| v.to_string()).collect();
+            return Err(ModelError::config(CFG, sec_field, format!("expected 3 integers in [0, {half}] summing to head_dim/2 = {half}, found [{}]", found.join(", "))));
+        }
+    };
     let tok = |k: &str| -> Result<i64> {
         let v = text_key(cfg, k)?.ok_or_else(|| ModelError::config(CFG, k, "missing"))?;
         want_i64(CFG, k, v)
@@ -388,8 +500,13 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
         vision_start: tok("vision_start_token_id")?,
         vision_end: tok("vision_end_token_id")?,
     };
-    for (k, id) in [("image_token_id", tokens.image), ("vision_start_token_id", tokens.vision_start), ("vision_end_token_id", tokens.vision_end)] {
-        if id < 0 || id >= vocab as i64 {
+    for (k, id) in [
+        ("image_token_id", tokens.image),
+        ("video_token_id", tokens.video),
+        ("vision_start_token_id", tokens.vision_start),
+        ("vision_end_token_id", tokens.vision_end),
+    ] {
+        if id < 0 || usize::try_from(id).map_or(true, |i| i >= vocab) {
             return Err(ModelError::config(CFG, k, format!("token id {id} is not in [0, vocab_size {vocab})")));
         }
     }
@@ -402,7 +519,7 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
             head_dim,
             ffn,
             vocab,
-            rms_eps: rms_eps as f32,
+            rms_eps,
             rope_theta,
             mrope_section: [sec[0], sec[1], sec[2]],
         },
@@ -416,10 +533,10 @@ fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
         .and_then(Value::as_object)
         .ok_or_else(|| ModelError::config(CFG, "vision_config", "missing or not an object"))?;
     let f = |k: &str| format!("vision_config.{k}");
-    let u = |k: &str| -> Result<usize> { want_pos(CFG, &f(k), v.get(k)) };
+    let u = |k: &str, max: usize| -> Result<usize> { want_pos(CFG, &f(k), v.get(k), max) };
     let in_chans = match (v.get("in_chans"), v.get("in_channels")) {
-        (Some(a), _) => want_pos(CFG, &f("in_chans"), Some(a))?,
-        (None, Some(b)) => want_pos(CFG, &f("in_channels"), Some(b))?,
+        (Some(a), _) => want_pos(CFG, &f("in_chans"), Some(a), 3)?,
+        (None, Some(b)) => want_pos(CFG, &f("in_channels"), Some(b), 3)?,
         (None, None) => 3,
     };
     if in_chans != 3 {
@@ -430,31 +547,31 @@ fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
             return Err(ModelError::config(CFG, f("hidden_act"), format!("only `silu` is supported, found {act}")));
         }
     }
-    let depth = u("depth")?;
+    let depth = u("depth", bounds::LAYERS)?;
     let full = v
         .get("fullatt_block_indexes")
         .and_then(Value::as_array)
         .ok_or_else(|| ModelError::config(CFG, f("fullatt_block_indexes"), "missing or not a list"))?;
     let mut fullatt_blocks = Vec::with_capacity(full.len());
     for (i, b) in full.iter().enumerate() {
-        let b = b.as_u64().map(|x| x as usize).filter(|&x| x < depth).ok_or_else(|| {
+        let b = b.as_u64().and_then(|x| usize::try_from(x).ok()).filter(|&x| x < depth).ok_or_else(|| {
             ModelError::config(CFG, format!("vision_config.fullatt_block_indexes[{i}]"), format!("expected a block index < depth {depth}, found {b}"))
         })?;
         fullatt_blocks.push(b);
     }
-    let hidden = u("hidden_size")?;
-    let heads = u("num_heads")?;
+    let hidden = u("hidden_size", bounds::HIDDEN)?;
+    let heads = u("num_heads", bounds::HEADS)?;
     if hidden % heads != 0 || (hidden / heads) % 4 != 0 {
         return Err(ModelError::config(CFG, f("num_heads"), format!("hidden_size {hidden} / num_heads {heads} must be a multiple of 4 (2-D rotary)")));
     }
-    let patch = u("patch_size")?;
+    let patch = u("patch_size", bounds::PATCH)?;
     if let Some(sp) = v.get("spatial_patch_size") {
         if sp.as_u64() != Some(patch as u64) {
             return Err(ModelError::config(CFG, f("spatial_patch_size"), format!("expected patch_size {patch}, found {sp}")));
         }
     }
-    let merge = u("spatial_merge_size")?;
-    let window = u("window_size")?;
+    let merge = u("spatial_merge_size", bounds::MERGE)?;
+    let window = u("window_size", bounds::WINDOW)?;
     if window % (patch * merge) != 0 {
         return Err(ModelError::config(CFG, f("window_size"), format!("{window} is not a multiple of patch_size x spatial_merge_size = {}", patch * merge)));
     }
@@ -462,21 +579,34 @@ fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
         depth,
         hidden,
         heads,
-        ffn: u("intermediate_size")?,
+        ffn: u("intermediate_size", bounds::FFN)?,
         in_chans,
-        out_hidden: u("out_hidden_size")?,
+        out_hidden: u("out_hidden_size", bounds::HIDDEN)?,
         patch,
         merge,
-        temporal_patch: u("temporal_patch_size")?,
+        temporal_patch: u("temporal_patch_size", bounds::TEMPORAL_PATCH)?,
         window,
         fullatt_blocks,
-        tokens_per_second: v.get("tokens_per_second").and_then(Value::as_f64).unwrap_or(2.0),
+        tokens_per_second: match v.get("tokens_per_second") {
+            None => 2.0,
+            Some(t) => {
+                let t = want_f64(CFG, "vision_config.tokens_per_second", Some(t))?;
+                if !(0.0..=bounds::CTRL_FREQ).contains(&t) {
+                    return Err(ModelError::config(CFG, "vision_config.tokens_per_second", format!("{t:?} is out of range: expected a number in [0, {:e}]", bounds::CTRL_FREQ)));
+                }
+                t
+            }
+        },
         rope_theta: match v.get("rope_parameters").and_then(|r| r.get("rope_theta")) {
             None => 10000.0,
             Some(t) => {
                 let t = want_f64(CFG, "vision_config.rope_parameters.rope_theta", Some(t))?;
-                if t <= 0.0 {
-                    return Err(ModelError::config(CFG, "vision_config.rope_parameters.rope_theta", format!("expected > 0, found {t}")));
+                if !(1.0..=bounds::ROPE_THETA).contains(&t) {
+                    return Err(ModelError::config(
+                        CFG,
+                        "vision_config.rope_parameters.rope_theta",
+                        format!("{t:?} is out of range: expected a number in [1, {:e}]", bounds::ROPE_THETA),
+                    ));
                 }
                 t
             }
@@ -513,14 +643,10 @@ impl<'a> Obj<'a> {
         let f = self.field(k);
         self.opt(k).ok_or_else(|| ModelError::config(FT, f, "missing (required)"))
     }
-    fn int(&mut self, k: &'static str, min: usize) -> Result<usize> {
+    fn int(&mut self, k: &'static str, min: usize, max: usize) -> Result<usize> {
         let f = self.field(k);
         let v = self.req(k)?;
-        let n = v.as_u64().map(|x| x as usize).ok_or_else(|| ModelError::config(FT, f.clone(), format!("expected an integer, found {v}")))?;
-        if n < min {
-            return Err(ModelError::config(FT, f, format!("expected an integer >= {min}, found {n}")));
-        }
-        Ok(n)
+        want_int(FT, &f, Some(v), min, max)
     }
     fn num(&mut self, k: &'static str) -> Result<f64> {
         let f = self.field(k);
@@ -540,10 +666,13 @@ impl<'a> Obj<'a> {
             ModelError::config(FT, f, format!("expected one of {names:?}, found `{s}`"))
         })
     }
-    fn ids(&mut self, k: &'static str) -> Result<Vec<i64>> {
+    fn ids(&mut self, k: &'static str, max_len: usize) -> Result<Vec<i64>> {
         let f = self.field(k);
         let v = self.req(k)?;
         let a = v.as_array().ok_or_else(|| ModelError::config(FT, f.clone(), format!("expected a list of integers, found {v}")))?;
+        if a.len() > max_len {
+            return Err(ModelError::config(FT, f, format!("{} entries, more than the bound {max_len}", a.len())));
+        }
         a.iter().enumerate().map(|(i, x)| want_i64(FT, &format!("{f}[{i}]"), x)).collect()
     }
     fn finish(self) -> Result<()> {
@@ -571,8 +700,8 @@ fn parse_ftact(v: &Value) -> Result<FtactConfig> {
         return Err(ModelError::config(FT, "format", format!("expected \"ftact/1\", found \"{fmt}\"")));
     }
     let mut img = Obj::new("image", top.req("image")?)?;
-    let image_height = img.int("height", 1)?;
-    let image_width = img.int("width", 1)?;
+    let image_height = img.int("height", 1, bounds::IMAGE_SIDE)?;
+    let image_width = img.int("width", 1, bounds::IMAGE_SIDE)?;
     for (k, n) in [("image.height", image_height), ("image.width", image_width)] {
         if n % 28 != 0 {
             return Err(ModelError::config(FT, k, format!("expected a multiple of 28, found {n}")));
@@ -581,8 +710,8 @@ fn parse_ftact(v: &Value) -> Result<FtactConfig> {
     img.finish()?;
 
     let mut pr = Obj::new("prompt", top.req("prompt")?)?;
-    let template = pr.ids("template")?;
-    let max_instruction_tokens = pr.int("max_instruction_tokens", 1)?;
+    let template = pr.ids("template", bounds::TEMPLATE)?;
+    let max_instruction_tokens = pr.int("max_instruction_tokens", 1, bounds::INSTRUCTION_TOKENS)?;
     pr.finish()?;
     let n_instr = template.iter().filter(|&&t| t == -2).count();
     if n_instr != 1 {
@@ -596,11 +725,11 @@ fn parse_ftact(v: &Value) -> Result<FtactConfig> {
     }
 
     let mut pl = Obj::new("plan", top.req("plan")?)?;
-    let latent_steps = pl.int("latent_steps", 1)?;
-    let spatial_tokens = pl.int("spatial_tokens", 1)?;
-    let bridge_token_ids = pl.ids("bridge_token_ids")?;
+    let latent_steps = pl.int("latent_steps", 1, bounds::LATENT_STEPS)?;
+    let spatial_tokens = pl.int("spatial_tokens", 1, bounds::SPATIAL_TOKENS)?;
+    let bridge_token_ids = pl.ids("bridge_token_ids", bounds::BRIDGE_TOKENS)?;
     let mut wh = Obj::new("plan.waypoint_head", pl.req("waypoint_head")?)?;
-    let waypoint_hidden = wh.int("hidden", 1)?;
+    let waypoint_hidden = wh.int("hidden", 1, bounds::WAYPOINT_HIDDEN)?;
     let waypoint_activation = wh.choice("activation", &[("gelu", Activation::GeluErf), ("silu", Activation::Silu), ("relu", Activation::Relu)])?;
     let waypoint_output = wh.choice("output", &[("sigmoid", WaypointOutput::Sigmoid), ("identity", WaypointOutput::Identity)])?;
     wh.finish()?;
@@ -641,12 +770,16 @@ fn parse_quant(v: &Value) -> Result<QuantConfig> {
         }
         for (name, shape) in map {
             let f = format!("quant.tensors.{name}");
-            let dims: Option<Vec<usize>> = shape.as_array().map(|a| a.iter().map(|d| d.as_u64().map(|d| d as usize)).collect::<Option<Vec<usize>>>()).unwrap_or(None);
+            // each dimension and their product bounded (2^40 elements): the store checks them
+            // against the file's bytes with these products
+            let dims: Option<Vec<usize>> =
+                shape.as_array().map(|a| a.iter().map(|d| d.as_u64().and_then(|d| usize::try_from(d).ok())).collect::<Option<Vec<usize>>>()).unwrap_or(None);
+            let product = dims.as_ref().and_then(|d| d.iter().try_fold(1usize, |a, &b| a.checked_mul(b)));
             match dims {
-                Some(d) if d.len() >= 2 && d.iter().all(|&x| x > 0) => {
+                Some(d) if d.len() >= 2 && d.len() <= 8 && d.iter().all(|&x| x > 0) && product.is_some_and(|p| p <= 1 << 40) => {
                     tensors.insert(name.clone(), d);
                 }
-                _ => return Err(ModelError::config(FT, f, format!("expected a shape of at least 2 positive integers, found {shape}"))),
+                _ => return Err(ModelError::config(FT, f, format!("expected a shape of 2 to 8 positive integers with at most 2^40 elements, found {shape}"))),
             }
         }
     }
@@ -656,27 +789,22 @@ fn parse_quant(v: &Value) -> Result<QuantConfig> {
 
 fn parse_action(v: &Value) -> Result<ActionConfig> {
     let mut a = Obj::new("action", v)?;
-    let hidden = a.int("hidden_size", 1)?;
-    let depth = a.int("depth", 1)?;
-    let heads = a.int("num_heads", 1)?;
-    let horizon = a.int("horizon", 1)?;
-    let action_dim = a.int("action_dim", 1)?;
+    let hidden = a.int("hidden_size", 1, bounds::HIDDEN)?;
+    // at most the VLM's layers (checked in `Config::check`, which also bounds it)
+    let depth = a.int("depth", 1, bounds::LAYERS)?;
+    let heads = a.int("num_heads", 1, bounds::HEADS)?;
+    let horizon = a.int("horizon", 1, bounds::HORIZON)?;
+    let action_dim = a.int("action_dim", 1, bounds::ACTION_DIM)?;
     if hidden % heads != 0 {
         return Err(ModelError::config(FT, "action.num_heads", format!("{heads} does not divide action.hidden_size {hidden}")));
     }
     let norm = a.choice("norm", &[("rms", NormKind::Rms), ("timm_var", NormKind::TimmVar)])?;
-    let norm_eps = a.num("norm_eps")?;
-    if norm_eps <= 0.0 {
-        return Err(ModelError::config(FT, "action.norm_eps", format!("expected > 0, found {norm_eps}")));
-    }
-    let ctrl_freq = a.num("ctrl_freq")?;
-    if ctrl_freq <= 0.0 {
-        return Err(ModelError::config(FT, "action.ctrl_freq", format!("expected > 0 Hz, found {ctrl_freq}")));
-    }
+    let norm_eps = narrow_f32(FT, "action.norm_eps", a.num("norm_eps")?, bounds::EPS)?;
+    let ctrl_freq = narrow_f32(FT, "action.ctrl_freq", a.num("ctrl_freq")?, bounds::CTRL_FREQ)?;
     let mut s = Obj::new("action.sampler", a.req("sampler")?)?;
     let kind = s.choice("kind", &[("dpmsolver++", SamplerKind::DpmSolverPP), ("ddim", SamplerKind::Ddim), ("flow_euler", SamplerKind::FlowEuler)])?;
-    let steps = s.int("steps", 1)?;
-    let train_timesteps = s.int("train_timesteps", 1)?;
+    let steps = s.int("steps", 1, bounds::SAMPLER_STEPS)?;
+    let train_timesteps = s.int("train_timesteps", 1, bounds::TRAIN_TIMESTEPS)?;
     let beta_schedule = s.choice(
         "beta_schedule",
         &[("squaredcos_cap_v2", BetaSchedule::SquaredCosCapV2), ("linear", BetaSchedule::Linear), ("scaled_linear", BetaSchedule::ScaledLinear)],
@@ -710,8 +838,8 @@ fn parse_action(v: &Value) -> Result<ActionConfig> {
         horizon,
         action_dim,
         norm,
-        norm_eps: norm_eps as f32,
-        ctrl_freq: ctrl_freq as f32,
+        norm_eps,
+        ctrl_freq,
         sampler: SamplerConfig { kind, steps, train_timesteps, beta_schedule, prediction, clip_sample },
     })
 }

@@ -257,7 +257,11 @@ impl Recorder for HookRec<'_> {
 impl Engine {
     pub fn open(dir: &Path, opts: &Options) -> Result<Engine> {
         opts.check()?;
-        let md = Box::new(ModelDir::open(dir)?);
+        // Nothing sized by the configuration is allocated (or even mapped) before this check.
+        let config = ModelDir::read_config(dir)?;
+        let (pt, at) = crate::budget::resolve_threads(opts.plan_threads, opts.act_threads);
+        crate::budget::engine_scratch(&config, pt, at, opts.max_frame_width, opts.max_frame_height)?.check(opts.memory_limit())?;
+        let md = Box::new(ModelDir::with_config(dir, config)?);
         if opts.mlock {
             md.store.mlock()?;
         }

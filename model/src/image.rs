@@ -379,18 +379,19 @@ impl Preprocessor {
                 "frame {idx}: {w}x{h} is too small (width and height must be at least {MIN_SIDE} pixels)"
             )));
         }
-        let (lo, hi) = (w.min(h), w.max(h));
-        if hi > MAX_ASPECT * lo {
-            return Err(ModelError::input(format!(
-                "frame {idx}: {w}x{h} has an aspect ratio of {:.1}, over the maximum of {MAX_ASPECT}",
-                hi as f64 / lo as f64
-            )));
-        }
+        // the size bound first: after it, products of w and h cannot wrap
         if w > self.max_w || h > self.max_h {
             return Err(ModelError::input(format!(
                 "frame {idx}: {w}x{h} is larger than the maximum frame size {}x{} (raise it with the \
                  max_frame_width / max_frame_height open options)",
                 self.max_w, self.max_h
+            )));
+        }
+        let (lo, hi) = (w.min(h), w.max(h));
+        if hi > MAX_ASPECT * lo {
+            return Err(ModelError::input(format!(
+                "frame {idx}: {w}x{h} has an aspect ratio of {:.1}, over the maximum of {MAX_ASPECT}",
+                hi as f64 / lo as f64
             )));
         }
         let row = w * cs;

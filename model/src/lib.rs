@@ -7,6 +7,7 @@
 //! are allocated once.
 
 pub mod action;
+pub mod budget;
 pub mod config;
 pub mod convert;
 pub mod engine;
@@ -47,16 +48,27 @@ pub struct ModelDir {
     pub store: Store,
 }
 
+/// A JSON file of the model directory: a regular file, bounded in size, UTF-8.
 fn read_json(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| ModelError::Io { path: path.to_path_buf(), what: e.to_string() })
+    files::read_regular_string(path, files::MAX_JSON_BYTES)
 }
 
 impl ModelDir {
     pub fn open(dir: &Path) -> Result<ModelDir> {
+        let config = ModelDir::read_config(dir)?;
+        ModelDir::with_config(dir, config)
+    }
+
+    /// config.json + ftact.json of a model directory, parsed and bounded (nothing else is read).
+    pub fn read_config(dir: &Path) -> Result<Config> {
         if !dir.is_dir() {
             return Err(ModelError::Io { path: dir.to_path_buf(), what: "not a directory (the model directory must exist)".into() });
         }
-        let config = Config::parse(&read_json(&dir.join("config.json"))?, &read_json(&dir.join("ftact.json"))?)?;
+        Config::parse(&read_json(&dir.join("config.json"))?, &read_json(&dir.join("ftact.json"))?)
+    }
+
+    /// Maps the weights of `dir` for a configuration read by [`ModelDir::read_config`].
+    pub fn with_config(dir: &Path, config: Config) -> Result<ModelDir> {
         let mut store = store::open_dir(dir)?;
         // A converted model (`ftact convert`): q8_0 matrices are U8 blocks listed in the quant
         // section; they are checked here and then served zero-copy like any other weight.

@@ -15,10 +15,51 @@ pub struct Grid {
 }
 
 impl Grid {
-    /// Image tokens after the 2×2 merge.
+    /// Image tokens after the 2×2 merge (for grids already checked by [`check_grids`]).
     pub fn tokens(&self, merge: usize) -> usize {
         self.t * (self.h / merge) * (self.w / merge)
     }
+    /// [`Grid::tokens`] with checked arithmetic, for grids a caller gave.
+    pub fn checked_tokens(&self, merge: usize) -> Option<usize> {
+        self.t.checked_mul(self.h / merge.max(1))?.checked_mul(self.w / merge.max(1))
+    }
+}
+
+/// Checks caller-given grids (`image_grid_thw`) before anything is sized from them: still
+/// images (t = 1), h and w at least one merge block and at most the largest image side
+/// (`config::bounds::IMAGE_SIDE`) in patches, at most `config::bounds::IMAGES` images, and all
+/// image tokens together within `config::bounds::PROMPT_TOKENS`.
+pub fn check_grids(cfg: &Config, grids: &[Grid]) -> Result<()> {
+    use crate::config::bounds;
+    if grids.len() > bounds::IMAGES {
+        return Err(ModelError::input(format!("image_grid_thw has {} images, more than the bound {}", grids.len(), bounds::IMAGES)));
+    }
+    let (merge, side) = (cfg.vision.merge, bounds::IMAGE_SIDE / cfg.vision.patch.max(1));
+    let mut total = 0usize;
+    for (i, g) in grids.iter().enumerate() {
+        if g.t != 1 {
+            return Err(ModelError::input(format!("image_grid_thw[{i}] = [{}, {}, {}]: t must be 1 (still images)", g.t, g.h, g.w)));
+        }
+        for (axis, v) in [("h", g.h), ("w", g.w)] {
+            if v < merge || v > side {
+                return Err(ModelError::input(format!(
+                    "image_grid_thw[{i}] = [{}, {}, {}]: {axis} = {v} is outside [{merge}, {side}] patches (an image side of at most {} pixels)",
+                    g.t,
+                    g.h,
+                    g.w,
+                    bounds::IMAGE_SIDE
+                )));
+            }
+        }
+        total = g.checked_tokens(merge).and_then(|n| total.checked_add(n)).unwrap_or(usize::MAX);
+        if total > bounds::PROMPT_TOKENS {
+            return Err(ModelError::input(format!(
+                "image_grid_thw: the images up to [{i}] give more than the bound of {} image tokens",
+                bounds::PROMPT_TOKENS
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Checks instruction ids (DESIGN §1.2): count, range, no vision/video ids.
@@ -38,7 +79,7 @@ pub fn check_instruction(cfg: &Config, ids: &[i64]) -> Result<()> {
 
 fn check_text_id(cfg: &Config, id: i64) -> std::result::Result<(), String> {
     let t = &cfg.tokens;
-    if id < 0 || id >= cfg.text.vocab as i64 {
+    if id < 0 || usize::try_from(id).map_or(true, |i| i >= cfg.text.vocab) {
         return Err(format!("not a token id in [0, vocab_size {})", cfg.text.vocab));
     }
     if id == t.image || id == t.video || id == t.vision_start || id == t.vision_end {
@@ -55,6 +96,7 @@ pub fn build(cfg: &Config, instruction: &[i64], grids: &[Grid], out: &mut Vec<i6
     if grids.len() != n_img {
         return Err(ModelError::input(format!("the template has {n_img} image blocks but {} images were given", grids.len())));
     }
+    check_grids(cfg, grids)?;
     let merge = cfg.vision.merge;
     out.clear();
     let mut img = 0;
@@ -81,6 +123,7 @@ pub fn check_input_ids(cfg: &Config, ids: &[i64], grids: &[Grid], cap: usize) ->
     if ids.is_empty() {
         return Err(ModelError::input("input_ids is empty"));
     }
+    check_grids(cfg, grids)?;
     if ids.len() > cap {
         return Err(ModelError::input(format!(
             "input_ids has {} tokens, more than the longest prompt this model holds ({cap}: template, max_instruction_tokens and image blocks)",
@@ -92,7 +135,7 @@ pub fn check_input_ids(cfg: &Config, ids: &[i64], grids: &[Grid], cap: usize) ->
     let mut run = 0usize; // image_pad tokens in the current run
     let mut img = 0usize;
     for (i, &id) in ids.iter().enumerate() {
-        if id < 0 || id >= cfg.text.vocab as i64 {
+        if id < 0 || usize::try_from(id).map_or(true, |i| i >= cfg.text.vocab) {
             return Err(ModelError::input(format!("input_ids[{i}] = {id} is not in [0, vocab_size {})", cfg.text.vocab)));
         }
         if id == t.video {
