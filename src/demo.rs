@@ -1,12 +1,22 @@
 //! `ftact demo` (the README's main job) and `ftact run` (one real step on a user's model and
-//! frame). Both go through the engine's step API, as a controller would.
+//! frame). Both go through the engine's step API, as a controller would. Everything they print
+//! goes through `crate::stdout` (a closed stdout ends them quietly); frames are read (bounded,
+//! src/png_io.rs) before the model is opened.
 
 use std::path::{Path, PathBuf};
 
 use ftact_model::engine::{Backend, Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 
-use crate::png_io::{self, Rgb};
+use crate::outln;
+use crate::png_io::{self, FrameLimit, Rgb};
+use crate::stdout::Fail;
+
+/// The frame limit of `opts` (the engine refuses larger frames; the PNG reader refuses them
+/// before decoding).
+fn limit(opts: &Options) -> FrameLimit {
+    FrameLimit { width: opts.max_frame_width, height: opts.max_frame_height }
+}
 
 /// A 640×480 test scene (so the demo exercises the resize): a floor gradient, a table edge and
 /// three coloured blocks.
@@ -61,27 +71,27 @@ fn summary(actions: &[f32], h: usize, a: usize) -> String {
     s
 }
 
-pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps: usize, threads: usize, backend: Backend, out: &Path) -> Result<(), String> {
+pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps: usize, threads: usize, backend: Backend, out: &Path) -> Result<(), Fail> {
+    let opts = Options { plan_threads: threads, act_threads: threads, backend, ..Options::default() };
+    let img = match image {
+        Some(p) => png_io::read_rgb(&p, limit(&opts))?,
+        None => scene(),
+    };
     let dir = match model {
         Some(d) => d,
         None => {
             let d = cache_dir().join(format!("{preset}-bf16"));
             if !d.join("ftact.json").exists() {
-                println!("synthesizing the `{preset}` model (random bf16 weights) into {} — once", d.display());
+                outln!("synthesizing the `{preset}` model (random bf16 weights) into {} — once", d.display())?;
                 crate::synth(preset, &d, 0, ftact_quant::WType::BF16)?;
             }
             d
         }
     };
     let t0 = std::time::Instant::now();
-    let opts = Options { plan_threads: threads, act_threads: threads, backend, ..Options::default() };
-    let eng = Engine::open(&dir, &opts).map_err(|e| e.to_string())?;
+    let eng = Engine::open(&dir, &opts)?;
     let c = eng.config().clone();
-    println!("opened {} in {:.0} ms ({:.1} MB scratch; {})", dir.display(), t0.elapsed().as_secs_f64() * 1e3, eng.scratch_bytes() as f64 / 1e6, eng.describe());
-    let img = match image {
-        Some(p) => png_io::read_rgb(&p)?,
-        None => scene(),
-    };
+    outln!("opened {} in {:.0} ms ({:.1} MB scratch; {})", dir.display(), t0.elapsed().as_secs_f64() * 1e3, eng.scratch_bytes() as f64 / 1e6, eng.describe())?;
     let imgs: Vec<Rgb> = (0..c.n_images()).map(|_| Rgb { width: img.width, height: img.height, data: img.data.clone() }).collect();
     let fr = frames(&imgs);
     // illustrative instruction ids: ordinary text ids, below the vocabulary and outside the vision ids
@@ -91,18 +101,18 @@ pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps:
         .step_by(7)
         .take(5.min(c.ftact.max_instruction_tokens))
         .collect();
-    eng.set_instruction_ids(&instr).map_err(|e| e.to_string())?;
+    eng.set_instruction_ids(&instr)?;
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
     let state: Vec<f32> = (0..a).map(|i| (i as f32 * 0.7).sin() * 0.5).collect();
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
     let mut act = vec![0f32; h * a];
-    println!("frame {}x{} -> {}x{}; {} step(s)", img.width, img.height, c.ftact.image_width, c.ftact.image_height, steps);
-    println!("{:>4} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "step", "vision", "prefill", "latents", "spatial", "action", "total ms");
+    outln!("frame {}x{} -> {}x{}; {} step(s)", img.width, img.height, c.ftact.image_width, c.ftact.image_height, steps)?;
+    outln!("{:>4} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "step", "vision", "prefill", "latents", "spatial", "action", "total ms")?;
     for s in 0..steps.max(1) {
         let obs = Observation { images: &fr, state: &state, action_mask: None, noise: None, seed: s as u64, ctrl_freq: None };
-        let info = eng.step(&obs, &mut wp, &mut act).map_err(|e| e.to_string())?;
+        let info = eng.step(&obs, &mut wp, &mut act)?;
         let t = info.stages;
-        println!(
+        outln!(
             "{:>4} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
             s + 1,
             t.vision_ms,
@@ -111,20 +121,19 @@ pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps:
             t.spatial_ms,
             t.action_ms,
             info.plan_ms + info.act_ms
-        );
+        )?;
     }
-    println!("waypoints (x, y single arm | x, y left | x, y right; normalised, origin top-left):");
+    outln!("waypoints (x, y single arm | x, y left | x, y right; normalised, origin top-left):")?;
     for w in wp.chunks_exact(6) {
-        println!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}", w[0], w[1], w[2], w[3], w[4], w[5]);
+        outln!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}", w[0], w[1], w[2], w[3], w[4], w[5])?;
     }
     if h > 0 {
-        print!("{}", summary(&act, h, a));
+        crate::stdout::print(&summary(&act, h, a))?;
     }
     let mut overlay = img;
     png_io::draw_waypoints(&mut overlay, &wp);
     png_io::write_rgb(out, &overlay)?;
-    println!("wrote {} (waypoints drawn on the frame)", out.display());
-    Ok(())
+    outln!("wrote {} (waypoints drawn on the frame)", out.display())
 }
 
 pub struct RunArgs {
@@ -139,18 +148,24 @@ pub struct RunArgs {
     pub backend: Backend,
 }
 
-pub fn run(r: RunArgs) -> Result<(), String> {
+pub fn run(r: RunArgs) -> Result<(), Fail> {
     let opts = Options { plan_threads: r.threads, act_threads: r.threads, backend: r.backend, ..Options::default() };
-    let eng = Engine::open(&r.model, &opts).map_err(|e| e.to_string())?;
+    let imgs: Vec<Rgb> = r.images.iter().map(|p| png_io::read_rgb(p, limit(&opts))).collect::<Result<_, _>>()?;
+    let eng = Engine::open(&r.model, &opts)?;
     let c = eng.config().clone();
-    let imgs: Vec<Rgb> = r.images.iter().map(|p| png_io::read_rgb(p)).collect::<Result<_, _>>()?;
     let fr = frames(&imgs);
-    eng.set_instruction_ids(&r.instruction).map_err(|e| e.to_string())?;
+    eng.set_instruction_ids(&r.instruction)?;
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
     let mut act = vec![0f32; h * a];
     let obs = Observation { images: &fr, state: &r.state, action_mask: None, noise: None, seed: r.seed, ctrl_freq: None };
-    let info = eng.step(&obs, &mut wp, &mut act).map_err(|e| e.to_string())?;
+    let info = eng.step(&obs, &mut wp, &mut act)?;
+    // the overlay first: a reader that closes stdout early still gets it
+    if let (Some(p), Some(first)) = (&r.overlay, imgs.first()) {
+        let mut o = Rgb { width: first.width, height: first.height, data: first.data.clone() };
+        png_io::draw_waypoints(&mut o, &wp);
+        png_io::write_rgb(p, &o)?;
+    }
     if r.json {
         let rows = |v: &[f32], w: usize| -> Vec<Vec<f32>> { v.chunks_exact(w.max(1)).map(|c| c.to_vec()).collect() };
         let t = info.stages;
@@ -161,21 +176,16 @@ pub fn run(r: RunArgs) -> Result<(), String> {
             "ms": {"vision": t.vision_ms, "prefill": t.prefill_ms, "latents": t.latents_ms, "spatial": t.spatial_ms,
                    "action": t.action_ms, "plan": info.plan_ms, "act": info.act_ms},
         });
-        println!("{j}");
+        outln!("{j}")?;
     } else {
-        println!("waypoints:");
+        outln!("waypoints:")?;
         for w in wp.chunks_exact(6) {
-            println!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}", w[0], w[1], w[2], w[3], w[4], w[5]);
+            outln!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}", w[0], w[1], w[2], w[3], w[4], w[5])?;
         }
         if h > 0 {
-            print!("{}", summary(&act, h, a));
+            crate::stdout::print(&summary(&act, h, a))?;
         }
-        println!("plan {:.1} ms, act {:.1} ms", info.plan_ms, info.act_ms);
-    }
-    if let (Some(p), Some(first)) = (&r.overlay, imgs.into_iter().next()) {
-        let mut o = first;
-        png_io::draw_waypoints(&mut o, &wp);
-        png_io::write_rgb(p, &o)?;
+        outln!("plan {:.1} ms, act {:.1} ms", info.plan_ms, info.act_ms)?;
     }
     Ok(())
 }

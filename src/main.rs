@@ -1,18 +1,32 @@
 //! `ftact`: the command-line tool. `trace` runs one step and writes every named intermediate
-//! (DESIGN §3), `synth` writes a random model of a preset.
+//! (DESIGN §3), `synth` writes a random model of a preset, `demo` and `run` step the engine as a
+//! controller would.
+//!
+//! Arguments are split by `lexopt`; every value is then checked here (ranges, finiteness, list
+//! lengths) before anything is allocated or opened, and a refusal names the flag, the value and
+//! the bound. Exit status: 0 success, 1 failure, 2 usage error, 141 stdout closed (src/stdout.rs).
 
 mod convert;
 mod demo;
 mod inspect;
 mod png_io;
+mod stdout;
 mod trace;
 
+use std::ffi::{OsStr, OsString};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use ftact_model::engine::Backend;
+use ftact_model::engine::{Backend, MAX_THREADS};
 use ftact_model::Config;
 use ftact_quant::WType;
+
+use stdout::{Fail, EXIT_FAILURE, EXIT_PIPE, EXIT_USAGE};
+
+const EXIT_STATUS: &str = "\
+exit status: 0 success; 1 failure (bad model, frame or file); 2 usage error (unknown flag, missing or
+bad value); 141 stdout was closed (e.g. `ftact ... | head`), nothing more is printed.
+";
 
 const USAGE: &str = "\
 ftact — on-robot inference for Fast-ThinkAct-style VLA policies
@@ -27,7 +41,112 @@ usage:
   ftact inspect DIR
   ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
   ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16|f16|q8_0]
-  ftact help
+  ftact help [COMMAND]          this text, or COMMAND's (also `ftact COMMAND --help`)
+  ftact --version
+
+";
+
+const DEMO_USAGE: &str = "\
+ftact demo: steps a model on a frame and draws the waypoints on it. Without --model, the preset is
+synthesized once (random bf16 weights) into $FTACT_CACHE (else $XDG_CACHE_HOME/ftact, ~/.cache/ftact).
+
+usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--steps N] [--threads N]
+                  [--out OUT.png] [--backend cpu|wgpu]
+
+  --preset P     tiny, small (default) or 3b
+  --model DIR    a model directory instead of the preset
+  --image FILE   a PNG frame, at most 1920x1080 (default: a built-in 640x480 scene)
+  --steps N      steps to run, 1..=10000 (default 3)
+  --threads N    threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
+  --out FILE     the overlay PNG (default ftact-demo.png); replaces only a regular file
+  --backend B    cpu (default) or wgpu
+  -h, --help     this text
+
+";
+
+const RUN_USAGE: &str = "\
+ftact run: one step on a model and PNG frames; prints the waypoints and the action chunk.
+
+usage: ftact run --model DIR --image FRAME.png [--image ...] --instruction-ids 1,2,3 [--state 0.1,0.2,...]
+                 [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
+
+  --model DIR            the model directory
+  --image FILE           a PNG frame, once per image block of the template, at most 1920x1080
+  --instruction-ids IDS  comma-separated token ids (i64), at most 65536 of them
+  --state VALUES         comma-separated f32 values (finite), one per action dimension
+  --seed N               the initial noise's seed, 0..=18446744073709551615 (default 0)
+  --overlay FILE         also write the first frame with the waypoints drawn; replaces only a regular file
+  --json                 print one JSON object instead of text
+  --threads N            threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
+  --backend B            cpu (default) or wgpu
+  -h, --help             this text
+
+";
+
+const TRACE_USAGE: &str = "\
+ftact trace: one step from a safetensors file of inputs, writing every named intermediate (DESIGN §3).
+Exits 1 (after writing OUT, for debugging) when an output tensor holds NaN or Inf.
+
+usage: ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
+
+  --model DIR     the model directory
+  --inputs FILE   the inputs (image | pixel_values | vision_embeds, image_grid_thw, instruction_ids | input_ids,
+                  state, action_mask, noise | seed)
+  --out FILE      the outputs; replaces only a regular file
+  --threads N     0..=256 (0: one per core)
+  --backend B     cpu (default) or wgpu
+  -h, --help      this text
+
+";
+
+const SYNTH_USAGE: &str = "\
+ftact synth: writes a model of a preset with random weights.
+
+usage: ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16|f16|q8_0]
+
+  --preset P     tiny, small or 3b
+  --out DIR      the model directory (created; an existing directory is written into, anything else refused)
+  --seed N       0..=18446744073709551615 (default 0)
+  --dtype T      f32 (default), bf16, f16 or q8_0
+  -h, --help     this text
+
+";
+
+const IMPORT_USAGE: &str = "\
+ftact import-rdt: imports an RDT checkpoint's action model into a model directory.
+
+usage: ftact import-rdt --rdt DIR --into MODEL_DIR
+
+  --rdt DIR      the RDT checkpoint directory
+  --into DIR     the model directory to import into
+  -h, --help     this text
+
+";
+
+const CONVERT_USAGE: &str = "\
+ftact convert: converts a model's weights (format: quant/README.md) into a new directory.
+
+usage: ftact convert --model IN --out OUT --weights f16|q8_0
+
+  --model DIR    the model directory read
+  --out DIR      the new model directory (must not exist, or be empty)
+  --weights T    f16 or q8_0
+  -h, --help     this text
+
+";
+
+const INSPECT_USAGE: &str = "\
+ftact inspect: lists a model's tensors, formats, bytes and parameters per component.
+
+usage: ftact inspect DIR
+
+  -h, --help     this text
+
+";
+
+const HELP_USAGE: &str = "\
+usage: ftact help [COMMAND]
+
 ";
 
 /// Presets are compiled in so that `synth` works from any directory.
@@ -37,190 +156,408 @@ pub const PRESETS: &[(&str, &str, &str)] = &[
     ("3b", include_str!("../presets/3b/config.json"), include_str!("../presets/3b/ftact.json")),
 ];
 
-struct Args {
-    rest: Vec<String>,
-}
+/// Most values in one comma-separated list (`--instruction-ids`, `--state`), checked before the
+/// list is allocated; real lists are tens of values.
+const MAX_LIST: usize = 65536;
+/// `demo --steps` bound: a demo, not a soak.
+const MAX_STEPS: usize = 10_000;
 
-impl Args {
-    fn take(&mut self, flag: &str) -> Result<Option<String>, String> {
-        match self.rest.iter().position(|a| a == flag) {
-            None => Ok(None),
-            Some(i) => {
-                if i + 1 >= self.rest.len() {
-                    return Err(format!("{flag} needs a value"));
-                }
-                let v = self.rest.remove(i + 1);
-                self.rest.remove(i);
-                Ok(Some(v))
-            }
-        }
-    }
-    fn need(&mut self, flag: &str) -> Result<String, String> {
-        self.take(flag)?.ok_or_else(|| format!("{flag} is required"))
-    }
-    fn done(self) -> Result<(), String> {
-        match self.rest.first() {
-            Some(a) => Err(format!("unexpected argument `{a}`")),
-            None => Ok(()),
-        }
-    }
-}
+/// The subcommands: name, usage text, runner.
+type Runner = fn(Vec<OsString>) -> Result<(), Fail>;
+const COMMANDS: &[(&str, &str, Runner)] = &[
+    ("demo", DEMO_USAGE, cmd_demo),
+    ("run", RUN_USAGE, cmd_run),
+    ("trace", TRACE_USAGE, cmd_trace),
+    ("synth", SYNTH_USAGE, cmd_synth),
+    ("import-rdt", IMPORT_USAGE, cmd_import_rdt),
+    ("convert", CONVERT_USAGE, cmd_convert),
+    ("inspect", INSPECT_USAGE, cmd_inspect),
+    ("help", HELP_USAGE, cmd_help),
+];
 
 fn main() -> ExitCode {
-    let mut argv: Vec<String> = std::env::args().skip(1).collect();
-    // no command: the demo, the embedded default
-    let cmd = if argv.is_empty() { "demo".to_string() } else { argv.remove(0) };
-    let args = Args { rest: argv };
-    let r = match cmd.as_str() {
-        "trace" => cmd_trace(args),
-        "synth" => cmd_synth(args),
-        "demo" => cmd_demo(args),
-        "run" => cmd_run(args),
-        "import-rdt" => cmd_import_rdt(args),
-        "convert" => cmd_convert(args),
-        "inspect" => cmd_inspect(args),
-        "help" | "--help" | "-h" => {
-            print!("{USAGE}");
-            Ok(())
+    let mut argv: Vec<OsString> = std::env::args_os().skip(1).collect();
+    let r = if argv.is_empty() {
+        Err(Fail::Usage(format!("no command given\n\n{USAGE}{EXIT_STATUS}")))
+    } else {
+        let cmd = argv.remove(0);
+        match cmd.to_str() {
+            Some("-h" | "--help") => stdout::print(&format!("{USAGE}{EXIT_STATUS}")),
+            Some("-V" | "--version") => stdout::print(&format!("ftact {}\n", env!("CARGO_PKG_VERSION"))),
+            Some(name) => match COMMANDS.iter().find(|c| c.0 == name) {
+                Some(&(_, _, run)) => run(argv),
+                None => Err(unknown_command(name)),
+            },
+            None => Err(unknown_command(&cmd.to_string_lossy())),
         }
-        other => Err(format!("unknown command `{other}`\n\n{USAGE}")),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::FAILURE
+        Err(Fail::Pipe) => ExitCode::from(EXIT_PIPE),
+        Err(Fail::Usage(e)) => {
+            eprint_quiet(&format!("error: {e}\n"));
+            ExitCode::from(EXIT_USAGE)
+        }
+        Err(Fail::Run(e)) => {
+            eprint_quiet(&format!("error: {e}\n"));
+            ExitCode::from(EXIT_FAILURE)
         }
     }
 }
 
-/// `--backend cpu|wgpu` (default cpu).
-fn backend(a: &mut Args) -> Result<Backend, String> {
-    match a.take("--backend")?.as_deref() {
-        None | Some("cpu") => Ok(Backend::Cpu),
-        Some("wgpu") => Ok(Backend::Wgpu),
-        Some(b) => Err(format!("--backend: expected `cpu` or `wgpu`, found `{b}`")),
+/// stderr without `eprint!`'s panic when stderr itself is closed.
+fn eprint_quiet(s: &str) {
+    use std::io::Write;
+    let _ = std::io::stderr().write_all(s.as_bytes());
+}
+
+fn unknown_command(name: &str) -> Fail {
+    let names: Vec<&str> = COMMANDS.iter().map(|c| c.0).collect();
+    Fail::Usage(format!("unknown command `{}` (commands: {}; `ftact --help` shows the usage)", shown(name), names.join(", ")))
+}
+
+/// A caller's value as quoted in a message: at most 64 characters, so a megabyte argument does
+/// not become a megabyte message.
+fn shown(v: &str) -> String {
+    match v.char_indices().nth(64) {
+        Some((i, _)) => format!("{}…", &v[..i]),
+        None => v.to_string(),
     }
 }
 
-fn threads(a: &mut Args) -> Result<usize, String> {
-    match a.take("--threads")? {
-        None => Ok(0),
-        Some(t) => t.parse().map_err(|_| format!("--threads: expected a number, found `{t}`")),
+/// One subcommand's arguments after splitting: flags with values, switches, positionals.
+struct Flags {
+    cmd: &'static str,
+    vals: Vec<(&'static str, OsString)>,
+    switches: Vec<&'static str>,
+    pos: Vec<OsString>,
+}
+
+fn usage_err(cmd: &str, msg: impl std::fmt::Display) -> Fail {
+    Fail::Usage(format!("{msg}\n(`ftact {cmd} --help` shows the usage)"))
+}
+
+/// Splits `args` for `cmd`: `valued` flags take a value (those in `repeatable` may repeat),
+/// `switches` take none, at most `max_pos` positionals. `-h`/`--help` anywhere prints the usage
+/// and yields `None`, even after an error (so `ftact run --threads x --help` helps).
+fn parse(cmd: &'static str, args: Vec<OsString>, valued: &[&'static str], repeatable: &[&'static str], switches: &[&'static str], max_pos: usize) -> Result<Option<Flags>, Fail> {
+    use lexopt::Arg::{Long, Short, Value};
+    let usage = COMMANDS.iter().find(|c| c.0 == cmd).map_or("", |c| c.1);
+    let mut p = lexopt::Parser::from_args(args);
+    let mut f = Flags { cmd, vals: Vec::new(), switches: Vec::new(), pos: Vec::new() };
+    let mut err: Option<String> = None;
+    let mut help = false;
+    loop {
+        let arg = match p.next() {
+            Ok(Some(a)) => a,
+            Ok(None) => break,
+            Err(e) => {
+                err.get_or_insert(e.to_string());
+                break;
+            }
+        };
+        match arg {
+            Short('h') | Long("help") => help = true,
+            Long(name) => {
+                if let Some(&flag) = valued.iter().find(|&&v| v == name) {
+                    match p.value() {
+                        Ok(v) => {
+                            if !repeatable.contains(&flag) && f.vals.iter().any(|(n, _)| *n == flag) {
+                                err.get_or_insert(format!("--{flag} given more than once"));
+                            }
+                            f.vals.push((flag, v));
+                        }
+                        Err(e) => {
+                            err.get_or_insert(e.to_string());
+                            break;
+                        }
+                    }
+                } else if let Some(&s) = switches.iter().find(|&&v| v == name) {
+                    f.switches.push(s);
+                } else {
+                    err.get_or_insert(format!("unknown flag `--{}`", shown(name)));
+                }
+            }
+            Value(v) if f.pos.len() < max_pos => f.pos.push(v),
+            other => {
+                err.get_or_insert(other.unexpected().to_string());
+            }
+        }
+    }
+    if help {
+        stdout::print(&format!("{usage}{EXIT_STATUS}"))?;
+        return Ok(None);
+    }
+    match err {
+        Some(e) => Err(usage_err(cmd, e)),
+        None => Ok(Some(f)),
     }
 }
 
-fn cmd_trace(mut a: Args) -> Result<(), String> {
-    let model = PathBuf::from(a.need("--model")?);
-    let inputs = PathBuf::from(a.need("--inputs")?);
-    let out = PathBuf::from(a.need("--out")?);
-    let threads = threads(&mut a)?;
-    let backend = backend(&mut a)?;
-    a.done()?;
-    let summary = trace::run_with(&model, &inputs, &out, threads, backend).map_err(|e| e.to_string())?;
-    print!("{summary}");
+impl Flags {
+    fn raw(&self, flag: &str) -> Option<&OsStr> {
+        self.vals.iter().find(|(n, _)| *n == flag).map(|(_, v)| v.as_os_str())
+    }
+    fn path(&self, flag: &str) -> Option<PathBuf> {
+        self.raw(flag).map(PathBuf::from)
+    }
+    fn need_path(&self, flag: &str) -> Result<PathBuf, Fail> {
+        self.path(flag).ok_or_else(|| usage_err(self.cmd, format!("--{flag} is required")))
+    }
+    /// A value that must be text (numbers, names).
+    fn text(&self, flag: &str) -> Result<Option<&str>, Fail> {
+        match self.raw(flag) {
+            None => Ok(None),
+            Some(v) => v.to_str().map(Some).ok_or_else(|| usage_err(self.cmd, format!("--{flag}: `{}` is not UTF-8 text", shown(&v.to_string_lossy())))),
+        }
+    }
+    fn need_text(&self, flag: &str) -> Result<&str, Fail> {
+        self.text(flag)?.ok_or_else(|| usage_err(self.cmd, format!("--{flag} is required")))
+    }
+    fn switch(&self, s: &str) -> bool {
+        self.switches.contains(&s)
+    }
+    /// An integer flag in `lo..=hi` (or `default` when absent).
+    fn int(&self, flag: &str, lo: u64, hi: u64, default: u64) -> Result<u64, Fail> {
+        match self.text(flag)? {
+            None => Ok(default),
+            Some(raw) => int_in(raw, lo, hi).map_err(|why| usage_err(self.cmd, format!("--{flag}: `{}` {why}", shown(raw)))),
+        }
+    }
+    /// One of `names` (or `default` when absent).
+    fn choice<'a>(&'a self, flag: &str, names: &[&'a str], default: Option<&'a str>) -> Result<Option<&'a str>, Fail> {
+        match self.text(flag)? {
+            None => Ok(default),
+            Some(v) if names.contains(&v) => Ok(Some(v)),
+            Some(v) => Err(usage_err(self.cmd, format!("--{flag}: expected {}, found `{}`", names.join(" or "), shown(v)))),
+        }
+    }
+    fn threads(&self) -> Result<usize, Fail> {
+        let t = self.int("threads", 0, MAX_THREADS as u64, 0)?;
+        usize::try_from(t).map_err(|_| usage_err(self.cmd, format!("--threads: {t} does not fit this machine")))
+    }
+    fn backend(&self) -> Result<Backend, Fail> {
+        Ok(match self.choice("backend", &["cpu", "wgpu"], Some("cpu"))? {
+            Some("wgpu") => Backend::Wgpu,
+            _ => Backend::Cpu,
+        })
+    }
+}
+
+/// Parses `raw` as an integer in `lo..=hi`; the error says why, with the range.
+fn int_in(raw: &str, lo: u64, hi: u64) -> Result<u64, String> {
+    use std::num::IntErrorKind;
+    match raw.parse::<i128>() {
+        Ok(v) if v >= i128::from(lo) && v <= i128::from(hi) => u64::try_from(v).map_err(|_| format!("is out of range {lo}..={hi}")),
+        Ok(_) => Err(format!("is out of range; expected an integer in {lo}..={hi}")),
+        Err(e) if matches!(e.kind(), IntErrorKind::PosOverflow | IntErrorKind::NegOverflow) => Err(format!("is out of range; expected an integer in {lo}..={hi}")),
+        Err(_) => Err(format!("is not an integer; expected an integer in {lo}..={hi}")),
+    }
+}
+
+/// A comma-separated list of at most [`MAX_LIST`] values; an empty string is an empty list.
+fn list<T>(cmd: &str, flag: &str, raw: &str, what: &str, parse: impl Fn(&str) -> Option<T>) -> Result<Vec<T>, Fail> {
+    if raw.trim().is_empty() {
+        return Ok(Vec::new());
+    }
+    // counted before anything is allocated
+    let n = raw.split(',').count();
+    if n > MAX_LIST {
+        return Err(usage_err(cmd, format!("--{flag}: {n} values, more than the bound {MAX_LIST}")));
+    }
+    let mut v = Vec::with_capacity(n);
+    for (i, x) in raw.split(',').enumerate() {
+        match parse(x.trim()) {
+            Some(t) => v.push(t),
+            None => return Err(usage_err(cmd, format!("--{flag}: value {i} (`{}`) is not {what}", shown(x.trim())))),
+        }
+    }
+    Ok(v)
+}
+
+fn ids_list(cmd: &str, flag: &str, raw: &str) -> Result<Vec<i64>, Fail> {
+    list(cmd, flag, raw, "an integer in -9223372036854775808..=9223372036854775807 (i64)", |x| x.parse::<i64>().ok())
+}
+
+fn f32_list(cmd: &str, flag: &str, raw: &str) -> Result<Vec<f32>, Fail> {
+    // "NaN", "inf" and 1e39 (Inf in f32) parse; a state must be finite
+    list(cmd, flag, raw, "a finite f32 (|x| <= 3.4028235e38, not NaN or Inf)", |x| x.parse::<f32>().ok().filter(|v| v.is_finite()))
+}
+
+/// What a path is, for refusals of special files.
+fn kind_of(t: std::fs::FileType) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    if t.is_dir() {
+        "a directory"
+    } else if t.is_fifo() {
+        "a FIFO"
+    } else if t.is_char_device() {
+        "a character device"
+    } else if t.is_block_device() {
+        "a block device"
+    } else if t.is_socket() {
+        "a socket"
+    } else {
+        "not a regular file"
+    }
+}
+
+/// A directory input (`--model`, `--rdt`, `inspect DIR`): it must be a directory, and every
+/// file in it a regular file (or a symlink to one), so no loader can block on a FIFO or read a
+/// device. `stat` never blocks, whatever the file is; the loaders open with the same rule
+/// (`ftact_model::files::open_regular`), this only gives the refusal before any work starts.
+pub(crate) fn check_input_dir(flag: &str, dir: &Path) -> Result<(), Fail> {
+    let m = std::fs::metadata(dir).map_err(|e| Fail::Run(format!("{flag} {}: {e}", dir.display())))?;
+    if !m.is_dir() {
+        return Err(Fail::Run(format!("{flag} {}: is {}, not a directory", dir.display(), kind_of(m.file_type()))));
+    }
+    let entries = std::fs::read_dir(dir).map_err(|e| Fail::Run(format!("{flag} {}: {e}", dir.display())))?;
+    for e in entries {
+        let e = e.map_err(|e| Fail::Run(format!("{flag} {}: {e}", dir.display())))?;
+        let p = e.path();
+        // a dangling link is left to the loader (it says so if it needs the file)
+        if let Ok(m) = std::fs::metadata(&p) {
+            if !m.is_file() && !m.is_dir() {
+                return Err(Fail::Run(format!("{}: is {}; only regular files (or symlinks to them) are read", p.display(), kind_of(m.file_type()))));
+            }
+        }
+    }
     Ok(())
 }
 
-fn cmd_demo(mut a: Args) -> Result<(), String> {
-    let preset = a.take("--preset")?.unwrap_or_else(|| "small".into());
-    let model = a.take("--model")?.map(PathBuf::from);
-    let image = a.take("--image")?.map(PathBuf::from);
-    let steps = match a.take("--steps")? {
-        None => 3,
-        Some(s) => s.parse().map_err(|_| format!("--steps: expected a number, found `{s}`"))?,
-    };
-    let out = PathBuf::from(a.take("--out")?.unwrap_or_else(|| "ftact-demo.png".into()));
-    let threads = threads(&mut a)?;
-    let backend = backend(&mut a)?;
-    a.done()?;
+/// A file input (`--inputs`): a regular file (or a symlink to one), checked without blocking.
+pub(crate) fn check_input_file(path: &Path) -> Result<(), Fail> {
+    ftact_model::files::open_regular(path).map(drop).map_err(Fail::from)
+}
+
+/// An output file (`--out`, `--overlay`): absent or a regular file, refused before any work.
+pub(crate) fn check_output_file(path: &Path) -> Result<(), Fail> {
+    ftact_model::files::check_output_target(path).map_err(Fail::from)
+}
+
+fn cmd_help(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("help", args, &[], &[], &[], 1)? else { return Ok(()) };
+    match f.pos.first() {
+        None => stdout::print(&format!("{USAGE}{EXIT_STATUS}")),
+        Some(c) => {
+            let name = c.to_string_lossy();
+            match COMMANDS.iter().find(|x| x.0 == name) {
+                Some(x) => stdout::print(&format!("{}{EXIT_STATUS}", x.1)),
+                None => Err(unknown_command(&name)),
+            }
+        }
+    }
+}
+
+fn cmd_trace(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("trace", args, &["model", "inputs", "out", "threads", "backend"], &[], &[], 0)? else { return Ok(()) };
+    let model = f.need_path("model")?;
+    let inputs = f.need_path("inputs")?;
+    let out = f.need_path("out")?;
+    let threads = f.threads()?;
+    let backend = f.backend()?;
+    check_input_dir("--model", &model)?;
+    check_input_file(&inputs)?;
+    check_output_file(&out)?;
+    let summary = trace::run_with(&model, &inputs, &out, threads, backend)?;
+    stdout::print(&summary)
+}
+
+fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("demo", args, &["preset", "model", "image", "steps", "threads", "out", "backend"], &[], &[], 0)? else { return Ok(()) };
+    let preset = f.choice("preset", &["tiny", "small", "3b"], Some("small"))?.unwrap_or("small").to_string();
+    let model = f.path("model");
+    let image = f.path("image");
+    let steps = f.int("steps", 1, MAX_STEPS as u64, 3)?;
+    let steps = usize::try_from(steps).map_err(|_| usage_err("demo", format!("--steps: {steps} does not fit this machine")))?;
+    let out = f.path("out").unwrap_or_else(|| PathBuf::from("ftact-demo.png"));
+    let threads = f.threads()?;
+    let backend = f.backend()?;
+    if let Some(m) = &model {
+        check_input_dir("--model", m)?;
+    }
+    check_output_file(&out)?;
     demo::demo(&preset, model, image, steps, threads, backend, &out)
 }
 
-fn list<T: std::str::FromStr>(flag: &str, s: &str) -> Result<Vec<T>, String> {
-    if s.trim().is_empty() {
-        return Ok(Vec::new());
-    }
-    s.split(',').map(|x| x.trim().parse::<T>().map_err(|_| format!("{flag}: `{x}` is not a number"))).collect()
-}
-
-fn cmd_run(mut a: Args) -> Result<(), String> {
-    let model = PathBuf::from(a.need("--model")?);
-    let mut images = Vec::new();
-    while let Some(i) = a.take("--image")? {
-        images.push(PathBuf::from(i));
-    }
+fn cmd_run(args: Vec<OsString>) -> Result<(), Fail> {
+    let valued = ["model", "image", "instruction-ids", "state", "seed", "overlay", "threads", "backend"];
+    let Some(f) = parse("run", args, &valued, &["image"], &["json"], 0)? else { return Ok(()) };
+    let model = f.need_path("model")?;
+    let images: Vec<PathBuf> = f.vals.iter().filter(|(n, _)| *n == "image").map(|(_, v)| PathBuf::from(v)).collect();
     if images.is_empty() {
-        return Err("--image is required (once per camera of the template)".into());
+        return Err(usage_err("run", "--image is required (once per image block of the template)"));
     }
-    let instruction = list::<i64>("--instruction-ids", &a.need("--instruction-ids")?)?;
-    let state = list::<f32>("--state", &a.take("--state")?.unwrap_or_default())?;
-    let seed = match a.take("--seed")? {
-        None => 0,
-        Some(s) => s.parse().map_err(|_| format!("--seed: expected an unsigned integer, found `{s}`"))?,
-    };
-    let overlay = a.take("--overlay")?.map(PathBuf::from);
-    let json = match a.rest.iter().position(|x| x == "--json") {
-        Some(i) => {
-            a.rest.remove(i);
-            true
-        }
-        None => false,
-    };
-    let threads = threads(&mut a)?;
-    let backend = backend(&mut a)?;
-    a.done()?;
+    let instruction = ids_list("run", "instruction-ids", f.need_text("instruction-ids")?)?;
+    let state = f32_list("run", "state", f.text("state")?.unwrap_or(""))?;
+    let seed = f.int("seed", 0, u64::MAX, 0)?;
+    let overlay = f.path("overlay");
+    let json = f.switch("json");
+    let threads = f.threads()?;
+    let backend = f.backend()?;
+    check_input_dir("--model", &model)?;
+    if let Some(o) = &overlay {
+        check_output_file(o)?;
+    }
     demo::run(demo::RunArgs { model, images, instruction, state, seed, overlay, json, threads, backend })
 }
 
-fn cmd_import_rdt(mut a: Args) -> Result<(), String> {
-    let rdt = PathBuf::from(a.need("--rdt")?);
-    let into = PathBuf::from(a.need("--into")?);
-    a.done()?;
-    let report = ftact_model::import_rdt::import_rdt(&rdt, &into).map_err(|e| e.to_string())?;
-    print!("{report}");
-    Ok(())
+fn cmd_import_rdt(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("import-rdt", args, &["rdt", "into"], &[], &[], 0)? else { return Ok(()) };
+    let rdt = f.need_path("rdt")?;
+    let into = f.need_path("into")?;
+    check_input_dir("--rdt", &rdt)?;
+    check_input_dir("--into", &into)?;
+    let report = ftact_model::import_rdt::import_rdt(&rdt, &into)?;
+    stdout::print(&report.to_string())
 }
 
-fn cmd_convert(mut a: Args) -> Result<(), String> {
-    let model = PathBuf::from(a.need("--model")?);
-    let out = PathBuf::from(a.need("--out")?);
-    let weights = a.need("--weights")?;
-    a.done()?;
-    print!("{}", convert::convert(&model, &out, &weights)?);
-    Ok(())
+fn cmd_convert(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("convert", args, &["model", "out", "weights"], &[], &[], 0)? else { return Ok(()) };
+    let model = f.need_path("model")?;
+    let out = f.need_path("out")?;
+    let weights = f.choice("weights", &["f16", "q8_0"], None)?.ok_or_else(|| usage_err("convert", "--weights is required"))?;
+    check_input_dir("--model", &model)?;
+    let summary = convert::convert(&model, &out, weights)?;
+    stdout::print(&summary)
 }
 
-fn cmd_inspect(mut a: Args) -> Result<(), String> {
-    if a.rest.is_empty() {
-        return Err("inspect needs a model directory".into());
-    }
-    let dir = PathBuf::from(a.rest.remove(0));
-    a.done()?;
-    print!("{}", inspect::inspect(&dir)?);
-    Ok(())
+fn cmd_inspect(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("inspect", args, &[], &[], &[], 1)? else { return Ok(()) };
+    let dir = f.pos.first().map(PathBuf::from).ok_or_else(|| usage_err("inspect", "inspect needs a model directory"))?;
+    check_input_dir("inspect", &dir)?;
+    stdout::print(&inspect::inspect(&dir)?)
 }
 
-fn cmd_synth(mut a: Args) -> Result<(), String> {
-    let preset = a.need("--preset")?;
-    let out = PathBuf::from(a.need("--out")?);
-    let seed: u64 = match a.take("--seed")? {
-        None => 0,
-        Some(s) => s.parse().map_err(|_| format!("--seed: expected an unsigned integer, found `{s}`"))?,
-    };
-    let dtype = a.take("--dtype")?;
-    a.done()?;
-    match dtype.as_deref() {
-        None | Some("f32") => synth(&preset, &out, seed, WType::F32),
-        Some("bf16") => synth(&preset, &out, seed, WType::BF16),
+fn cmd_synth(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("synth", args, &["preset", "out", "seed", "dtype"], &[], &[], 0)? else { return Ok(()) };
+    let preset = f.choice("preset", &["tiny", "small", "3b"], None)?.ok_or_else(|| usage_err("synth", "--preset is required"))?;
+    let out = f.need_path("out")?;
+    let seed = f.int("seed", 0, u64::MAX, 0)?;
+    let dtype = f.choice("dtype", &["f32", "bf16", "f16", "q8_0"], Some("f32"))?.unwrap_or("f32");
+    check_synth_out(&out)?;
+    match dtype {
+        "bf16" => synth(preset, &out, seed, WType::BF16).map_err(Fail::Run),
         // straight into the converted format (the 3b preset in q8_0 is 5.3 GB; no 20 GB f32 file first)
-        Some(t @ ("q8_0" | "f16")) => {
-            let (_, c, f) = PRESETS.iter().find(|p| p.0 == preset).ok_or_else(|| format!("unknown preset `{preset}` (expected tiny, small or 3b)"))?;
-            let cfg = Config::parse(c, f).map_err(|e| format!("preset `{preset}`: {e}"))?;
-            let target = ftact_model::convert::Target::parse(t).ok_or_else(|| format!("--dtype `{t}`"))?;
-            ftact_model::convert::synth_converted(&cfg, c, f, &out, seed, target, |_, _| {}).map_err(|e| e.to_string())
+        t @ ("q8_0" | "f16") => {
+            let (_, c, j) = PRESETS.iter().find(|p| p.0 == preset).ok_or_else(|| usage_err("synth", format!("unknown preset `{preset}`")))?;
+            let cfg = Config::parse(c, j).map_err(|e| format!("preset `{preset}`: {e}"))?;
+            let target = ftact_model::convert::Target::parse(t).ok_or_else(|| usage_err("synth", format!("--dtype `{t}`")))?;
+            ftact_model::convert::synth_converted(&cfg, c, j, &out, seed, target, |_, _| {})?;
+            Ok(())
         }
-        Some(o) => Err(format!("--dtype: expected f32, bf16, f16 or q8_0, found `{o}`")),
+        _ => synth(preset, &out, seed, WType::F32).map_err(Fail::Run),
+    }
+}
+
+/// `synth --out`: absent (created) or a directory (written into); anything else is refused,
+/// so a file, a FIFO or a device given as --out is never replaced or written through.
+fn check_synth_out(out: &Path) -> Result<(), String> {
+    match std::fs::metadata(out) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(format!("--out {}: {e}", out.display())),
+        Ok(m) if m.is_dir() => Ok(()),
+        Ok(m) => Err(format!("--out {}: exists and is {}; synth writes a model directory (absent or a directory)", out.display(), if m.is_file() { "a regular file" } else { kind_of(m.file_type()) })),
     }
 }
 
@@ -230,6 +567,7 @@ pub(crate) fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result
         .find(|p| p.0 == preset)
         .ok_or_else(|| format!("unknown preset `{preset}` (expected tiny, small or 3b)"))?;
     let cfg = Config::parse(cfg_json, ft_json).map_err(|e| format!("preset `{preset}`: {e}"))?;
+    check_synth_out(out)?;
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut last = 0usize;
@@ -237,15 +575,16 @@ pub(crate) fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result
         let pct = done * 100 / total.max(1);
         if tty && pct != last {
             last = pct;
-            eprint!("\rsynth {preset}: {pct:3}% of {:.2} GB", total as f64 / 1e9);
+            eprint_quiet(&format!("\rsynth {preset}: {pct:3}% of {:.2} GB", total as f64 / 1e9));
         }
     })
     .map_err(|e| e.to_string())?;
     if tty {
-        eprintln!();
+        eprint_quiet("\n");
     }
-    // The JSON files last: a directory is a model only once its weights are complete.
-    std::fs::write(out.join("config.json"), cfg_json).map_err(|e| format!("{}: {e}", out.display()))?;
-    std::fs::write(out.join("ftact.json"), ft_json).map_err(|e| format!("{}: {e}", out.display()))?;
+    // The JSON files last: a directory is a model only once its weights are complete. Written
+    // through an exclusive temporary, never through a symlink or over a special file.
+    ftact_model::files::write_atomic(&out.join("config.json"), cfg_json.as_bytes()).map_err(|e| e.to_string())?;
+    ftact_model::files::write_atomic(&out.join("ftact.json"), ft_json.as_bytes()).map_err(|e| e.to_string())?;
     Ok(())
 }
