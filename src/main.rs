@@ -324,12 +324,12 @@ impl Flags {
             Some(raw) => int_in(raw, lo, hi).map_err(|why| usage_err(self.cmd, format!("--{flag}: `{}` {why}", shown(raw)))),
         }
     }
-    /// One of `names` (or `default` when absent).
-    fn choice<'a>(&'a self, flag: &str, names: &[&'a str], default: Option<&'a str>) -> Result<Option<&'a str>, Fail> {
+    /// One of `names` (or `default` when absent); `noun` names the thing in the refusal.
+    fn choice<'a>(&'a self, flag: &str, noun: &str, names: &[&'a str], default: Option<&'a str>) -> Result<Option<&'a str>, Fail> {
         match self.text(flag)? {
             None => Ok(default),
             Some(v) if names.contains(&v) => Ok(Some(v)),
-            Some(v) => Err(usage_err(self.cmd, format!("--{flag}: expected {}, found `{}`", names.join(" or "), shown(v)))),
+            Some(v) => Err(usage_err(self.cmd, format!("--{flag}: unknown {noun} `{}` (expected {})", shown(v), names.join(", ")))),
         }
     }
     fn threads(&self) -> Result<usize, Fail> {
@@ -337,7 +337,7 @@ impl Flags {
         usize::try_from(t).map_err(|_| usage_err(self.cmd, format!("--threads: {t} does not fit this machine")))
     }
     fn backend(&self) -> Result<Backend, Fail> {
-        Ok(match self.choice("backend", &["cpu", "wgpu"], Some("cpu"))? {
+        Ok(match self.choice("backend", "backend", &["cpu", "wgpu"], Some("cpu"))? {
             Some("wgpu") => Backend::Wgpu,
             _ => Backend::Cpu,
         })
@@ -465,7 +465,7 @@ fn cmd_trace(args: Vec<OsString>) -> Result<(), Fail> {
 
 fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
     let Some(f) = parse("demo", args, &["preset", "model", "image", "steps", "threads", "out", "backend"], &[], &[], 0)? else { return Ok(()) };
-    let preset = f.choice("preset", &["tiny", "small", "3b"], Some("small"))?.unwrap_or("small").to_string();
+    let preset = f.choice("preset", "preset", &["tiny", "small", "3b"], Some("small"))?.unwrap_or("small").to_string();
     let model = f.path("model");
     let image = f.path("image");
     let steps = f.int("steps", 1, MAX_STEPS as u64, 3)?;
@@ -516,7 +516,7 @@ fn cmd_convert(args: Vec<OsString>) -> Result<(), Fail> {
     let Some(f) = parse("convert", args, &["model", "out", "weights"], &[], &[], 0)? else { return Ok(()) };
     let model = f.need_path("model")?;
     let out = f.need_path("out")?;
-    let weights = f.choice("weights", &["f16", "q8_0"], None)?.ok_or_else(|| usage_err("convert", "--weights is required"))?;
+    let weights = f.choice("weights", "weight format", &["f16", "q8_0"], None)?.ok_or_else(|| usage_err("convert", "--weights is required"))?;
     check_input_dir("--model", &model)?;
     let summary = convert::convert(&model, &out, weights)?;
     stdout::print(&summary)
@@ -531,10 +531,10 @@ fn cmd_inspect(args: Vec<OsString>) -> Result<(), Fail> {
 
 fn cmd_synth(args: Vec<OsString>) -> Result<(), Fail> {
     let Some(f) = parse("synth", args, &["preset", "out", "seed", "dtype"], &[], &[], 0)? else { return Ok(()) };
-    let preset = f.choice("preset", &["tiny", "small", "3b"], None)?.ok_or_else(|| usage_err("synth", "--preset is required"))?;
+    let preset = f.choice("preset", "preset", &["tiny", "small", "3b"], None)?.ok_or_else(|| usage_err("synth", "--preset is required"))?;
     let out = f.need_path("out")?;
     let seed = f.int("seed", 0, u64::MAX, 0)?;
-    let dtype = f.choice("dtype", &["f32", "bf16", "f16", "q8_0"], Some("f32"))?.unwrap_or("f32");
+    let dtype = f.choice("dtype", "dtype", &["f32", "bf16", "f16", "q8_0"], Some("f32"))?.unwrap_or("f32");
     check_synth_out(&out)?;
     match dtype {
         "bf16" => synth(preset, &out, seed, WType::BF16).map_err(Fail::Run),

@@ -4,6 +4,14 @@
 //! `--backend wgpu` runs the text decoder, the plan and the action model on the GPU
 //! (`ftact_model::wgpu_backend`); the vision encoder (when the inputs hold pixels or frames),
 //! the embedding gather and the sampler update run on the CPU there. Same outputs, same names.
+//!
+//! The inputs file is hostile input: every tensor's shape is checked against the model (grid
+//! entries with checked arithmetic against the template's image capacity, `input_ids` against
+//! the prompt capacity `Config::max_prompt_len`, `instruction_ids` against
+//! `max_instruction_tokens`, raw frames against the engine's default frame limit, state, mask
+//! and noise exactly) before the tensor is read or anything is sized from it. A written output
+//! that holds NaN or Inf makes the trace fail (after the file is written, for debugging),
+//! naming the tensor and the first bad index.
 
 use std::path::Path;
 
@@ -13,8 +21,9 @@ use ftact_model::prompt::{self, Grid};
 use ftact_model::st_write::{self, Data};
 use ftact_model::action::{ActionState, PlanMemory};
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
+use ftact_model::engine::Options;
 use ftact_model::vision::VisionState;
-use ftact_model::{store, wgpu_backend, ModelDir, ModelError, Result};
+use ftact_model::{store, wgpu_backend, Config, ModelDir, ModelError, Result};
 
 struct Rec(Vec<(String, Vec<usize>, Data)>);
 
@@ -28,17 +37,58 @@ fn bad(what: String) -> ModelError {
     ModelError::Input { what }
 }
 
-fn grids(inp: &store::Store, merge: usize) -> Result<Vec<Grid>> {
-    let (shape, v) = inp.read_i64("image_grid_thw")?.ok_or_else(|| bad("`image_grid_thw` is required with `vision_embeds` or `pixel_values`".into()))?;
-    if shape.len() != 2 || shape[1] != 3 {
-        return Err(bad(format!("`image_grid_thw`: expected shape [n, 3], found {shape:?}")));
+/// The shape of input `name` (None when absent), refused when its element count overflows or
+/// exceeds `max`: checked on the header, before the tensor is read.
+fn shape_within(inp: &store::Store, name: &str, max: usize, why: &str) -> Result<Option<Vec<usize>>> {
+    let Some(t) = inp.info(name) else { return Ok(None) };
+    match t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)) {
+        Some(n) if n <= max => Ok(Some(t.shape.clone())),
+        Some(n) => Err(bad(format!("`{name}`: shape {:?} has {n} elements, more than the bound {max} ({why})", t.shape))),
+        None => Err(bad(format!("`{name}`: shape {:?} overflows the element count", t.shape))),
     }
+}
+
+/// Image tokens the model's template holds: n_images × tokens_per_image (checked).
+fn image_capacity(cfg: &Config) -> Result<usize> {
+    cfg.n_images().checked_mul(cfg.tokens_per_image()).ok_or_else(|| bad("the template's image token count overflows".into()))
+}
+
+/// `image_grid_thw` I64 [n, 3]: n in 1..=n_images, each t, h, w >= 1 with h, w multiples of
+/// spatial_merge_size, and the image tokens (t·h·w / merge², checked) within the template's
+/// image capacity, so the prompt fits `Config::max_prompt_len`.
+fn grids(inp: &store::Store, cfg: &Config) -> Result<Vec<Grid>> {
+    let merge = cfg.vision.merge;
+    let n_img = cfg.n_images();
+    let cap = image_capacity(cfg)?;
+    let shape = shape_within(inp, "image_grid_thw", n_img.saturating_mul(3), &format!("3 per image of the template's {n_img}"))?
+        .ok_or_else(|| bad("`image_grid_thw` is required with `vision_embeds` or `pixel_values`".into()))?;
+    if shape.len() != 2 || shape[1] != 3 || shape[0] == 0 {
+        return Err(bad(format!("`image_grid_thw`: expected shape [n, 3] with n in 1..={n_img}, found {shape:?}")));
+    }
+    let (_, v) = inp.read_i64("image_grid_thw")?.ok_or_else(|| bad("`image_grid_thw` vanished".into()))?;
     let mut g = Vec::with_capacity(shape[0]);
+    let mut total = 0usize;
     for (i, r) in v.chunks_exact(3).enumerate() {
-        if r.iter().any(|&x| x < 1) || r[1] as usize % merge != 0 || r[2] as usize % merge != 0 {
-            return Err(bad(format!("`image_grid_thw`[{i}] = {r:?}: t must be >= 1 and h, w positive multiples of spatial_merge_size {merge}")));
+        let dims: Vec<usize> = r.iter().filter_map(|&x| usize::try_from(x).ok().filter(|&x| x >= 1)).collect();
+        let &[t, h, w] = dims.as_slice() else {
+            return Err(bad(format!("`image_grid_thw`[{i}] = {r:?}: t, h and w must be >= 1")));
+        };
+        if h % merge != 0 || w % merge != 0 {
+            return Err(bad(format!("`image_grid_thw`[{i}] = {r:?}: h and w must be multiples of spatial_merge_size {merge}")));
         }
-        g.push(Grid { t: r[0] as usize, h: r[1] as usize, w: r[2] as usize });
+        let tokens = t.checked_mul(h / merge).and_then(|x| x.checked_mul(w / merge));
+        total = match tokens.and_then(|x| total.checked_add(x)) {
+            Some(s) if s <= cap => s,
+            _ => {
+                return Err(bad(format!(
+                    "`image_grid_thw`[{i}] = {r:?}: the images' tokens exceed the model's image capacity {cap} ({n_img} image(s) x {} tokens at {}x{})",
+                    cfg.tokens_per_image(),
+                    cfg.ftact.image_height,
+                    cfg.ftact.image_width
+                )))
+            }
+        };
+        g.push(Grid { t, h, w });
     }
     Ok(g)
 }
@@ -57,8 +107,11 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
     let md = ModelDir::open(model_dir)?;
     let model = md.model()?;
     let cfg = &md.config;
+    // regular files only (never blocks on a FIFO); the store maps it
+    drop(ftact_model::files::open_regular(inputs)?);
     let inp = store::open_file(inputs)?;
     let d = cfg.text.hidden;
+    let cap = image_capacity(cfg)?;
 
     let sources: Vec<&str> = ["image", "pixel_values", "vision_embeds"].into_iter().filter(|n| inp.info(n).is_some()).collect();
     if sources.len() != 1 {
@@ -75,7 +128,8 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
     let mut outs: Vec<(String, Vec<usize>, Data)> = Vec::new();
     let (grids, vision_embeds) = match sources[0] {
         "vision_embeds" => {
-            let grids = grids(&inp, cfg.vision.merge)?;
+            let grids = grids(&inp, cfg)?;
+            shape_within(&inp, "vision_embeds", cap.saturating_mul(d), &format!("{cap} image tokens x hidden {d}"))?;
             let (vshape, v) = inp.read_f32("vision_embeds")?.unwrap_or_default();
             if vshape.len() != 2 || vshape[1] != d {
                 return Err(bad(format!("`vision_embeds`: expected shape [n_img_tokens, {d}], found {vshape:?}")));
@@ -83,10 +137,17 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             (grids, v)
         }
         "pixel_values" => {
-            let grids = grids(&inp, cfg.vision.merge)?;
-            let (pshape, pv) = inp.read_f32("pixel_values")?.unwrap_or_default();
+            let grids = grids(&inp, cfg)?;
             let vc = &cfg.vision;
             let pdim = vc.in_chans * vc.temporal_patch * vc.patch * vc.patch;
+            // patches = image tokens x merge², each a row of pdim values
+            let max = cap.saturating_mul(vc.merge * vc.merge).saturating_mul(pdim);
+            shape_within(&inp, "pixel_values", max, &format!("{cap} image tokens x {} patches x {pdim}", vc.merge * vc.merge))?;
+            let (pshape, pv) = inp.read_f32("pixel_values")?.unwrap_or_default();
+            let patches: usize = grids.iter().map(|g| g.t * g.h * g.w).sum();
+            if pshape != [patches, pdim] {
+                return Err(bad(format!("`pixel_values`: expected shape [{patches}, {pdim}] (the grids' patches), found {pshape:?}")));
+            }
             if pshape.len() != 2 || pshape[1] != pdim {
                 return Err(bad(format!("`pixel_values`: expected shape [patches, {pdim}], found {pshape:?}")));
             }
@@ -95,18 +156,31 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             (grids, v)
         }
         _ => {
-            // raw frames: U8 [H, W, 3] or [n, H, W, 3], resized to the model resolution
-            let (shape, px) = inp.read_u8("image")?.unwrap_or_default();
-            let (n, fh, fw) = match shape.as_slice() {
-                [h, w, 3] => (1, *h, *w),
-                [n, h, w, 3] => (*n, *h, *w),
-                _ => return Err(bad(format!("`image`: expected U8 [H, W, 3] or [n, H, W, 3] (RGB), found {shape:?}"))),
+            // raw frames: U8 [H, W, 3] or [n, H, W, 3], resized to the model resolution; at
+            // most one per image of the template, each within the engine's default frame limit
+            let lim = Options::default();
+            let n_img = cfg.n_images();
+            let (n, fh, fw) = match inp.info("image").map(|t| t.shape.as_slice()) {
+                Some(&[h, w, 3]) => (1, h, w),
+                Some(&[n, h, w, 3]) => (n, h, w),
+                s => return Err(bad(format!("`image`: expected U8 [H, W, 3] or [n, H, W, 3] (RGB), found {s:?}"))),
             };
+            if n == 0 || n > n_img || fh == 0 || fw == 0 || fh > lim.max_frame_height || fw > lim.max_frame_width {
+                return Err(bad(format!(
+                    "`image`: {n} frame(s) of {fw}x{fh}; expected 1..={n_img} frames (the template's images) of 1x1..={}x{}",
+                    lim.max_frame_width, lim.max_frame_height
+                )));
+            }
+            let (shape, px) = inp.read_u8("image")?.unwrap_or_default();
+            let frame_bytes = fh * fw * 3;
+            if px.len() != n * frame_bytes {
+                return Err(bad(format!("`image`: {} bytes for shape {shape:?}", px.len())));
+            }
             let vc = &cfg.vision;
             let (oh, ow) = (cfg.ftact.image_height, cfg.ftact.image_width);
             // frames are resized to the model resolution, so a grid given alongside must say so
             if inp.info("image_grid_thw").is_some() {
-                let g = grids(&inp, vc.merge)?;
+                let g = grids(&inp, cfg)?;
                 let want = Grid { t: 1, h: oh / vc.patch, w: ow / vc.patch };
                 if g.len() != n || g.iter().any(|x| *x != want) {
                     return Err(bad(format!(
@@ -117,7 +191,6 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             let mut pre = Preprocessor::new(fw.max(1920), fh.max(1080), oh, ow, vc.patch, vc.merge, vc.temporal_patch);
             let per = pre.patches() * pre.row_len();
             let mut pv = vec![0f32; n * per];
-            let frame_bytes = fh * fw * 3;
             for i in 0..n {
                 let f = Frame { data: &px[i * frame_bytes..(i + 1) * frame_bytes], width: fw, height: fh, stride: 0, format: PixelFormat::Rgb8 };
                 pre.pixel_values(i, &f, &mut pv[i * per..(i + 1) * per])?;
@@ -130,26 +203,32 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
     };
     let vshape = vec![vision_embeds.len() / d, d];
     let mut ids = Vec::new();
-    match inp.read_i64("input_ids")? {
-        Some((shape, v)) => {
-            if shape.len() != 1 {
-                return Err(bad(format!("`input_ids`: expected shape [L], found {shape:?}")));
-            }
-            ids = v;
+    // the prompt fits the KV cache the model is planned for (an engine's capacity)
+    let max_prompt = cfg.max_prompt_len();
+    let max_instr = cfg.ftact.max_instruction_tokens;
+    if let Some(shape) = shape_within(&inp, "input_ids", max_prompt, "the model's prompt capacity max_prompt_len")? {
+        if shape.len() != 1 {
+            return Err(bad(format!("`input_ids`: expected shape [L], found {shape:?}")));
         }
-        None => {
-            let (shape, instr) = inp.read_i64("instruction_ids")?.ok_or_else(|| bad("`input_ids` or `instruction_ids` is required".into()))?;
-            if shape.len() != 1 {
-                return Err(bad(format!("`instruction_ids`: expected shape [n], found {shape:?}")));
-            }
-            prompt::build(cfg, &instr, &grids, &mut ids)?;
+        ids = inp.read_i64("input_ids")?.map(|(_, v)| v).unwrap_or_default();
+    } else {
+        let shape = shape_within(&inp, "instruction_ids", max_instr, "prompt.max_instruction_tokens")?
+            .ok_or_else(|| bad("`input_ids` or `instruction_ids` is required".into()))?;
+        if shape.len() != 1 {
+            return Err(bad(format!("`instruction_ids`: expected shape [n], found {shape:?}")));
         }
+        let (_, instr) = inp.read_i64("instruction_ids")?.unwrap_or_default();
+        prompt::build(cfg, &instr, &grids, &mut ids)?;
+    }
+    if ids.len() > max_prompt {
+        return Err(bad(format!("the prompt is {} tokens, more than the model's prompt capacity {max_prompt}", ids.len())));
     }
     if let Some(g) = gctx {
         return wgpu_trace(&model, g, &inp, out, ids, &grids, vision_embeds, outs);
     }
     // The trace sizes its state for the prompt it was given (an engine sizes for the template).
-    let mut st = PlanState::with_prompt_capacity(cfg, ids.len().max(cfg.max_prompt_len()), ctx.pool.n_threads());
+    // sized for the template's longest prompt, which bounds this one (checked above)
+    let mut st = PlanState::with_prompt_capacity(cfg, max_prompt, ctx.pool.n_threads());
     st.ids.extend_from_slice(&ids);
 
     let mut rec = Rec(Vec::new());
@@ -183,6 +262,22 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
 
 fn finish(out: &Path, outs: &[(String, Vec<usize>, Data)], waypoints: &[f32], note: &str) -> Result<String> {
     st_write::write_all(out, outs)?;
+    // written first (a user debugging wants the file), then refused
+    for (n, shape, data) in outs {
+        if let Data::F32(v) = data {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                let count = v.iter().filter(|x| !x.is_finite()).count();
+                return Err(ModelError::Numeric {
+                    what: format!(
+                        "output `{n}` {shape:?} is {} at flat index {i} ({count} of its {} values are not finite); {} was written for debugging",
+                        v[i],
+                        v.len(),
+                        out.display()
+                    ),
+                });
+            }
+        }
+    }
     let mut s = format!("wrote {} ({} tensors){note}:\n", out.display(), outs.len());
     for (n, shape, _) in outs {
         s += &format!("  {n:16} {shape:?}\n");
@@ -197,6 +292,12 @@ fn finish(out: &Path, outs: &[(String, Vec<usize>, Data)], waypoints: &[f32], no
 /// `state`, `action_mask` (ones when absent) and the initial noise (`noise` or `seed`), checked.
 fn act_inputs(inp: &store::Store, h: usize, ad: usize) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
     let want = |name: &str, shape: &[usize]| -> Result<Option<Vec<f32>>> {
+        // the shape before the data: a huge tensor is refused unread
+        if let Some(t) = inp.info(name) {
+            if t.shape != shape {
+                return Err(bad(format!("`{name}`: expected shape {shape:?}, found {:?}", t.shape)));
+            }
+        }
         match inp.read_f32(name)? {
             None => Ok(None),
             Some((s, v)) if s == shape => Ok(Some(v)),
@@ -205,12 +306,18 @@ fn act_inputs(inp: &store::Store, h: usize, ad: usize) -> Result<(Vec<f32>, Vec<
     };
     let state = want("state", &[ad])?.ok_or_else(|| bad(format!("`state` F32 [{ad}] is required with an action model")))?;
     let mask = want("action_mask", &[ad])?.unwrap_or_else(|| vec![1.0; ad]);
+    if let Some(t) = inp.info("seed") {
+        if t.shape != [1] {
+            return Err(bad(format!("`seed`: expected shape [1], found {:?}", t.shape)));
+        }
+    }
     let noise = match (want("noise", &[h, ad])?, inp.read_i64("seed")?) {
         (Some(_), Some(_)) => return Err(bad("give `noise` or `seed`, not both".into())),
         (Some(n), None) => n,
         (None, Some((s, v))) if s == [1] => {
             let mut n = vec![0f32; h * ad];
-            ftact_model::rng::Xoshiro256::seeded(v[0] as u64).normals(&mut n);
+            // an I64 seed's bits are the u64 seed (Python writes seeds >= 2^63 as negatives)
+            ftact_model::rng::Xoshiro256::seeded(v[0].cast_unsigned()).normals(&mut n);
             n
         }
         (None, Some((s, _))) => return Err(bad(format!("`seed`: expected shape [1], found {s:?}"))),
@@ -261,7 +368,7 @@ fn wgpu_trace(
     let d = cfg.text.hidden;
     let adapter = ctx.report().to_string();
     // planned for the longest prompt of the template (or this one): shorter prompts are padded
-    let mut g = wgpu_backend::GpuStep::new(ctx, model, ids.len().max(cfg.max_prompt_len()))?;
+    let mut g = wgpu_backend::GpuStep::new(ctx, model, ids.len().max(cfg.max_prompt_len()))?; // ids.len() <= max_prompt_len, checked
     let mut rec = Rec(Vec::new());
     g.plan(model, &ids, grids, &vision_embeds, Some(&mut rec))?;
     let l = ids.len();
