@@ -303,3 +303,46 @@ fn line(img: &mut Rgb, a: (i64, i64), b: (i64, i64), c: [u8; 3]) {
         put(img, a.0 + (b.0 - a.0) * i / n, a.1 + (b.1 - a.1) * i / n, c);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The 86-byte PNG of the upstream report: 1x1, 8-bit indexed, a 4-byte PLTE.
+    const PLTE4: &str = "89504e470d0a1a0a0000000d494844520000000100000001080300000028cb34bb00000004504c544500000000b4a3ae7a\
+                         0000000d494441547801010200fdff0000000200017e050dd20000000049454e44ae426082";
+
+    fn unhex(s: &str) -> Vec<u8> {
+        (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+    }
+
+    #[test]
+    fn the_scan_refuses_the_upstream_palette_bug() {
+        let e = scan(&unhex(PLTE4)).unwrap_err();
+        assert!(e.contains("PLTE is 4 bytes") && e.contains("multiple of 3"), "{e}");
+    }
+
+    /// Without the scan, png 0.18.1 panics inside `create_rgba_palette`; the containment turns
+    /// that into an error (and prints nothing). Should a png release fix the bug, the decode
+    /// fails cleanly by itself and this still holds.
+    #[test]
+    fn a_decoder_panic_becomes_an_error() {
+        let r = contained(|| decode(&unhex(PLTE4), 1, 1));
+        match r {
+            Err(e) => assert!(e.contains("the PNG decoder failed"), "{e}"),
+            Ok(inner) => assert!(inner.is_err(), "a 4-byte palette must not decode"),
+        }
+        let e = contained(|| -> u8 { panic!("boom") }).unwrap_err();
+        assert!(e.contains("boom"), "{e}");
+        // the hook is only silent while containing: the flag is reset
+        assert!(!DECODING.with(Cell::get));
+    }
+
+    #[test]
+    fn file_bound_covers_the_largest_frame() {
+        let b = file_bound(FrameLimit { width: 1920, height: 1080 });
+        assert!((1080 * (1 + 1920 * 8)..64 << 20).contains(&b), "{b}");
+        // saturating, never wrapping
+        assert_eq!(file_bound(FrameLimit { width: usize::MAX, height: usize::MAX }), u64::MAX);
+    }
+}

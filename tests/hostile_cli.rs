@@ -638,6 +638,9 @@ fn trace_inputs(path: &Path, grid: &[i64], nan: Option<usize>) {
     .unwrap();
 }
 
+/// (name, shape, data) entries of an inputs file.
+type Tensors = Vec<(String, Vec<usize>, Data)>;
+
 fn tiny_cfg() -> ftact_model::Config {
     ftact_model::Config::parse(TINY_CONFIG, TINY_FTACT).unwrap()
 }
@@ -682,8 +685,8 @@ fn trace_inputs_are_bounded_by_the_model() {
     // lengths: input_ids, instruction_ids, state, noise, seed, image
     let max_prompt = cfg.max_prompt_len();
     let max_instr = cfg.ftact.max_instruction_tokens;
-    let base = |extra: Vec<(String, Vec<usize>, Data)>, drop: &[&str]| {
-        let mut t: Vec<(String, Vec<usize>, Data)> = vec![
+    let base = |extra: Tensors, drop: &[&str]| {
+        let mut t: Tensors = vec![
             ("vision_embeds".into(), vec![4, 64], Data::F32(vec![0.01; 256])),
             ("image_grid_thw".into(), vec![1, 3], Data::I64(vec![1, 4, 4])),
             ("instruction_ids".into(), vec![3], Data::I64(vec![20, 21, 22])),
@@ -694,7 +697,8 @@ fn trace_inputs_are_bounded_by_the_model() {
         t.extend(extra);
         st_write::write_all(&inp, &t).unwrap();
     };
-    let cases: Vec<(Vec<(String, Vec<usize>, Data)>, Vec<&str>, Vec<String>)> = vec![
+    // (tensors replaced or added, tensors dropped, message needles)
+    let cases: Vec<(Tensors, Vec<&str>, Vec<String>)> = vec![
         (vec![("input_ids".into(), vec![max_prompt + 1], Data::I64(vec![20; max_prompt + 1]))], vec![], vec!["input_ids".into(), format!("bound {max_prompt}"), "max_prompt_len".into()]),
         (vec![("input_ids".into(), vec![1 << 20], Data::I64(vec![20; 1 << 20]))], vec![], vec!["input_ids".into(), format!("bound {max_prompt}")]),
         (vec![("instruction_ids".into(), vec![max_instr + 1], Data::I64(vec![20; max_instr + 1]))], vec![], vec!["instruction_ids".into(), format!("bound {max_instr}"), "max_instruction_tokens".into()]),
