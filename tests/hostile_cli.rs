@@ -490,6 +490,25 @@ fn broken_pipe_for_every_printing_subcommand() {
     assert!(std::fs::read_dir(&d).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".partial")));
 }
 
+/// A closed stderr does not turn a refusal into a panic (exit 101): the status stays 2 or 1.
+#[test]
+fn closed_stderr_keeps_the_exit_status() {
+    for (args, code) in [(vec!["run", "--threads", "x"], 2), (vec!["nope"], 2), (vec![], 2), (vec!["inspect", "/nonexistent-model-dir"], 1)] {
+        let (r, w) = std::io::pipe().unwrap();
+        drop(r);
+        let mut child = Command::new(ftact_bin()).args(&args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(w)).spawn().unwrap();
+        let t0 = Instant::now();
+        let st = loop {
+            if let Some(st) = child.try_wait().unwrap() {
+                break st;
+            }
+            assert!(t0.elapsed() < DEADLINE, "{args:?} blocked");
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        assert_eq!(st.code(), Some(code), "{args:?}");
+    }
+}
+
 // ---- PNG bombs
 
 #[test]
