@@ -85,6 +85,8 @@ pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps:
                 outln!("synthesizing the `{preset}` model (random bf16 weights) into {} — once", d.display())?;
                 crate::synth(preset, &d, 0, ftact_quant::WType::BF16)?;
             }
+            // the cache is a model directory like any other: regular files only
+            crate::check_input_dir("the demo cache", &d)?;
             d
         }
     };

@@ -475,6 +475,10 @@ fn broken_pipe_for_every_printing_subcommand() {
         vec!["inspect".into(), m.into()],
         ["convert", "--model", m, "--out", s(&d.join("conv")), "--weights", "q8_0"].iter().map(|x| x.to_string()).collect(),
     ];
+    // import-rdt prints its report: a model directory without action tensors, as tests/import_rdt.rs makes it
+    let into = rdt_target();
+    let rdt = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/rdt/torch_f32");
+    cases.push(["import-rdt", "--rdt", s(&rdt), "--into", s(&into)].iter().map(|x| x.to_string()).collect());
     for c in COMMANDS {
         cases.push(vec![c.to_string(), "--help".into()]);
     }
@@ -485,9 +489,26 @@ fn broken_pipe_for_every_printing_subcommand() {
         assert!(o.stderr.is_empty(), "{}: a closed stdout must end quietly, stderr: {}", a.join(" "), o.stderr);
     }
     // outputs written before the first print are complete
-    assert!(overlay.exists() && d.join("t.safetensors").exists());
+    assert!(overlay.exists() && d.join("t.safetensors").exists() && into.join("action.safetensors").exists());
     // nothing half-written
     assert!(std::fs::read_dir(&d).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".partial")));
+}
+
+/// The tiny model with an action section of the RDT fixtures' shape but no action tensors.
+fn rdt_target() -> PathBuf {
+    let d = scratch("hostile-rdt-into");
+    let mut ft: serde_json::Value = serde_json::from_str(TINY_FTACT).unwrap();
+    ft["action"] = serde_json::json!({
+        "hidden_size": 16, "depth": 2, "num_heads": 4, "horizon": 6, "action_dim": 5,
+        "norm": "rms", "norm_eps": 1e-5, "ctrl_freq": 10.0,
+        "sampler": {"kind": "ddim", "steps": 8, "train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2", "prediction": "epsilon", "clip_sample": true}
+    });
+    let ft = serde_json::to_string(&ft).unwrap();
+    let cfg = ftact_model::Config::parse(TINY_CONFIG, &ft).unwrap();
+    ftact_model::synth::write_filtered(&cfg, &d.join("model.safetensors"), 7, ftact_quant::WType::F32, |n: &str| !n.starts_with("action."), |_, _| {}).unwrap();
+    std::fs::write(d.join("config.json"), TINY_CONFIG).unwrap();
+    std::fs::write(d.join("ftact.json"), ft).unwrap();
+    d
 }
 
 /// A closed stderr does not turn a refusal into a panic (exit 101): the status stays 2 or 1.
