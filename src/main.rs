@@ -31,7 +31,7 @@ bad value); 141 stdout was closed (e.g. `ftact ... | head`), nothing more is pri
 const USAGE: &str = "\
 ftact — on-robot inference for Fast-ThinkAct-style VLA policies
 
-usage:
+usage (no command: `ftact demo` with its defaults):
   ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--steps N] [--threads N] [--out OUT.png]
              [--backend cpu|wgpu]
   ftact run --model DIR --image FRAME.png [--image ...] --instruction-ids 1,2,3 --state 0.1,0.2,...
@@ -178,7 +178,8 @@ const COMMANDS: &[(&str, &str, Runner)] = &[
 fn main() -> ExitCode {
     let mut argv: Vec<OsString> = std::env::args_os().skip(1).collect();
     let r = if argv.is_empty() {
-        Err(Fail::Usage(format!("no command given\n\n{USAGE}{EXIT_STATUS}")))
+        // no command: the demo with its defaults, the README's first step (`cargo run --release`)
+        cmd_demo(Vec::new())
     } else {
         let cmd = argv.remove(0);
         match cmd.to_str() {

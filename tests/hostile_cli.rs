@@ -204,10 +204,20 @@ fn help_for_every_subcommand() {
         let o = ftact(&[v]);
         assert_eq!((o.code, o.stdout.as_str()), (0, concat!("ftact ", env!("CARGO_PKG_VERSION"), "\n")), "{v}");
     }
-    // no command: the overview on stderr, a usage error; the demo does not run
-    let o = ftact(&[]);
-    expect(&o, 2, &["no command given", "usage:"], "no command");
-    assert!(o.stdout.is_empty() && !o.stderr.contains("synthesizing"));
+    // no command: still the demo (the README's `cargo run --release`); here on a cache whose
+    // `small` model is the tiny one, run in a scratch directory that receives ftact-demo.png
+    let cache = scratch("hostile-nocmd-cache");
+    let small = cache.join("small-bf16");
+    std::fs::create_dir(&small).unwrap();
+    for f in ["config.json", "ftact.json", "model.safetensors"] {
+        std::fs::copy(model().join(f), small.join(f)).unwrap();
+    }
+    let cwd = scratch("hostile-nocmd-cwd");
+    let o = Command::new(ftact_bin()).current_dir(&cwd).env("FTACT_CACHE", &cache).stdin(Stdio::null()).output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "no command: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("waypoints") && stdout.contains("3 step(s)") && !stdout.contains("synthesizing"), "{stdout}");
+    assert!(cwd.join("ftact-demo.png").is_file());
     expect(&ftact(&["help", "nope"]), 2, &["unknown command `nope`"], "help nope");
     expect(&ftact(&["nope"]), 2, &["unknown command `nope`", "demo, run"], "nope");
 }
@@ -514,7 +524,7 @@ fn rdt_target() -> PathBuf {
 /// A closed stderr does not turn a refusal into a panic (exit 101): the status stays 2 or 1.
 #[test]
 fn closed_stderr_keeps_the_exit_status() {
-    for (args, code) in [(vec!["run", "--threads", "x"], 2), (vec!["nope"], 2), (vec![], 2), (vec!["inspect", "/nonexistent-model-dir"], 1)] {
+    for (args, code) in [(vec!["run", "--threads", "x"], 2), (vec!["nope"], 2), (vec!["inspect", "/nonexistent-model-dir"], 1)] {
         let (r, w) = std::io::pipe().unwrap();
         drop(r);
         let mut child = Command::new(ftact_bin()).args(&args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(w)).spawn().unwrap();
