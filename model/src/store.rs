@@ -6,6 +6,34 @@
 //! is parsed and validated here rather than by the `safetensors` crate so that every refusal can
 //! name the file, the tensor and the offending offsets.
 //!
+//! The layout rules are those of the reference implementation (huggingface/safetensors,
+//! `Metadata::validate` and `SafeTensors::read_metadata`), stated here because this reader
+//! enforces every one of them:
+//! - the header length is at most [`MAX_HEADER`] bytes and ends inside the file; the header
+//!   region begins with `{`, holds one JSON object, and after that object only spaces (0x20),
+//!   which is how the format's writers pad the header to a multiple of 8 bytes. Anything else
+//!   there — a newline, a data byte — means the length field is stale and is refused (a length
+//!   stale by a few bytes would otherwise shift every tensor).
+//! - JSON is strict ([`crate::json`]): a name repeated in the header, in `__metadata__` or in an
+//!   index's `weight_map` is refused, not resolved to the last value.
+//! - `__metadata__`, if present, maps strings to strings.
+//! - each tensor's dtype is one the format defines, its rank is at most [`MAX_RANK`], and its
+//!   `data_offsets` `[begin, end]` hold exactly `product(shape) × dtype size` bytes (checked
+//!   arithmetic: a product that overflows is refused, never wrapped).
+//! - sorted by offsets, the tensors tile the data section exactly: the first begins at 0, each
+//!   begins where the previous ends (no gap, no overlap), and the last ends at the end of the
+//!   file. Empty (0-byte) tensors may sit anywhere in the tiling. **No alignment padding is
+//!   allowed in the data section**: the reference reader refuses holes and trailing bytes
+//!   (`MetadataIncompleteBuffer`, `InvalidOffset`), its writer aligns the data by padding the
+//!   header with spaces instead, and a file this reader accepts is one every other reader
+//!   accepts and reads the same way.
+//! - at most [`MAX_TENSORS`] tensors per file and per store, names at most [`MAX_NAME_BYTES`]
+//!   bytes, at most [`MAX_SHARDS`] shards in an index.
+//!
+//! Every file (single file, shard, index) is opened with [`crate::files::open_regular`]: a FIFO,
+//! a device or a directory given as a model file is refused without blocking; the index is read
+//! bounded by [`crate::files::MAX_JSON_BYTES`].
+//!
 //! Names are canonicalised to the Hub spelling: transformers-5 checkpoints write
 //! `model.visual.*` and `model.language_model.*` where the Hub has `visual.*` and `model.*`.
 //! These two prefixes are the only aliases.
@@ -16,17 +44,19 @@
 //! as a `WMat` of `WType::Q8_0` pointing into the map: no copy, no repacking.
 
 use std::collections::HashMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 
-use ftact_kernels::{WMat, WVec, WType};
+use ftact_kernels::{WMat, WType, WVec};
 use memmap2::Mmap;
 use serde_json::Value;
 
 use crate::error::{ModelError, Result};
+use crate::files;
 
 /// Element types a safetensors file may hold. Weights must be F32/F16/BF16 (or Q8_0: U8 bytes
-/// listed in the quant section); the integer types appear in trace inputs.
+/// listed in the quant section); the integer types appear in trace inputs; `Other` is any other
+/// dtype the format defines (BOOL, I8, U16, F8_E4M3, ...), which the model never uses but a
+/// converter copies.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StDType {
     W(WType),
@@ -47,15 +77,35 @@ impl StDType {
             _ => WType::from_safetensors(s).map(StDType::W).unwrap_or(StDType::Other),
         }
     }
-    fn size(self) -> Option<usize> {
-        match self {
-            StDType::W(w) => Some(w.size()),
-            StDType::U8 => Some(1),
-            StDType::I32 => Some(4),
-            StDType::I64 | StDType::F64 => Some(8),
-            StDType::Other => None,
-        }
-    }
+}
+
+/// Every dtype the safetensors format defines, with its size in bits (the sub-byte float
+/// formats pack elements; a tensor of them must still fill whole bytes).
+const DTYPES: &[(&str, u64)] = &[
+    ("BOOL", 8),
+    ("U8", 8),
+    ("I8", 8),
+    ("F8_E5M2", 8),
+    ("F8_E4M3", 8),
+    ("F8_E8M0", 8),
+    ("I16", 16),
+    ("U16", 16),
+    ("F16", 16),
+    ("BF16", 16),
+    ("I32", 32),
+    ("U32", 32),
+    ("F32", 32),
+    ("F64", 64),
+    ("I64", 64),
+    ("U64", 64),
+    ("F4", 4),
+    ("F6_E2M3", 6),
+    ("F6_E3M2", 6),
+];
+
+/// The `'static` spelling and the size in bits of a dtype the format defines, or None.
+pub fn known_dtype(s: &str) -> Option<(&'static str, u64)> {
+    DTYPES.iter().find(|(n, _)| *n == s).copied()
 }
 
 /// Where one tensor lives.
@@ -88,42 +138,256 @@ pub struct Store {
     tensors: HashMap<String, TensorInfo>,
 }
 
-/// The largest header we accept: real headers are well under 1 MiB; this bound keeps a corrupt
-/// length from making us parse gigabytes of weights as JSON.
-const MAX_HEADER: u64 = 100 << 20;
+/// The largest header accepted, the reference implementation's `MAX_HEADER_SIZE`: real headers
+/// are well under 1 MiB; the bound keeps a corrupt length from making us parse gigabytes of
+/// weights as JSON.
+pub const MAX_HEADER: u64 = 100_000_000;
+/// Tensors per file and per store: the 3B model has ~1,000; this is generous for any
+/// checkpoint (and bounds the tensor table before it is built).
+pub const MAX_TENSORS: usize = 1 << 18;
+/// Bytes of a tensor name (real ones are under 100).
+pub const MAX_NAME_BYTES: usize = 4096;
+/// Dimensions of a tensor (PyTorch itself stops at 64).
+pub const MAX_RANK: usize = 64;
+/// Shards an index may name (the largest public checkpoints have a few hundred).
+pub const MAX_SHARDS: usize = 4096;
+
+/// One tensor of a parsed header.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeaderTensor {
+    pub name: String,
+    pub dtype: StDType,
+    pub dtype_name: String,
+    pub shape: Vec<usize>,
+    /// absolute byte range in the file
+    pub start: usize,
+    pub end: usize,
+}
+
+/// A validated safetensors header: the tensors in offset order, the `__metadata__` pairs and
+/// where the data section begins.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Header {
+    pub data_start: usize,
+    pub tensors: Vec<HeaderTensor>,
+    pub metadata: Vec<(String, String)>,
+}
+
+fn json_kind(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "a list",
+        Value::Object(_) => "an object",
+    }
+}
+
+/// Parses and validates the header of the safetensors file whose whole contents are `file`
+/// (`path` is for messages only) against every rule of the module header. This is the only
+/// header reader: [`open_file`] and [`open_dir`] call it on the mapped file; it is public so the
+/// fuzz targets can call it on bytes.
+pub fn parse_header(path: &Path, file: &[u8]) -> Result<Header> {
+    let st = |what: String| ModelError::st(path, what);
+    let len = file.len();
+    let Some(len8) = file.first_chunk::<8>() else {
+        return Err(st(format!("file is {len} bytes, shorter than the 8-byte header length")));
+    };
+    let hlen = u64::from_le_bytes(*len8);
+    let after = len - 8; // len >= 8 here
+    let hlen_us = match usize::try_from(hlen) {
+        Ok(h) if h <= after => h,
+        _ => return Err(st(format!("header length {hlen} is larger than the {after} bytes after it"))),
+    };
+    if hlen > MAX_HEADER {
+        return Err(st(format!("header length {hlen} exceeds the {MAX_HEADER}-byte limit")));
+    }
+    let data_start = 8 + hlen_us; // <= len
+    let h = &file[8..data_start];
+    let hint = format!("(header length {hlen}: the JSON object and its space padding must fill exactly that many bytes after the length field)");
+    match h.first() {
+        Some(b'{') => {}
+        Some(&b) => return Err(st(format!("header does not begin with `{{` (byte 0x{b:02x} at file offset 8) {hint}"))),
+        None => return Err(st(format!("header length is 0; a header is at least `{{}}` {hint}"))),
+    }
+    // The writers' padding: spaces after the object, up to the declared length.
+    let json_end = h.iter().rposition(|&b| b != b' ').map_or(0, |p| p + 1);
+    let header = crate::json::parse_slice(&h[..json_end]).map_err(|e| st(format!("header is not valid JSON: {e} {hint}")))?;
+    if h[json_end - 1] != b'}' {
+        // parse_slice accepts trailing JSON whitespace; the format's padding is spaces only
+        return Err(st(format!(
+            "byte 0x{:02x} at file offset {} follows the JSON header; only spaces (0x20) may pad the header {hint}",
+            h[json_end - 1],
+            8 + json_end - 1
+        )));
+    }
+    let obj = header.as_object().ok_or_else(|| st("header is not a JSON object".into()))?;
+    let data_len = len - data_start;
+    let n_tensors = obj.len() - usize::from(obj.contains_key("__metadata__"));
+    if n_tensors > MAX_TENSORS {
+        return Err(st(format!("header lists {n_tensors} tensors; the limit is {MAX_TENSORS}")));
+    }
+    let mut tensors: Vec<HeaderTensor> = Vec::with_capacity(n_tensors);
+    let mut metadata = Vec::new();
+    for (name, entry) in obj {
+        if name == "__metadata__" {
+            let m = entry.as_object().ok_or_else(|| st(format!("`__metadata__` is {}; the format defines it as an object of strings", json_kind(entry))))?;
+            for (k, v) in m {
+                let v = v.as_str().ok_or_else(|| st(format!("`__metadata__` entry `{k}` is {}; the format allows only string values", json_kind(v))))?;
+                metadata.push((k.clone(), v.to_string()));
+            }
+            continue;
+        }
+        if name.len() > MAX_NAME_BYTES {
+            return Err(st(format!("a tensor name of {} bytes (starting `{}`) is longer than the {MAX_NAME_BYTES}-byte limit", name.len(), name.chars().take(64).collect::<String>())));
+        }
+        tensors.push(tensor_entry(path, name, entry, data_start, data_len)?);
+    }
+    // The tiling: in offset order, no gap, no overlap, no trailing bytes.
+    tensors.sort_unstable_by(|a, b| (a.start, a.end, &a.name).cmp(&(b.start, b.end, &b.name)));
+    let mut at = data_start;
+    let mut prev: Option<&HeaderTensor> = None;
+    for t in &tensors {
+        let (b, e) = (t.start - data_start, t.end - data_start);
+        if t.start > at {
+            let before = match prev {
+                Some(p) => format!("between `{}` (ends at data offset {}) and `{}` [{b}, {e}]", p.name, p.end - data_start, t.name),
+                None => format!("before the first tensor `{}` [{b}, {e}] (the first tensor must begin at data offset 0)", t.name),
+            };
+            return Err(st(format!(
+                "gap: data bytes [{}, {b}) {before} belong to no tensor; the tensors must tile the data section exactly (no gaps, no padding)",
+                at - data_start
+            )));
+        }
+        if t.start < at {
+            // `prev` is set: `at` only moves past data_start after a tensor
+            let (pn, pb, pe) = prev.map_or((String::new(), 0, 0), |p| (p.name.clone(), p.start - data_start, p.end - data_start));
+            return Err(st(format!("tensors `{pn}` [{pb}, {pe}] and `{}` [{b}, {e}] overlap; each tensor must begin where the previous one ends", t.name)));
+        }
+        at = t.end;
+        prev = Some(t);
+    }
+    if at != len {
+        let k = len - at;
+        let last = match prev {
+            Some(p) => format!("the last tensor `{}` ends at data offset {}", p.name, p.end - data_start),
+            None => "the header lists no tensor".to_string(),
+        };
+        let spaces = file[data_start..].iter().take(k).filter(|&&b| b == b' ').count();
+        let stale = if spaces == k { format!(" — the data section begins with {k} spaces: is the header length {hlen} {k} bytes too small?") } else { String::new() };
+        return Err(st(format!(
+            "{k} trailing bytes: {last} but the data section is {data_len} bytes (file offsets {data_start}..{len}); the tensors must end exactly at the end of the file{stale}"
+        )));
+    }
+    Ok(Header { data_start, tensors, metadata })
+}
+
+/// One `name -> {dtype, shape, data_offsets}` entry, checked on its own (the tiling is checked
+/// by the caller).
+fn tensor_entry(path: &Path, name: &str, entry: &Value, data_start: usize, data_len: usize) -> Result<HeaderTensor> {
+    let bad = |what: String| ModelError::st(path, format!("tensor `{name}`: {what}"));
+    let dtype_name = entry.get("dtype").and_then(Value::as_str).ok_or_else(|| bad("no `dtype` string".into()))?;
+    let Some((dtype_static, bits)) = known_dtype(dtype_name) else {
+        let known: Vec<&str> = DTYPES.iter().map(|(n, _)| *n).collect();
+        return Err(bad(format!("dtype `{dtype_name}` is not a safetensors dtype (known: {})", known.join(", "))));
+    };
+    let shape_v = entry.get("shape").and_then(Value::as_array).ok_or_else(|| bad("no `shape` list".into()))?;
+    if shape_v.len() > MAX_RANK {
+        return Err(bad(format!("shape has {} dimensions; the limit is {MAX_RANK}", shape_v.len())));
+    }
+    let shape: Vec<usize> = shape_v
+        .iter()
+        .map(|d| d.as_u64().and_then(|d| usize::try_from(d).ok()))
+        .collect::<Option<Vec<usize>>>()
+        .ok_or_else(|| bad("shape is not a list of non-negative integers".into()))?;
+    let offs = entry.get("data_offsets").and_then(Value::as_array).filter(|a| a.len() == 2).ok_or_else(|| bad("no `data_offsets` pair".into()))?;
+    let (b, e) = match (offs[0].as_u64(), offs[1].as_u64()) {
+        (Some(b), Some(e)) => (b, e),
+        _ => return Err(bad("data_offsets are not non-negative integers".into())),
+    };
+    if b > e {
+        return Err(bad(format!("data_offsets [{b}, {e}] end before they begin")));
+    }
+    let (bu, eu) = match (usize::try_from(b), usize::try_from(e)) {
+        (Ok(bu), Ok(eu)) if eu <= data_len => (bu, eu),
+        _ => {
+            return Err(bad(format!(
+                "data_offsets [{b}, {e}] point outside the file (its data section is {data_len} bytes, file offsets {data_start}..{})",
+                data_start.saturating_add(data_len)
+            )))
+        }
+    };
+    // elements × bits, checked; sub-byte dtypes must fill whole bytes
+    let want_bits = shape.iter().try_fold(1u64, |acc, &d| u64::try_from(d).ok().and_then(|d| acc.checked_mul(d))).and_then(|n| n.checked_mul(bits));
+    let have = eu - bu;
+    match want_bits {
+        Some(wb) if wb % 8 == 0 && u64::try_from(have).is_ok_and(|h| h == wb / 8) => {}
+        Some(wb) if wb % 8 != 0 => return Err(bad(format!("shape {shape:?} x {dtype_name} is {wb} bits, not a whole number of bytes"))),
+        Some(wb) => return Err(bad(format!("data_offsets [{b}, {e}] hold {have} bytes but shape {shape:?} x {dtype_name} needs {}", wb / 8))),
+        None => return Err(bad(format!("data_offsets [{b}, {e}] hold {have} bytes but shape {shape:?} x {dtype_name} needs more than fits in memory (the size overflows 64 bits)"))),
+    }
+    Ok(HeaderTensor { name: name.to_string(), dtype: StDType::parse(dtype_static), dtype_name: dtype_static.to_string(), shape, start: data_start + bu, end: data_start + eu })
+}
+
+/// Parses a `model.safetensors.index.json` (`path` is for messages): its `weight_map` as
+/// (tensor name, shard file name) pairs, sorted by name. Refuses duplicate keys at any depth,
+/// shard names that are not plain file names in the directory, two names of one tensor (the
+/// documented aliases), more than [`MAX_TENSORS`] tensors or [`MAX_SHARDS`] shards. Public for
+/// the fuzz targets.
+pub fn parse_index(path: &Path, bytes: &[u8]) -> Result<Vec<(String, String)>> {
+    let st = |what: String| ModelError::st(path, what);
+    let v: Value = crate::json::parse_slice(bytes).map_err(|e| st(format!("not JSON: {e}")))?;
+    let top = v.as_object().ok_or_else(|| st(format!("is {}, not a JSON object", json_kind(&v))))?;
+    let map = top.get("weight_map").and_then(Value::as_object).ok_or_else(|| st("no `weight_map` object".into()))?;
+    if map.len() > MAX_TENSORS {
+        return Err(st(format!("weight_map lists {} tensors; the limit is {MAX_TENSORS}", map.len())));
+    }
+    let mut out = Vec::with_capacity(map.len());
+    let mut shards: Vec<&str> = Vec::new();
+    let mut canon: HashMap<String, &str> = HashMap::with_capacity(map.len());
+    for (name, f) in map {
+        let f = f.as_str().ok_or_else(|| st(format!("weight_map[`{name}`] is {}, not a file name", json_kind(f))))?;
+        if f.is_empty() || f == "." || f == ".." || f.contains('/') || f.contains('\\') || f.contains('\0') {
+            return Err(st(format!("weight_map[`{name}`] = `{f}` is not a file in the directory")));
+        }
+        if name.len() > MAX_NAME_BYTES {
+            return Err(st(format!("weight_map names a tensor of {} bytes; the limit is {MAX_NAME_BYTES}", name.len())));
+        }
+        if let Some(other) = canon.insert(canonical(name), name) {
+            return Err(st(format!("weight_map names one tensor twice: `{other}` and `{name}` (both `{}`)", canonical(name))));
+        }
+        if !shards.contains(&f) {
+            if shards.len() == MAX_SHARDS {
+                return Err(st(format!("weight_map names more than {MAX_SHARDS} shard files")));
+            }
+            shards.push(f);
+        }
+        out.push((name.clone(), f.to_string()));
+    }
+    out.sort_unstable();
+    Ok(out)
+}
 
 /// Maps every `*.safetensors` of a model directory: the shards named by
 /// `model.safetensors.index.json` if it exists, else the single `*.safetensors` file.
 pub fn open_dir(dir: &Path) -> Result<Store> {
     let index = dir.join("model.safetensors.index.json");
     let mut store = Store { files: Vec::new(), tensors: HashMap::new() };
-    if index.exists() {
-        let text = std::fs::read_to_string(&index).map_err(|e| io(&index, e))?;
-        let v: Value = serde_json::from_str(&text).map_err(|e| ModelError::st(&index, format!("not JSON: {e}")))?;
-        let map = v
-            .get("weight_map")
-            .and_then(Value::as_object)
-            .ok_or_else(|| ModelError::st(&index, "no `weight_map` object"))?;
-        let mut shard_names: Vec<&str> = Vec::new();
-        for (name, f) in map {
-            let f = f.as_str().ok_or_else(|| ModelError::st(&index, format!("weight_map[`{name}`] is not a file name")))?;
-            if f.contains('/') || f.contains('\\') || f == ".." {
-                return Err(ModelError::st(&index, format!("weight_map[`{name}`] = `{f}` is not a file in the directory")));
-            }
-            if !shard_names.contains(&f) {
-                shard_names.push(f);
-            }
-        }
+    // anything by that name (a dangling link, a FIFO) is the index, and its reader says what is wrong
+    if std::fs::symlink_metadata(&index).is_ok() {
+        let bytes = files::read_regular(&index, files::MAX_JSON_BYTES)?;
+        let map = parse_index(&index, &bytes)?;
+        let mut shard_names: Vec<&str> = map.iter().map(|(_, f)| f.as_str()).collect();
         shard_names.sort_unstable();
+        shard_names.dedup();
         for f in &shard_names {
             store.add_file(&dir.join(f))?;
         }
         // Every tensor the index names must be in the shard it names.
-        for (name, f) in map {
-            let f = f.as_str().unwrap_or_default();
-            let canon = canonical(name);
-            match store.tensors.get(&canon) {
-                Some(t) if store.files[t.file].path.file_name().and_then(|s| s.to_str()) == Some(f) => {}
+        for (name, f) in &map {
+            match store.tensors.get(&canonical(name)) {
+                Some(t) if store.files[t.file].path.file_name().and_then(|s| s.to_str()) == Some(f.as_str()) => {}
                 Some(t) => {
                     return Err(ModelError::st(
                         &index,
@@ -186,15 +450,15 @@ impl TensorInfo {
     pub fn nbytes(&self) -> usize {
         self.end - self.start
     }
-    /// Elements of the logical shape (parameters).
+    /// Elements of the logical shape (parameters; checked when the file was opened).
     pub fn elements(&self) -> usize {
-        self.shape.iter().product()
+        self.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).unwrap_or(usize::MAX)
     }
 }
 
 impl Store {
     fn add_file(&mut self, path: &Path) -> Result<()> {
-        let file = File::open(path).map_err(|e| io(path, e))?;
+        let file = files::open_regular(path)?;
         let len = file.metadata().map_err(|e| io(path, e))?.len();
         if len < 8 {
             return Err(ModelError::st(path, format!("file is {len} bytes, shorter than the 8-byte header length")));
@@ -202,88 +466,22 @@ impl Store {
         // SAFETY: the file is mapped read-only; like every mmap-based loader we rely on the model
         // files not being truncated while the engine runs (documented in the README).
         let map = unsafe { Mmap::map(&file) }.map_err(|e| io(path, e))?;
-        let hlen = u64::from_le_bytes([map[0], map[1], map[2], map[3], map[4], map[5], map[6], map[7]]);
-        if hlen > len - 8 {
-            return Err(ModelError::st(path, format!("header length {hlen} is larger than the {} bytes after it", len - 8)));
+        let header = parse_header(path, &map)?;
+        let total = self.tensors.len().saturating_add(header.tensors.len());
+        if total > MAX_TENSORS {
+            return Err(ModelError::st(path, format!("brings the model to {total} tensors; the limit is {MAX_TENSORS}")));
         }
-        if hlen > MAX_HEADER {
-            return Err(ModelError::st(path, format!("header length {hlen} exceeds the {MAX_HEADER}-byte limit")));
-        }
-        let data_start = 8 + hlen as usize;
-        let header: Value = serde_json::from_slice(&map[8..data_start])
-            .map_err(|e| ModelError::st(path, format!("header is not valid JSON: {e}")))?;
-        let obj = header.as_object().ok_or_else(|| ModelError::st(path, "header is not a JSON object"))?;
-        let data_len = map.len() - data_start;
         let file_idx = self.files.len();
-        let mut ranges: Vec<(usize, usize, String)> = Vec::with_capacity(obj.len());
-        for (name, entry) in obj {
-            if name == "__metadata__" {
-                continue;
-            }
-            let bad = |what: String| ModelError::st(path, format!("tensor `{name}`: {what}"));
-            let dtype_name = entry
-                .get("dtype")
-                .and_then(Value::as_str)
-                .ok_or_else(|| bad("no `dtype` string".into()))?;
-            let dtype = StDType::parse(dtype_name);
-            let shape: Vec<usize> = entry
-                .get("shape")
-                .and_then(Value::as_array)
-                .ok_or_else(|| bad("no `shape` list".into()))?
-                .iter()
-                .map(|d| d.as_u64().and_then(|d| usize::try_from(d).ok()))
-                .collect::<Option<Vec<usize>>>()
-                .ok_or_else(|| bad("shape is not a list of non-negative integers".into()))?;
-            let offs = entry
-                .get("data_offsets")
-                .and_then(Value::as_array)
-                .filter(|a| a.len() == 2)
-                .ok_or_else(|| bad("no `data_offsets` pair".into()))?;
-            let (b, e) = match (offs[0].as_u64(), offs[1].as_u64()) {
-                (Some(b), Some(e)) => (b, e),
-                _ => return Err(bad("data_offsets are not non-negative integers".into())),
-            };
-            if b > e {
-                return Err(bad(format!("data_offsets [{b}, {e}] end before they begin")));
-            }
-            if e > data_len as u64 {
-                return Err(bad(format!(
-                    "data_offsets [{b}, {e}] point outside the file ({data_len} data bytes after the header; file offset {} > {})",
-                    data_start as u64 + e,
-                    map.len()
-                )));
-            }
-            let (b, e) = (b as usize, e as usize);
-            let elems = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
-            if let Some(sz) = dtype.size() {
-                let want = elems.and_then(|n| n.checked_mul(sz));
-                if want != Some(e - b) {
-                    return Err(bad(format!(
-                        "data_offsets [{b}, {e}] hold {} bytes but shape {shape:?} x {dtype_name} needs {}",
-                        e - b,
-                        want.map(|w| w.to_string()).unwrap_or_else(|| "more than fits in memory".into())
-                    )));
-                }
-            }
-            ranges.push((b, e, name.clone()));
-            let canon = canonical(name);
+        for t in header.tensors {
+            let canon = canonical(&t.name);
             if let Some(prev) = self.tensors.get(&canon) {
                 let other = self.files.get(prev.file).map_or_else(|| "this file".to_string(), |f| f.path.display().to_string());
-                return Err(bad(format!("the same tensor as `{}` (canonical name `{canon}`) in {other}", prev.file_name)));
+                return Err(ModelError::st(path, format!("tensor `{}`: the same tensor as `{}` (canonical name `{canon}`) in {other}", t.name, prev.file_name)));
             }
             self.tensors.insert(
                 canon,
-                TensorInfo { dtype, dtype_name: dtype_name.to_string(), stored_shape: shape.clone(), shape, file_name: name.clone(), file: file_idx, start: data_start + b, end: data_start + e },
+                TensorInfo { dtype: t.dtype, dtype_name: t.dtype_name, stored_shape: t.shape.clone(), shape: t.shape, file_name: t.name, file: file_idx, start: t.start, end: t.end },
             );
-        }
-        ranges.sort_unstable();
-        for w in ranges.windows(2) {
-            if w[1].0 < w[0].1 {
-                return Err(ModelError::st(
-                    path,
-                    format!("tensors `{}` [{}, {}] and `{}` [{}, {}] overlap", w[0].2, w[0].0, w[0].1, w[1].2, w[1].0, w[1].1),
-                ));
-            }
         }
         self.files.push(MappedFile { path: path.to_path_buf(), map });
         Ok(())
@@ -369,16 +567,22 @@ impl Store {
                     found: t.dtype_name.clone(),
                 });
             }
-            let rows = shape[0];
-            let cols: usize = shape[1..].iter().product();
+            // the logical shape comes from ftact.json: every product is checked (a wrapped one
+            // could match a small stored shape)
+            let bad_shape = |what: String| ModelError::st(&path(t), format!("q8_0 tensor `{name}` {shape:?} (ftact.json `quant.tensors`): {what}"));
+            let Some((&rows, rest)) = shape.split_first() else { return Err(bad_shape("has no dimensions".into())) };
+            let cols = rest.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or_else(|| bad_shape("its column count overflows".into()))?;
             let blocks = cols.div_ceil(QK8_0);
-            let want = [rows, blocks * BLOCK_Q8_0_BYTES];
+            let row_bytes = blocks.checked_mul(BLOCK_Q8_0_BYTES).ok_or_else(|| bad_shape("its row size overflows".into()))?;
+            rows.checked_mul(row_bytes).ok_or_else(|| bad_shape("its byte size overflows".into()))?;
+            let want = [rows, row_bytes];
             if t.stored_shape != want {
                 let per_row = t.stored_shape.get(1).map_or(0, |w| *w) as f64 / BLOCK_Q8_0_BYTES as f64;
                 return Err(ModelError::st(
                     &path(t),
                     format!(
-                        "q8_0 tensor `{name}` {shape:?}: wrong scale count: stored as U8 {:?} ({per_row} blocks of 34 bytes per row, {} rows),                          but {rows} rows of {cols} weights need U8 {want:?} ({blocks} blocks per row: one f16 scale per 32 weights)",
+                        "q8_0 tensor `{name}` {shape:?}: wrong scale count: stored as U8 {:?} ({per_row} blocks of 34 bytes per row, {} rows), \
+                         but {rows} rows of {cols} weights need U8 {want:?} ({blocks} blocks per row: one f16 scale per 32 weights)",
                         t.stored_shape,
                         t.stored_shape.first().map_or(0, |r| *r),
                     ),

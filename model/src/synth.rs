@@ -1,6 +1,9 @@
 //! Random models of a given config (`ftact synth`): every tensor DESIGN §2 lists, under Hub
 //! names, with a scale that keeps activations O(1). For demos, benchmarks and tests of loading;
 //! parity is shown on the reference generator's models, not these.
+//!
+//! Files are written by [`crate::st_write::Writer`]: through an exclusive temporary renamed
+//! when complete, never over a symlink or a special file, nothing left behind on an error.
 
 use std::path::Path;
 
@@ -115,6 +118,11 @@ pub fn manifest(c: &Config) -> Vec<Entry> {
     v
 }
 
+/// Elements of each entry (saturating: the writer has already refused any that overflow).
+fn decls_elems(entries: &[Entry]) -> Vec<usize> {
+    entries.iter().map(|e| e.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).unwrap_or(usize::MAX)).collect()
+}
+
 /// Writes `model.safetensors` for `c` into `dir` (the JSON files are the caller's).
 pub fn write_weights(c: &Config, dir: &Path, seed: u64, wtype: WType, progress: impl FnMut(usize, usize)) -> Result<()> {
     write_filtered(c, &dir.join("model.safetensors"), seed, wtype, |_| true, progress)
@@ -128,15 +136,15 @@ pub fn write_filtered(c: &Config, path: &Path, seed: u64, wtype: WType, keep: im
         .iter()
         .map(|e| Decl { name: e.name.clone(), dtype: wtype.name(), shape: e.shape.clone(), elem: wtype.size() })
         .collect();
-    let total: usize = decls.iter().map(Decl::bytes).sum();
+    let total = decls.iter().fold(0usize, |a, d| a.saturating_add(d.bytes()));
     let mut w = Writer::create(path, decls)?;
     let mut rng = Xoshiro256::seeded(seed);
     const CHUNK: usize = 1 << 16;
     let mut vals = vec![0f32; CHUNK];
     let mut bytes = Vec::with_capacity(CHUNK * 4);
-    let mut done = 0;
-    for e in &entries {
-        let n: usize = e.shape.iter().product();
+    let mut done = 0usize;
+    for (e, d) in entries.iter().zip(&decls_elems(&entries)) {
+        let n = *d; // elements, checked by `Writer::create` (which refuses sizes that overflow)
         let (base, std) = match e.init {
             Init::Norm => (1.0, 0.1),
             Init::Small => (0.0, 0.02),
@@ -155,7 +163,7 @@ pub fn write_filtered(c: &Config, path: &Path, seed: u64, wtype: WType, keep: im
             encode_all(wtype, &vals[..k], &mut bytes);
             w.write(&bytes)?;
             left -= k;
-            done += k * wtype.size();
+            done = done.saturating_add(bytes.len());
         }
         progress(done, total);
     }
