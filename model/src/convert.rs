@@ -8,15 +8,23 @@
 //! format; everything else (norm weights, biases, `plan.spatial_tokens`,
 //! `action.model.x_pos_embed`) keeps its source bytes. The float64 reference generator applies
 //! the same rule (`tools/reference/gen_fixtures.py`, `quant_rule`).
+//!
+//! Output safety: the output directory is built as an exclusive, uniquely named temporary beside
+//! `OUT` ([`crate::files::PartialDir`]) and renamed to `OUT` only once the result opens; an
+//! existing `OUT.partial` (or anything else) of someone else's is never touched. `OUT` must be
+//! absent or an empty directory, and may be neither the source, inside it, nor contain it. On
+//! any error the temporary is removed and nothing is left behind. The source's JSON files are
+//! read with the strict, bounded readers ([`crate::json`], [`crate::files::read_regular_string`]).
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use ftact_quant::{WType, BLOCK_Q8_0_BYTES, QK8_0};
 use serde_json::Value;
 
 use crate::config::{Config, QuantConfig};
 use crate::error::{ModelError, Result};
+use crate::files::{self, PartialDir};
 use crate::st_write::{Decl, Writer};
 use crate::store::{self, StDType};
 
@@ -57,14 +65,16 @@ pub fn target_of(name: &str, shape: &[usize], t: Target) -> Option<WType> {
 
 /// The (safetensors dtype, stored shape, bytes) of a tensor of logical `shape` in `w`.
 pub fn stored_layout(shape: &[usize], w: WType) -> (&'static str, Vec<usize>, usize) {
+    // saturating: a size that does not fit is refused by the writer (`st_write::header`)
+    let prod = |d: &[usize]| d.iter().fold(1usize, |a, &x| a.saturating_mul(x));
     let rows = shape.first().copied().unwrap_or(1);
-    let cols: usize = shape.iter().skip(1).product();
+    let cols = prod(shape.get(1..).unwrap_or(&[]));
     match w {
         WType::Q8_0 => {
-            let rb = cols.div_ceil(QK8_0) * BLOCK_Q8_0_BYTES;
-            ("U8", vec![rows, rb], rows * rb)
+            let rb = cols.div_ceil(QK8_0).saturating_mul(BLOCK_Q8_0_BYTES);
+            ("U8", vec![rows, rb], rows.saturating_mul(rb))
         }
-        _ => (w.name(), shape.to_vec(), shape.iter().product::<usize>() * w.size()),
+        _ => (w.name(), shape.to_vec(), prod(shape).saturating_mul(w.size())),
     }
 }
 
@@ -77,7 +87,7 @@ pub fn manifest_bytes(c: &Config, src: WType, t: Option<Target>) -> usize {
             let w = t.and_then(|t| target_of(&e.name, &e.shape, t)).unwrap_or(src);
             stored_layout(&e.shape, w).2
         })
-        .sum()
+        .fold(0usize, usize::saturating_add)
 }
 
 fn io(path: &Path, e: std::io::Error) -> ModelError {
@@ -100,8 +110,8 @@ struct Plan {
 /// source bytes. Returns a summary.
 pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize, usize)) -> Result<String> {
     let t0 = std::time::Instant::now();
-    let cfg_text = std::fs::read_to_string(src.join("config.json")).map_err(|e| io(&src.join("config.json"), e))?;
-    let ft_text = std::fs::read_to_string(src.join("ftact.json")).map_err(|e| io(&src.join("ftact.json"), e))?;
+    let cfg_text = files::read_regular_string(&src.join("config.json"), files::MAX_JSON_BYTES)?;
+    let ft_text = files::read_regular_string(&src.join("ftact.json"), files::MAX_JSON_BYTES)?;
     let cfg = Config::parse(&cfg_text, &ft_text)?;
     if let Some(q) = &cfg.ftact.quant {
         return Err(ModelError::Unsupported {
@@ -112,12 +122,7 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
             ),
         });
     }
-    if out.exists() {
-        let empty = out.is_dir() && std::fs::read_dir(out).map_err(|e| io(out, e))?.next().is_none();
-        if !empty {
-            return Err(ModelError::Io { path: out.to_path_buf(), what: "already exists (the output directory must be new or empty)".into() });
-        }
-    }
+    check_out(src, out)?;
     let st = store::open_dir(src)?;
     let mut plans = Vec::new();
     let mut src_bytes: BTreeMap<&'static str, usize> = BTreeMap::new();
@@ -126,148 +131,154 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
         let Some(info) = st.info(name) else { continue };
         let to = match info.dtype {
             StDType::W(w) => {
-                *src_bytes.entry(w.name()).or_default() += info.nbytes();
+                let e = src_bytes.entry(w.name()).or_default();
+                *e = e.saturating_add(info.nbytes());
                 target_of(name, &info.shape, t)
             }
             _ => None,
         };
-        total += info.nbytes();
+        total = total.saturating_add(info.nbytes());
         plans.push(Plan { name: info.file_name.clone(), shape: info.shape.clone(), to });
     }
     let source_dtype = src_bytes.iter().max_by_key(|(_, b)| **b).map(|(n, _)| n.to_string());
 
-    let mut tmp = out.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = PathBuf::from(tmp);
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    let r = (|| -> Result<String> {
-        let mut tensors = BTreeMap::new();
-        let mut decls = Vec::with_capacity(plans.len());
-        for p in &plans {
-            let info = st.info(&store::canonical(&p.name)).ok_or_else(|| ModelError::MissingTensor { name: p.name.clone() })?;
-            match p.to {
-                Some(w) => {
-                    let (dt, shape, _) = stored_layout(&p.shape, w);
-                    if w == WType::Q8_0 {
-                        tensors.insert(p.name.clone(), p.shape.clone());
+    // Removed with everything in it (all of which we wrote) unless committed.
+    let pd = PartialDir::create(out)?;
+    let tmp = pd.path().to_path_buf();
+    let mut tensors = BTreeMap::new();
+    let mut decls = Vec::with_capacity(plans.len());
+    for p in &plans {
+        let info = st.info(&store::canonical(&p.name)).ok_or_else(|| ModelError::MissingTensor { name: p.name.clone() })?;
+        match p.to {
+            Some(w) => {
+                let (dt, shape, _) = stored_layout(&p.shape, w);
+                if w == WType::Q8_0 {
+                    tensors.insert(p.name.clone(), p.shape.clone());
+                }
+                decls.push(Decl { name: p.name.clone(), dtype: dt, shape, elem: if w == WType::Q8_0 { 1 } else { w.size() } });
+            }
+            None => {
+                // copied as it is: any whole-byte dtype of the format
+                let (dtype, bits) = store::known_dtype(&info.dtype_name)
+                    .filter(|(_, bits)| bits % 8 == 0)
+                    .ok_or_else(|| ModelError::Unsupported { what: format!("tensor `{}` is {}: the converter copies only whole-byte dtypes", p.name, info.dtype_name) })?;
+                decls.push(Decl { name: p.name.clone(), dtype, shape: p.shape.clone(), elem: usize::try_from(bits / 8).unwrap_or(1) });
+            }
+        }
+    }
+    let mut w = Writer::create(&tmp.join("model.safetensors"), decls)?;
+    let mut done = 0usize;
+    let mut row = Vec::new(); // f32 [cols]: one source row widened
+    let mut enc = Vec::new(); // u8: that row in the target format
+    for p in &plans {
+        let info = st.info(&store::canonical(&p.name)).ok_or_else(|| ModelError::MissingTensor { name: p.name.clone() })?;
+        let bytes = st.bytes(info);
+        match (p.to, info.dtype) {
+            (Some(to), StDType::W(from)) => {
+                // rank >= 2 (`target_of`); the store checked rows·cols·size == bytes.len()
+                let cols = p.shape.get(1..).unwrap_or(&[]).iter().fold(1usize, |a, &d| a.saturating_mul(d));
+                let rb_in = from.row_bytes(cols);
+                row.resize(cols, 0.0);
+                enc.resize(to.row_bytes(cols), 0);
+                let src_rows = if rb_in == 0 { bytes.chunks_exact(1) } else { bytes.chunks_exact(rb_in) };
+                for (r, src_row) in src_rows.enumerate() {
+                    from.decode_into(src_row, 0, &mut row);
+                    if let Some(i) = row.iter().position(|v| !v.is_finite() || (to == WType::F16 && v.abs() > 65504.0)) {
+                        return Err(ModelError::Numeric {
+                            what: format!(
+                                "tensor `{}` row {r} column {i} is {}: {} weights must be finite{}",
+                                p.name,
+                                row[i],
+                                t.name(),
+                                if to == WType::F16 { " and within ±65504" } else { "" }
+                            ),
+                        });
                     }
-                    decls.push(Decl { name: p.name.clone(), dtype: dt, shape, elem: if w == WType::Q8_0 { 1 } else { w.size() } });
-                }
-                None => {
-                    let elem = info.nbytes() / info.shape.iter().product::<usize>().max(1);
-                    decls.push(Decl { name: p.name.clone(), dtype: leak_dtype(&info.dtype_name), shape: p.shape.clone(), elem });
-                }
-            }
-        }
-        let mut w = Writer::create(&tmp.join("model.safetensors"), decls)?;
-        let mut done = 0usize;
-        let mut row = Vec::new(); // f32 [cols]: one source row widened
-        let mut enc = Vec::new(); // u8: that row in the target format
-        for p in &plans {
-            let info = st.info(&store::canonical(&p.name)).ok_or_else(|| ModelError::MissingTensor { name: p.name.clone() })?;
-            let bytes = st.bytes(info);
-            match (p.to, info.dtype) {
-                (Some(to), StDType::W(from)) => {
-                    let rows = p.shape[0];
-                    let cols: usize = p.shape[1..].iter().product();
-                    let rb_in = from.row_bytes(cols);
-                    row.resize(cols, 0.0);
-                    enc.resize(to.row_bytes(cols), 0);
-                    for r in 0..rows {
-                        from.decode_into(&bytes[r * rb_in..(r + 1) * rb_in], 0, &mut row);
-                        if let Some(i) = row.iter().position(|v| !v.is_finite() || (to == WType::F16 && v.abs() > 65504.0)) {
-                            return Err(ModelError::Numeric {
-                                what: format!(
-                                    "tensor `{}` row {r} column {i} is {}: {} weights must be finite{}",
-                                    p.name,
-                                    row[i],
-                                    t.name(),
-                                    if to == WType::F16 { " and within ±65504" } else { "" }
-                                ),
-                            });
-                        }
-                        to.encode_row(&row, &mut enc);
-                        w.write(&enc)?;
-                        done += rb_in;
-                        // every 256 rows: a progress bar can move inside one big tensor cheaply
-                        if r % 256 == 255 {
-                            progress(done, total);
-                        }
+                    to.encode_row(&row, &mut enc);
+                    w.write(&enc)?;
+                    done = done.saturating_add(rb_in);
+                    // every 256 rows: a progress bar can move inside one big tensor cheaply
+                    if r % 256 == 255 {
+                        progress(done, total);
                     }
                 }
-                _ => {
-                    w.write(bytes)?;
-                    done += bytes.len();
-                }
             }
-            progress(done, total);
+            _ => {
+                w.write(bytes)?;
+                done = done.saturating_add(bytes.len());
+            }
         }
-        w.finish()?;
-        std::fs::write(tmp.join("config.json"), &cfg_text).map_err(|e| io(&tmp, e))?;
-        let mut ft: Value = serde_json::from_str(&ft_text).map_err(|e| ModelError::Io { path: src.join("ftact.json"), what: e.to_string() })?;
-        let q = QuantConfig { format: t.name().into(), source_dtype: source_dtype.clone(), tensors };
-        if let Some(o) = ft.as_object_mut() {
-            let mut qj = serde_json::Map::new();
-            qj.insert("format".into(), Value::from(q.format.clone()));
-            if let Some(s) = &q.source_dtype {
-                qj.insert("source_dtype".into(), Value::from(s.clone()));
-            }
-            if t == Target::Q8_0 {
-                qj.insert("tensors".into(), serde_json::to_value(&q.tensors).unwrap_or(Value::Null));
-            }
-            o.insert("quant".into(), Value::Object(qj));
+        progress(done, total);
+    }
+    w.finish()?;
+    files::write_atomic(&tmp.join("config.json"), cfg_text.as_bytes())?;
+    let mut ft: Value = crate::json::parse_str(&ft_text).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+    let q = QuantConfig { format: t.name().into(), source_dtype: source_dtype.clone(), tensors };
+    if let Some(o) = ft.as_object_mut() {
+        let mut qj = serde_json::Map::new();
+        qj.insert("format".into(), Value::from(q.format.clone()));
+        if let Some(s) = &q.source_dtype {
+            qj.insert("source_dtype".into(), Value::from(s.clone()));
         }
-        let text = serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n";
-        std::fs::write(tmp.join("ftact.json"), text).map_err(|e| io(&tmp, e))?;
-        // The result must open and bind every weight before it gets the final name.
+        if t == Target::Q8_0 {
+            qj.insert("tensors".into(), serde_json::to_value(&q.tensors).unwrap_or(Value::Null));
+        }
+        o.insert("quant".into(), Value::Object(qj));
+    }
+    let text = serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n";
+    files::write_atomic(&tmp.join("ftact.json"), text.as_bytes())?;
+    // The result must open and bind every weight before it gets the final name.
+    let out_bytes = {
         let md = crate::ModelDir::open(&tmp)?;
         md.model()?;
-        let out_bytes = md.store.mapped_bytes();
-        Ok(format!(
-            "converted {} -> {} ({}): {} tensors, {} in {}; {:.1} MB -> {:.1} MB ({:.1}%) in {:.1} s",
-            src.display(),
-            out.display(),
-            t.name(),
-            plans.len(),
-            plans.iter().filter(|p| p.to.is_some()).count(),
-            t.name(),
-            total as f64 / 1e6,
-            out_bytes as f64 / 1e6,
-            100.0 * out_bytes as f64 / total.max(1) as f64,
-            t0.elapsed().as_secs_f64()
-        ))
-    })();
-    match r {
-        Ok(s) => {
-            if out.exists() {
-                std::fs::remove_dir(out).map_err(|e| io(out, e))?;
-            }
-            std::fs::rename(&tmp, out).map_err(|e| {
-                let _ = std::fs::remove_dir_all(&tmp);
-                io(out, e)
-            })?;
-            Ok(s)
-        }
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            Err(e)
-        }
-    }
+        md.store.mapped_bytes()
+    };
+    let summary = format!(
+        "converted {} -> {} ({}): {} tensors, {} in {}; {:.1} MB -> {:.1} MB ({:.1}%) in {:.1} s",
+        src.display(),
+        out.display(),
+        t.name(),
+        plans.len(),
+        plans.iter().filter(|p| p.to.is_some()).count(),
+        t.name(),
+        total as f64 / 1e6,
+        out_bytes as f64 / 1e6,
+        100.0 * out_bytes as f64 / total.max(1) as f64,
+        t0.elapsed().as_secs_f64()
+    );
+    pd.commit()?;
+    Ok(summary)
 }
 
-/// `Decl::dtype` is `&'static str`; source dtypes are a closed set, anything else stays "U8".
-fn leak_dtype(s: &str) -> &'static str {
-    match s {
-        "F32" => "F32",
-        "F16" => "F16",
-        "BF16" => "BF16",
-        "F64" => "F64",
-        "I64" => "I64",
-        "I32" => "I32",
-        "U8" => "U8",
-        _ => "U8",
+/// The output rules of `convert`: OUT is not the source, not inside it and does not contain it;
+/// it is absent or an empty directory (not a symlink to one); its parent exists.
+fn check_out(src: &Path, out: &Path) -> Result<()> {
+    let refuse = |what: String| Err(ModelError::Io { path: out.to_path_buf(), what });
+    if files::is_within(out, src) {
+        return refuse(format!("is the source model directory {} or inside it; the output must be a new directory elsewhere", src.display()));
     }
+    if files::is_within(src, out) {
+        return refuse(format!("contains the source model directory {}; the output must be a new directory elsewhere", src.display()));
+    }
+    match std::fs::symlink_metadata(out) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(io(out, e)),
+        Ok(m) if m.file_type().is_dir() => {
+            if std::fs::read_dir(out).map_err(|e| io(out, e))?.next().is_some() {
+                return refuse("already exists and is not empty (the output directory must be new or empty)".into());
+            }
+        }
+        Ok(_) => return refuse("already exists and is not a directory (the output directory must be new or empty; a symlink is not followed)".into()),
+    }
+    let parent = match out.parent() {
+        Some(p) if p.as_os_str().is_empty() => Path::new("."),
+        Some(p) => p,
+        None => return refuse("has no parent directory".into()),
+    };
+    if !parent.is_dir() {
+        return refuse(format!("its parent directory {} does not exist (create it first)", parent.display()));
+    }
+    Ok(())
 }
 
 /// Writes a random model of `c` straight in format `t` (no f32 intermediate: the 3b preset is
@@ -288,12 +299,12 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
             Decl { name: e.name.clone(), dtype: dt, shape, elem: if w == WType::Q8_0 { 1 } else { w.size() } }
         })
         .collect();
-    let total: usize = decls.iter().map(Decl::bytes).sum();
+    let total = decls.iter().fold(0usize, |a, d| a.saturating_add(d.bytes()));
     std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
     let mut w = Writer::create(&dir.join("model.safetensors"), decls)?;
     let mut rng = crate::rng::Xoshiro256::seeded(seed);
     let (mut row, mut enc) = (Vec::new(), Vec::new());
-    let mut done = 0;
+    let mut done = 0usize;
     for e in &entries {
         let wt = target_of(&e.name, &e.shape, t).unwrap_or(WType::F32);
         let rows = e.shape.first().copied().unwrap_or(1);
@@ -314,12 +325,12 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
             }
             wt.encode_row(&row, &mut enc);
             w.write(&enc)?;
-            done += enc.len();
+            done = done.saturating_add(enc.len());
         }
         progress(done, total);
     }
     w.finish()?;
-    let mut ft: Value = serde_json::from_str(ft_json).map_err(|e| ModelError::Io { path: dir.join("ftact.json"), what: e.to_string() })?;
+    let mut ft: Value = crate::json::parse_str(ft_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
     if let Some(o) = ft.as_object_mut() {
         let mut qj = serde_json::Map::new();
         qj.insert("format".into(), Value::from(t.name()));
@@ -329,8 +340,8 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
         }
         o.insert("quant".into(), Value::Object(qj));
     }
-    std::fs::write(dir.join("config.json"), cfg_json).map_err(|e| io(dir, e))?;
-    std::fs::write(dir.join("ftact.json"), serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n").map_err(|e| io(dir, e))
+    files::write_atomic(&dir.join("config.json"), cfg_json.as_bytes())?;
+    files::write_atomic(&dir.join("ftact.json"), (serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n").as_bytes())
 }
 
 /// `ftact inspect DIR`: every tensor (name, format, logical shape, bytes) and, per component
@@ -357,8 +368,8 @@ pub fn inspect(dir: &Path) -> Result<String> {
         let c = component(name);
         let e = comp.entry(c).or_default().entry(t.dtype_name.clone()).or_default();
         e.0 += 1;
-        e.1 += t.elements();
-        e.2 += t.nbytes();
+        e.1 = e.1.saturating_add(t.elements());
+        e.2 = e.2.saturating_add(t.nbytes());
     }
     s += "\ncomponent  format  tensors        params            bytes\n";
     let (mut tp, mut tb) = (0usize, 0usize);
