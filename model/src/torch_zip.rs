@@ -17,9 +17,18 @@
 //!
 //! The result is the ordered list of tensors (name, dtype, shape, byte range in the mapped file);
 //! bytes stay in the memory map.
+//!
+//! Hostile input: the checkpoint is opened only if it is a regular file
+//! ([`crate::files::open_regular`]: a FIFO or device never blocks the open). Every ZIP size and
+//! offset is checked arithmetic, bounded by the file length before it is used, and the entry
+//! count by [`MAX_ZIP_ENTRIES`] and by what the central directory can hold. The pickle VM bounds
+//! its stack and marks ([`MAX_PICKLE_STACK`]), its memo ([`MAX_PICKLE_MEMO`]), the objects it
+//! creates or copies ([`MAX_PICKLE_OBJECTS`]) and the nesting depth of any value
+//! ([`MAX_PICKLE_DEPTH`]); a container's depth is recorded when it is built, so a value deeper
+//! than the bound is refused before it exists, and dropping any value recurses at most that deep
+//! (a pickle nesting 200,000 lists is an error, not a stack overflow).
 
 use std::collections::HashMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
@@ -49,7 +58,7 @@ pub struct TorchCheckpoint {
 impl TorchCheckpoint {
     /// Maps `path`, reads the archive directory and unpickles `data.pkl`.
     pub fn open(path: &Path) -> Result<TorchCheckpoint> {
-        let file = File::open(path).map_err(|e| io(path, e.to_string()))?;
+        let file = crate::files::open_regular(path)?;
         // SAFETY: mapped read-only; as for model files we rely on the checkpoint not being
         // truncated while it is read.
         let map = unsafe { Mmap::map(&file) }.map_err(|e| io(path, e.to_string()))?;
@@ -83,14 +92,18 @@ struct Entry {
     len: usize,
 }
 
+/// `b[at..at + n]`, None if any of it lies outside `b` (or the end overflows).
+fn slice_at(b: &[u8], at: usize, n: usize) -> Option<&[u8]> {
+    b.get(at..at.checked_add(n)?)
+}
 fn u16_at(b: &[u8], at: usize) -> Option<u16> {
-    b.get(at..at + 2).map(|s| u16::from_le_bytes([s[0], s[1]]))
+    slice_at(b, at, 2).map(|s| u16::from_le_bytes([s[0], s[1]]))
 }
 fn u32_at(b: &[u8], at: usize) -> Option<u32> {
-    b.get(at..at + 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+    slice_at(b, at, 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
 }
 fn u64_at(b: &[u8], at: usize) -> Option<u64> {
-    b.get(at..at + 8).map(|s| u64::from_le_bytes([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]))
+    slice_at(b, at, 8).map(|s| u64::from_le_bytes([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]))
 }
 
 const EOCD_SIG: u32 = 0x0605_4b50;
@@ -98,11 +111,20 @@ const EOCD64_LOC_SIG: u32 = 0x0706_4b50;
 const EOCD64_SIG: u32 = 0x0606_4b50;
 const CDIR_SIG: u32 = 0x0201_4b50;
 const LOCAL_SIG: u32 = 0x0403_4b50;
+/// Fixed part of a central directory entry (APPNOTE 4.3.12).
+const CDIR_FIXED: usize = 46;
+/// Fixed part of a local file header (APPNOTE 4.3.7).
+const LOCAL_FIXED: usize = 30;
+
+/// Entries of a checkpoint archive: one per storage plus a few metadata files (RDT-1B has ~500;
+/// a 70B model a few thousand).
+pub const MAX_ZIP_ENTRIES: u64 = 1 << 20;
 
 /// Reads the central directory: entry name -> data range. Refuses compressed, encrypted and
 /// multi-disk archives, and any range outside the file.
 fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
     let bad = |what: String| io(path, format!("not a readable torch zip archive: {what}"));
+    let flen = b.len();
     if !looks_like_zip(b) {
         return Err(io(
             path,
@@ -111,11 +133,11 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
         ));
     }
     // The EOCD record is 22 bytes plus a comment of at most 65535 bytes, at the very end.
-    let min = b.len().saturating_sub(22 + 65535);
+    let min = flen.saturating_sub(22 + 65535);
     let mut eocd = None;
-    let mut at = b.len().saturating_sub(22);
+    let mut at = flen.saturating_sub(22);
     loop {
-        if u32_at(b, at) == Some(EOCD_SIG) && u16_at(b, at + 20).map(|c| at + 22 + c as usize) == Some(b.len()) {
+        if u32_at(b, at) == Some(EOCD_SIG) && u16_at(b, at + 20).map(|c| at + 22 + usize::from(c)) == Some(flen) {
             eocd = Some(at);
             break;
         }
@@ -125,13 +147,15 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
         at -= 1;
     }
     let eocd = eocd.ok_or_else(|| bad("no end-of-central-directory record (truncated file?)".into()))?;
+    // eocd + 22 <= flen: every fixed field is inside the file
     let field16 = |o: usize| u16_at(b, eocd + o).unwrap_or(0);
+    let field32 = |o: usize| u32_at(b, eocd + o).unwrap_or(0);
     if field16(4) != 0 || field16(6) != 0 {
         return Err(bad("multi-disk archives are not supported".into()));
     }
-    let mut n_entries = field16(10) as u64;
-    let mut cd_size = u32_at(b, eocd + 12).unwrap_or(0) as u64;
-    let mut cd_off = u32_at(b, eocd + 16).unwrap_or(0) as u64;
+    let mut n_entries = u64::from(field16(10));
+    let mut cd_size = u64::from(field32(12));
+    let mut cd_off = u64::from(field32(16));
     // ZIP64: any saturated field means the real values are in the ZIP64 EOCD record, found
     // through the locator just before the EOCD.
     if n_entries == 0xFFFF || cd_size == 0xFFFF_FFFF || cd_off == 0xFFFF_FFFF {
@@ -139,7 +163,10 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
         if u32_at(b, loc) != Some(EOCD64_LOC_SIG) {
             return Err(bad("ZIP64 fields but no ZIP64 end-of-central-directory locator".into()));
         }
-        let rec = u64_at(b, loc + 8).and_then(|r| usize::try_from(r).ok()).ok_or_else(|| bad("bad ZIP64 locator".into()))?;
+        let rec64 = u64_at(b, loc + 8).ok_or_else(|| bad("bad ZIP64 locator".into()))?;
+        let rec = usize::try_from(rec64).ok().filter(|&r| r < loc).ok_or_else(|| {
+            bad(format!("the ZIP64 locator points at offset {rec64}, not before the locator at {loc} in the {flen}-byte file"))
+        })?;
         if u32_at(b, rec) != Some(EOCD64_SIG) {
             return Err(bad(format!("no ZIP64 end-of-central-directory record at offset {rec}")));
         }
@@ -147,46 +174,51 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
         cd_size = u64_at(b, rec + 40).ok_or_else(|| bad("truncated ZIP64 record".into()))?;
         cd_off = u64_at(b, rec + 48).ok_or_else(|| bad("truncated ZIP64 record".into()))?;
     }
-    let cd_end = cd_off.checked_add(cd_size).filter(|&e| e <= b.len() as u64).ok_or_else(|| {
-        bad(format!("central directory [{cd_off}, +{cd_size}) lies outside the {}-byte file", b.len()))
-    })?;
-    let (mut p, cd_end) = (cd_off as usize, cd_end as usize);
+    let (cd_start, cd_end) = match (usize::try_from(cd_off), usize::try_from(cd_size)) {
+        (Ok(o), Ok(s)) if o.checked_add(s).is_some_and(|e| e <= flen) => (o, o + s),
+        _ => return Err(bad(format!("central directory [{cd_off}, +{cd_size}) lies outside the {flen}-byte file"))),
+    };
+    // each entry takes at least 46 bytes of the directory
+    let fits = u64::try_from((cd_end - cd_start) / CDIR_FIXED).unwrap_or(u64::MAX);
+    if n_entries > fits || n_entries > MAX_ZIP_ENTRIES {
+        return Err(bad(format!(
+            "the directory claims {n_entries} entries; its {cd_size} bytes hold at most {fits}, and the limit is {MAX_ZIP_ENTRIES}"
+        )));
+    }
+    let mut p = cd_start;
     let mut out = HashMap::new();
     for i in 0..n_entries {
-        if p + 46 > cd_end || u32_at(b, p) != Some(CDIR_SIG) {
-            return Err(bad(format!("central directory entry {i} is malformed")));
-        }
-        let flags = u16_at(b, p + 8).unwrap_or(0);
-        let method = u16_at(b, p + 10).unwrap_or(0);
-        let mut csize = u32_at(b, p + 20).unwrap_or(0) as u64;
-        let mut usize_ = u32_at(b, p + 24).unwrap_or(0) as u64;
-        let nlen = u16_at(b, p + 28).unwrap_or(0) as usize;
-        let xlen = u16_at(b, p + 30).unwrap_or(0) as usize;
-        let clen = u16_at(b, p + 32).unwrap_or(0) as usize;
-        let mut local = u32_at(b, p + 42).unwrap_or(0) as u64;
-        let name_b = b.get(p + 46..p + 46 + nlen).ok_or_else(|| bad(format!("entry {i}: name outside the directory")))?;
+        let fixed = slice_at(b, p, CDIR_FIXED).filter(|_| p + CDIR_FIXED <= cd_end);
+        let Some(fixed) = fixed.filter(|f| u32_at(f, 0) == Some(CDIR_SIG)) else {
+            return Err(bad(format!("central directory entry {i} at offset {p} is malformed")));
+        };
+        let f16 = |o: usize| u16_at(fixed, o).unwrap_or(0);
+        let f32_ = |o: usize| u32_at(fixed, o).unwrap_or(0);
+        let flags = f16(8);
+        let method = f16(10);
+        let mut csize = u64::from(f32_(20));
+        let mut usize_ = u64::from(f32_(24));
+        let (nlen, xlen, clen) = (usize::from(f16(28)), usize::from(f16(30)), usize::from(f16(32)));
+        let mut local = u64::from(f32_(42));
+        let name_at = p + CDIR_FIXED;
+        let in_dir = |at: usize, n: usize| slice_at(b, at, n).filter(|_| at + n <= cd_end);
+        let name_b = in_dir(name_at, nlen).ok_or_else(|| bad(format!("entry {i}: name [{name_at}, +{nlen}) outside the directory")))?;
         let name = String::from_utf8_lossy(name_b).into_owned();
-        let extra = b.get(p + 46 + nlen..p + 46 + nlen + xlen).ok_or_else(|| bad(format!("entry `{name}`: extra field outside the directory")))?;
+        let extra = in_dir(name_at + nlen, xlen).ok_or_else(|| bad(format!("entry `{name}`: extra field outside the directory")))?;
         // ZIP64 extended information (header 0x0001): 8-byte values, present only for the
         // fields saturated in the fixed header, in this order.
         let mut x = 0;
-        while x + 4 <= extra.len() {
-            let id = u16_at(extra, x).unwrap_or(0);
-            let sz = u16_at(extra, x + 2).unwrap_or(0) as usize;
-            let body = extra.get(x + 4..x + 4 + sz).unwrap_or(&[]);
+        while let (Some(id), Some(sz)) = (u16_at(extra, x), u16_at(extra, x + 2)) {
+            let sz = usize::from(sz);
+            let body = slice_at(extra, x + 4, sz).ok_or_else(|| bad(format!("entry `{name}`: extra field 0x{id:04x} of {sz} bytes runs past the extra data")))?;
             if id == 0x0001 {
                 let mut q = 0;
-                let mut take = |v: &mut u64| {
+                for v in [&mut usize_, &mut csize, &mut local] {
                     if *v == 0xFFFF_FFFF {
-                        if let Some(n) = u64_at(body, q) {
-                            *v = n;
-                        }
+                        *v = u64_at(body, q).ok_or_else(|| bad(format!("entry `{name}`: ZIP64 extra field of {sz} bytes lacks a saturated field")))?;
                         q += 8;
                     }
-                };
-                take(&mut usize_);
-                take(&mut csize);
-                take(&mut local);
+                }
             }
             x += 4 + sz;
         }
@@ -207,20 +239,18 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
             return Err(bad(format!("STORED entry `{name}` has compressed size {csize} != size {usize_}")));
         }
         // The data follows the local header, whose name/extra lengths are its own.
-        let lh = usize::try_from(local).map_err(|_| bad(format!("entry `{name}`: local header offset {local} too large")))?;
-        if u32_at(b, lh) != Some(LOCAL_SIG) {
-            return Err(bad(format!("entry `{name}`: no local header at offset {lh}")));
-        }
-        let lnlen = u16_at(b, lh + 26).unwrap_or(0) as usize;
-        let lxlen = u16_at(b, lh + 28).unwrap_or(0) as usize;
-        let start = lh + 30 + lnlen + lxlen;
-        let end = (start as u64).checked_add(usize_).filter(|&e| e <= b.len() as u64).ok_or_else(|| {
-            bad(format!("entry `{name}`: data [{start}, +{usize_}) lies outside the {}-byte file", b.len()))
+        let lh = usize::try_from(local).ok().filter(|&l| l < flen).ok_or_else(|| bad(format!("entry `{name}`: local header offset {local} is outside the {flen}-byte file")))?;
+        let lfixed = slice_at(b, lh, LOCAL_FIXED).filter(|l| u32_at(l, 0) == Some(LOCAL_SIG)).ok_or_else(|| bad(format!("entry `{name}`: no local header at offset {lh}")))?;
+        let lnlen = usize::from(u16_at(lfixed, 26).unwrap_or(0));
+        let lxlen = usize::from(u16_at(lfixed, 28).unwrap_or(0));
+        let start = lh + LOCAL_FIXED + lnlen + lxlen; // lh < flen, the rest < 2^17: no overflow
+        let len = usize::try_from(usize_).ok().filter(|&n| slice_at(b, start, n).is_some()).ok_or_else(|| {
+            bad(format!("entry `{name}`: data [{start}, +{usize_}) lies outside the {flen}-byte file"))
         })?;
-        if out.insert(name.clone(), Entry { start, len: (end as usize) - start }).is_some() {
+        if out.insert(name.clone(), Entry { start, len }).is_some() {
             return Err(bad(format!("entry `{name}` appears twice")));
         }
-        p += 46 + nlen + xlen + clen;
+        p = name_at + nlen + xlen + clen; // checked above for name and extra; the comment need not be read
     }
     Ok(out)
 }
@@ -274,12 +304,27 @@ enum Val {
     Bool,
     Int(i64),
     Str(Rc<str>),
-    Tuple(Rc<Vec<Val>>),
-    List(Rc<Vec<Val>>),
-    Dict(Rc<Vec<(Val, Val)>>),
+    Tuple(Rc<Seq>),
+    List(Rc<Seq>),
+    Dict(Rc<Pairs>),
     Global(Global),
     Storage(Rc<Storage>),
     Tensor(Rc<(Storage, usize, Vec<usize>)>), // storage, element offset, shape
+}
+
+/// A tuple's or list's items and its nesting depth (1 + the deepest item; recorded as it is
+/// built so that no value deeper than [`MAX_PICKLE_DEPTH`] ever exists).
+#[derive(Clone, Debug, Default)]
+struct Seq {
+    depth: usize,
+    items: Vec<Val>,
+}
+
+/// A dict's items (in insertion order) and its nesting depth.
+#[derive(Clone, Debug, Default)]
+struct Pairs {
+    depth: usize,
+    items: Vec<(Val, Val)>,
 }
 
 impl Val {
@@ -297,11 +342,42 @@ impl Val {
             Val::Tensor(_) => "tensor",
         }
     }
+    /// Containers: their recorded depth; everything else is a leaf (0).
+    fn depth(&self) -> usize {
+        match self {
+            Val::Tuple(s) | Val::List(s) => s.depth,
+            Val::Dict(d) => d.depth,
+            _ => 0,
+        }
+    }
+    fn tuple(items: Vec<Val>) -> std::result::Result<Val, String> {
+        let depth = nested(items.iter().map(Val::depth).max().unwrap_or(0))?;
+        Ok(Val::Tuple(Rc::new(Seq { depth, items })))
+    }
+}
+
+/// The depth of a container holding an item `child` deep, refused past the bound.
+fn nested(child: usize) -> std::result::Result<usize, String> {
+    let d = child + 1; // child <= MAX_PICKLE_DEPTH
+    if d > MAX_PICKLE_DEPTH {
+        return Err(format!("values nest deeper than {MAX_PICKLE_DEPTH} levels (a state_dict needs fewer than 10)"));
+    }
+    Ok(d)
 }
 
 /// Real state_dict pickles are a few hundred KiB; the bound keeps a corrupt entry from making
 /// the VM chew on gigabytes.
 const MAX_PICKLE: usize = 256 << 20;
+/// Nesting depth of any pickled value (a state_dict is ~4 deep: dict, tensor arguments, storage
+/// tuple; `_metadata` is a dict of dicts). Also bounds the recursion of dropping a value.
+pub const MAX_PICKLE_DEPTH: usize = 100;
+/// Entries on the VM's stack, and MARKs (a state_dict's SETITEMS batches hold 2 × 1000).
+pub const MAX_PICKLE_STACK: usize = 1 << 20;
+/// Memo slots (torch memoizes every object: a few per tensor).
+pub const MAX_PICKLE_MEMO: usize = 1 << 22;
+/// Objects the VM creates or copies in all (each push, and each item of a container copied
+/// because the memo shares it): ~20 per tensor in a state_dict, so millions of tensors' worth.
+pub const MAX_PICKLE_OBJECTS: u64 = 1 << 25;
 
 struct Vm<'a> {
     code: &'a [u8],
@@ -309,11 +385,30 @@ struct Vm<'a> {
     stack: Vec<Val>,
     marks: Vec<usize>,
     memo: HashMap<u32, Val>,
+    objects: u64,
 }
 
 impl<'a> Vm<'a> {
+    fn new(code: &'a [u8]) -> Vm<'a> {
+        Vm { code, pc: 0, stack: Vec::new(), marks: Vec::new(), memo: HashMap::new(), objects: 0 }
+    }
+    fn charge(&mut self, n: usize) -> std::result::Result<(), String> {
+        self.objects = self.objects.saturating_add(u64::try_from(n).unwrap_or(u64::MAX));
+        if self.objects > MAX_PICKLE_OBJECTS {
+            return Err(format!("the pickle creates more than {MAX_PICKLE_OBJECTS} objects"));
+        }
+        Ok(())
+    }
+    fn push(&mut self, v: Val) -> std::result::Result<(), String> {
+        if self.stack.len() >= MAX_PICKLE_STACK {
+            return Err(format!("stack deeper than {MAX_PICKLE_STACK} entries"));
+        }
+        self.charge(1)?;
+        self.stack.push(v);
+        Ok(())
+    }
     fn take(&mut self, n: usize) -> std::result::Result<&'a [u8], String> {
-        let s = self.code.get(self.pc..self.pc + n).ok_or_else(|| format!("truncated at byte {}", self.pc))?;
+        let s = self.pc.checked_add(n).and_then(|end| self.code.get(self.pc..end)).ok_or_else(|| format!("truncated at byte {} (needs {n} more bytes)", self.pc))?;
         self.pc += n;
         Ok(s)
     }
@@ -337,8 +432,31 @@ impl<'a> Vm<'a> {
         }
         Ok(self.stack.split_off(m))
     }
-    fn top_mut(&mut self) -> std::result::Result<&mut Val, String> {
-        self.stack.last_mut().ok_or_else(|| "stack underflow".into())
+    /// The list on top of the stack, unshared (a copy if the memo holds it too, charged per item).
+    fn top_list(&mut self, op: &str) -> std::result::Result<&mut Seq, String> {
+        let n = match self.stack.last() {
+            Some(Val::List(l)) => if Rc::strong_count(l) > 1 { l.items.len() } else { 0 },
+            Some(other) => return Err(format!("{op} on a {}", other.kind())),
+            None => return Err("stack underflow".into()),
+        };
+        self.charge(n)?;
+        match self.stack.last_mut() {
+            Some(Val::List(l)) => Ok(Rc::make_mut(l)),
+            _ => Err("stack underflow".into()),
+        }
+    }
+    /// The dict on top of the stack, unshared.
+    fn top_dict(&mut self, op: &str) -> std::result::Result<&mut Pairs, String> {
+        let n = match self.stack.last() {
+            Some(Val::Dict(d)) => if Rc::strong_count(d) > 1 { d.items.len() } else { 0 },
+            Some(other) => return Err(format!("{op} on a {}", other.kind())),
+            None => return Err("stack underflow".into()),
+        };
+        self.charge(n)?;
+        match self.stack.last_mut() {
+            Some(Val::Dict(d)) => Ok(Rc::make_mut(d)),
+            _ => Err("stack underflow".into()),
+        }
     }
     fn string(&mut self, n: usize) -> std::result::Result<Val, String> {
         let s = self.take(n)?;
@@ -357,193 +475,208 @@ impl<'a> Vm<'a> {
         loop {
             let at = self.pc;
             let op = self.u8()?;
-            match op {
-                0x80 => {
-                    // PROTO
-                    let v = self.u8()?;
-                    if v > 5 {
-                        return Err(format!("pickle protocol {v} is unknown"));
-                    }
-                }
-                0x95 => {
-                    // FRAME: a length hint only
-                    self.take(8)?;
-                }
-                b'}' => self.stack.push(Val::Dict(Rc::new(Vec::new()))),
-                b']' => self.stack.push(Val::List(Rc::new(Vec::new()))),
-                b')' => self.stack.push(Val::Tuple(Rc::new(Vec::new()))),
-                b'(' => self.marks.push(self.stack.len()),
-                b't' => {
-                    let items = self.pop_mark()?;
-                    self.stack.push(Val::Tuple(Rc::new(items)));
-                }
-                0x85..=0x87 => {
-                    let n = (op - 0x84) as usize;
-                    let mut items = Vec::with_capacity(n);
-                    for _ in 0..n {
-                        items.push(self.pop()?);
-                    }
-                    items.reverse();
-                    self.stack.push(Val::Tuple(Rc::new(items)));
-                }
-                b'X' => {
-                    let n = self.u32()? as usize;
-                    let v = self.string(n)?;
-                    self.stack.push(v);
-                }
-                0x8c => {
-                    let n = self.u8()? as usize;
-                    let v = self.string(n)?;
-                    self.stack.push(v);
-                }
-                b'J' => {
-                    let v = self.u32()? as i32;
-                    self.stack.push(Val::Int(v as i64));
-                }
-                b'K' => {
-                    let v = self.u8()?;
-                    self.stack.push(Val::Int(v as i64));
-                }
-                b'M' => {
-                    let s = self.take(2)?;
-                    self.stack.push(Val::Int(u16::from_le_bytes([s[0], s[1]]) as i64));
-                }
-                0x8a => {
-                    // LONG1: n little-endian two's-complement bytes; sizes beyond i64 are refused
-                    let n = self.u8()? as usize;
-                    let s = self.take(n)?;
-                    if n > 8 {
-                        return Err(format!("integer of {n} bytes is too large"));
-                    }
-                    let mut v: i64 = if s.last().is_some_and(|&b| b & 0x80 != 0) { -1 } else { 0 };
-                    for &byte in s.iter().rev() {
-                        v = (v << 8) | byte as i64;
-                    }
-                    self.stack.push(Val::Int(v));
-                }
-                0x88 | 0x89 => self.stack.push(Val::Bool),
-                b'N' => self.stack.push(Val::None),
-                b'q' | b'r' | 0x94 => {
-                    let idx = match op {
-                        b'q' => self.u8()? as u32,
-                        b'r' => self.u32()?,
-                        _ => self.memo.len() as u32,
-                    };
-                    let v = self.stack.last().cloned().ok_or("PUT on an empty stack")?;
-                    // Values are shared through Rc, so memoising is O(1) whatever they hold.
-                    self.memo.insert(idx, v);
-                }
-                b'h' | b'j' => {
-                    let idx = if op == b'h' { self.u8()? as u32 } else { self.u32()? };
-                    let v = self.memo.get(&idx).cloned().ok_or_else(|| format!("GET of unknown memo slot {idx}"))?;
-                    self.stack.push(v);
-                }
-                b's' => {
-                    let v = self.pop()?;
-                    let k = self.pop()?;
-                    match self.top_mut()? {
-                        Val::Dict(d) => Rc::make_mut(d).push((k, v)),
-                        other => return Err(format!("SETITEM on a {}", other.kind())),
-                    }
-                }
-                b'u' => {
-                    let items = self.pop_mark()?;
-                    if items.len() % 2 != 0 {
-                        return Err("SETITEMS with an odd number of items".into());
-                    }
-                    match self.top_mut()? {
-                        Val::Dict(d) => {
-                            let d = Rc::make_mut(d);
-                            let mut it = items.into_iter();
-                            while let (Some(k), Some(v)) = (it.next(), it.next()) {
-                                d.push((k, v));
-                            }
-                        }
-                        other => return Err(format!("SETITEMS on a {}", other.kind())),
-                    }
-                }
-                b'a' => {
-                    let v = self.pop()?;
-                    match self.top_mut()? {
-                        Val::List(l) => Rc::make_mut(l).push(v),
-                        other => return Err(format!("APPEND on a {}", other.kind())),
-                    }
-                }
-                b'e' => {
-                    let items = self.pop_mark()?;
-                    match self.top_mut()? {
-                        Val::List(l) => Rc::make_mut(l).extend(items),
-                        other => return Err(format!("APPENDS on a {}", other.kind())),
-                    }
-                }
-                b'c' => {
-                    let module = self.line()?;
-                    let name = self.line()?;
-                    let g = allow_global(module, name)?;
-                    self.stack.push(Val::Global(g));
-                }
-                0x93 => {
-                    // STACK_GLOBAL (protocol 4)
-                    let name = self.pop()?;
-                    let module = self.pop()?;
-                    match (&module, &name) {
-                        (Val::Str(m), Val::Str(n)) => {
-                            let g = allow_global(m, n)?;
-                            self.stack.push(Val::Global(g));
-                        }
-                        _ => return Err("STACK_GLOBAL without two strings".into()),
-                    }
-                }
-                b'Q' => {
-                    let pid = self.pop()?;
-                    let s = persistent_storage(&pid)?;
-                    self.stack.push(Val::Storage(Rc::new(s)));
-                }
-                b'R' => {
-                    let args = self.pop()?;
-                    let f = self.pop()?;
-                    let args = match args {
-                        Val::Tuple(t) => t,
-                        other => return Err(format!("REDUCE with {} arguments instead of a tuple", other.kind())),
-                    };
-                    let v = match f {
-                        Val::Global(Global::OrderedDict) if args.is_empty() => Val::Dict(Rc::new(Vec::new())),
-                        Val::Global(Global::RebuildTensorV2) => rebuild_tensor(&args)?,
-                        Val::Global(Global::RebuildParameter) => match args.first() {
-                            Some(t @ Val::Tensor(_)) => t.clone(),
-                            _ => return Err("_rebuild_parameter without a tensor".into()),
-                        },
-                        Val::Global(g) => return Err(format!("{g:?} cannot be called with these arguments")),
-                        other => return Err(format!("REDUCE calls a {}, not an allowed global", other.kind())),
-                    };
-                    self.stack.push(v);
-                }
-                b'b' => {
-                    // BUILD: a state_dict's `_metadata` (module versions) set on the OrderedDict;
-                    // it carries no weights, so it is checked for shape and dropped.
-                    let state = self.pop()?;
-                    match (self.stack.last(), &state) {
-                        (Some(Val::Dict(_)), Val::Dict(_) | Val::None) => {}
-                        (Some(t), _) => return Err(format!("BUILD of a {} with a {} state", t.kind(), state.kind())),
-                        (None, _) => return Err("BUILD on an empty stack".into()),
-                    }
-                }
-                b'.' => {
-                    let v = self.pop()?;
-                    return Ok(v);
-                }
-                _ => return Err(format!("opcode 0x{op:02x} at byte {at} is not supported in a weight checkpoint")),
+            match self.step(op) {
+                Ok(Some(v)) => return Ok(v),
+                Ok(None) => {}
+                Err(e) => return Err(format!("{e} (opcode 0x{op:02x} at byte {at})")),
             }
         }
+    }
+
+    /// Runs one opcode; `Some` at STOP.
+    fn step(&mut self, op: u8) -> std::result::Result<Option<Val>, String> {
+        match op {
+            0x80 => {
+                // PROTO
+                let v = self.u8()?;
+                if v > 5 {
+                    return Err(format!("pickle protocol {v} is unknown"));
+                }
+            }
+            0x95 => {
+                // FRAME: a length hint only
+                self.take(8)?;
+            }
+            b'}' => self.push(Val::Dict(Rc::new(Pairs { depth: 1, items: Vec::new() })))?,
+            b']' => self.push(Val::List(Rc::new(Seq { depth: 1, items: Vec::new() })))?,
+            b')' => self.push(Val::Tuple(Rc::new(Seq { depth: 1, items: Vec::new() })))?,
+            b'(' => {
+                if self.marks.len() >= MAX_PICKLE_STACK {
+                    return Err(format!("more than {MAX_PICKLE_STACK} MARKs"));
+                }
+                self.marks.push(self.stack.len());
+            }
+            b't' => {
+                let items = self.pop_mark()?;
+                let t = Val::tuple(items)?;
+                self.push(t)?;
+            }
+            0x85..=0x87 => {
+                let n = usize::from(op - 0x84);
+                let mut items = Vec::with_capacity(n);
+                for _ in 0..n {
+                    items.push(self.pop()?);
+                }
+                items.reverse();
+                let t = Val::tuple(items)?;
+                self.push(t)?;
+            }
+            b'X' => {
+                let n = usize::try_from(self.u32()?).map_err(|_| "string length does not fit in memory".to_string())?;
+                let v = self.string(n)?;
+                self.push(v)?;
+            }
+            0x8c => {
+                let n = usize::from(self.u8()?);
+                let v = self.string(n)?;
+                self.push(v)?;
+            }
+            b'J' => {
+                let s = self.take(4)?;
+                self.push(Val::Int(i64::from(i32::from_le_bytes([s[0], s[1], s[2], s[3]]))))?;
+            }
+            b'K' => {
+                let v = self.u8()?;
+                self.push(Val::Int(i64::from(v)))?;
+            }
+            b'M' => {
+                let s = self.take(2)?;
+                self.push(Val::Int(i64::from(u16::from_le_bytes([s[0], s[1]]))))?;
+            }
+            0x8a => {
+                // LONG1: n little-endian two's-complement bytes; sizes beyond i64 are refused
+                let n = usize::from(self.u8()?);
+                let s = self.take(n)?;
+                if n > 8 {
+                    return Err(format!("integer of {n} bytes is too large"));
+                }
+                let mut v: i64 = if s.last().is_some_and(|&b| b & 0x80 != 0) { -1 } else { 0 };
+                for &byte in s.iter().rev() {
+                    v = (v << 8) | i64::from(byte);
+                }
+                self.push(Val::Int(v))?;
+            }
+            0x88 | 0x89 => self.push(Val::Bool)?,
+            b'N' => self.push(Val::None)?,
+            b'q' | b'r' | 0x94 => {
+                let idx = match op {
+                    b'q' => u32::from(self.u8()?),
+                    b'r' => self.u32()?,
+                    _ => u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?,
+                };
+                let v = self.stack.last().cloned().ok_or("PUT on an empty stack")?;
+                if self.memo.len() >= MAX_PICKLE_MEMO && !self.memo.contains_key(&idx) {
+                    return Err(format!("more than {MAX_PICKLE_MEMO} memo slots"));
+                }
+                // Values are shared through Rc, so memoising is O(1) whatever they hold.
+                self.memo.insert(idx, v);
+            }
+            b'h' | b'j' => {
+                let idx = if op == b'h' { u32::from(self.u8()?) } else { self.u32()? };
+                let v = self.memo.get(&idx).cloned().ok_or_else(|| format!("GET of unknown memo slot {idx}"))?;
+                self.push(v)?;
+            }
+            b's' => {
+                let v = self.pop()?;
+                let k = self.pop()?;
+                let child = k.depth().max(v.depth());
+                let d = self.top_dict("SETITEM")?;
+                d.depth = d.depth.max(nested(child)?);
+                d.items.push((k, v));
+            }
+            b'u' => {
+                let items = self.pop_mark()?;
+                if items.len() % 2 != 0 {
+                    return Err("SETITEMS with an odd number of items".into());
+                }
+                let child = items.iter().map(Val::depth).max().unwrap_or(0);
+                let d = self.top_dict("SETITEMS")?;
+                d.depth = d.depth.max(nested(child)?);
+                let mut it = items.into_iter();
+                while let (Some(k), Some(v)) = (it.next(), it.next()) {
+                    d.items.push((k, v));
+                }
+            }
+            b'a' => {
+                let v = self.pop()?;
+                let child = v.depth();
+                let l = self.top_list("APPEND")?;
+                l.depth = l.depth.max(nested(child)?);
+                l.items.push(v);
+            }
+            b'e' => {
+                let items = self.pop_mark()?;
+                let child = items.iter().map(Val::depth).max().unwrap_or(0);
+                let l = self.top_list("APPENDS")?;
+                l.depth = l.depth.max(nested(child)?);
+                l.items.extend(items);
+            }
+            b'c' => {
+                let module = self.line()?;
+                let name = self.line()?;
+                let g = allow_global(module, name)?;
+                self.push(Val::Global(g))?;
+            }
+            0x93 => {
+                // STACK_GLOBAL (protocol 4)
+                let name = self.pop()?;
+                let module = self.pop()?;
+                match (&module, &name) {
+                    (Val::Str(m), Val::Str(n)) => {
+                        let g = allow_global(m, n)?;
+                        self.push(Val::Global(g))?;
+                    }
+                    _ => return Err("STACK_GLOBAL without two strings".into()),
+                }
+            }
+            b'Q' => {
+                let pid = self.pop()?;
+                let s = persistent_storage(&pid)?;
+                self.push(Val::Storage(Rc::new(s)))?;
+            }
+            b'R' => {
+                let args = self.pop()?;
+                let f = self.pop()?;
+                let args = match args {
+                    Val::Tuple(t) => t,
+                    other => return Err(format!("REDUCE with {} arguments instead of a tuple", other.kind())),
+                };
+                let v = match f {
+                    Val::Global(Global::OrderedDict) if args.items.is_empty() => Val::Dict(Rc::new(Pairs { depth: 1, items: Vec::new() })),
+                    Val::Global(Global::RebuildTensorV2) => rebuild_tensor(&args.items)?,
+                    Val::Global(Global::RebuildParameter) => match args.items.first() {
+                        Some(t @ Val::Tensor(_)) => t.clone(),
+                        _ => return Err("_rebuild_parameter without a tensor".into()),
+                    },
+                    Val::Global(g) => return Err(format!("{g:?} cannot be called with these arguments")),
+                    other => return Err(format!("REDUCE calls a {}, not an allowed global", other.kind())),
+                };
+                self.push(v)?;
+            }
+            b'b' => {
+                // BUILD: a state_dict's `_metadata` (module versions) set on the OrderedDict;
+                // it carries no weights, so it is checked for shape and dropped.
+                let state = self.pop()?;
+                match (self.stack.last(), &state) {
+                    (Some(Val::Dict(_)), Val::Dict(_) | Val::None) => {}
+                    (Some(t), _) => return Err(format!("BUILD of a {} with a {} state", t.kind(), state.kind())),
+                    (None, _) => return Err("BUILD on an empty stack".into()),
+                }
+            }
+            b'.' => return self.pop().map(Some),
+            _ => return Err(format!("opcode 0x{op:02x} is not supported in a weight checkpoint")),
+        }
+        Ok(None)
     }
 }
 
 /// `('storage', storage_type, key, location, numel)`
 fn persistent_storage(pid: &Val) -> std::result::Result<Storage, String> {
     let Val::Tuple(t) = pid else { return Err(format!("persistent id is a {}, not a tuple", pid.kind())) };
-    match t.as_slice() {
-        [Val::Str(tag), Val::Global(Global::Storage(dtype, elem)), Val::Str(key), Val::Str(_loc), Val::Int(numel)] if &**tag == "storage" && *numel >= 0 => {
-            Ok(Storage { dtype, elem: *elem, key: key.to_string(), numel: *numel as u64 })
+    match t.items.as_slice() {
+        [Val::Str(tag), Val::Global(Global::Storage(dtype, elem)), Val::Str(key), Val::Str(_loc), Val::Int(numel)] if &**tag == "storage" => {
+            let numel = u64::try_from(*numel).map_err(|_| format!("storage `{key}` has {numel} elements"))?;
+            Ok(Storage { dtype, elem: *elem, key: key.to_string(), numel })
         }
         [Val::Str(tag), ..] if &**tag == "storage" => Err("persistent id `storage` with an unexpected layout".into()),
         _ => Err("persistent id is not a ('storage', type, key, location, numel) tuple".into()),
@@ -552,10 +685,14 @@ fn persistent_storage(pid: &Val) -> std::result::Result<Storage, String> {
 
 fn ints(v: &Val, what: &str) -> std::result::Result<Vec<i64>, String> {
     match v {
-        Val::Tuple(t) => t.iter().map(|x| if let Val::Int(i) = x { Ok(*i) } else { Err(format!("{what} holds a {}", x.kind())) }).collect(),
+        Val::Tuple(t) if t.items.len() > MAX_TENSOR_RANK => Err(format!("{what} has {} dimensions; the limit is {MAX_TENSOR_RANK}", t.items.len())),
+        Val::Tuple(t) => t.items.iter().map(|x| if let Val::Int(i) = x { Ok(*i) } else { Err(format!("{what} holds a {}", x.kind())) }).collect(),
         other => Err(format!("{what} is a {}, not a tuple", other.kind())),
     }
 }
+
+/// Dimensions of a tensor (PyTorch itself stops at 64).
+const MAX_TENSOR_RANK: usize = 64;
 
 /// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, backward_hooks[, metadata])`
 fn rebuild_tensor(args: &[Val]) -> std::result::Result<Val, String> {
@@ -578,15 +715,29 @@ fn rebuild_tensor(args: &[Val]) -> std::result::Result<Val, String> {
         }
         want = want.saturating_mul(n);
     }
-    let shape: Vec<usize> = size.iter().map(|&n| n as usize).collect();
-    let numel: u64 = shape.iter().try_fold(1u64, |a, &n| a.checked_mul(n as u64)).ok_or("tensor too large")?;
-    if (off as u64).checked_add(numel).is_none_or(|e| e > st.numel) {
+    let shape: Vec<usize> = size.iter().map(|&n| usize::try_from(n)).collect::<std::result::Result<_, _>>().map_err(|_| format!("size {size:?} does not fit in memory"))?;
+    let numel: u64 = size.iter().try_fold(1u64, |a, &n| u64::try_from(n).ok().and_then(|n| a.checked_mul(n))).ok_or_else(|| format!("tensor of size {size:?} has more elements than fit in 64 bits"))?;
+    let off_u = u64::try_from(off).map_err(|_| format!("storage offset {off}"))?;
+    if off_u.checked_add(numel).is_none_or(|e| e > st.numel) {
         return Err(format!("view [offset {off}, {numel} elements] exceeds its storage of {} elements", st.numel));
     }
-    Ok(Val::Tensor(Rc::new(((**st).clone(), off as usize, shape))))
+    let off_us = usize::try_from(off).map_err(|_| format!("storage offset {off} does not fit in memory"))?;
+    Ok(Val::Tensor(Rc::new(((**st).clone(), off_us, shape))))
 }
 
-fn read_archive(path: &Path, b: &[u8]) -> Result<Vec<TorchTensor>> {
+/// Runs a pickle (a `data.pkl`) through the VM with every bound of the module header; the
+/// result's kind, or the error. Public for the fuzz targets (the VM's input is bytes alone).
+pub fn check_pickle(code: &[u8]) -> std::result::Result<&'static str, String> {
+    if code.len() > MAX_PICKLE {
+        return Err(format!("the pickle is {} bytes, over the {MAX_PICKLE}-byte limit", code.len()));
+    }
+    Vm::new(code).run().map(|v| v.kind())
+}
+
+/// Reads a torch zip checkpoint whose whole contents are `b` (`path` is for messages): the
+/// archive directory, then the unpickled state_dict, each tensor checked against its storage.
+/// [`TorchCheckpoint::open`] calls it on the mapped file; public for the fuzz targets.
+pub fn read_archive(path: &Path, b: &[u8]) -> Result<Vec<TorchTensor>> {
     let entries = zip_entries(path, b)?;
     let pkls: Vec<&String> = entries.keys().filter(|n| n.ends_with("/data.pkl") || n.as_str() == "data.pkl").collect();
     let pkl_name = match pkls.as_slice() {
@@ -595,25 +746,29 @@ fn read_archive(path: &Path, b: &[u8]) -> Result<Vec<TorchTensor>> {
         _ => return Err(io(path, format!("zip archive has {} `data.pkl` entries; expected one", pkls.len()))),
     };
     let prefix = &pkl_name[..pkl_name.len() - "data.pkl".len()];
+    // entry ranges were checked against the file by `zip_entries`
+    let data = |e: &Entry| b.get(e.start..e.start + e.len).unwrap_or(&[]);
     // torch >= 2.1 records the byte order of the storages; the data is read as little-endian.
     if let Some(e) = entries.get(&format!("{prefix}byteorder")) {
-        let order = &b[e.start..e.start + e.len];
+        let order = data(e);
         if order != b"little" {
-            return Err(io(path, format!("storages are `{}`-endian; only little-endian checkpoints are supported", String::from_utf8_lossy(order))));
+            let shown = if order.len() <= 16 { String::from_utf8_lossy(order).into_owned() } else { format!("{} bytes", order.len()) };
+            return Err(io(path, format!("storages are `{shown}`-endian; only little-endian checkpoints are supported")));
         }
     }
-    let pe = entries[&pkl_name];
+    let pe = entries.get(&pkl_name).copied().unwrap_or(Entry { start: 0, len: 0 });
     if pe.len > MAX_PICKLE {
         return Err(io(path, format!("`{pkl_name}` is {} bytes, over the {MAX_PICKLE}-byte limit for a state_dict pickle", pe.len)));
     }
-    let mut vm = Vm { code: &b[pe.start..pe.start + pe.len], pc: 0, stack: Vec::new(), marks: Vec::new(), memo: HashMap::new() };
+    let mut vm = Vm::new(data(&pe));
     let top = vm.run().map_err(|e| io(path, format!("`{pkl_name}`: {e}")))?;
+    drop(vm);
     let Val::Dict(items) = top else {
         return Err(io(path, format!("`{pkl_name}` holds a {}, not a state_dict (a dict of tensors)", top.kind())));
     };
-    let mut out = Vec::with_capacity(items.len());
+    let mut out = Vec::with_capacity(items.items.len());
     let mut seen = std::collections::HashSet::new();
-    for (k, v) in items.iter() {
+    for (k, v) in items.items.iter() {
         let Val::Str(name) = k else { return Err(io(path, format!("state_dict key is a {}, not a string", k.kind()))) };
         let Val::Tensor(t) = v else {
             return Err(io(path, format!("state_dict entry `{name}` is a {}, not a tensor", v.kind())));
@@ -621,16 +776,27 @@ fn read_archive(path: &Path, b: &[u8]) -> Result<Vec<TorchTensor>> {
         let (st, off, shape) = &**t;
         let key = format!("{prefix}data/{}", st.key);
         let e = entries.get(&key).ok_or_else(|| io(path, format!("tensor `{name}`: its storage `{key}` is not in the archive")))?;
-        let need = st.numel.saturating_mul(st.elem as u64);
-        if (e.len as u64) < need {
+        let elem = u64::try_from(st.elem).unwrap_or(u64::MAX);
+        let need = st.numel.checked_mul(elem);
+        if need.is_none_or(|n| u64::try_from(e.len).is_ok_and(|l| l < n)) {
+            let need = need.map_or_else(|| "more than 2^64".to_string(), |n| n.to_string());
             return Err(io(path, format!("tensor `{name}`: storage `{key}` is {} bytes, its {} elements need {need}", e.len, st.numel)));
         }
-        let n: usize = shape.iter().product();
-        let start = e.start + off * st.elem;
+        // view within storage (rebuild_tensor) and storage within its entry: these cannot overflow,
+        // but are computed checked all the same
+        let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        let range = n.and_then(|n| {
+            let start = e.start.checked_add(off.checked_mul(st.elem)?)?;
+            let end = start.checked_add(n.checked_mul(st.elem)?)?;
+            (end <= e.start + e.len).then_some((start, end))
+        });
+        let Some((start, end)) = range else {
+            return Err(io(path, format!("tensor `{name}`: view of {shape:?} at element {off} lies outside its storage `{key}` ({} bytes)", e.len)));
+        };
         if !seen.insert(name.to_string()) {
             return Err(io(path, format!("state_dict has `{name}` twice")));
         }
-        out.push(TorchTensor { name: name.to_string(), dtype: st.dtype, shape: shape.clone(), start, end: start + n * st.elem });
+        out.push(TorchTensor { name: name.to_string(), dtype: st.dtype, shape: shape.clone(), start, end });
     }
     Ok(out)
 }
@@ -640,7 +806,7 @@ mod tests {
     use super::*;
 
     fn run(code: &[u8]) -> std::result::Result<Val, String> {
-        Vm { code, pc: 0, stack: Vec::new(), marks: Vec::new(), memo: HashMap::new() }.run()
+        Vm::new(code).run()
     }
 
     #[test]
