@@ -8,9 +8,16 @@
 //! they are reported as unused; any other tensor is refused, because silently dropping weights
 //! of an unknown RDT variant would give a model that runs and acts wrongly.
 //!
-//! Atomicity: every output is written under a temporary name and renamed only once everything
-//! has been checked and written, so a refused or failed import leaves the model directory as it
-//! was.
+//! Atomicity: every output is written to an exclusive, uniquely named temporary beside it
+//! ([`crate::files::PartialFile`]) and renamed only once everything has been checked and written,
+//! so a refused or failed import leaves the model directory as it was; nothing it did not create
+//! is ever removed (an unrelated `.partial` or `.import` file is never touched), and an output
+//! name held by a symlink or a special file is refused rather than replaced.
+//!
+//! Inputs: the checkpoint, the shards, the index and the JSON files are opened only if they are
+//! regular files (a FIFO never blocks), the JSON files are read bounded
+//! ([`crate::files::MAX_JSON_BYTES`]) and parsed strictly ([`crate::json`]: duplicate keys are
+//! refused).
 //!
 //! Sources (as RDT ships them): `pytorch_model.bin` (a torch zip, read by [`crate::torch_zip`]),
 //! `model.safetensors`, or sharded safetensors with an index. Checkpoints saved from a wrapped
@@ -24,10 +31,11 @@ use serde_json::{json, Value};
 
 use crate::config::Config;
 use crate::error::{ModelError, Result};
+use crate::files::{self, PartialFile};
 use crate::st_write::{Decl, Writer};
 use crate::store::{self, Store};
 use crate::synth;
-use crate::torch_zip::{self, TorchCheckpoint};
+use crate::torch_zip::TorchCheckpoint;
 
 /// The action-model shape read off the checkpoint.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -145,38 +153,34 @@ fn io(path: &Path, what: impl Into<String>) -> ModelError {
 /// Picks the checkpoint: a file as given, or in a directory `model.safetensors` / shards with an
 /// index (RDT's own loader prefers safetensors), else `pytorch_model.bin`.
 fn open_source(rdt: &Path) -> Result<(PathBuf, Opened)> {
-    if rdt.is_file() {
-        let mut head = [0u8; 4];
-        let n = {
-            use std::io::Read;
-            let mut f = std::fs::File::open(rdt).map_err(|e| io(rdt, e.to_string()))?;
-            f.read(&mut head).map_err(|e| io(rdt, e.to_string()))?
-        };
+    // Anything but a directory is a checkpoint file, and its reader refuses what is not a
+    // regular file (a FIFO, a device) without blocking.
+    let is_dir = std::fs::metadata(rdt).map(|m| m.is_dir()).unwrap_or(false);
+    if !is_dir {
+        if std::fs::symlink_metadata(rdt).is_err() {
+            return Err(io(rdt, "no such RDT checkpoint file or directory"));
+        }
         let is_st = rdt.extension().and_then(|e| e.to_str()) == Some("safetensors");
-        return if !is_st && torch_zip::looks_like_zip(&head[..n]) {
-            Ok((rdt.to_path_buf(), Opened::Torch(TorchCheckpoint::open(rdt)?)))
-        } else if is_st {
-            Ok((rdt.to_path_buf(), Opened::St(store::open_file(rdt)?)))
-        } else {
-            // let the torch reader explain (legacy format, not a zip)
-            Ok((rdt.to_path_buf(), Opened::Torch(TorchCheckpoint::open(rdt)?)))
-        };
+        if is_st {
+            return Ok((rdt.to_path_buf(), Opened::St(store::open_file(rdt)?)));
+        }
+        // a torch zip; if it is not one, the torch reader explains (legacy format, not a zip)
+        return Ok((rdt.to_path_buf(), Opened::Torch(TorchCheckpoint::open(rdt)?)));
     }
-    if !rdt.is_dir() {
-        return Err(io(rdt, "no such RDT checkpoint file or directory"));
-    }
-    let has_st = std::fs::read_dir(rdt)
-        .map_err(|e| io(rdt, e.to_string()))?
-        .filter_map(|e| e.ok())
-        .any(|e| e.path().extension().and_then(|s| s.to_str()) == Some("safetensors"))
-        || rdt.join("model.safetensors.index.json").exists();
+    let index = rdt.join("model.safetensors.index.json");
+    let has_index = std::fs::symlink_metadata(&index).is_ok();
+    let has_st = has_index
+        || std::fs::read_dir(rdt)
+            .map_err(|e| io(rdt, e.to_string()))?
+            .filter_map(|e| e.ok())
+            .any(|e| e.path().extension().and_then(|s| s.to_str()) == Some("safetensors"));
     if has_st {
         let single = rdt.join("model.safetensors");
-        let src = if single.exists() && !rdt.join("model.safetensors.index.json").exists() { single } else { rdt.to_path_buf() };
+        let src = if !has_index && std::fs::symlink_metadata(&single).is_ok() { single } else { rdt.to_path_buf() };
         return Ok((src, Opened::St(store::open_dir(rdt)?)));
     }
     let bin = rdt.join("pytorch_model.bin");
-    if bin.exists() {
+    if std::fs::symlink_metadata(&bin).is_ok() {
         return Ok((bin.clone(), Opened::Torch(TorchCheckpoint::open(&bin)?)));
     }
     Err(io(rdt, "no pytorch_model.bin, *.safetensors or model.safetensors.index.json in the RDT checkpoint directory"))
@@ -222,6 +226,12 @@ fn infer_shape(src: &HashMap<&str, &Src<'_>>) -> Result<ActionShape> {
     for n in src.keys() {
         if let Some(rest) = n.strip_prefix("model.blocks.") {
             if let Some(b) = rest.split('.').next().and_then(|b| b.parse::<usize>().ok()) {
+                // a block index is a file-given size: it may not exceed what the checkpoint holds
+                // (each block has a dozen tensors), so a name like `model.blocks.99999999999.x` is
+                // refused before any config is sized by it
+                if b >= src.len() {
+                    return Err(ModelError::Input { what: format!("RDT tensor `{n}` names block {b}, but the checkpoint has only {} tensors", src.len()) });
+                }
                 depth = depth.max(b + 1);
             }
         }
@@ -267,16 +277,12 @@ fn default_action(s: &ActionShape) -> Value {
 
 /// The model directory's weight files: tensor name (as spelled in its file) -> file name.
 fn existing_weights(into: &Path) -> Result<(BTreeMap<String, String>, Option<Value>, u64)> {
-    let index = into.join("model.safetensors.index.json");
-    if index.exists() {
-        let text = std::fs::read_to_string(&index).map_err(|e| io(&index, e.to_string()))?;
-        let v: Value = serde_json::from_str(&text).map_err(|e| ModelError::st(&index, format!("not JSON: {e}")))?;
-        let map = v.get("weight_map").and_then(Value::as_object).ok_or_else(|| ModelError::st(&index, "no `weight_map` object"))?;
-        let mut names = BTreeMap::new();
-        for (k, f) in map {
-            let f = f.as_str().ok_or_else(|| ModelError::st(&index, format!("weight_map[`{k}`] is not a file name")))?;
-            names.insert(k.clone(), f.to_string());
-        }
+    let index = into.join(INDEX_FILE);
+    if std::fs::symlink_metadata(&index).is_ok() {
+        let bytes = files::read_regular(&index, files::MAX_JSON_BYTES)?;
+        // the store's rules for an index (strict JSON, plain shard names, no aliases twice)
+        let names: BTreeMap<String, String> = store::parse_index(&index, &bytes)?.into_iter().collect();
+        let v = crate::json::parse_slice(&bytes).map_err(|e| ModelError::st(&index, format!("not JSON: {e}")))?;
         return Ok((names, Some(v), 0));
     }
     let found: Vec<PathBuf> = std::fs::read_dir(into)
@@ -295,26 +301,20 @@ fn existing_weights(into: &Path) -> Result<(BTreeMap<String, String>, Option<Val
     let mut data = 0u64;
     for n in st.names() {
         if let Some(i) = st.info(n) {
-            data += st.bytes(i).len() as u64;
+            data = data.saturating_add(u64::try_from(st.bytes(i).len()).unwrap_or(u64::MAX));
             names.insert(i.file_name.clone(), fname.clone());
         }
     }
     Ok((names, None, data))
 }
 
-/// Temporary outputs, removed unless the import completes.
-struct Staged {
-    paths: Vec<PathBuf>,
-    done: bool,
-}
-impl Drop for Staged {
-    fn drop(&mut self) {
-        if !self.done {
-            for p in &self.paths {
-                let _ = std::fs::remove_file(p);
-            }
-        }
-    }
+/// A complete temporary for `dest` holding `bytes`, not yet renamed over it.
+fn staged(dest: &Path, bytes: &[u8]) -> Result<PartialFile> {
+    use std::io::Write;
+    let mut p = PartialFile::create(dest)?;
+    let tmp = p.tmp_path().to_path_buf();
+    p.file().write_all(bytes).map_err(|e| io(&tmp, e.to_string()))?;
+    Ok(p)
 }
 
 const OUT_FILE: &str = "action.safetensors";
@@ -328,13 +328,13 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
     }
     let cfg_path = into.join("config.json");
     let ft_path = into.join("ftact.json");
-    let config_json = std::fs::read_to_string(&cfg_path).map_err(|e| io(&cfg_path, e.to_string()))?;
-    let ftact_json = std::fs::read_to_string(&ft_path).map_err(|e| io(&ft_path, e.to_string()))?;
+    let config_json = files::read_regular_string(&cfg_path, files::MAX_JSON_BYTES)?;
+    let ftact_json = files::read_regular_string(&ft_path, files::MAX_JSON_BYTES)?;
     // Parse first so a broken directory is reported as such, not as an import problem.
     Config::parse(&config_json, &ftact_json)?;
-    let mut ft: Value = serde_json::from_str(&ftact_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+    let mut ft: Value = crate::json::parse_str(&ftact_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
     let out_path = into.join(OUT_FILE);
-    if out_path.exists() {
+    if std::fs::symlink_metadata(&out_path).is_ok() {
         return Err(io(&out_path, "already exists; the model directory already has imported action weights (remove it to re-import)"));
     }
     let (existing, old_index, single_data) = existing_weights(into)?;
@@ -438,36 +438,30 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
         .iter()
         .any(|n| !existing.contains_key(*n));
 
-    // ---- write everything under temporary names
-    let tmp_out = into.join(".action.safetensors.import");
-    let tmp_index = into.join(".model.safetensors.index.json.import");
-    let tmp_ftact = into.join(".ftact.json.import");
-    let mut staged = Staged { paths: vec![tmp_out.clone(), tmp_index.clone(), tmp_ftact.clone(), into.join(".action.safetensors.import.partial")], done: false };
-
-    let elem = |d: &str| if d == "F32" { 4 } else { 2 };
+    // ---- write everything under temporary names (exclusive, unique; removed on any error)
     let decls: Vec<Decl> = plan
         .iter()
-        .map(|(n, s)| Decl {
-            name: n.to_string(),
-            dtype: match s.dtype.as_str() {
-                "F32" => "F32",
-                "F16" => "F16",
-                _ => "BF16",
-            },
-            shape: s.shape.clone(),
-            elem: elem(&s.dtype),
+        .map(|(n, s)| {
+            let (dtype, elem) = match s.dtype.as_str() {
+                "F32" => ("F32", 4),
+                "F16" => ("F16", 2),
+                _ => ("BF16", 2),
+            };
+            Decl { name: n.to_string(), dtype, shape: s.shape.clone(), elem }
         })
         .collect();
-    let bytes: u64 = decls.iter().map(|d| d.bytes() as u64).sum();
-    let mut w = Writer::create(&tmp_out, decls)?;
+    let bytes = decls.iter().try_fold(0u64, |a, d| d.checked_bytes().and_then(|b| a.checked_add(u64::try_from(b).ok()?)));
+    let bytes = bytes.ok_or_else(|| ModelError::Input { what: format!("{}: the imported tensors' total size overflows", source.display()) })?;
+    let mut w = Writer::create(&out_path, decls)?;
     for (_, s) in &plan {
         // large tensors are written in pieces so a multi-GB import never copies a whole one
         for chunk in s.bytes.chunks(8 << 20) {
             w.write(chunk)?;
         }
     }
-    w.finish()?;
+    let data_file = w.finish_uncommitted()?;
 
+    let index_path = into.join(INDEX_FILE);
     let index = match old_index {
         Some(mut v) => {
             if let Some(map) = v.get_mut("weight_map").and_then(Value::as_object_mut) {
@@ -477,7 +471,7 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
             }
             if let Some(t) = v.get_mut("metadata").and_then(Value::as_object_mut).and_then(|m| m.get_mut("total_size")) {
                 if let Some(old) = t.as_u64() {
-                    *t = json!(old + bytes);
+                    *t = json!(old.saturating_add(bytes));
                 }
             }
             v
@@ -490,44 +484,45 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
             for (n, _) in &plan {
                 map.insert(n.to_string(), Value::String(OUT_FILE.into()));
             }
-            json!({"metadata": {"total_size": single_data + bytes}, "weight_map": Value::Object(map)})
+            json!({"metadata": {"total_size": single_data.saturating_add(bytes)}, "weight_map": Value::Object(map)})
         }
     };
-    let index_text = serde_json::to_string_pretty(&index).map_err(|e| io(&tmp_index, e.to_string()))?;
-    std::fs::write(&tmp_index, index_text + "\n").map_err(|e| io(&tmp_index, e.to_string()))?;
-    std::fs::write(&tmp_ftact, new_ftact + "\n").map_err(|e| io(&tmp_ftact, e.to_string()))?;
+    let index_text = serde_json::to_string_pretty(&index).map_err(|e| io(&index_path, e.to_string()))? + "\n";
+    let index_file = staged(&index_path, index_text.as_bytes())?;
+    let ftact_file = staged(&ft_path, (new_ftact + "\n").as_bytes())?;
 
-    // Check that the staged directory opens as a store before anything is renamed: the index
-    // must name every file's tensors consistently.
+    // Check that the staged data file opens as a store before anything is renamed.
     {
-        let check = store::open_file(&tmp_out)?;
+        let check = store::open_file(data_file.tmp_path())?;
         if check.names().count() != plan.len() {
-            return Err(io(&tmp_out, "internal: the written file does not hold every imported tensor"));
+            return Err(io(data_file.tmp_path(), "internal: the written file does not hold every imported tensor"));
         }
     }
 
     // ---- commit: data first, the index that references it, then ftact.json. Each rename is
-    // atomic; if a later one fails the earlier ones are undone.
-    let index_path = into.join(INDEX_FILE);
-    let old_index_bytes = std::fs::read(&index_path).ok();
-    std::fs::rename(&tmp_out, &out_path).map_err(|e| io(&out_path, e.to_string()))?;
-    if let Err(e) = std::fs::rename(&tmp_index, &index_path) {
+    // atomic; if a later one fails the earlier ones are undone (action.safetensors did not exist
+    // before, so removing it removes only what this import created).
+    let old_index_bytes = match std::fs::symlink_metadata(&index_path) {
+        Ok(_) => Some(files::read_regular(&index_path, files::MAX_JSON_BYTES)?),
+        Err(_) => None,
+    };
+    data_file.commit()?;
+    if let Err(e) = index_file.commit() {
         let _ = std::fs::remove_file(&out_path);
-        return Err(io(&index_path, e.to_string()));
+        return Err(e);
     }
-    if let Err(e) = std::fs::rename(&tmp_ftact, &ft_path) {
+    if let Err(e) = ftact_file.commit() {
         match &old_index_bytes {
             Some(b) => {
-                let _ = std::fs::write(&index_path, b);
+                let _ = files::write_atomic(&index_path, b);
             }
             None => {
                 let _ = std::fs::remove_file(&index_path);
             }
         }
         let _ = std::fs::remove_file(&out_path);
-        return Err(io(&ft_path, e.to_string()));
+        return Err(e);
     }
-    staged.done = true;
 
     Ok(ImportReport {
         source,
