@@ -342,3 +342,181 @@ fn reads_a_real_checkpoint() {
         eprintln!("{r}");
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// hostile checkpoints and model directories (issue 11)
+// ---------------------------------------------------------------------------------------------
+
+/// Runs `f` on a thread with a deadline: an open that blocks (a FIFO) fails the test instead of
+/// hanging it (nothing is timed).
+fn within<T: Send + 'static>(what: &str, f: impl FnOnce() -> T + Send + 'static) -> T {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(f());
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(30)).unwrap_or_else(|e| panic!("{what}: blocked or panicked ({e:?})"))
+}
+
+/// A FIFO, a symlink to /dev/null or /dev/zero, a directory or a socket at `p`.
+fn special(p: &Path, k: &str) -> Option<std::os::unix::net::UnixListener> {
+    match k {
+        "fifo" => assert!(std::process::Command::new("mkfifo").arg(p).status().unwrap().success()),
+        "null" => std::os::unix::fs::symlink("/dev/null", p).unwrap(),
+        "zero" => std::os::unix::fs::symlink("/dev/zero", p).unwrap(),
+        "dir" => std::fs::create_dir(p).unwrap(),
+        _ => return Some(std::os::unix::net::UnixListener::bind(p).unwrap()),
+    }
+    None
+}
+
+fn import_err(what: &str, rdt: &Path, d: &Path) -> String {
+    let (r, dd) = (rdt.to_path_buf(), d.to_path_buf());
+    match within(what, move || import_rdt(&r, &dd).map(|_| ()).map_err(|e| e.to_string())) {
+        Ok(()) => panic!("{what}: imported"),
+        Err(e) => e,
+    }
+}
+
+#[test]
+fn special_files_as_checkpoints_never_block_and_change_nothing() {
+    for k in ["fifo", "null", "zero", "dir", "socket"] {
+        let d = model_dir(&format!("rdt-sp-{k}"), None, Layout::Single, true);
+        let before = snapshot(&d);
+        // pytorch_model.bin in a checkpoint directory, and named directly
+        let rdt = scratch(&format!("rdt-sp-src-{k}"));
+        let bin = rdt.join("pytorch_model.bin");
+        let _l = special(&bin, k);
+        for (what, src) in [("directory", rdt.clone()), ("file", bin.clone())] {
+            let e = import_err(&format!("{k} as pytorch_model.bin ({what})"), &src, &d);
+            assert!(e.contains(&bin.display().to_string()), "{k}: {e}");
+            assert!(snapshot(&d) == before, "{k}: the model directory changed");
+        }
+        // a safetensors checkpoint and its index
+        for name in ["model.safetensors", "model.safetensors.index.json"] {
+            let rdt = scratch(&format!("rdt-sp-st-{k}"));
+            let p = rdt.join(name);
+            let _l = special(&p, k);
+            let e = import_err(&format!("{k} as {name}"), &rdt, &d);
+            assert!(e.contains(&p.display().to_string()), "{k} {name}: {e}");
+            assert!(snapshot(&d) == before);
+        }
+    }
+}
+
+/// A STORED zip of `entries`, as torch.save writes them (no ZIP64).
+fn zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
+    let (mut z, mut cd) = (Vec::new(), Vec::new());
+    for (name, data) in entries {
+        let off = z.len() as u32;
+        let sizes: Vec<u8> = [(data.len() as u32).to_le_bytes(), (data.len() as u32).to_le_bytes()].concat();
+        z.extend_from_slice(&0x0403_4b50u32.to_le_bytes());
+        z.extend_from_slice(&[20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+        z.extend_from_slice(&sizes);
+        z.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        z.extend_from_slice(&[0, 0]);
+        z.extend_from_slice(name.as_bytes());
+        z.extend_from_slice(data);
+        cd.extend_from_slice(&0x0201_4b50u32.to_le_bytes());
+        cd.extend_from_slice(&[20, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+        cd.extend_from_slice(&sizes);
+        cd.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        cd.extend_from_slice(&[0u8; 12]);
+        cd.extend_from_slice(&off.to_le_bytes());
+        cd.extend_from_slice(name.as_bytes());
+    }
+    let at = z.len() as u32;
+    z.extend_from_slice(&cd);
+    z.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
+    z.extend_from_slice(&[0, 0, 0, 0]);
+    z.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    z.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    z.extend_from_slice(&(cd.len() as u32).to_le_bytes());
+    z.extend_from_slice(&at.to_le_bytes());
+    z.extend_from_slice(&[0, 0]);
+    z
+}
+
+#[test]
+fn deeply_nested_pickles_are_refused_and_change_nothing() {
+    let bound = format!("deeper than {} levels", ftact_model::torch_zip::MAX_PICKLE_DEPTH);
+    for (kind, depth) in [("list", 200_000usize), ("list", 101), ("tuple", 200_000), ("dict", 5_000)] {
+        let mut p = b"\x80\x02".to_vec();
+        match kind {
+            "list" => {
+                p.extend(std::iter::repeat_n(b']', depth));
+                p.extend(std::iter::repeat_n(b'a', depth - 1));
+            }
+            "tuple" => {
+                p.push(b')');
+                p.extend(std::iter::repeat_n(0x85u8, depth - 1));
+            }
+            _ => {
+                for _ in 0..depth {
+                    p.extend_from_slice(b"}K\x01");
+                }
+                p.push(b'N');
+                p.extend(std::iter::repeat_n(b's', depth));
+            }
+        }
+        p.push(b'.');
+        let rdt = scratch("rdt-deep");
+        std::fs::write(rdt.join("pytorch_model.bin"), zip(&[("archive/data.pkl", &p), ("archive/byteorder", b"little")])).unwrap();
+        let d = model_dir("rdt-deep-into", None, Layout::Single, true);
+        refused(&format!("{kind} x {depth}"), &rdt, &d, &["pytorch_model.bin", "archive/data.pkl", &bound]);
+    }
+}
+
+#[test]
+fn unrelated_temporaries_survive_and_links_are_not_replaced() {
+    // files named as the importer's temporaries once were: never touched, on success or failure
+    let names = [".action.safetensors.import", ".model.safetensors.index.json.import", ".ftact.json.import", ".action.safetensors.import.partial", "action.safetensors.partial"];
+    for case in ["bad_global", "torch_f32"] {
+        let d = model_dir(&format!("rdt-tmp-{case}"), None, Layout::Single, true);
+        for n in names {
+            std::fs::write(d.join(n), format!("theirs: {n}")).unwrap();
+        }
+        let r = import_rdt(&fixture(case), &d);
+        assert_eq!(r.is_ok(), case == "torch_f32", "{case}: {:?}", r.err());
+        for n in names {
+            assert_eq!(std::fs::read_to_string(d.join(n)).unwrap(), format!("theirs: {n}"), "{case}: {n}");
+        }
+        let left: Vec<String> = snapshot(&d).into_keys().filter(|n| n.contains(".partial.")).collect();
+        assert!(left.is_empty(), "{case}: temporaries left: {left:?}");
+    }
+    // ftact.json or the index as symlinks: refused (replacing them would replace the link),
+    // the link and its target unchanged
+    for (layout, name) in [(Layout::Single, "ftact.json"), (Layout::Sharded, "model.safetensors.index.json")] {
+        let d = model_dir(&format!("rdt-link-{name}"), None, layout, true);
+        let elsewhere = scratch("rdt-link-target").join(name);
+        std::fs::rename(d.join(name), &elsewhere).unwrap();
+        std::os::unix::fs::symlink(&elsewhere, d.join(name)).unwrap();
+        let target = std::fs::read(&elsewhere).unwrap();
+        refused(&format!("{name} symlink"), &fixture("torch_f32"), &d, &[name, "symbolic link", "refusing to replace it"]);
+        assert!(std::fs::symlink_metadata(d.join(name)).unwrap().file_type().is_symlink());
+        assert_eq!(std::fs::read(&elsewhere).unwrap(), target);
+    }
+    // a dangling symlink named action.safetensors counts as existing
+    let d = model_dir("rdt-link-out", None, Layout::Single, true);
+    std::os::unix::fs::symlink("/nonexistent/x", d.join("action.safetensors")).unwrap();
+    let e = import_rdt(&fixture("torch_f32"), &d).unwrap_err().to_string();
+    assert!(e.contains("action.safetensors") && e.contains("already exists"), "{e}");
+    assert!(std::fs::symlink_metadata(d.join("action.safetensors")).unwrap().file_type().is_symlink());
+}
+
+#[test]
+fn duplicate_keys_in_the_model_directory_are_refused() {
+    // the index's weight_map, a top-level key, and ftact.json
+    let d = model_dir("rdt-dup-index", None, Layout::Sharded, true);
+    let idx = std::fs::read_to_string(d.join("model.safetensors.index.json")).unwrap();
+    let line = idx.lines().find(|l| l.contains("\"model.norm.weight\"")).unwrap().trim().trim_end_matches(',').to_string();
+    std::fs::write(d.join("model.safetensors.index.json"), idx.replacen(&line, &format!("{line},\n    {line}"), 1)).unwrap();
+    refused("dup weight_map", &fixture("torch_f32"), &d, &["model.safetensors.index.json", "duplicate key `model.norm.weight`"]);
+    let d = model_dir("rdt-dup-top", None, Layout::Sharded, true);
+    let idx = std::fs::read_to_string(d.join("model.safetensors.index.json")).unwrap();
+    std::fs::write(d.join("model.safetensors.index.json"), idx.replacen('{', "{\"metadata\": {}, \"metadata\": {},", 1)).unwrap();
+    refused("dup metadata", &fixture("torch_f32"), &d, &["duplicate key `metadata`"]);
+    let d = model_dir("rdt-dup-ft", None, Layout::Single, true);
+    let ft = std::fs::read_to_string(d.join("ftact.json")).unwrap();
+    std::fs::write(d.join("ftact.json"), ft.replacen('{', "{\"format\": \"ftact/1\",", 1)).unwrap();
+    refused("dup ftact.json", &fixture("torch_f32"), &d, &["ftact.json", "duplicate key `format`"]);
+}
