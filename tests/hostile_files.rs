@@ -794,7 +794,7 @@ fn convert_never_deletes_what_it_did_not_create() {
     std::fs::write(bad.join("model.safetensors"), &b).unwrap();
     let before = listing(&base);
     let e = convert::convert(&bad, &base.join("bad-out"), Target::Q8_0, |_, _| {}).unwrap_err().to_string();
-    has(&e, &[&last, "NaN"]);
+    has(&e, &[last, "NaN"]);
     assert_eq!(listing(&base), before, "a failed convert left something behind");
 }
 

@@ -317,7 +317,7 @@ fn cli_import_then_trace_gives_actions() {
 }
 
 /// Reads a real checkpoint named by `FTACT_RDT_CKPT` (e.g. RDT-1B's 2.5 GB pytorch_model.bin, or a
-/// > 4 GiB one that torch writes as ZIP64) and imports it into a scratch copy of a model directory
+/// more-than-4-GiB one that torch writes as ZIP64) and imports it into a scratch copy of a model directory
 /// named by `FTACT_RDT_INTO` if set: `FTACT_RDT_CKPT=... cargo test --test import_rdt -- --ignored`.
 #[test]
 #[ignore]
