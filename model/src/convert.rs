@@ -178,8 +178,13 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
                 // rank >= 2 (`target_of`); the store checked rows·cols·size == bytes.len()
                 let cols = p.shape.get(1..).unwrap_or(&[]).iter().fold(1usize, |a, &d| a.saturating_mul(d));
                 let rb_in = from.row_bytes(cols);
+                // one row's buffers, sized from the file: reserved fallibly (an error, not an abort)
+                let rb_out = to.row_bytes(cols);
+                let oom = |n: usize| ModelError::Input { what: format!("tensor `{}`: cannot allocate {n} bytes for one row", p.name) };
+                row.try_reserve(cols.saturating_sub(row.len())).map_err(|_| oom(cols.saturating_mul(4)))?;
+                enc.try_reserve(rb_out.saturating_sub(enc.len())).map_err(|_| oom(rb_out))?;
                 row.resize(cols, 0.0);
-                enc.resize(to.row_bytes(cols), 0);
+                enc.resize(rb_out, 0);
                 let src_rows = if rb_in == 0 { bytes.chunks_exact(1) } else { bytes.chunks_exact(rb_in) };
                 for (r, src_row) in src_rows.enumerate() {
                     from.decode_into(src_row, 0, &mut row);

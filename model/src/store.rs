@@ -434,6 +434,14 @@ fn io(path: &Path, e: std::io::Error) -> ModelError {
     ModelError::Io { path: path.to_path_buf(), what: e.to_string() }
 }
 
+/// An empty vector with room for `n` values, or an error naming the tensor (never an abort:
+/// `n` comes from a file).
+fn alloc_vec<T>(name: &str, n: usize) -> Result<Vec<T>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| ModelError::Input { what: format!("tensor `{name}`: cannot allocate {n} values to read it") })?;
+    Ok(v)
+}
+
 /// Hub spelling of a tensor name (the documented aliases of DESIGN §2).
 pub fn canonical(name: &str) -> String {
     if let Some(rest) = name.strip_prefix("model.visual.") {
@@ -655,7 +663,8 @@ impl Store {
         let b = self.bytes(t);
         let v = match t.dtype {
             StDType::W(WType::F32) => {
-                let mut v = vec![0f32; b.len() / 4];
+                let mut v = alloc_vec::<f32>(name, b.len() / 4)?; // f32 [elements]
+                v.resize(b.len() / 4, 0.0);
                 WType::F32.decode_into(b, 0, &mut v);
                 v
             }
@@ -669,8 +678,16 @@ impl Store {
         let Some(t) = self.tensors.get(name) else { return Ok(None) };
         let b = self.bytes(t);
         let v = match t.dtype {
-            StDType::I64 => b.chunks_exact(8).map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect(),
-            StDType::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64).collect(),
+            StDType::I64 => {
+                let mut v = alloc_vec::<i64>(name, b.len() / 8)?; // i64 [elements]
+                v.extend(b.chunks_exact(8).map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])));
+                v
+            }
+            StDType::I32 => {
+                let mut v = alloc_vec::<i64>(name, b.len() / 4)?; // i64 [elements]
+                v.extend(b.chunks_exact(4).map(|c| i64::from(i32::from_le_bytes([c[0], c[1], c[2], c[3]]))));
+                v
+            }
             _ => return Err(ModelError::DType { name: name.into(), expected: "I64 or I32".into(), found: t.dtype_name.clone() }),
         };
         Ok(Some((t.shape.clone(), v)))
