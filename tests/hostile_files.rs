@@ -14,7 +14,7 @@ use std::time::Duration;
 use common::*;
 use ftact_model::convert::{self, Target};
 use ftact_model::st_write::{self, Data};
-use ftact_model::store::{self, MAX_NAME_BYTES, MAX_RANK, MAX_TENSORS};
+use ftact_model::store::{self, MAX_HEADER_VALUES, MAX_NAME_BYTES, MAX_RANK, MAX_TENSORS};
 use ftact_model::torch_zip::{self, TorchCheckpoint, MAX_PICKLE_DEPTH, MAX_PICKLE_OBJECTS, MAX_PICKLE_STACK};
 use ftact_quant::WType;
 
@@ -339,6 +339,19 @@ fn names_ranks_dtypes_and_counts_are_bounded() {
     // more tensors than the bound (all empty, so the header is the only cost)
     let many: Vec<String> = (0..=MAX_TENSORS).map(|i| format!(r#""{i}":{{"dtype":"U8","shape":[0],"data_offsets":[0,0]}}"#)).collect();
     has(&st_err(&d, &raw_file(&obj(&many), 0, 0, &[])), &[&format!("{} tensors", MAX_TENSORS + 1), &format!("limit is {MAX_TENSORS}")]);
+    // headers that would parse into too many values are refused before they are parsed: a long
+    // shape, a long metadata list, many small objects; strings do not count by their length
+    let zeros = vec!["0"; MAX_HEADER_VALUES].join(",");
+    for h in [
+        format!(r#"{{"a":{{"dtype":"U8","shape":[{zeros}],"data_offsets":[0,0]}}}}"#),
+        format!(r#"{{"__metadata__":{{"k":[{zeros}]}}}}"#),
+        format!(r#"{{"x":[{}]}}"#, vec!["{}"; MAX_HEADER_VALUES].join(",")),
+    ] {
+        has(&st_err(&d, &raw_file(&h, 0, 0, &[])), &["JSON values", &format!("the limit is {MAX_HEADER_VALUES}"), "before parsing"]);
+    }
+    let long = "v".repeat(4 * MAX_HEADER_VALUES);
+    let h = format!(r#"{{"__metadata__":{{"note":"{long}"}}}}"#);
+    assert_eq!(st_ok(&d, &raw_file(&h, 0, 0, &[])).names().count(), 0);
 }
 
 #[test]
@@ -397,6 +410,11 @@ fn index_duplicates_and_names_are_refused() {
         has(&e, &["model.safetensors.index.json"]);
         has(&e, needles);
     }
+    // an index that would parse into too many values is refused before it is parsed
+    let d = sharded("hf-idx-values", good);
+    let many = vec!["1"; 4 * MAX_TENSORS + 5000].join(",");
+    std::fs::write(d.join("model.safetensors.index.json"), format!(r#"{{"metadata":{{"x":[{many}]}},"weight_map":{{}}}}"#)).unwrap();
+    has(&store::open_dir(&d).err().unwrap().to_string(), &["model.safetensors.index.json", "JSON values", "before parsing"]);
     // the index is read bounded
     let d = sharded("hf-idx-big", good);
     let f = std::fs::File::create(d.join("model.safetensors.index.json")).unwrap();

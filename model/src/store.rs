@@ -28,7 +28,9 @@
 //!   header with spaces instead, and a file this reader accepts is one every other reader
 //!   accepts and reads the same way.
 //! - at most [`MAX_TENSORS`] tensors per file and per store, names at most [`MAX_NAME_BYTES`]
-//!   bytes, at most [`MAX_SHARDS`] shards in an index.
+//!   bytes, at most [`MAX_SHARDS`] shards in an index; a header or an index whose text would
+//!   parse into more than [`MAX_HEADER_VALUES`] JSON values (resp. 4 per tensor) is refused
+//!   before it is parsed, so parsing costs memory in proportion to what a real header needs.
 //!
 //! Every file (single file, shard, index) is opened with [`crate::files::open_regular`]: a FIFO,
 //! a device or a directory given as a model file is refused without blocking; the index is read
@@ -142,9 +144,14 @@ pub struct Store {
 /// are well under 1 MiB; the bound keeps a corrupt length from making us parse gigabytes of
 /// weights as JSON.
 pub const MAX_HEADER: u64 = 100_000_000;
-/// Tensors per file and per store: the 3B model has ~1,000; this is generous for any
-/// checkpoint (and bounds the tensor table before it is built).
-pub const MAX_TENSORS: usize = 1 << 18;
+/// Tensors per file and per store: the 3B model has ~1,000; 65,536 is generous for any
+/// checkpoint ftact runs (and bounds the tensor table before it is built).
+pub const MAX_TENSORS: usize = 1 << 16;
+/// JSON values a header may hold, counted on the bytes before the header is parsed: a parsed
+/// value costs ~32 bytes whatever its text, so a 100 MB header of `[0,0,0,...]` would otherwise
+/// cost gigabytes before any other bound is seen. A tensor entry is ~12 values (rank 4), so this
+/// allows 32 per tensor at the tensor bound.
+pub const MAX_HEADER_VALUES: usize = 32 * MAX_TENSORS;
 /// Bytes of a tensor name (real ones are under 100).
 pub const MAX_NAME_BYTES: usize = 4096;
 /// Dimensions of a tensor (PyTorch itself stops at 64).
@@ -184,6 +191,30 @@ fn json_kind(v: &Value) -> &'static str {
     }
 }
 
+/// An upper bound on the number of values parsing `json` would create: every value but the
+/// first follows a `,` `:` `[` or `{` outside a string, and every string starts with `"`. One
+/// pass over the bytes, no allocation.
+fn json_values(json: &[u8]) -> usize {
+    let (mut n, mut in_str, mut esc) = (1usize, false, false);
+    for &b in json {
+        if in_str {
+            if esc {
+                esc = false;
+            } else if b == b'\\' {
+                esc = true;
+            } else if b == b'"' {
+                in_str = false;
+            }
+        } else if matches!(b, b',' | b':' | b'[' | b'{') {
+            n += 1;
+        } else if b == b'"' {
+            in_str = true;
+            n += 1;
+        }
+    }
+    n
+}
+
 /// Parses and validates the header of the safetensors file whose whole contents are `file`
 /// (`path` is for messages only) against every rule of the module header. This is the only
 /// header reader: [`open_file`] and [`open_dir`] call it on the mapped file; it is public so the
@@ -213,6 +244,10 @@ pub fn parse_header(path: &Path, file: &[u8]) -> Result<Header> {
     }
     // The writers' padding: spaces after the object, up to the declared length.
     let json_end = h.iter().rposition(|&b| b != b' ').map_or(0, |p| p + 1);
+    let values = json_values(&h[..json_end]);
+    if values > MAX_HEADER_VALUES {
+        return Err(st(format!("header holds about {values} JSON values; the limit is {MAX_HEADER_VALUES} (refused before parsing it)")));
+    }
     let header = crate::json::parse_slice(&h[..json_end]).map_err(|e| st(format!("header is not valid JSON: {e} {hint}")))?;
     if h[json_end - 1] != b'}' {
         // parse_slice accepts trailing JSON whitespace; the format's padding is spaces only
@@ -337,6 +372,12 @@ fn tensor_entry(path: &Path, name: &str, entry: &Value, data_start: usize, data_
 /// the fuzz targets.
 pub fn parse_index(path: &Path, bytes: &[u8]) -> Result<Vec<(String, String)>> {
     let st = |what: String| ModelError::st(path, what);
+    // 4 counted per entry (key, `:`, file name, `,`) and some metadata
+    let limit = 4 * MAX_TENSORS + 4096;
+    let values = json_values(bytes);
+    if values > limit {
+        return Err(st(format!("holds about {values} JSON values; the limit for an index is {limit} (refused before parsing it)")));
+    }
     let v: Value = crate::json::parse_slice(bytes).map_err(|e| st(format!("not JSON: {e}")))?;
     let top = v.as_object().ok_or_else(|| st(format!("is {}, not a JSON object", json_kind(&v))))?;
     let map = top.get("weight_map").and_then(Value::as_object).ok_or_else(|| st("no `weight_map` object".into()))?;
