@@ -373,11 +373,12 @@ const MAX_PICKLE: usize = 256 << 20;
 pub const MAX_PICKLE_DEPTH: usize = 100;
 /// Entries on the VM's stack, and MARKs (a state_dict's SETITEMS batches hold 2 × 1000).
 pub const MAX_PICKLE_STACK: usize = 1 << 20;
-/// Memo slots (torch memoizes every object: a few per tensor).
-pub const MAX_PICKLE_MEMO: usize = 1 << 22;
-/// Objects the VM creates or copies in all (each push, and each item of a container copied
-/// because the memo shares it): ~20 per tensor in a state_dict, so millions of tensors' worth.
-pub const MAX_PICKLE_OBJECTS: u64 = 1 << 25;
+/// Memo slots (torch memoizes every object: ~10 per tensor).
+pub const MAX_PICKLE_MEMO: usize = 1 << 20;
+/// Objects the VM creates, memoizes or copies in all (each push, each PUT, and each item of a
+/// container copied because the memo shares it): ~20 per tensor in a state_dict, so this is
+/// 200,000 tensors' worth, and at 32 bytes a value the VM's memory stays under ~150 MB.
+pub const MAX_PICKLE_OBJECTS: u64 = 1 << 22;
 
 struct Vm<'a> {
     code: &'a [u8],
@@ -569,6 +570,7 @@ impl<'a> Vm<'a> {
                     return Err(format!("more than {MAX_PICKLE_MEMO} memo slots"));
                 }
                 // Values are shared through Rc, so memoising is O(1) whatever they hold.
+                self.charge(1)?;
                 self.memo.insert(idx, v);
             }
             b'h' | b'j' => {
