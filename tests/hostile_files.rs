@@ -15,7 +15,7 @@ use common::*;
 use ftact_model::convert::{self, Target};
 use ftact_model::st_write::{self, Data};
 use ftact_model::store::{self, MAX_HEADER_VALUES, MAX_NAME_BYTES, MAX_RANK, MAX_TENSORS};
-use ftact_model::torch_zip::{self, TorchCheckpoint, MAX_PICKLE_DEPTH, MAX_PICKLE_OBJECTS, MAX_PICKLE_STACK};
+use ftact_model::torch_zip::{self, TorchCheckpoint, MAX_PICKLE_DEPTH, MAX_PICKLE_MEMO, MAX_PICKLE_OBJECTS, MAX_PICKLE_STACK};
 use ftact_quant::WType;
 
 // ---------------------------------------------------------------------------------------------
@@ -643,6 +643,14 @@ fn pickle_stack_memo_and_work_are_bounded() {
     let mut p = b"\x80\x02".to_vec();
     p.extend(std::iter::repeat_n(b'(', MAX_PICKLE_STACK + 1));
     has(&torch_zip::check_pickle(&p).unwrap_err(), &[&format!("more than {MAX_PICKLE_STACK} MARKs")]);
+    // one value memoized in MAX_PICKLE_MEMO + 1 slots
+    let mut p = b"\x80\x02N".to_vec();
+    for i in 0..=MAX_PICKLE_MEMO as u32 {
+        p.push(b'r');
+        p.extend_from_slice(&i.to_le_bytes());
+    }
+    p.push(b'.');
+    has(&torch_zip::check_pickle(&p).unwrap_err(), &[&format!("more than {MAX_PICKLE_MEMO} memo slots")]);
     // copy-on-write abuse: memoize the list after every append, so each append copies it
     // (quadratic work if unbounded)
     let mut p = b"\x80\x02]".to_vec();
