@@ -55,6 +55,10 @@ typedef struct ftact_options {
   uint32_t max_frame_width;
   uint32_t max_frame_height;
   uint32_t reserved[9];
+  /**
+   * scratch the engine may allocate at open; 0: half of physical memory
+   */
+  uint64_t max_memory_bytes;
 } ftact_options;
 
 /**

@@ -22,7 +22,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 use std::sync::{Mutex, MutexGuard, Once, TryLockError};
 
-use ftact_model::engine::{Backend, Engine, Observation, Options};
+use ftact_model::engine::{Backend, Engine, Observation, Options, MAX_FRAME_SIDE, MAX_THREADS};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::ModelError;
 
@@ -79,7 +79,13 @@ pub struct ftact_options {
     pub max_frame_width: u32,
     pub max_frame_height: u32,
     pub reserved: [u32; 9],
+    /// scratch the engine may allocate at open; 0: half of physical memory
+    pub max_memory_bytes: u64,
 }
+
+/// sizeof(ftact_options) of version 1 (through `reserved`, without `max_memory_bytes`): the
+/// smallest `struct_size` accepted; the fields past a caller's `struct_size` take defaults.
+pub const FTACT_OPTIONS_V1_SIZE: usize = 64;
 
 /// One camera frame.
 #[repr(C)]
@@ -153,6 +159,13 @@ pub struct ftact_model_info {
 pub struct ftact_engine {
     eng: Engine,
     info: ftact_model_info,
+    /// the open option max_frame_width, max_frame_height
+    max_frame: (usize, usize),
+    /// the output sizes: spatial_tokens * 6, horizon * action_dim
+    k6: usize,
+    ha: usize,
+    /// max_instruction_tokens
+    max_ids: usize,
     /// Frames of the running plan / step, borrowed from the caller for the length of one call
     /// only (cleared before the lock is released, also on unwind); capacity n_images from open.
     frames: Mutex<Vec<Frame<'static>>>,
@@ -271,6 +284,80 @@ fn guard(f: impl FnOnce() -> R<()>) -> i32 {
 // ---------------------------------------------------------------------------------------------
 // Argument checks that only C can get wrong.
 
+/// The caller's options, reading only its `struct_size` bytes (a field past them, or only
+/// partly inside them, takes its default), byte by byte: a controller built against the version 1
+/// header may pass a 4-aligned struct of 64 bytes.
+unsafe fn read_options(p: *const ftact_options) -> R<ftact_options> {
+    let mut o = ftact_options {
+        struct_size: size_of_u32::<ftact_options>(),
+        ..Default::default()
+    };
+    if p.is_null() {
+        return Ok(o);
+    }
+    // SAFETY: the caller passes at least the leading struct_size field; read unaligned.
+    let size = unsafe { std::ptr::read_unaligned(p.cast::<u32>()) };
+    check_size("ftact_options", size, FTACT_OPTIONS_V1_SIZE)?;
+    let size = usize::try_from(size).unwrap_or(usize::MAX);
+    // SAFETY: the caller's struct has at least version 1's 64 bytes (checked just above), and
+    // `o` is a whole ftact_options; plain integers, every bit pattern is valid.
+    unsafe { std::ptr::copy_nonoverlapping(p.cast::<u8>(), (&raw mut o).cast::<u8>(), FTACT_OPTIONS_V1_SIZE) };
+    let mm = std::mem::offset_of!(ftact_options, max_memory_bytes);
+    if size >= mm + std::mem::size_of::<u64>() {
+        // SAFETY: within the caller's struct_size bytes
+        o.max_memory_bytes = unsafe { std::ptr::read_unaligned(p.cast::<u8>().add(mm).cast::<u64>()) };
+    }
+    Ok(o)
+}
+
+/// `options->field` as a count of at most `max`: no truncating cast, and refused (naming the
+/// field, the value and the bound) before the engine allocates anything sized by it.
+fn bounded(field: &str, v: u32, max: usize) -> R<usize> {
+    usize::try_from(v)
+        .ok()
+        .filter(|&n| n <= max)
+        .ok_or_else(|| invalid(format!("options->{field} is {v}, more than the bound {max}")))
+}
+
+/// The engine's options from the caller's (NULL: defaults), every field checked.
+unsafe fn engine_options(options: *const ftact_options) -> R<Options> {
+    let opt = unsafe { read_options(options)? };
+    let backend = match opt.backend {
+        FTACT_BACKEND_CPU => Backend::Cpu,
+        FTACT_BACKEND_WGPU => Backend::Wgpu,
+        b => return Err(invalid(format!("options->backend {b} is not a FTACT_BACKEND_* value (CPU 0, WGPU 1)"))),
+    };
+    if opt.flags & !FTACT_FLAG_MLOCK != 0 {
+        return Err(invalid(format!(
+            "options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1)",
+            opt.flags
+        )));
+    }
+    let frame = |field: &str, v: u32, default: usize| -> R<usize> {
+        if v == 0 {
+            Ok(default)
+        } else {
+            bounded(field, v, MAX_FRAME_SIDE)
+        }
+    };
+    let o = Options {
+        plan_threads: bounded("plan_threads", opt.plan_threads, MAX_THREADS)?,
+        act_threads: bounded("act_threads", opt.act_threads, MAX_THREADS)?,
+        max_frame_width: frame("max_frame_width", opt.max_frame_width, 1920)?,
+        max_frame_height: frame("max_frame_height", opt.max_frame_height, 1080)?,
+        mlock: opt.flags & FTACT_FLAG_MLOCK != 0,
+        backend,
+        max_memory_bytes: opt.max_memory_bytes,
+    };
+    // the engine's own check too (the same bounds; the C names above are what a C caller reads)
+    o.check()?;
+    Ok(o)
+}
+
+fn size_of_u32<T>() -> u32 {
+    u32::try_from(std::mem::size_of::<T>()).unwrap_or(u32::MAX)
+}
+
 unsafe fn engine_ref<'a>(e: *const ftact_engine) -> R<&'a ftact_engine> {
     if e.is_null() {
         return Err(invalid("engine is NULL"));
@@ -279,7 +366,7 @@ unsafe fn engine_ref<'a>(e: *const ftact_engine) -> R<&'a ftact_engine> {
 }
 
 fn check_size(what: &str, found: u32, need: usize) -> R<()> {
-    if (found as usize) < need {
+    if usize::try_from(found).unwrap_or(usize::MAX) < need {
         return Err(invalid(format!(
             "{what}.struct_size is {found}, smaller than version 1's {need} (set it to sizeof({what}))"
         )));
@@ -375,34 +462,30 @@ unsafe fn act_in<'a>(o: &ftact_observation) -> R<ActIn<'a>> {
 
 /// One C frame as an engine frame. Only what the engine cannot see is checked here (format,
 /// NULL data, a byte length that overflows); sizes, stride and the max frame size are the
-/// engine's checks, made before it reads a byte. A frame whose stride is smaller than a row, or
-/// that is empty, is passed with no data so that the engine reports it.
-unsafe fn frame<'a>(i: usize, im: &ftact_image) -> R<Frame<'a>> {
+/// engine's checks, made before it reads a byte. A frame whose stride is smaller than a row,
+/// that is empty, or that is larger than the max frame size (`max`: width, height) is passed
+/// with no data so that the engine reports it: no slice is ever built over more bytes than a
+/// frame the engine would accept.
+unsafe fn frame<'a>(i: usize, im: &ftact_image, max: (usize, usize)) -> R<Frame<'a>> {
     let format = PixelFormat::from_u32(im.format).ok_or_else(|| {
         invalid(format!(
             "frame {i}: unknown pixel format {} (FTACT_PIXEL_RGB8 0, BGR8 1, RGBA8 2, BGRA8 3)",
             im.format
         ))
     })?;
-    let (w, h) = (im.width as usize, im.height as usize);
-    let row = w * format.channels();
-    let stride = if im.stride_bytes == 0 {
-        row
-    } else {
-        im.stride_bytes as usize
-    };
-    let len = if w == 0 || h == 0 || stride < row {
+    let too_large = || invalid(format!("frame {i}: {}x{} with stride {} is too large", im.width, im.height, im.stride_bytes));
+    let usz = |v: u32| usize::try_from(v).map_err(|_| too_large());
+    let (w, h, given_stride) = (usz(im.width)?, usz(im.height)?, usz(im.stride_bytes)?);
+    let row = w.checked_mul(format.channels()).ok_or_else(too_large)?;
+    let stride = if given_stride == 0 { row } else { given_stride };
+    let len = if w == 0 || h == 0 || stride < row || w > max.0 || h > max.1 {
         0
     } else {
         stride
             .checked_mul(h - 1)
             .and_then(|s| s.checked_add(row))
-            .filter(|&n| n <= isize::MAX as usize)
-            .ok_or_else(|| {
-                invalid(format!(
-                    "frame {i}: {w}x{h} with stride {stride} is too large"
-                ))
-            })?
+            .filter(|&n| n <= isize::MAX.unsigned_abs())
+            .ok_or_else(too_large)?
     };
     let data: &[u8] = if len == 0 {
         &[]
@@ -415,7 +498,7 @@ unsafe fn frame<'a>(i: usize, im: &ftact_image) -> R<Frame<'a>> {
         data,
         width: w,
         height: h,
-        stride: im.stride_bytes as usize,
+        stride: given_stride,
         format,
     })
 }
@@ -431,7 +514,7 @@ impl Drop for Frames<'_> {
 
 impl ftact_engine {
     unsafe fn frames(&self, o: &ftact_observation) -> R<Frames<'_>> {
-        let n = self.info.n_images as usize;
+        let n = usize::try_from(self.info.n_images).unwrap_or(usize::MAX);
         if o.n_images != n {
             return Err(invalid(format!(
                 "obs->n_images is {}, the model's template takes {n} images",
@@ -452,7 +535,7 @@ impl ftact_engine {
         let mut f = Frames(g);
         f.0.clear();
         for (i, im) in imgs.iter().enumerate() {
-            let fr = unsafe { frame(i, im)? };
+            let fr = unsafe { frame(i, im, self.max_frame)? };
             // SAFETY: the frames borrow the caller's buffers for this call only: `Frames` clears
             // the vector before the lock is released (also when unwinding), and the slice handed
             // to the engine is borrowed from the guard, so no frame outlives the call.
@@ -470,8 +553,7 @@ unsafe fn outputs<'a>(
     out: &ftact_step_output,
     inputs: &[(usize, usize)],
 ) -> R<(&'a mut [f32], &'a mut [f32])> {
-    let k6 = e.info.spatial_tokens as usize * 6;
-    let ha = e.info.horizon as usize * e.info.action_dim as usize;
+    let (k6, ha) = (e.k6, e.ha);
     let one = |what: &str, p: *mut f32, cap: usize, need: usize| -> R<&'a mut [f32]> {
         if cap == 0 || need == 0 {
             return Ok(&mut []);
@@ -552,8 +634,8 @@ pub unsafe extern "C" fn ftact_options_init(options: *mut ftact_options) {
     if !options.is_null() {
         // SAFETY: the caller passes a writable ftact_options (version 1 at least).
         unsafe {
-            options.write(ftact_options {
-                struct_size: std::mem::size_of::<ftact_options>() as u32,
+            options.write_unaligned(ftact_options {
+                struct_size: size_of_u32::<ftact_options>(),
                 ..Default::default()
             })
         };
@@ -574,51 +656,10 @@ pub unsafe extern "C" fn ftact_open(
         if model_dir.is_null() {
             return Err(invalid("model_dir is NULL"));
         }
-        let opt = if options.is_null() {
-            ftact_options {
-                struct_size: std::mem::size_of::<ftact_options>() as u32,
-                ..Default::default()
-            }
-        } else {
-            let o = unsafe { *options };
-            check_size(
-                "ftact_options",
-                o.struct_size,
-                std::mem::size_of::<ftact_options>(),
-            )?;
-            o
-        };
-        let backend = match opt.backend {
-            FTACT_BACKEND_CPU => Backend::Cpu,
-            FTACT_BACKEND_WGPU => Backend::Wgpu,
-            b => return Err(invalid(format!("options->backend {b} is not a FTACT_BACKEND_* value"))),
-        };
-        if opt.flags & !FTACT_FLAG_MLOCK != 0 {
-            return Err(invalid(format!(
-                "options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1)",
-                opt.flags
-            )));
-        }
+        let o = unsafe { engine_options(options)? };
         let dir = unsafe { CStr::from_ptr(model_dir) }
             .to_str()
             .map_err(|e| invalid(format!("model_dir is not valid UTF-8 ({e})")))?;
-        let o = Options {
-            plan_threads: opt.plan_threads as usize,
-            act_threads: opt.act_threads as usize,
-            max_frame_width: if opt.max_frame_width == 0 {
-                1920
-            } else {
-                opt.max_frame_width as usize
-            },
-            max_frame_height: if opt.max_frame_height == 0 {
-                1080
-            } else {
-                opt.max_frame_height as usize
-            },
-            mlock: opt.flags & FTACT_FLAG_MLOCK != 0,
-            backend,
-            max_memory_bytes: 0,
-        };
         #[allow(unused_mut)]
         let mut eng = Engine::open(Path::new(dir), &o)?;
         #[cfg(feature = "test-hooks")]
@@ -630,22 +671,38 @@ pub unsafe extern "C" fn ftact_open(
         };
         let c = eng.config();
         let f = &c.ftact;
-        let u = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
-        let info = ftact_model_info {
-            struct_size: std::mem::size_of::<ftact_model_info>() as u32,
-            image_height: u(f.image_height),
-            image_width: u(f.image_width),
-            n_images: u(c.n_images()),
-            spatial_tokens: u(f.plan.spatial_tokens),
-            latent_steps: u(f.plan.latent_steps),
-            horizon: f.action.as_ref().map_or(0, |a| u(a.horizon)),
-            action_dim: f.action.as_ref().map_or(0, |a| u(a.action_dim)),
-            max_instruction_tokens: u(f.max_instruction_tokens),
+        // every size the C caller sees must fit its uint32_t field (the configuration's bounds
+        // keep them far below; a model past them is refused rather than described wrongly)
+        let u = |field: &str, v: usize| {
+            u32::try_from(v).map_err(|_| Fail {
+                status: FTACT_E_MODEL_FORMAT,
+                msg: format!("the model's {field} {v} does not fit ftact_model_info's uint32_t (at most {})", u32::MAX),
+            })
         };
+        let (horizon, action_dim) = f.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
+        let info = ftact_model_info {
+            struct_size: size_of_u32::<ftact_model_info>(),
+            image_height: u("image.height", f.image_height)?,
+            image_width: u("image.width", f.image_width)?,
+            n_images: u("number of images", c.n_images())?,
+            spatial_tokens: u("plan.spatial_tokens", f.plan.spatial_tokens)?,
+            latent_steps: u("plan.latent_steps", f.plan.latent_steps)?,
+            horizon: u("action.horizon", horizon)?,
+            action_dim: u("action.action_dim", action_dim)?,
+            max_instruction_tokens: u("prompt.max_instruction_tokens", f.max_instruction_tokens)?,
+        };
+        let outputs_too_large = || Fail { status: FTACT_E_MODEL_FORMAT, msg: "the model's output sizes overflow".into() };
+        let k6 = f.plan.spatial_tokens.checked_mul(6).ok_or_else(outputs_too_large)?;
+        let ha = horizon.checked_mul(action_dim).ok_or_else(outputs_too_large)?;
         let frames = Mutex::new(Vec::with_capacity(c.n_images()));
+        let max_ids = f.max_instruction_tokens;
         let e = Box::new(ftact_engine {
             eng,
             info,
+            max_frame: (o.max_frame_width, o.max_frame_height),
+            k6,
+            ha,
+            max_ids,
             frames,
             #[cfg(feature = "test-hooks")]
             hooks,
@@ -701,7 +758,7 @@ pub unsafe extern "C" fn ftact_set_instruction_ids(
 ) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
-        let max = e.info.max_instruction_tokens as usize;
+        let max = e.max_ids;
         if n > max {
             return Err(invalid(format!("too many instruction ids: {n}, the model takes at most {max} (max_instruction_tokens)")));
         }

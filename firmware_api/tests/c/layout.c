@@ -24,6 +24,7 @@ int main(void) {
     S(ftact_options); O(ftact_options, struct_size); O(ftact_options, backend); O(ftact_options, flags);
     O(ftact_options, plan_threads); O(ftact_options, act_threads); O(ftact_options, max_frame_width);
     O(ftact_options, max_frame_height); O(ftact_options, reserved);
+    O(ftact_options, max_memory_bytes);
     S(ftact_image); O(ftact_image, data); O(ftact_image, width); O(ftact_image, height);
     O(ftact_image, stride_bytes); O(ftact_image, format);
     S(ftact_observation); O(ftact_observation, struct_size); O(ftact_observation, images);
