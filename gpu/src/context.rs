@@ -1,4 +1,28 @@
 //! Device/context creation, buffers, readback and submission.
+//!
+//! # The GPU stack's stderr
+//! ftact is a library inside a robot controller and writes nothing to stdout or stderr (DESIGN
+//! §4), but the system's GPU stack does: on Linux the Vulkan loader runs Mesa's implicit layer
+//! `VK_LAYER_MESA_device_select` inside `vkEnumeratePhysicalDevices` (wgpu's `request_adapter`),
+//! and that layer connects to a Wayland display through libwayland-client, which prints
+//! `error: XDG_RUNTIME_DIR is invalid or not set in the environment.` (twice, once per
+//! enumeration call) when the variable is unset, as it is in a service or a container. Nothing
+//! in wgpu removes it at the source: the layer is enabled by the loader, not by wgpu (no
+//! `InstanceFlags` bit, no backend choice reaches it: it is the Vulkan backend itself), and the
+//! only switches are environment variables (`NODEVICE_SELECT=1`, `VK_LOADER_LAYERS_DISABLE`)
+//! that a library must not set in its host's process (setenv is not thread-safe). Validation
+//! and debug messages, when a user turns them on (`WGPU_VALIDATION`, `WGPU_DEBUG`), go to the
+//! `log` crate, not to stderr.
+//!
+//! So [`GpuContext::new`] captures file descriptor 2 while it creates the instance, the adapter
+//! and the device ([`StderrCapture`]): fd 2 is pointed at a pipe that a thread drains, then
+//! restored on every path (a guard restores it on drop, also when unwinding). What was captured
+//! goes into the error message when creation fails ([`GpuError::NoAdapter`],
+//! [`GpuError::RequestDevice`]) and into [`AdapterReport::driver_messages`] on success; it is
+//! never printed. The window is process-wide: for the few milliseconds of instance, adapter and
+//! device creation (not the pipeline compilation after it), whatever any thread of the host
+//! writes to fd 2 is captured with it (and dropped on success). Captures are serialised by a
+//! process-wide mutex, so two contexts created at once never restore each other's fd 2.
 
 use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
@@ -8,6 +32,130 @@ use crate::error::GpuError;
 use crate::ops::Op;
 use crate::pipelines::PipelineCache;
 use crate::WFormat;
+
+/// Captures what the process writes to file descriptor 2 until [`StderrCapture::finish`] (or
+/// drop): see the module header. A thread drains the pipe, so however much a driver writes, its
+/// write never blocks on a full pipe; at most [`StderrCapture::KEEP`] bytes are kept.
+struct StderrCapture {
+    /// the process's fd 2 as it was (restored by finish / drop); -1 once restored
+    saved: libc::c_int,
+    reader: Option<std::thread::JoinHandle<Vec<u8>>>,
+    _lock: std::sync::MutexGuard<'static, ()>,
+}
+
+impl StderrCapture {
+    /// Bytes of captured text kept for the error message.
+    const KEEP: usize = 16 << 10;
+
+    /// Starts capturing; None (nothing changed) where a pipe, a dup or the thread cannot be had,
+    /// and the creation then simply runs uncaptured.
+    fn start() -> Option<StderrCapture> {
+        static LOCK: Mutex<()> = Mutex::new(());
+        let lock = LOCK.lock().unwrap_or_else(|p| p.into_inner());
+        let mut fds = [-1 as libc::c_int; 2];
+        // SAFETY: plain fd syscalls on descriptors this function creates; fd 2 is only replaced
+        // by dup2 (atomic) and restored by the guard.
+        unsafe {
+            if libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC) != 0 {
+                return None;
+            }
+            let (rd, wr) = (fds[0], fds[1]);
+            let close_both = || {
+                libc::close(rd);
+                libc::close(wr);
+            };
+            let saved = libc::fcntl(2, libc::F_DUPFD_CLOEXEC, 3);
+            if saved < 0 {
+                close_both();
+                return None;
+            }
+            // the reader owns `rd` from here on (it closes it when it ends)
+            let reader = std::thread::Builder::new().name("ftact-gpu-stderr".into()).spawn(move || {
+                let mut kept = Vec::new();
+                let mut buf = [0u8; 4096];
+                loop {
+                    let n = libc::read(rd, buf.as_mut_ptr().cast(), buf.len());
+                    if n > 0 {
+                        let n = usize::try_from(n).unwrap_or(0);
+                        let room = Self::KEEP.saturating_sub(kept.len());
+                        kept.extend_from_slice(&buf[..n.min(room)]);
+                    } else if n < 0 && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
+                        continue;
+                    } else {
+                        break; // EOF: every write end is closed
+                    }
+                }
+                libc::close(rd);
+                kept
+            });
+            let Ok(reader) = reader else {
+                close_both();
+                libc::close(saved);
+                return None;
+            };
+            if libc::dup2(wr, 2) < 0 {
+                libc::close(wr); // EOF for the reader
+                let _ = reader.join();
+                libc::close(saved);
+                return None;
+            }
+            libc::close(wr); // fd 2 is now the pipe's only write end
+            Some(StderrCapture { saved, reader: Some(reader), _lock: lock })
+        }
+    }
+
+    /// Points fd 2 back at the process's stderr (closing the pipe's write end).
+    fn restore(&mut self) {
+        if self.saved >= 0 {
+            // SAFETY: `saved` is our duplicate of the original fd 2
+            unsafe {
+                while libc::dup2(self.saved, 2) < 0 && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {}
+                libc::close(self.saved);
+            }
+            self.saved = -1;
+        }
+    }
+
+    /// Restores fd 2 and returns what was written meanwhile (lossy UTF-8, trimmed).
+    fn finish(mut self) -> String {
+        self.restore();
+        // EOF reaches the reader once fd 2 no longer holds the write end (a child process forked
+        // by the host inside the window would keep it open: then the reader is left to finish
+        // on its own rather than waited for)
+        let text = match self.reader.take() {
+            Some(r) if Self::wait_finished(&r) => r.join().unwrap_or_default(),
+            _ => Vec::new(),
+        };
+        String::from_utf8_lossy(&text).trim().to_string()
+    }
+
+    /// Whether the reader ended within a second of fd 2's restore.
+    fn wait_finished(r: &std::thread::JoinHandle<Vec<u8>>) -> bool {
+        let t0 = std::time::Instant::now();
+        while !r.is_finished() {
+            if t0.elapsed() > std::time::Duration::from_secs(1) {
+                return false;
+            }
+            std::thread::sleep(std::time::Duration::from_micros(200));
+        }
+        true
+    }
+}
+
+impl Drop for StderrCapture {
+    fn drop(&mut self) {
+        self.restore();
+    }
+}
+
+/// `detail` with the GPU stack's captured output appended (when there was any).
+fn with_driver_output(detail: String, captured: &str) -> String {
+    if captured.is_empty() {
+        detail
+    } else {
+        format!("{detail} (the GPU stack wrote: {captured})")
+    }
+}
 
 /// What the adapter is and offers (printed by the tests and the benchmark).
 #[derive(Clone, Debug)]
@@ -28,6 +176,9 @@ pub struct AdapterReport {
     pub max_compute_workgroup_storage_size: u32,
     /// Number of compute pipelines compiled at creation.
     pub pipelines: usize,
+    /// What the GPU stack wrote to stderr while the context was created (captured, never
+    /// printed; see the module header). Empty on a quiet system.
+    pub driver_messages: String,
 }
 
 impl std::fmt::Display for AdapterReport {
@@ -126,36 +277,20 @@ impl GpuContext {
     /// adapter offers and the features SUBGROUP / SHADER_F16 where present, and compiles all
     /// pipelines. [`GpuError::NoAdapter`] when there is no adapter at all.
     pub fn new() -> Result<GpuContext, GpuError> {
-        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
-        let backends = format!("{:?}", desc.backends);
-        let instance = wgpu::Instance::new(desc);
-        let adapter = block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
-            power_preference: wgpu::PowerPreference::HighPerformance,
-            force_fallback_adapter: false,
-            compatible_surface: None,
-            apply_limit_buckets: false,
-        }))
-        .map_err(|e| GpuError::NoAdapter {
-            backends,
-            detail: e.to_string(),
-        })?;
+        let capture = StderrCapture::start();
+        let created = Self::create_device();
+        let captured = capture.map(StderrCapture::finish).unwrap_or_default();
+        let (adapter, device, queue, features, limits) = match created {
+            Ok(c) => c,
+            Err(GpuError::NoAdapter { backends, detail }) => {
+                return Err(GpuError::NoAdapter { backends, detail: with_driver_output(detail, &captured) })
+            }
+            Err(GpuError::RequestDevice { requested, detail }) => {
+                return Err(GpuError::RequestDevice { requested, detail: with_driver_output(detail, &captured) })
+            }
+            Err(e) => return Err(e),
+        };
         let info = adapter.get_info();
-        let af = adapter.features();
-        let wanted = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
-        let features = af & wanted;
-        let limits = adapter.limits();
-        let (device, queue) = block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("ftact"),
-            required_features: features,
-            required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| GpuError::RequestDevice {
-            requested: format!("features {features:?}, the adapter's limits"),
-            detail: e.to_string(),
-        })?;
         let uncaptured: Arc<Mutex<Option<String>>> = Arc::new(Mutex::new(None));
         let sink = uncaptured.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -179,6 +314,7 @@ impl GpuContext {
             max_buffer_size: limits.max_buffer_size,
             max_compute_workgroup_storage_size: limits.max_compute_workgroup_storage_size,
             pipelines: pipelines.len(),
+            driver_messages: captured,
         };
         static NEXT_ID: AtomicU64 = AtomicU64::new(1);
         Ok(GpuContext {
@@ -190,6 +326,40 @@ impl GpuContext {
             uncaptured,
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
         })
+    }
+
+    /// Instance, adapter and device (inside the stderr capture of [`GpuContext::new`]).
+    fn create_device() -> Result<(wgpu::Adapter, wgpu::Device, wgpu::Queue, wgpu::Features, wgpu::Limits), GpuError> {
+        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let backends = format!("{:?}", desc.backends);
+        let instance = wgpu::Instance::new(desc);
+        let adapter = block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| GpuError::NoAdapter {
+            backends,
+            detail: e.to_string(),
+        })?;
+        let af = adapter.features();
+        let wanted = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
+        let features = af & wanted;
+        let limits = adapter.limits();
+        let (device, queue) = block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ftact"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| GpuError::RequestDevice {
+            requested: format!("features {features:?}, the adapter's limits"),
+            detail: e.to_string(),
+        })?;
+        Ok((adapter, device, queue, features, limits))
     }
 
     pub fn report(&self) -> &AdapterReport {
@@ -530,5 +700,72 @@ impl GpuContext {
             }),
             None => Ok(v),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tests below look at fd 2 outside a capture: one at a time.
+    static SERIAL: Mutex<()> = Mutex::new(());
+
+    /// (device, inode) of what fd 2 refers to.
+    fn fd2_identity() -> (u64, u64) {
+        // SAFETY: fstat on fd 2 into a zeroed stat
+        unsafe {
+            let mut st: libc::stat = std::mem::zeroed();
+            assert_eq!(libc::fstat(2, &mut st), 0);
+            (st.st_dev, st.st_ino)
+        }
+    }
+
+    fn write_fd2(bytes: &[u8]) {
+        let mut done = 0;
+        while done < bytes.len() {
+            // SAFETY: writes from a live slice
+            let n = unsafe { libc::write(2, bytes[done..].as_ptr().cast(), bytes.len() - done) };
+            assert!(n > 0, "write to fd 2 failed");
+            done += usize::try_from(n).unwrap();
+        }
+    }
+
+    #[test]
+    fn capture_takes_what_fd2_gets_and_restores_it() {
+        let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+        let before = fd2_identity();
+        for (i, n) in [0usize, 1, 100, 5000, 70_000, 1 << 20].into_iter().enumerate() {
+            let c = StderrCapture::start().expect("pipe, dup and a thread are available here");
+            assert_ne!(fd2_identity(), before, "fd 2 is not redirected");
+            // more than a pipe holds (64 KiB): the reader thread keeps the writer from blocking
+            let text: Vec<u8> = (0..n).map(|k| b'a' + ((k + i) % 26) as u8).collect();
+            write_fd2(&text);
+            let got = c.finish();
+            assert_eq!(fd2_identity(), before, "fd 2 not restored after {n} bytes");
+            let keep = n.min(StderrCapture::KEEP);
+            assert_eq!(got.as_bytes(), &text[..keep], "{n} bytes written");
+        }
+    }
+
+    #[test]
+    fn a_dropped_capture_restores_fd2_also_when_unwinding() {
+        let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+        let before = fd2_identity();
+        let r = std::panic::catch_unwind(|| {
+            let _c = StderrCapture::start().unwrap();
+            write_fd2(b"lost on purpose\n");
+            panic!("while capturing");
+        });
+        assert!(r.is_err());
+        assert_eq!(fd2_identity(), before);
+        drop(StderrCapture::start().unwrap());
+        assert_eq!(fd2_identity(), before);
+    }
+
+    #[test]
+    fn captured_output_goes_into_the_error() {
+        assert_eq!(with_driver_output("no adapter".into(), ""), "no adapter");
+        let e = GpuError::NoAdapter { backends: "VULKAN".into(), detail: with_driver_output("none found".into(), "error: XDG_RUNTIME_DIR") };
+        assert!(e.to_string().contains("none found (the GPU stack wrote: error: XDG_RUNTIME_DIR)"), "{e}");
     }
 }

@@ -41,3 +41,40 @@ fn shape_errors_are_reported() {
     let e = ctx.matmul_op(&w, &x, &y, 2).unwrap_err();
     assert!(e.to_string().contains("x [m, k]"), "{e}");
 }
+
+/// The context's creation writes nothing to stderr, even where the GPU stack would (Mesa's
+/// device-select layer prints `XDG_RUNTIME_DIR` errors through libwayland when the variable is
+/// unset): a child process (this test binary, running `quiet_child`) creates a context and
+/// runs an op with XDG_RUNTIME_DIR removed, and its stderr must be empty.
+#[test]
+fn context_creation_is_silent_on_stderr() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "quiet_child", "--nocapture", "--test-threads=1"])
+        .env("FTACT_QUIET_CHILD", "1")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("WAYLAND_DISPLAY")
+        .output()
+        .unwrap();
+    let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    println!("child stdout:\n{so}");
+    assert!(out.status.success(), "child failed ({}):\n{so}\n{se}", out.status);
+    assert!(so.contains("quiet child: context created"), "the child did not run:\n{so}");
+    assert!(se.is_empty(), "creating a GPU context wrote to stderr:\n{se}");
+}
+
+/// The child of `context_creation_is_silent_on_stderr` (does nothing in a normal run).
+#[test]
+fn quiet_child() {
+    if std::env::var_os("FTACT_QUIET_CHILD").is_none() {
+        return;
+    }
+    let ctx = ftact_gpu::GpuContext::new().expect("the parent found an adapter");
+    let x = ctx.tensor_from("x", &[1.0, 2.0, 3.0]).unwrap();
+    assert_eq!(ctx.read(&x).unwrap(), vec![1.0, 2.0, 3.0]);
+    // stdout only: the parent checks that stderr stays empty
+    println!("quiet child: context created; the GPU stack wrote (captured): {:?}", ctx.report().driver_messages);
+    drop(ctx);
+}
