@@ -161,9 +161,10 @@ pub struct ftact_engine {
     info: ftact_model_info,
     /// the open option max_frame_width, max_frame_height
     max_frame: (usize, usize),
-    /// the output sizes: spatial_tokens * 6, horizon * action_dim
+    /// the output sizes: spatial_tokens * 6, horizon * action_dim; action_dim
     k6: usize,
     ha: usize,
+    ad: usize,
     /// max_instruction_tokens
     max_ids: usize,
     /// Frames of the running plan / step, borrowed from the caller for the length of one call
@@ -446,17 +447,36 @@ unsafe fn obs_ref<'a>(o: *const ftact_observation) -> R<&'a ftact_observation> {
     Ok(o)
 }
 
-unsafe fn act_in<'a>(o: &ftact_observation) -> R<ActIn<'a>> {
+/// The act inputs of an observation. Their counts are checked against the model's sizes before
+/// any slice is built (so no slice ever claims more than the model reads); a model without an
+/// action model reads none of them.
+unsafe fn act_in<'a>(e: &ftact_engine, o: &ftact_observation) -> R<ActIn<'a>> {
+    let ctrl_freq = if o.ctrl_freq == 0.0 { None } else { Some(o.ctrl_freq) };
+    if e.ha == 0 {
+        return Ok(ActIn { state: &[], mask: None, noise: None, seed: o.seed, ctrl_freq });
+    }
+    let (ad, ha) = (e.ad, e.ha);
+    if o.n_state != ad {
+        return Err(invalid(format!("obs->n_state is {}: state has {} values, the model's action_dim is {ad}", o.n_state, o.n_state)));
+    }
+    if o.n_action_mask != 0 && o.n_action_mask != ad {
+        return Err(invalid(format!(
+            "obs->n_action_mask is {}: action_mask has {} values, the model's action_dim is {ad} (0: all ones)",
+            o.n_action_mask, o.n_action_mask
+        )));
+    }
+    if o.n_noise != 0 && o.n_noise != ha {
+        return Err(invalid(format!(
+            "obs->n_noise is {}: noise has {} values, needs horizon x action_dim = {ha} (0: drawn from the seed)",
+            o.n_noise, o.n_noise
+        )));
+    }
     Ok(ActIn {
         state: unsafe { in_slice("obs->state", o.state, o.n_state)? }.unwrap_or(&[]),
         mask: unsafe { in_slice("obs->action_mask", o.action_mask, o.n_action_mask)? },
         noise: unsafe { in_slice("obs->noise", o.noise, o.n_noise)? },
         seed: o.seed,
-        ctrl_freq: if o.ctrl_freq == 0.0 {
-            None
-        } else {
-            Some(o.ctrl_freq)
-        },
+        ctrl_freq,
     })
 }
 
@@ -702,6 +722,7 @@ pub unsafe extern "C" fn ftact_open(
             max_frame: (o.max_frame_width, o.max_frame_height),
             k6,
             ha,
+            ad: action_dim,
             max_ids,
             frames,
             #[cfg(feature = "test-hooks")]
@@ -809,7 +830,7 @@ pub unsafe extern "C" fn ftact_act(
         let e = unsafe { engine_ref(engine)? };
         let o = unsafe { obs_ref(obs)? };
         let out = unsafe { out_ref(out)? };
-        let a = unsafe { act_in(o)? };
+        let a = unsafe { act_in(e, o)? };
         let (wp, ac) = unsafe { outputs(e, out, &input_spans(&a))? };
         let info = e.eng.act(&a.observation(&[]), wp, ac)?;
         write_info(out, &info);
@@ -829,7 +850,7 @@ pub unsafe extern "C" fn ftact_step(
         let e = unsafe { engine_ref(engine)? };
         let o = unsafe { obs_ref(obs)? };
         let out = unsafe { out_ref(out)? };
-        let a = unsafe { act_in(o)? };
+        let a = unsafe { act_in(e, o)? };
         let (wp, ac) = unsafe { outputs(e, out, &input_spans(&a))? };
         let f = unsafe { e.frames(o)? };
         let info = e.eng.step(&a.observation(&f.0), wp, ac)?;
