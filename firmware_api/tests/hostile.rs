@@ -6,7 +6,7 @@
 //! `ftact_last_error(NULL)` naming the problem, the out-parameter untouched, and the process
 //! still alive. Each directory runs first in a forked child, so that a case that still crashes
 //! or hangs is reported by name (`NAME: crashed with signal N`) and the rest still run; the cases
-//! that answered then run again one after another in one process.
+//! that passed then run again one after another in one process.
 
 mod common;
 use common::*;

@@ -12,7 +12,7 @@
  *
  * Each `dirs` case first runs in a forked child with a 4 GiB address-space limit and a time
  * limit, so that a case that still crashes or hangs is reported ("NAME: crashed with signal N",
- * "NAME: no answer after N s") instead of ending the test; then every case that answered runs
+ * "NAME: no answer after N s") instead of ending the test; then every case that passed runs
  * again, one after another, in this process, which must still be alive at the end. Prints one
  * line per case and "test_hostile MODE: N cases, N failed"; exits non-zero on any failure. */
 #include <errno.h>
@@ -28,7 +28,7 @@
 #include "common.h"
 
 #define SENTINEL_ENGINE ((ftact_engine *)(uintptr_t)0x5e5e5e5e)
-#define CASE_TIMEOUT_S 20
+#define CASE_TIMEOUT_S 10
 
 typedef struct hostile_case {
     char name[256];
@@ -36,7 +36,7 @@ typedef struct hostile_case {
     int32_t expected;
     char needle[256];
     char dir[4096];
-    int answered; /* the forked run came back (no crash, no hang) */
+    int passed; /* the forked run came back (no crash, no hang) and passed every check */
 } hostile_case;
 
 /* The checks every hostile call gets; returns 1 when they hold (else prints why). */
@@ -188,7 +188,6 @@ static int forked_case(hostile_case *c) {
         printf("FAIL %s: the child ended without an answer (status %#x)\n", c->name, status);
         return 0;
     }
-    c->answered = 1;
     int st = 0, untouched = 0, off = 0;
     sscanf(buf, "%d %d %n", &st, &untouched, &off);
     const char *msg = buf + off;
@@ -210,6 +209,7 @@ static int forked_case(hostile_case *c) {
         ok = 0;
     }
     if (ok) printf("ok   %s: %d (%s): %s\n", c->name, st, ftact_status_string(st), msg);
+    c->passed = ok;
     return ok;
 }
 
@@ -219,10 +219,12 @@ static int run_dirs(const char *file) {
     int failed = 0;
     printf("-- %zu hostile model directories, each in a forked child\n", n);
     for (size_t i = 0; i < n; i++) failed += !forked_case(&cs[i]);
-    printf("-- the cases that answered, one after another in this process\n");
+    /* only the cases that passed in a child: one that failed (e.g. read /dev/zero until the
+       child's address-space limit stopped it) would do the same to this process */
+    printf("-- the cases that passed, one after another in this process\n");
     size_t again = 0;
     for (size_t i = 0; i < n; i++) {
-        if (!cs[i].answered) continue;
+        if (!cs[i].passed) continue;
         int untouched = 0;
         int32_t st = open_case(&cs[i], &untouched);
         char label[300];
@@ -609,6 +611,10 @@ int main(int argc, char **argv) {
         return 2;
     }
     setvbuf(stdout, NULL, _IOLBF, 0);
+    /* a safety net for a shared test machine: no case may take more than 8 GiB of address space
+       (the forked children get 4 GiB) */
+    struct rlimit lim = {(rlim_t)8 << 30, (rlim_t)8 << 30};
+    setrlimit(RLIMIT_AS, &lim);
     int failed;
     if (strcmp(argv[1], "dirs") == 0)
         failed = run_dirs(argv[2]);
