@@ -87,17 +87,33 @@ static void *planner(void *arg) {
     return NULL;
 }
 
+/* `s` as a number within [lo, hi] (all of it: no trailing characters). */
+static int parse_number(const char *s, double lo, double hi, double *out) {
+    char *end = NULL;
+    double v = strtod(s, &end);
+    if (end == s || *end != 0 || !(v >= lo && v <= hi)) return 0;
+    *out = v;
+    return 1;
+}
+
 int main(int argc, char **argv) {
     if (argc < 2) {
         fprintf(stderr, "usage: %s MODEL_DIR [TICKS=50] [ACT_HZ=10] [PLAN_HZ=2] [PLAN_THREADS=0]\n", argv[0]);
         return 2;
     }
-    int ticks = argc > 2 ? atoi(argv[2]) : 50;
-    double act_hz = argc > 3 ? atof(argv[3]) : 10.0;
-    plan_hz = argc > 4 ? atof(argv[4]) : 2.0;
+    /* arguments parsed with range checks: a bad number is a usage error, not a division by zero */
+    double ticks_d = 50, act_hz = 10.0, threads_d = 0;
+    plan_hz = 2.0;
+    if ((argc > 2 && !parse_number(argv[2], 1, 1e9, &ticks_d)) || (argc > 3 && !parse_number(argv[3], 0.01, 10000, &act_hz)) ||
+        (argc > 4 && !parse_number(argv[4], 0.01, 10000, &plan_hz)) || (argc > 5 && !parse_number(argv[5], 0, 256, &threads_d))) {
+        fprintf(stderr, "usage: %s MODEL_DIR [TICKS=50 (1..1e9)] [ACT_HZ=10 (0.01..10000)] [PLAN_HZ=2 (0.01..10000)] "
+                        "[PLAN_THREADS=0 (0..256)]\n", argv[0]);
+        return 2;
+    }
+    int ticks = (int)ticks_d;
     ftact_options opt;
     ftact_options_init(&opt);
-    opt.plan_threads = argc > 5 ? (uint32_t)atoi(argv[5]) : 0;
+    opt.plan_threads = (uint32_t)threads_d;
     opt.max_frame_width = CAM_W;
     opt.max_frame_height = CAM_H;
     int32_t st = ftact_open(argv[1], &opt, &engine);
@@ -106,7 +122,11 @@ int main(int argc, char **argv) {
         return 1;
     }
     info.struct_size = sizeof info;
-    ftact_info(engine, &info);
+    if (ftact_info(engine, &info) != FTACT_OK) {
+        fprintf(stderr, "info: %s\n", ftact_last_error(engine));
+        ftact_close(engine);
+        return 1;
+    }
     printf("model %ux%u, %u image(s), %u spatial tokens, horizon %u x action_dim %u; act %.1f Hz, plan %.1f Hz\n",
            info.image_width, info.image_height, info.n_images, info.spatial_tokens, info.horizon, info.action_dim,
            act_hz, plan_hz);

@@ -366,6 +366,14 @@ unsafe fn engine_ref<'a>(e: *const ftact_engine) -> R<&'a ftact_engine> {
     Ok(unsafe { &*e })
 }
 
+/// A struct pointer is aligned for its type (a reference to it is made only then).
+fn aligned<T>(what: &str, p: *const T) -> R<()> {
+    if !(p as usize).is_multiple_of(std::mem::align_of::<T>()) {
+        return Err(invalid(format!("{what} is not aligned to {} bytes", std::mem::align_of::<T>())));
+    }
+    Ok(())
+}
+
 fn check_size(what: &str, found: u32, need: usize) -> R<()> {
     if usize::try_from(found).unwrap_or(usize::MAX) < need {
         return Err(invalid(format!(
@@ -438,6 +446,7 @@ unsafe fn obs_ref<'a>(o: *const ftact_observation) -> R<&'a ftact_observation> {
     if o.is_null() {
         return Err(invalid("obs is NULL"));
     }
+    aligned("obs", o)?;
     let o = unsafe { &*o };
     check_size(
         "ftact_observation",
@@ -605,6 +614,7 @@ unsafe fn out_ref<'a>(out: *mut ftact_step_output) -> R<&'a mut ftact_step_outpu
     if out.is_null() {
         return Err(invalid("out is NULL"));
     }
+    aligned("out", out)?;
     let o = unsafe { &mut *out };
     check_size(
         "ftact_step_output",
@@ -756,6 +766,7 @@ pub unsafe extern "C" fn ftact_info(
         if out.is_null() {
             return Err(invalid("out is NULL"));
         }
+        aligned("out", out)?;
         let o = unsafe { &mut *out };
         check_size(
             "ftact_model_info",

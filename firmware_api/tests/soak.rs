@@ -9,7 +9,8 @@
 //! controller does) and the number of plans. Asserted: RSS flat within 1 MiB
 //! and 0 allocations on the act and plan paths. Timings are printed, never asserted.
 //!
-//! Short by default (1000 steps, 2 s); the long run:
+//! Short by default (1000 steps, 2 s); `FTACT_SOAK_PLANNER=0` acts without the planner (for
+//! comparison), `FTACT_SOAK_HZ` sets the control rate; the long run:
 //! `FTACT_SOAK_STEPS=10000 cargo test --release -p firmware_api --test soak -- --nocapture`.
 
 mod common;
@@ -65,6 +66,17 @@ fn rss_bytes() -> u64 {
     s.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() * 4096
 }
 
+/// CPU time (user + system) of the calling thread, from /proc/thread-self/stat (clock ticks of
+/// 10 ms: meaningful over many steps only).
+fn thread_cpu_s() -> f64 {
+    let s = std::fs::read_to_string("/proc/thread-self/stat").unwrap_or_default();
+    // fields after the command name in parentheses; utime and stime are fields 14 and 15
+    let rest = s.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
+}
+
 fn cpu_name() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
@@ -89,7 +101,8 @@ fn last_error() -> String {
 #[test]
 fn soak_plan_beside_act_at_500_hz() {
     let steps: usize = std::env::var("FTACT_SOAK_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(1000);
-    let hz = 500.0f64;
+    let hz: f64 = std::env::var("FTACT_SOAK_HZ").ok().and_then(|s| s.parse().ok()).filter(|h: &f64| *h > 0.0 && *h <= 10_000.0).unwrap_or(500.0);
+    let with_planner = std::env::var("FTACT_SOAK_PLANNER").as_deref() != Ok("0");
     let period = Duration::from_secs_f64(1.0 / hz);
     let d = scratch("soak");
     let model = tiny_model(&d.join("tiny"));
@@ -159,6 +172,15 @@ fn soak_plan_beside_act_at_500_hz() {
             let eng = &eng;
             let po = plan_obs;
             let mut i = 0u64;
+            if !with_planner {
+                // FTACT_SOAK_PLANNER=0: act alone, for comparison (one plan so that act has one)
+                while !stop.load(Ordering::Acquire) {
+                    if plans.load(Ordering::Relaxed) < 4 {
+                        plans.fetch_add(1, Ordering::Relaxed);
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
             while !stop.load(Ordering::Acquire) {
                 let o = &po.0[(i % 2) as usize];
                 if unsafe { ftact_plan(eng.0, o) } != FTACT_OK {
@@ -188,6 +210,7 @@ fn soak_plan_beside_act_at_500_hz() {
             std::thread::sleep(period);
         }
         rss0 = rss_bytes();
+        let cpu0 = thread_cpu_s();
         ALLOCS.store(0, Ordering::SeqCst);
         COUNTING.store(true, Ordering::SeqCst);
         let plans0 = plans.load(Ordering::Relaxed);
@@ -217,6 +240,7 @@ fn soak_plan_beside_act_at_500_hz() {
         elapsed = t0.elapsed();
         COUNTING.store(false, Ordering::SeqCst);
         allocs = ALLOCS.load(Ordering::SeqCst);
+        let act_cpu_us = (thread_cpu_s() - cpu0) * 1e6 / steps as f64;
         let plans_run = plans.load(Ordering::Relaxed) - plans0;
         stop.store(true, Ordering::Release);
         planner.join().unwrap();
@@ -228,13 +252,13 @@ fn soak_plan_beside_act_at_500_hz() {
         println!("soak on {} ({} steps at {hz} Hz, {:.2} s; tiny preset, CPU backend, plan_threads 1, act on the control thread)", cpu_name(), steps, elapsed.as_secs_f64());
         println!("  RSS at start {:.2} MiB, at end {:.2} MiB (delta {:+} KiB)", rss0 as f64 / 1048576.0, rss1 as f64 / 1048576.0, (rss1 as i64 - rss0 as i64) / 1024);
         println!("  heap allocations during the steps (whole process, planner included): {allocs}");
-        println!("  act latency: p50 {:.1} us, p99 {:.1} us, max {:.1} us", q(0.5), q(0.99), q(1.0));
-        println!("  deadline misses: {misses} of {steps} (an act ending after its 2 ms period; the next step then waits for the next boundary); worst start lateness {late_max_us:.1} us");
+        println!("  act latency: p50 {:.1} us, p99 {:.1} us, max {:.1} us; the control thread's CPU time per step {act_cpu_us:.1} us", q(0.5), q(0.99), q(1.0));
+        println!("  deadline misses: {misses} of {steps} (an act ending after its {:.2} ms period; the next step then waits for the next boundary); worst start lateness {late_max_us:.1} us", 1e3 / hz);
         println!("  plans beside the acts: {plans_run} ({:.1} Hz), {} distinct plans used by the acts", plans_run as f64 / elapsed.as_secs_f64(), distinct);
     });
     assert_eq!(plan_fail.load(Ordering::Relaxed), 0, "a plan failed: {}", last_error());
     assert!(seqs.windows(2).all(|w| w[1] >= w[0]), "plan_seq went backwards");
-    assert!(seqs[steps - 1] > seqs[0], "the acts never saw a new plan");
+    assert!(!with_planner || seqs[steps - 1] > seqs[0], "the acts never saw a new plan");
     assert_eq!(allocs, 0, "heap allocations on the act / plan paths after warm-up");
     let delta = rss1.abs_diff(rss0);
     assert!(delta <= 1 << 20, "RSS grew by {delta} bytes during the soak ({rss0} -> {rss1})");

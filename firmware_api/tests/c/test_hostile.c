@@ -582,6 +582,20 @@ static int run_calls(const char *model) {
         failures += !judge(what, ftact_info(e, &mi), FTACT_E_INVALID_ARGUMENT, 0, "ftact_model_info.struct_size",
                            mi.image_height == 0x5a5a5a5au);
     }
+    /* misaligned struct pointers: refused before a field is read */
+    {
+        static unsigned char raw[sizeof(ftact_observation) + sizeof(ftact_step_output) + 64] __attribute__((aligned(16)));
+        ftact_observation *mo = (ftact_observation *)(void *)(raw + 4);
+        memcpy(mo, &obs, sizeof obs);
+        hostile(e, STEP | ACT | PLAN, mo, FTACT_E_INVALID_ARGUMENT, "obs is not aligned", "misaligned obs");
+        outs r;
+        prep(&r, K6, HA);
+        ftact_step_output *mout = (ftact_step_output *)(void *)(raw + sizeof(ftact_observation) + 12);
+        memcpy(mout, &r.out, sizeof r.out);
+        n_checks++;
+        failures += !judge("misaligned out", ftact_act(e, &obs, mout), FTACT_E_INVALID_ARGUMENT, 0, "out is not aligned",
+                           untouched(&r) && memcmp(mout, &r.out, sizeof r.out) == 0);
+    }
     /* huge capacities over small buffers are fine (only what is needed is written) and NaN
        ctrl_freq is refused */
     b = obs;
