@@ -56,6 +56,11 @@ impl StderrCapture {
         // SAFETY: plain fd syscalls on descriptors this function creates; fd 2 is only replaced
         // by dup2 (atomic) and restored by the guard.
         unsafe {
+            // a host that closed fd 2 gets no capture (and pipe2 could otherwise hand out fd 2
+            // itself as one of the pipe's ends)
+            if libc::fcntl(2, libc::F_GETFD) < 0 {
+                return None;
+            }
             if libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC) != 0 {
                 return None;
             }
