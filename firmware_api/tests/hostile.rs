@@ -34,15 +34,14 @@ struct Cases {
 }
 
 impl Cases {
-    /// A copy of the base model (weights linked, not copied) for case `name`.
-    fn dir(&mut self, name: &str) -> PathBuf {
+    /// A copy of the base model (weights linked, not copied) for the next case.
+    fn dir(&mut self) -> PathBuf {
         let d = self.root.join(format!("case-{}", self.list.len()));
         std::fs::create_dir_all(&d).unwrap();
         for f in ["config.json", "ftact.json"] {
             std::fs::copy(self.base.join(f), d.join(f)).unwrap();
         }
         std::os::unix::fs::symlink(self.base.join("model.safetensors"), d.join("model.safetensors")).unwrap();
-        let _ = name;
         d
     }
 
@@ -55,7 +54,7 @@ impl Cases {
     /// A case whose `file` (config.json / ftact.json) is the base's with `path` set to `v`.
     fn set(&mut self, file: &str, path: &str, v: Value, want: i32, needle: &str) {
         let name = format!("{file} {path} = {}", short(&v));
-        let d = self.dir(&name);
+        let d = self.dir();
         let mut j: Value = serde_json::from_str(&std::fs::read_to_string(d.join(file)).unwrap()).unwrap();
         let mut cur = &mut j;
         let parts: Vec<&str> = path.split('.').collect();
@@ -71,7 +70,7 @@ impl Cases {
 
     /// A case whose `file` holds `text`.
     fn text(&mut self, name: &str, file: &str, text: &[u8], want: i32, needle: &str) {
-        let d = self.dir(name);
+        let d = self.dir();
         let _ = std::fs::remove_file(d.join(file));
         std::fs::write(d.join(file), text).unwrap();
         self.push(name, want, needle, d);
@@ -104,8 +103,8 @@ fn duplicate(text: &str, anchor: &str, key: &str, other: &str) -> String {
     format!("{}\"{key}\": {other},\n{}", &text[..i], &text[i..])
 }
 
-/// A safetensors file of one F32 tensor `name` [n] with the header padded to `pad` extra spaces
-/// and `data` as the data section; `len_delta` is added to the stored header length.
+/// A safetensors file: the 8-byte header length (the header's length plus `len_delta`), the
+/// JSON header `header` and `data` as the data section.
 fn safetensors_bytes(header: &str, len_delta: i64, data: &[u8]) -> Vec<u8> {
     let n = (header.len() as i64 + len_delta) as u64;
     let mut b = n.to_le_bytes().to_vec();
@@ -135,11 +134,11 @@ fn build_cases(root: &Path) -> Cases {
     let file_not_dir = base.join("config.json");
     cs.push("a file given as the directory", IO, "not a directory", file_not_dir);
     for f in ["config.json", "ftact.json", "model.safetensors"] {
-        let d = cs.dir(f);
+        let d = cs.dir();
         std::fs::remove_file(d.join(f)).unwrap();
-        cs.push(format!("missing {f}"), if f == "model.safetensors" { neg() } else { IO }, "-", d);
+        cs.push(format!("missing {f}"), IO, if f == "model.safetensors" { "safetensors" } else { f }, d);
     }
-    let d = cs.dir("empty");
+    let d = cs.dir();
     for f in ["config.json", "ftact.json", "model.safetensors"] {
         std::fs::remove_file(d.join(f)).unwrap();
     }
@@ -147,20 +146,20 @@ fn build_cases(root: &Path) -> Cases {
 
     // ---- bad JSON, in both files
     for f in ["config.json", "ftact.json"] {
-        for (what, t) in [
-            ("empty", &b""[..]),
-            ("truncated object", b"{\"format\": "),
-            ("not JSON", b"not json at all"),
-            ("an array", b"[1, 2, 3]"),
-            ("binary", b"\x00\xff\xfe\x01{}"),
-            ("trailing garbage", b"{} }"),
+        for (what, t, want) in [
+            ("empty", &b""[..], FORMAT),
+            ("truncated object", b"{\"format\": ", FORMAT),
+            ("not JSON", b"not json at all", FORMAT),
+            ("an array", b"[1, 2, 3]", FORMAT),
+            ("not UTF-8", b"\x00\xff\xfe\x01{}", IO),
+            ("trailing garbage", b"{} }", FORMAT),
         ] {
-            cs.text(&format!("{f}: {what}"), f, t, neg(), f);
+            cs.text(&format!("{f}: {what}"), f, t, want, f);
         }
         let deep = format!("{}{}", "[".repeat(100_000), "]".repeat(100_000));
-        cs.text(&format!("{f}: 100000 nested arrays"), f, deep.as_bytes(), neg(), f);
+        cs.text(&format!("{f}: 100000 nested arrays"), f, deep.as_bytes(), FORMAT, f);
         let deep = format!("{}1{}", "{\"a\":".repeat(50_000), "}".repeat(50_000));
-        cs.text(&format!("{f}: 50000 nested objects"), f, deep.as_bytes(), neg(), f);
+        cs.text(&format!("{f}: 50000 nested objects"), f, deep.as_bytes(), FORMAT, f);
     }
 
     // ---- duplicate keys at several depths
@@ -246,21 +245,21 @@ fn build_cases(root: &Path) -> Cases {
 
     // ---- special files where regular files are read (never blocks, never reads a device)
     for f in ["model.safetensors", "config.json", "ftact.json"] {
-        let d = cs.dir(&format!("fifo {f}"));
+        let d = cs.dir();
         std::fs::remove_file(d.join(f)).unwrap();
         mkfifo(&d.join(f));
         cs.push(format!("a FIFO as {f}"), IO, "regular", d);
-        let d = cs.dir(&format!("dir {f}"));
+        let d = cs.dir();
         std::fs::remove_file(d.join(f)).unwrap();
         std::fs::create_dir(d.join(f)).unwrap();
         cs.push(format!("a directory as {f}"), IO, f, d);
         for dev in ["/dev/zero", "/dev/null"] {
-            let d = cs.dir(&format!("{dev} {f}"));
+            let d = cs.dir();
             std::fs::remove_file(d.join(f)).unwrap();
             std::os::unix::fs::symlink(dev, d.join(f)).unwrap();
             cs.push(format!("a symlink to {dev} as {f}"), IO, "regular", d);
         }
-        let d = cs.dir(&format!("dangling {f}"));
+        let d = cs.dir();
         std::fs::remove_file(d.join(f)).unwrap();
         std::os::unix::fs::symlink(root.join("nowhere"), d.join(f)).unwrap();
         cs.push(format!("a dangling symlink as {f}"), IO, f, d);
@@ -270,30 +269,25 @@ fn build_cases(root: &Path) -> Cases {
     let st = std::fs::read(base.join("model.safetensors")).unwrap();
     let hlen = u64::from_le_bytes(st[..8].try_into().unwrap()) as usize;
     for (what, cut) in [("0 bytes", 0), ("4 bytes", 4), ("8 bytes", 8), ("half the header", 8 + hlen / 2), ("the header only", 8 + hlen), ("half the data", 8 + hlen + (st.len() - 8 - hlen) / 2), ("one byte short", st.len() - 1)] {
-        cs.text(&format!("safetensors truncated to {what}"), "model.safetensors", &st[..cut], FORMAT, "-");
+        cs.text(&format!("safetensors truncated to {what}"), "model.safetensors", &st[..cut], FORMAT, "safetensors");
     }
     for (what, n) in [("2^64-1", u64::MAX), ("2^63", 1u64 << 63), ("the file length", st.len() as u64), ("hlen + 4 (stale)", hlen as u64 + 4), ("hlen - 4", hlen as u64 - 4)] {
         let mut b = st.clone();
         b[..8].copy_from_slice(&n.to_le_bytes());
-        cs.text(&format!("safetensors header length {what}"), "model.safetensors", &b, FORMAT, "-");
+        cs.text(&format!("safetensors header length {what}"), "model.safetensors", &b, FORMAT, "safetensors");
     }
     let t = r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#;
-    cs.text("safetensors duplicate tensor name", "model.safetensors", &safetensors_bytes(t, 0, &[0; 8]), FORMAT, "\"a\"");
-    for (what, h) in [
-        ("shape product wraps", r#"{"a":{"dtype":"F32","shape":[4294967296,4294967296,16],"data_offsets":[0,0]}}"#),
-        ("offsets past the data", r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,18446744073709551615]}}"#),
-        ("offsets reversed", r#"{"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}}"#),
-        ("unknown dtype", r#"{"a":{"dtype":"F99","shape":[2],"data_offsets":[0,8]}}"#),
-        ("negative shape", r#"{"a":{"dtype":"F32","shape":[-2],"data_offsets":[0,8]}}"#),
+    cs.text("safetensors duplicate tensor name", "model.safetensors", &safetensors_bytes(t, 0, &[0; 8]), FORMAT, "duplicate");
+    for (what, h, needle) in [
+        ("shape product wraps", r#"{"a":{"dtype":"F32","shape":[4294967296,4294967296,16],"data_offsets":[0,0]}}"#, "`a`"),
+        ("offsets past the data", r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,18446744073709551615]}}"#, "`a`"),
+        ("offsets reversed", r#"{"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}}"#, "`a`"),
+        ("unknown dtype", r#"{"a":{"dtype":"F99","shape":[2],"data_offsets":[0,8]}}"#, "F99"),
+        ("negative shape", r#"{"a":{"dtype":"F32","shape":[-2],"data_offsets":[0,8]}}"#, "shape"),
     ] {
-        cs.text(&format!("safetensors {what}"), "model.safetensors", &safetensors_bytes(h, 0, &[0; 8]), FORMAT, "-");
+        cs.text(&format!("safetensors {what}"), "model.safetensors", &safetensors_bytes(h, 0, &[0; 8]), FORMAT, needle);
     }
     cs
-}
-
-/// Any negative status (the C program's `neg`); written as -1000 here.
-fn neg() -> i32 {
-    -1000
 }
 
 #[test]
@@ -302,9 +296,6 @@ fn a_c_host_survives_hostile_model_directories() {
     let cs = build_cases(&d);
     let file = d.join("cases.txt");
     cs.write(&file);
-    // `neg` in the file for "any negative status"
-    let text = std::fs::read_to_string(&file).unwrap().replace("\t-1000\t", "\tneg\t");
-    std::fs::write(&file, text).unwrap();
     let exe = compile(&[crate_dir().join("tests/c/test_hostile.c")], &d.join("test_hostile"), false, &[]);
     let out = Command::new(&exe).arg("dirs").arg(&file).output().unwrap();
     let so = String::from_utf8_lossy(&out.stdout);
