@@ -9,6 +9,15 @@
 //! outputs only on success. Every entry point runs inside `catch_unwind`: a panic is
 //! `FTACT_E_INTERNAL` with the panic's message in `ftact_last_error`, and nothing is printed.
 //!
+//! Caller-given sizes are bounded before anything is built from them: `ftact_options` is read
+//! only up to its `struct_size` (byte by byte; version 1's 64 bytes stay accepted, later fields
+//! take their defaults), its counts are mapped without truncating casts and refused past
+//! `MAX_THREADS` / `MAX_FRAME_SIDE` as `options->FIELD`; `n_state`, `n_action_mask`,
+//! `n_noise`, `n_images` and the number of instruction ids are compared with the model's sizes,
+//! and a frame with the max frame size, before any slice is made over the caller's memory
+//! (with checked arithmetic for stride x height). A stride itself is believed: the ABI carries
+//! no buffer length.
+//!
 //! Nothing on the success path of `ftact_plan`, `ftact_act` or `ftact_step` allocates: frames are
 //! gathered into a per-engine vector reserved at open (the plan side is single-entrant), act
 //! passes no frames at all, and the error message (which allocates) is built only on failure.
