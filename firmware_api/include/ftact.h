@@ -54,11 +54,13 @@ typedef struct ftact_options {
    */
   uint32_t max_frame_width;
   uint32_t max_frame_height;
-  uint32_t reserved[9];
   /**
-   * scratch the engine may allocate at open; 0: half of physical memory
+   * scratch (activations, KV cache, frame and sampler buffers) the engine may allocate at
+   * open, in MiB; 0: half of physical memory. Version 1's first reserved word: a controller
+   * built against the version 1 header zeroes it (`ftact_options_init`) and gets the default.
    */
-  uint64_t max_memory_bytes;
+  uint32_t max_memory_mib;
+  uint32_t reserved[8];
 } ftact_options;
 
 /**

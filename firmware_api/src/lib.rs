@@ -87,13 +87,17 @@ pub struct ftact_options {
     /// largest input frame; 0: 1920 x 1080
     pub max_frame_width: u32,
     pub max_frame_height: u32,
-    pub reserved: [u32; 9],
-    /// scratch the engine may allocate at open; 0: half of physical memory
-    pub max_memory_bytes: u64,
+    /// scratch (activations, KV cache, frame and sampler buffers) the engine may allocate at
+    /// open, in MiB; 0: half of physical memory. Version 1's first reserved word: a controller
+    /// built against the version 1 header zeroes it (`ftact_options_init`) and gets the default.
+    pub max_memory_mib: u32,
+    pub reserved: [u32; 8],
 }
 
-/// sizeof(ftact_options) of version 1 (through `reserved`, without `max_memory_bytes`): the
-/// smallest `struct_size` accepted; the fields past a caller's `struct_size` take defaults.
+/// sizeof(ftact_options) of version 1: the smallest `struct_size` accepted; fields past a
+/// caller's `struct_size` take defaults. The size is unchanged since version 1 (the memory
+/// limit took a reserved word) so that `ftact_options_init`, which cannot know the caller's
+/// size, never writes past a struct compiled against an older header.
 pub const FTACT_OPTIONS_V1_SIZE: usize = 64;
 
 /// One camera frame.
@@ -294,9 +298,9 @@ fn guard(f: impl FnOnce() -> R<()>) -> i32 {
 // ---------------------------------------------------------------------------------------------
 // Argument checks that only C can get wrong.
 
-/// The caller's options, reading only its `struct_size` bytes (a field past them, or only
-/// partly inside them, takes its default), byte by byte: a controller built against the version 1
-/// header may pass a 4-aligned struct of 64 bytes.
+/// The caller's options, reading only the bytes this library knows (version 1's 64, all of
+/// them within any accepted `struct_size`), byte by byte: a controller built against the
+/// version 1 header may pass a 4-aligned struct.
 unsafe fn read_options(p: *const ftact_options) -> R<ftact_options> {
     let mut o = ftact_options {
         struct_size: size_of_u32::<ftact_options>(),
@@ -308,15 +312,9 @@ unsafe fn read_options(p: *const ftact_options) -> R<ftact_options> {
     // SAFETY: the caller passes at least the leading struct_size field; read unaligned.
     let size = unsafe { std::ptr::read_unaligned(p.cast::<u32>()) };
     check_size("ftact_options", size, FTACT_OPTIONS_V1_SIZE)?;
-    let size = usize::try_from(size).unwrap_or(usize::MAX);
-    // SAFETY: the caller's struct has at least version 1's 64 bytes (checked just above), and
-    // `o` is a whole ftact_options; plain integers, every bit pattern is valid.
+    // SAFETY: the caller's struct has at least version 1's 64 bytes (checked just above), which
+    // is all of `o`; plain integers, every bit pattern is valid.
     unsafe { std::ptr::copy_nonoverlapping(p.cast::<u8>(), (&raw mut o).cast::<u8>(), FTACT_OPTIONS_V1_SIZE) };
-    let mm = std::mem::offset_of!(ftact_options, max_memory_bytes);
-    if size >= mm + std::mem::size_of::<u64>() {
-        // SAFETY: within the caller's struct_size bytes
-        o.max_memory_bytes = unsafe { std::ptr::read_unaligned(p.cast::<u8>().add(mm).cast::<u64>()) };
-    }
     Ok(o)
 }
 
@@ -357,7 +355,7 @@ unsafe fn engine_options(options: *const ftact_options) -> R<Options> {
         max_frame_height: frame("max_frame_height", opt.max_frame_height, 1080)?,
         mlock: opt.flags & FTACT_FLAG_MLOCK != 0,
         backend,
-        max_memory_bytes: opt.max_memory_bytes,
+        max_memory_bytes: u64::from(opt.max_memory_mib) << 20,
     };
     // the engine's own check too (the same bounds; the C names above are what a C caller reads)
     o.check()?;

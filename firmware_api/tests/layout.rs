@@ -43,7 +43,7 @@ fn expected() -> String {
             $(s.push_str(&format!("offsetof {}.{} {}\n", stringify!($t), stringify!($f), offset_of!($t, $f)));)*
         }};
     }
-    st!(ftact_options: struct_size, backend, flags, plan_threads, act_threads, max_frame_width, max_frame_height, reserved, max_memory_bytes);
+    st!(ftact_options: struct_size, backend, flags, plan_threads, act_threads, max_frame_width, max_frame_height, max_memory_mib, reserved);
     st!(ftact_image: data, width, height, stride_bytes, format);
     st!(ftact_observation: struct_size, images, n_images, state, n_state, action_mask, n_action_mask, noise, n_noise, seed, ctrl_freq);
     st!(ftact_step_output: struct_size, waypoints, waypoints_capacity, actions, actions_capacity, plan_seq, plan_age_ms, plan_ms, act_ms);
@@ -53,10 +53,10 @@ fn expected() -> String {
 
 #[test]
 fn header_values_and_layouts() {
-    // version 1 of ftact_options ended with `reserved`; fields since then only follow it
-    assert_eq!(offset_of!(ftact_options, max_memory_bytes), FTACT_OPTIONS_V1_SIZE);
-    assert_eq!(offset_of!(ftact_options, reserved) + 9 * 4, FTACT_OPTIONS_V1_SIZE);
-    assert_eq!(size_of::<ftact_options>(), 72);
+    // version 1's layout: the memory limit took the first of its nine reserved words
+    assert_eq!(offset_of!(ftact_options, max_memory_mib), 28);
+    assert_eq!(offset_of!(ftact_options, reserved) + 8 * 4, FTACT_OPTIONS_V1_SIZE);
+    assert_eq!(size_of::<ftact_options>(), FTACT_OPTIONS_V1_SIZE);
     // the Rust constants are DESIGN's values too
     assert_eq!(
         [

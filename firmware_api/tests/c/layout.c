@@ -23,8 +23,8 @@ int main(void) {
     V(FTACT_PIXEL_RGB8); V(FTACT_PIXEL_BGR8); V(FTACT_PIXEL_RGBA8); V(FTACT_PIXEL_BGRA8);
     S(ftact_options); O(ftact_options, struct_size); O(ftact_options, backend); O(ftact_options, flags);
     O(ftact_options, plan_threads); O(ftact_options, act_threads); O(ftact_options, max_frame_width);
-    O(ftact_options, max_frame_height); O(ftact_options, reserved);
-    O(ftact_options, max_memory_bytes);
+    O(ftact_options, max_frame_height); O(ftact_options, max_memory_mib);
+    O(ftact_options, reserved);
     S(ftact_image); O(ftact_image, data); O(ftact_image, width); O(ftact_image, height);
     O(ftact_image, stride_bytes); O(ftact_image, format);
     S(ftact_observation); O(ftact_observation, struct_size); O(ftact_observation, images);

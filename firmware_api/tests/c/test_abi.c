@@ -481,7 +481,7 @@ static void static_checks(void) {
     ftact_options_init(&o);
     CHECK(o.struct_size == sizeof o && o.backend == FTACT_BACKEND_CPU && o.flags == 0 && o.plan_threads == 0 &&
               o.act_threads == 0 && o.max_frame_width == 0 && o.max_frame_height == 0 && o.reserved[8] == 0 &&
-              o.max_memory_bytes == 0,
+              o.max_memory_mib == 0,
           "ftact_options_init");
     ftact_options_init(NULL);
 }

@@ -319,22 +319,24 @@ static int run_options(const char *model) {
         open_with(model, &o, FTACT_E_INVALID_ARGUMENT, "options->backend", name);
     }
     /* a scratch limit smaller than the model needs: refused before anything is allocated */
-    const uint64_t small_mem[] = {1, 4096, 1u << 16};
+    const uint32_t small_mem[] = {1, 2};
     for (size_t i = 0; i < sizeof small_mem / sizeof small_mem[0]; i++) {
         ftact_options_init(&o);
-        o.max_memory_bytes = small_mem[i];
-        snprintf(name, sizeof name, "max_memory_bytes %llu", (unsigned long long)small_mem[i]);
+        o.max_memory_mib = small_mem[i];
+        /* frames up to 16K make the resize scratch alone ~2.6 MiB on any model */
+        o.max_frame_width = 16384;
+        o.max_frame_height = 16384;
+        snprintf(name, sizeof name, "max_memory_mib %u", small_mem[i]);
         ftact_engine *e = SENTINEL_ENGINE;
         int32_t st = ftact_open(model, &o, &e);
         n_checks++;
         if (st == FTACT_OK && e != SENTINEL_ENGINE) ftact_close(e);
-        failures += !judge(name, st, -1, 1, "max_memory_bytes", e == SENTINEL_ENGINE);
+        failures += !judge(name, st, -1, 1, "memory limit", e == SENTINEL_ENGINE);
     }
 
-    /* good structs of other versions open: version 1's 64 bytes (before max_memory_bytes) at the
-       end of a page, a size that ends inside max_memory_bytes, and a newer, larger struct */
-    const size_t v1 = offsetof(ftact_options, max_memory_bytes);
-    const size_t sizes[] = {v1, v1 + 4, sizeof(ftact_options), sizeof(ftact_options) + 64};
+    /* good structs of other sizes open: version 1's 64 bytes at the end of a page (reading past
+       it would fault), and a newer, larger struct */
+    const size_t sizes[] = {sizeof(ftact_options), sizeof(ftact_options) + 4, sizeof(ftact_options) + 64};
     for (size_t i = 0; i < sizeof sizes / sizeof sizes[0]; i++) {
         void *map;
         size_t map_len;
@@ -342,7 +344,6 @@ static int run_options(const char *model) {
         memset(p, 0, sizes[i]);
         p->struct_size = (uint32_t)sizes[i];
         p->plan_threads = 1;
-        if (sizes[i] >= sizeof(ftact_options)) p->max_memory_bytes = 0;
         ftact_engine *e = NULL;
         int32_t st = ftact_open(model, p, &e);
         n_checks++;
@@ -355,23 +356,19 @@ static int run_options(const char *model) {
         }
         munmap(map, map_len);
     }
-    /* an old struct cannot smuggle a huge max_memory_bytes from past its end: the bytes after a
-       version 1 struct are not read (they are 0xff here, a limit of UINT64_MAX if they were) */
+    /* ftact_options_init writes exactly the version 1 struct: the bytes after it are untouched */
     {
-        unsigned char buf[sizeof(ftact_options)];
-        memset(buf, 0xff, sizeof buf);
-        ftact_options *p = (ftact_options *)buf;
-        memset(p, 0, v1);
-        p->struct_size = (uint32_t)v1;
-        ftact_engine *e = NULL;
-        int32_t st = ftact_open(model, p, &e);
+        unsigned char buf[sizeof(ftact_options) + 16];
+        memset(buf, 0xab, sizeof buf);
+        ftact_options_init((ftact_options *)buf);
+        int untouched = 1;
+        for (size_t i = sizeof(ftact_options); i < sizeof buf; i++) untouched &= buf[i] == 0xab;
         n_checks++;
-        if (st != FTACT_OK) {
-            printf("FAIL version 1 options before 0xff bytes: %d: %s\n", st, ftact_last_error(NULL));
+        if (!untouched || ((ftact_options *)buf)->struct_size != 64) {
+            printf("FAIL ftact_options_init wrote past the 64-byte version 1 struct\n");
             failures++;
         } else {
-            printf("ok   version 1 options before 0xff bytes open\n");
-            ftact_close(e);
+            printf("ok   ftact_options_init writes 64 bytes\n");
         }
     }
     printf("test_hostile options: %d cases, %d failed\n", n_checks, failures);
