@@ -149,7 +149,7 @@ impl Budget {
         let top: Vec<String> = parts.iter().take(3).map(|p| format!("{} {:.1} MiB", p.name, p.bytes as f64 / (1u64 << 20) as f64)).collect();
         Err(ModelError::Unsupported {
             what: format!(
-                "the engine would allocate {} bytes of scratch ({}), more than the memory limit of {limit} bytes (Options::max_memory_bytes / ftact_options.max_memory_bytes; 0 = half of physical memory)",
+                "the engine would allocate {} bytes of scratch ({}), more than the memory limit of {limit} bytes (Options::max_memory_bytes / ftact_options.max_memory_mib; 0 = half of physical memory)",
                 self.total,
                 top.join(", ")
             ),
