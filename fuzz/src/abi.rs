@@ -213,9 +213,10 @@ fn output(r: &mut Bytes, info: &ftact_model_info, obs: &Obs) -> Out {
     let ha = info.horizon as usize * info.action_dim as usize;
     let wp_cap = count(r, k6);
     let ac_cap = count(r, ha);
-    // the library slices min(capacity, need): MAX_BUF elements are always enough
-    let mut wp = vec![SENTINEL; wp_cap.clamp(1, MAX_BUF)];
-    let mut ac = vec![SENTINEL; ac_cap.clamp(1, MAX_BUF)];
+    // the library slices min(capacity, need): MAX_BUF elements are always enough, also when
+    // one output points at the other's buffer
+    let mut wp = vec![SENTINEL; MAX_BUF];
+    let mut ac = vec![SENTINEL; MAX_BUF];
     let pick = |r: &mut Bytes, own: *mut f32, other: *mut f32| match r.u8() % 16 {
         0 => ptr::null_mut(),
         1 => own.cast::<u8>().wrapping_add(1).cast::<f32>(), // misaligned: refused before use
