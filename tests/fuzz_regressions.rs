@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 mod ftact_fuzz;
 
 /// Reproducers whose fix is pending (target/file), replayed only by their ignored tests.
-const PENDING: &[&str] = &[];
+const PENDING: &[&str] = &["png/oom-ihdr-4x4294967153-gray16.png"];
 
 fn repo() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -127,6 +127,24 @@ fn valid_seeds_are_accepted() {
     assert_eq!(calls("plan_then_act")[..3], [ok("ftact_set_instruction_ids"), ok("ftact_plan"), ok("ftact_act")], "seed abi/plan_then_act");
     let (c0, s0, _) = calls("act_not_ready").swap_remove(0);
     assert_eq!((c0, s0), ("ftact_act", ftact::FTACT_E_NOT_READY), "seed abi/act_not_ready");
+}
+
+/// Replays one PENDING reproducer (its test is ignored until the fix lands).
+fn replay_pending(file: &str, body: fn(&[u8]) -> ftact_fuzz::Outcome) {
+    init();
+    assert!(PENDING.contains(&file), "{file} is not in PENDING");
+    if let Err(e) = replay_one(body, &repo().join("fuzz/regressions").join(file)) {
+        panic!("{e}");
+    }
+}
+
+/// Find (fuzz `png`, 96 bytes, a known issue-11 case): an IHDR of 4 x 4294967153 16-bit grey
+/// makes png_io allocate the whole output buffer (17 GB) before any size limit; libFuzzer stops
+/// at `malloc(17179868612)`. The CLI's png_io hardening refuses it from the header.
+#[test]
+#[ignore = "fix pending: src/png_io.rs must refuse PNG dimensions against the frame limit before allocating"]
+fn png_oom_huge_ihdr() {
+    replay_pending("png/oom-ihdr-4x4294967153-gray16.png", ftact_fuzz::png_frame::run);
 }
 
 /// Find (while writing the `png` target; fix pending in src/png_io.rs): the demo overlay,
