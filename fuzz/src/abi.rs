@@ -75,6 +75,10 @@ impl Bytes<'_> {
             _ => (self.u16() as f32 - 32768.0) / 16384.0,
         }
     }
+    /// True with probability 1/n on uniform bytes.
+    fn one_in(&mut self, n: u8) -> bool {
+        self.u8().is_multiple_of(n)
+    }
     fn is_empty(&self) -> bool {
         self.0.is_empty()
     }
@@ -121,7 +125,7 @@ fn farray(r: &mut Bytes, right: usize) -> FArray {
     let n = count(r, right);
     let mut buf: Vec<f32> = (0..n.min(MAX_BUF)).map(|_| r.f32()).collect();
     buf.reserve_exact(1); // a non-dangling pointer even for n == 0
-    let ptr = if r.u8() % 16 == 0 { ptr::null() } else { buf.as_ptr() };
+    let ptr = if r.one_in(16) { ptr::null() } else { buf.as_ptr() };
     FArray { buf, ptr, n }
 }
 
@@ -155,7 +159,7 @@ fn image(r: &mut Bytes) -> ftact_image {
         stride_bytes = 0;
     }
     let fits = len(row).is_some_and(|l| l <= PIXELS as u64);
-    let data = if r.u8() % 16 == 0 || !fits { ptr::null() } else { pixels().as_ptr() };
+    let data = if r.one_in(16) || !fits { ptr::null() } else { pixels().as_ptr() };
     ftact_image { data, width, height, stride_bytes, format }
 }
 
@@ -175,9 +179,9 @@ fn observation(r: &mut Bytes, info: &ftact_model_info) -> Obs {
     let state = farray(r, a);
     let mask = farray(r, a);
     let noise = farray(r, info.horizon as usize * a);
-    let images_ptr = if r.u8() % 16 == 0 || images.is_empty() { ptr::null() } else { images.as_ptr() };
-    let mask_n = if r.u8() % 2 == 0 { 0 } else { mask.n };
-    let noise_n = if r.u8() % 2 == 0 { 0 } else { noise.n };
+    let images_ptr = if r.one_in(16) || images.is_empty() { ptr::null() } else { images.as_ptr() };
+    let mask_n = if r.one_in(2) { 0 } else { mask.n };
+    let noise_n = if r.one_in(2) { 0 } else { noise.n };
     let ctrl_freq = match r.u8() % 4 {
         0 => r.f32(),
         1 => 25.0,
@@ -308,7 +312,7 @@ fn options(r: &mut Bytes) -> ftact_options {
     };
     o.max_frame_width = side(r);
     o.max_frame_height = side(r);
-    if r.u8() % 8 == 0 {
+    if r.one_in(8) {
         o.reserved[r.u8() as usize % o.reserved.len()] = r.u32();
     }
     o
@@ -371,7 +375,7 @@ pub fn calls(data: &[u8]) -> Vec<(&'static str, i32, String)> {
         let (name, s) = match r.u8() % 8 {
             0 => {
                 let opts = options(&mut r);
-                let (s, eng2) = open(if r.u8() % 16 == 0 { None } else { Some(&opts) });
+                let (s, eng2) = open(if r.one_in(16) { None } else { Some(&opts) });
                 if let Some(e2) = &eng2 {
                     let mut i2 = ftact_model_info { struct_size: std::mem::size_of::<ftact_model_info>() as u32, ..Default::default() };
                     // SAFETY: as above
@@ -384,7 +388,7 @@ pub fn calls(data: &[u8]) -> Vec<(&'static str, i32, String)> {
                 let mut i2 = ftact_model_info { struct_size: struct_size(&mut r, std::mem::size_of::<ftact_model_info>()), ..Default::default() };
                 let before = i2;
                 // SAFETY: a valid engine and a writable info struct (or NULL)
-                let out = if r.u8() % 8 == 0 { ptr::null_mut() } else { &mut i2 as *mut ftact_model_info };
+                let out = if r.one_in(8) { ptr::null_mut() } else { &mut i2 as *mut ftact_model_info };
                 let s = checked("ftact_info", unsafe { ftact_info(e, out) });
                 if s != FTACT_OK {
                     assert_eq!(i2, before, "a failed ftact_info wrote its output");
@@ -401,7 +405,7 @@ pub fn calls(data: &[u8]) -> Vec<(&'static str, i32, String)> {
                     })
                     .collect();
                 ids.reserve_exact(1);
-                let p = if r.u8() % 16 == 0 { ptr::null() } else { ids.as_ptr() };
+                let p = if r.one_in(16) { ptr::null() } else { ids.as_ptr() };
                 // counts over MAX_BUF are refused before the pointer is read (they exceed
                 // max_instruction_tokens, and the size bound)
                 // SAFETY: p is NULL or valid for min(n, MAX_BUF) ids
