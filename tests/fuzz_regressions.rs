@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 mod ftact_fuzz;
 
 /// Reproducers whose fix is pending (target/file), replayed only by their ignored tests.
-const PENDING: &[&str] = &["png/oom-ihdr-4x4294967153-gray16.png"];
+const PENDING: &[&str] = &[];
 
 fn repo() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -129,32 +129,25 @@ fn valid_seeds_are_accepted() {
     assert_eq!((c0, s0), ("ftact_act", ftact::FTACT_E_NOT_READY), "seed abi/act_not_ready");
 }
 
-/// Replays one PENDING reproducer (its test is ignored until the fix lands).
-fn replay_pending(file: &str, body: fn(&[u8]) -> ftact_fuzz::Outcome) {
+/// Find (fuzz `png`, 96 bytes, a known issue-11 case): an IHDR of 4 x 4294967153 16-bit grey
+/// makes png_io allocate the whole output buffer (17 GB) before any size limit; libFuzzer stops
+/// at `malloc(17179868612)`. png_io now refuses it from the header, before decoding.
+#[test]
+fn png_oom_huge_ihdr() {
     init();
-    assert!(PENDING.contains(&file), "{file} is not in PENDING");
-    if let Err(e) = replay_one(body, &repo().join("fuzz/regressions").join(file)) {
+    let f = repo().join("fuzz/regressions/png/oom-ihdr-4x4294967153-gray16.png");
+    if let Err(e) = replay_one(ftact_fuzz::png_frame::run, &f) {
         panic!("{e}");
     }
 }
 
-/// Find (fuzz `png`, 96 bytes, a known issue-11 case): an IHDR of 4 x 4294967153 16-bit grey
-/// makes png_io allocate the whole output buffer (17 GB) before any size limit; libFuzzer stops
-/// at `malloc(17179868612)`. The CLI's png_io hardening refuses it from the header.
-#[test]
-#[ignore = "fix pending: src/png_io.rs must refuse PNG dimensions against the frame limit before allocating"]
-fn png_oom_huge_ihdr() {
-    replay_pending("png/oom-ihdr-4x4294967153-gray16.png", ftact_fuzz::png_frame::run);
-}
-
-/// Find (while writing the `png` target; fix pending in src/png_io.rs): the demo overlay,
+/// Find (while writing the `png` target; fixed in src/png_io.rs by clamping): the demo overlay,
 /// `draw_waypoints`, with waypoints far outside the frame or infinite — which a waypoint head
 /// with `"output": "identity"` can produce — casts them saturating to i64, and `line` then steps
 /// through the whole i64 range (a hang), while `b.0 - a.0` and `cx + x` overflow for ±1e30 (a
 /// panic with overflow checks on). Clamping the coordinates to a margin around the frame before
 /// drawing fixes both.
 #[test]
-#[ignore = "fix pending: src/png_io.rs draw_waypoints must clamp waypoint coordinates (hangs on 1e30 / inf)"]
 fn draw_waypoints_far_outside() {
     use ftact_fuzz::png_frame::png_io::{draw_waypoints, Rgb};
     let far = [1e30f32, -1e30, f32::INFINITY, f32::NEG_INFINITY, 1e10, -1e10, f32::MAX, f32::MIN];
