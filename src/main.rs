@@ -385,23 +385,6 @@ fn f32_list(cmd: &str, flag: &str, raw: &str) -> Result<Vec<f32>, Fail> {
     list(cmd, flag, raw, "a finite f32 (|x| <= 3.4028235e38, not NaN or Inf)", |x| x.parse::<f32>().ok().filter(|v| v.is_finite()))
 }
 
-/// What a path is, for refusals of special files.
-fn kind_of(t: std::fs::FileType) -> &'static str {
-    use std::os::unix::fs::FileTypeExt;
-    if t.is_dir() {
-        "a directory"
-    } else if t.is_fifo() {
-        "a FIFO"
-    } else if t.is_char_device() {
-        "a character device"
-    } else if t.is_block_device() {
-        "a block device"
-    } else if t.is_socket() {
-        "a socket"
-    } else {
-        "not a regular file"
-    }
-}
 
 /// A directory input (`--model`, `--rdt`, `inspect DIR`): it must be a directory, and every
 /// file in it a regular file (or a symlink to one), so no loader can block on a FIFO or read a
@@ -410,7 +393,7 @@ fn kind_of(t: std::fs::FileType) -> &'static str {
 pub(crate) fn check_input_dir(flag: &str, dir: &Path) -> Result<(), Fail> {
     let m = std::fs::metadata(dir).map_err(|e| Fail::Run(format!("{flag} {}: {e}", dir.display())))?;
     if !m.is_dir() {
-        return Err(Fail::Run(format!("{flag} {}: is {}, not a directory", dir.display(), kind_of(m.file_type()))));
+        return Err(Fail::Run(format!("{flag} {}: is {}, not a directory", dir.display(), ftact_model::files::kind_name(m.file_type()))));
     }
     let entries = std::fs::read_dir(dir).map_err(|e| Fail::Run(format!("{flag} {}: {e}", dir.display())))?;
     for e in entries {
@@ -419,7 +402,7 @@ pub(crate) fn check_input_dir(flag: &str, dir: &Path) -> Result<(), Fail> {
         // a dangling link is left to the loader (it says so if it needs the file)
         if let Ok(m) = std::fs::metadata(&p) {
             if !m.is_file() && !m.is_dir() {
-                return Err(Fail::Run(format!("{}: is {}; only regular files (or symlinks to them) are read", p.display(), kind_of(m.file_type()))));
+                return Err(Fail::Run(format!("{}: is {}; only regular files (or symlinks to them) are read", p.display(), ftact_model::files::kind_name(m.file_type()))));
             }
         }
     }
@@ -558,7 +541,7 @@ fn check_synth_out(out: &Path) -> Result<(), String> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
         Err(e) => Err(format!("--out {}: {e}", out.display())),
         Ok(m) if m.is_dir() => Ok(()),
-        Ok(m) => Err(format!("--out {}: exists and is {}; synth writes a model directory (absent or a directory)", out.display(), if m.is_file() { "a regular file" } else { kind_of(m.file_type()) })),
+        Ok(m) => Err(format!("--out {}: exists and is {}; synth writes a model directory (absent or a directory)", out.display(), if m.is_file() { "a regular file" } else { ftact_model::files::kind_name(m.file_type()) })),
     }
 }
 

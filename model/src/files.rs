@@ -26,8 +26,8 @@ fn io(path: &Path, what: impl Into<String>) -> ModelError {
     ModelError::Io { path: path.to_path_buf(), what: what.into() }
 }
 
-/// What a non-regular file is, for the refusal message.
-fn kind_name(t: std::fs::FileType) -> &'static str {
+/// What a non-regular file is, for refusal messages ("a FIFO", "a directory", ...).
+pub fn kind_name(t: std::fs::FileType) -> &'static str {
     if t.is_dir() {
         "a directory"
     } else if t.is_fifo() {
