@@ -105,6 +105,8 @@ done
 
 echo "== fuzz summary (${SECS}s per target, total $(( $(date +%s) - t0 )) s)"
 printf '  %s\n' "${summary[@]}"
+# the plain closing line test harnesses read: targets without and with a find
+echo "fuzz: $(( ${#TARGETS[@]} - ${#failed[@]} )) passed, ${#failed[@]} failed"
 if [ ${#failed[@]} -gt 0 ]; then
   echo "fuzz finds in: ${failed[*]} (reproducers above; minimize with: cargo +nightly fuzz tmin TARGET FILE)" >&2
   exit 1
