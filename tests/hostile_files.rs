@@ -479,40 +479,6 @@ fn special_files_as_torch_checkpoints_never_block() {
 // torch zip / pickle
 // ---------------------------------------------------------------------------------------------
 
-/// A STORED zip archive of `entries` (name, bytes), as torch.save lays it out (no ZIP64).
-fn zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
-    let mut z = Vec::new();
-    let mut central = Vec::new();
-    for (name, data) in entries {
-        let off = z.len() as u32;
-        z.extend_from_slice(&0x0403_4b50u32.to_le_bytes());
-        z.extend_from_slice(&[20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]); // version, flags, method, time, date, crc
-        z.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        z.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        z.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        z.extend_from_slice(&0u16.to_le_bytes());
-        z.extend_from_slice(name.as_bytes());
-        z.extend_from_slice(data);
-        central.extend_from_slice(&0x0201_4b50u32.to_le_bytes());
-        central.extend_from_slice(&[20, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
-        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        central.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        central.extend_from_slice(&[0u8; 12]); // extra len, comment len, disk, internal, external attrs
-        central.extend_from_slice(&off.to_le_bytes());
-        central.extend_from_slice(name.as_bytes());
-    }
-    let cd = z.len() as u32;
-    z.extend_from_slice(&central);
-    z.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
-    z.extend_from_slice(&[0, 0, 0, 0]);
-    z.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    z.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    z.extend_from_slice(&(central.len() as u32).to_le_bytes());
-    z.extend_from_slice(&cd.to_le_bytes());
-    z.extend_from_slice(&0u16.to_le_bytes());
-    z
-}
 
 fn x(s: &str) -> Vec<u8> {
     let mut v = vec![b'X'];
@@ -535,7 +501,7 @@ fn state_dict_pickle() -> Vec<u8> {
 }
 
 fn checkpoint(pkl: &[u8]) -> Vec<u8> {
-    zip(&[("archive/data.pkl", pkl), ("archive/byteorder", b"little"), ("archive/data/0", &[0, 0, 128, 63, 0, 0, 0, 64])])
+    stored_zip(&[("archive/data.pkl", pkl), ("archive/byteorder", b"little"), ("archive/data/0", &[0, 0, 128, 63, 0, 0, 0, 64])])
 }
 
 fn torch_err(bytes: &[u8]) -> String {

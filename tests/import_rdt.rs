@@ -403,38 +403,6 @@ fn special_files_as_checkpoints_never_block_and_change_nothing() {
     }
 }
 
-/// A STORED zip of `entries`, as torch.save writes them (no ZIP64).
-fn zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
-    let (mut z, mut cd) = (Vec::new(), Vec::new());
-    for (name, data) in entries {
-        let off = z.len() as u32;
-        let sizes: Vec<u8> = [(data.len() as u32).to_le_bytes(), (data.len() as u32).to_le_bytes()].concat();
-        z.extend_from_slice(&0x0403_4b50u32.to_le_bytes());
-        z.extend_from_slice(&[20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
-        z.extend_from_slice(&sizes);
-        z.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        z.extend_from_slice(&[0, 0]);
-        z.extend_from_slice(name.as_bytes());
-        z.extend_from_slice(data);
-        cd.extend_from_slice(&0x0201_4b50u32.to_le_bytes());
-        cd.extend_from_slice(&[20, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
-        cd.extend_from_slice(&sizes);
-        cd.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        cd.extend_from_slice(&[0u8; 12]);
-        cd.extend_from_slice(&off.to_le_bytes());
-        cd.extend_from_slice(name.as_bytes());
-    }
-    let at = z.len() as u32;
-    z.extend_from_slice(&cd);
-    z.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
-    z.extend_from_slice(&[0, 0, 0, 0]);
-    z.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    z.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    z.extend_from_slice(&(cd.len() as u32).to_le_bytes());
-    z.extend_from_slice(&at.to_le_bytes());
-    z.extend_from_slice(&[0, 0]);
-    z
-}
 
 #[test]
 fn deeply_nested_pickles_are_refused_and_change_nothing() {
@@ -460,7 +428,7 @@ fn deeply_nested_pickles_are_refused_and_change_nothing() {
         }
         p.push(b'.');
         let rdt = scratch("rdt-deep");
-        std::fs::write(rdt.join("pytorch_model.bin"), zip(&[("archive/data.pkl", &p), ("archive/byteorder", b"little")])).unwrap();
+        std::fs::write(rdt.join("pytorch_model.bin"), stored_zip(&[("archive/data.pkl", &p), ("archive/byteorder", b"little")])).unwrap();
         let d = model_dir("rdt-deep-into", None, Layout::Single, true);
         refused(&format!("{kind} x {depth}"), &rdt, &d, &["pytorch_model.bin", "archive/data.pkl", &bound]);
     }

@@ -85,17 +85,7 @@ fn quiet_child() {
         };
         let mut wp = vec![0f32; info.spatial_tokens as usize * 6];
         let mut ac = vec![0f32; (info.horizon * info.action_dim) as usize];
-        let mut out = ftact_step_output {
-            struct_size: std::mem::size_of::<ftact_step_output>() as u32,
-            waypoints: wp.as_mut_ptr(),
-            waypoints_capacity: wp.len(),
-            actions: ac.as_mut_ptr(),
-            actions_capacity: ac.len(),
-            plan_seq: 0,
-            plan_age_ms: 0.0,
-            plan_ms: 0.0,
-            act_ms: 0.0,
-        };
+        let mut out = step_output(&mut wp, &mut ac);
         let ids = [20i64, 21, 22];
         assert_eq!(ftact_set_instruction_ids(e, ids.as_ptr(), ids.len()), FTACT_OK);
         for _ in 0..2 {

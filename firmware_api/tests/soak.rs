@@ -16,41 +16,17 @@
 mod common;
 use common::*;
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::ffi::CString;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use ftact::*;
 
-/// Counts allocations (alloc, alloc_zeroed, realloc) in every thread while COUNTING is set.
-struct Counting;
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(p, l, n) }
-    }
-}
+/// The workspace's counting allocator (alloc, realloc and, through the default alloc_zeroed,
+/// zeroed allocations), shared with the root crate's allocation tests.
+#[path = "../../tests/common/counting.rs"]
+mod counting;
+use counting::{Counting, ALLOCS, COUNTING};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -143,17 +119,7 @@ fn soak_plan_beside_act_at_500_hz() {
     assert_eq!(unsafe { ftact_set_instruction_ids(e, ids.as_ptr(), ids.len()) }, FTACT_OK);
     let mut wp = vec![0f32; k6];
     let mut ac = vec![0f32; ha];
-    let mut out = ftact_step_output {
-        struct_size: std::mem::size_of::<ftact_step_output>() as u32,
-        waypoints: wp.as_mut_ptr(),
-        waypoints_capacity: wp.len(),
-        actions: ac.as_mut_ptr(),
-        actions_capacity: ac.len(),
-        plan_seq: 0,
-        plan_age_ms: 0.0,
-        plan_ms: 0.0,
-        act_ms: 0.0,
-    };
+    let mut out = step_output(&mut wp, &mut ac);
     assert_eq!(unsafe { ftact_step(e, &obs(&imgs_a, 1), &mut out) }, FTACT_OK, "{}", last_error());
 
     // per-step records, allocated (and touched) before anything is measured

@@ -385,7 +385,7 @@ pub fn parse_index(path: &Path, bytes: &[u8]) -> Result<Vec<(String, String)>> {
         return Err(st(format!("weight_map lists {} tensors; the limit is {MAX_TENSORS}", map.len())));
     }
     let mut out = Vec::with_capacity(map.len());
-    let mut shards: Vec<&str> = Vec::new();
+    let mut shards: std::collections::HashSet<&str> = std::collections::HashSet::new();
     let mut canon: HashMap<String, &str> = HashMap::with_capacity(map.len());
     for (name, f) in map {
         let f = f.as_str().ok_or_else(|| st(format!("weight_map[`{name}`] is {}, not a file name", json_kind(f))))?;
@@ -398,11 +398,8 @@ pub fn parse_index(path: &Path, bytes: &[u8]) -> Result<Vec<(String, String)>> {
         if let Some(other) = canon.insert(canonical(name), name) {
             return Err(st(format!("weight_map names one tensor twice: `{other}` and `{name}` (both `{}`)", canonical(name))));
         }
-        if !shards.contains(&f) {
-            if shards.len() == MAX_SHARDS {
-                return Err(st(format!("weight_map names more than {MAX_SHARDS} shard files")));
-            }
-            shards.push(f);
+        if shards.insert(f) && shards.len() > MAX_SHARDS {
+            return Err(st(format!("weight_map names more than {MAX_SHARDS} shard files")));
         }
         out.push((name.clone(), f.to_string()));
     }

@@ -693,8 +693,8 @@ fn ints(v: &Val, what: &str) -> std::result::Result<Vec<i64>, String> {
     }
 }
 
-/// Dimensions of a tensor (PyTorch itself stops at 64).
-const MAX_TENSOR_RANK: usize = 64;
+/// Dimensions of a tensor: the safetensors reader's bound (what import-rdt writes must load).
+const MAX_TENSOR_RANK: usize = crate::store::MAX_RANK;
 
 /// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, backward_hooks[, metadata])`
 fn rebuild_tensor(args: &[Val]) -> std::result::Result<Val, String> {

@@ -295,3 +295,19 @@ pub fn gpu_available() -> bool {
         }
     }
 }
+
+/// A version-1 step output writing into `wp` (waypoints) and `ac` (actions), capacities their
+/// lengths, every reported field zero.
+pub fn step_output(wp: &mut [f32], ac: &mut [f32]) -> ftact::ftact_step_output {
+    ftact::ftact_step_output {
+        struct_size: std::mem::size_of::<ftact::ftact_step_output>() as u32,
+        waypoints: wp.as_mut_ptr(),
+        waypoints_capacity: wp.len(),
+        actions: ac.as_mut_ptr(),
+        actions_capacity: ac.len(),
+        plan_seq: 0,
+        plan_age_ms: 0.0,
+        plan_ms: 0.0,
+        act_ms: 0.0,
+    }
+}
