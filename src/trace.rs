@@ -49,17 +49,12 @@ fn shape_within(inp: &store::Store, name: &str, max: usize, why: &str) -> Result
 }
 
 /// Image tokens the model's template holds: n_images × tokens_per_image (checked).
-fn image_capacity(cfg: &Config) -> Result<usize> {
-    cfg.n_images().checked_mul(cfg.tokens_per_image()).ok_or_else(|| bad("the template's image token count overflows".into()))
-}
 
-/// `image_grid_thw` I64 [n, 3]: n in 1..=n_images, each t, h, w >= 1 with h, w multiples of
-/// spatial_merge_size, and the image tokens (t·h·w / merge², checked) within the template's
-/// image capacity, so the prompt fits `Config::max_prompt_len`.
+/// `image_grid_thw` I64 [n, 3], n in 1..=n_images; the rows are then checked by
+/// [`prompt::check_grids`] (still images, merge-block multiples, tokens within the model's
+/// image capacity, so the prompt fits `Config::max_prompt_len`).
 fn grids(inp: &store::Store, cfg: &Config) -> Result<Vec<Grid>> {
-    let merge = cfg.vision.merge;
     let n_img = cfg.n_images();
-    let cap = image_capacity(cfg)?;
     let shape = shape_within(inp, "image_grid_thw", n_img.saturating_mul(3), &format!("3 per image of the template's {n_img}"))?
         .ok_or_else(|| bad("`image_grid_thw` is required with `vision_embeds` or `pixel_values`".into()))?;
     if shape.len() != 2 || shape[1] != 3 || shape[0] == 0 {
@@ -67,29 +62,14 @@ fn grids(inp: &store::Store, cfg: &Config) -> Result<Vec<Grid>> {
     }
     let (_, v) = inp.read_i64("image_grid_thw")?.ok_or_else(|| bad("`image_grid_thw` vanished".into()))?;
     let mut g = Vec::with_capacity(shape[0]);
-    let mut total = 0usize;
     for (i, r) in v.chunks_exact(3).enumerate() {
-        let dims: Vec<usize> = r.iter().filter_map(|&x| usize::try_from(x).ok().filter(|&x| x >= 1)).collect();
+        let dims: Vec<usize> = r.iter().filter_map(|&x| usize::try_from(x).ok()).collect();
         let &[t, h, w] = dims.as_slice() else {
-            return Err(bad(format!("`image_grid_thw`[{i}] = {r:?}: t, h and w must be >= 1")));
-        };
-        if h % merge != 0 || w % merge != 0 {
-            return Err(bad(format!("`image_grid_thw`[{i}] = {r:?}: h and w must be multiples of spatial_merge_size {merge}")));
-        }
-        let tokens = t.checked_mul(h / merge).and_then(|x| x.checked_mul(w / merge));
-        total = match tokens.and_then(|x| total.checked_add(x)) {
-            Some(s) if s <= cap => s,
-            _ => {
-                return Err(bad(format!(
-                    "`image_grid_thw`[{i}] = {r:?}: the images' tokens exceed the model's image capacity {cap} ({n_img} image(s) x {} tokens at {}x{})",
-                    cfg.tokens_per_image(),
-                    cfg.ftact.image_height,
-                    cfg.ftact.image_width
-                )))
-            }
+            return Err(bad(format!("`image_grid_thw`[{i}] = {r:?}: t, h and w must be non-negative")));
         };
         g.push(Grid { t, h, w });
     }
+    prompt::check_grids(cfg, &g)?;
     Ok(g)
 }
 
@@ -107,11 +87,10 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
     let md = ModelDir::open(model_dir)?;
     let model = md.model()?;
     let cfg = &md.config;
-    // regular files only (never blocks on a FIFO); the store maps it
-    drop(ftact_model::files::open_regular(inputs)?);
+    // the store opens regular files only (never blocks on a FIFO) and maps it
     let inp = store::open_file(inputs)?;
     let d = cfg.text.hidden;
-    let cap = image_capacity(cfg)?;
+    let cap = cfg.image_capacity();
 
     let sources: Vec<&str> = ["image", "pixel_values", "vision_embeds"].into_iter().filter(|n| inp.info(n).is_some()).collect();
     if sources.len() != 1 {

@@ -704,28 +704,32 @@ fn trace_inputs_are_bounded_by_the_model() {
     let inp = d.join("in.safetensors");
     let trace = || ftact(&["trace", "--model", m, "--inputs", s(&inp), "--out", s(&out)]);
     // the case: a 2^38-token prompt from [1, 2^20, 2^20]; then many more grids
+    // (the rules are prompt::check_grids', the engine's own; the messages name the row and value)
     let cap = cfg.n_images() * cfg.tokens_per_image();
-    for g in [
-        [1i64, 1 << 20, 1 << 20],
-        [1, 1 << 31, 1 << 31],
-        [1 << 62, 2, 2],
-        [i64::MAX, i64::MAX - 1, i64::MAX - 1],
-        [1, 2, i64::MAX - 1],
-        [2, 4, 4],
-        [1, 4, 6],
-        [1, 6, 6],
-        [1000, 2, 2],
-    ] {
-        trace_inputs(&inp, &g, None);
-        expect(&trace(), 1, &["image_grid_thw", &format!("image capacity {cap}")], &format!("grid {g:?}"));
-    }
-    for g in [[0i64, 4, 4], [1, 0, 4], [1, 4, 0], [-1, 4, 4], [1, -4, 4], [i64::MIN, 4, 4]] {
-        trace_inputs(&inp, &g, None);
-        expect(&trace(), 1, &["image_grid_thw", "must be >= 1"], &format!("grid {g:?}"));
-    }
-    for g in [[1i64, 3, 4], [1, 4, 5], [1, 1, 1]] {
-        trace_inputs(&inp, &g, None);
-        expect(&trace(), 1, &["image_grid_thw", "multiples of spatial_merge_size 2"], &format!("grid {g:?}"));
+    let capacity = format!("image capacity {cap}");
+    let cases: Vec<([i64; 3], String)> = vec![
+        ([1, 1 << 20, 1 << 20], "h = 1048576".into()),
+        ([1, 1 << 31, 1 << 31], "h = 2147483648".into()),
+        ([1, 2, i64::MAX - 1], "w = 9223372036854775806".into()),
+        ([1 << 62, 2, 2], "t must be 1".into()),
+        ([i64::MAX, i64::MAX - 1, i64::MAX - 1], "t must be 1".into()),
+        ([2, 4, 4], "t must be 1".into()),
+        ([1000, 2, 2], "t must be 1".into()),
+        ([0, 4, 4], "t must be 1".into()),
+        ([1, 4, 6], capacity.clone()),
+        ([1, 6, 6], capacity),
+        ([1, 0, 4], "h = 0".into()),
+        ([1, 4, 0], "w = 0".into()),
+        ([-1, 4, 4], "must be non-negative".into()),
+        ([1, -4, 4], "must be non-negative".into()),
+        ([i64::MIN, 4, 4], "must be non-negative".into()),
+        ([1, 3, 4], "h = 3 must be a multiple of spatial_merge_size 2".into()),
+        ([1, 4, 5], "w = 5 must be a multiple of spatial_merge_size 2".into()),
+        ([1, 1, 1], "h = 1 must be a multiple of spatial_merge_size 2".into()),
+    ];
+    for (g, needle) in &cases {
+        trace_inputs(&inp, g, None);
+        expect(&trace(), 1, &["image_grid_thw", needle], &format!("grid {g:?}"));
     }
     // more grid rows than the template has images
     trace_inputs(&inp, &[1, 4, 4, 1, 4, 4], None);

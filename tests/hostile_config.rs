@@ -261,13 +261,19 @@ fn image_grids_from_a_caller_are_bounded_before_the_prompt_is_built() {
         let e = prompt::check_input_ids(&cfg, &[1, 2], &[g], 100).unwrap_err().to_string();
         assert!(e.contains("image_grid_thw"), "{g:?}: {e}");
     }
-    // too many images, and many large images whose tokens add past the prompt bound
+    // more grids than image blocks, sides that are not merge-block multiples, and a grid whose
+    // tokens exceed what the KV cache holds for images (the tiny model: 1 image of 4 tokens)
     let g = Grid { t: 1, h: 584, w: 584 };
-    let e = prompt::check_grids(&cfg, &vec![g; 17]).unwrap_err().to_string();
-    assert!(e.contains("17") && e.contains("16"), "{e}");
-    let e = prompt::check_grids(&cfg, &[g; 2]).unwrap_err().to_string();
-    assert!(e.contains("65536"), "{e}");
+    let e = prompt::check_grids(&cfg, &[Grid { t: 1, h: 4, w: 4 }; 2]).unwrap_err().to_string();
+    assert!(e.contains("2 images") && e.contains("1 image block"), "{e}");
+    let e = prompt::check_grids(&cfg, &[Grid { t: 1, h: 5, w: 4 }]).unwrap_err().to_string();
+    assert!(e.contains("h = 5") && e.contains("multiple of spatial_merge_size 2"), "{e}");
+    for g in [g, Grid { t: 1, h: 4, w: 6 }] {
+        let e = prompt::check_grids(&cfg, &[g]).unwrap_err().to_string();
+        assert!(e.contains("image capacity 4"), "{g:?}: {e}");
+    }
     prompt::check_grids(&cfg, &[Grid { t: 1, h: 4, w: 4 }]).unwrap();
+    prompt::check_grids(&cfg, &[]).unwrap();
 }
 
 /// A configuration with every size near its bound parses (the bounds are consistent with each

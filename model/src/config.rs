@@ -323,6 +323,12 @@ impl Config {
         (self.ftact.image_height / u) * (self.ftact.image_width / u)
     }
 
+    /// Image tokens all image blocks of one prompt hold (n_images × tokens_per_image): the
+    /// most image tokens any prompt may carry, since the KV cache is sized for it.
+    pub fn image_capacity(&self) -> usize {
+        self.n_images() * self.tokens_per_image()
+    }
+
     /// Number of images one prompt holds (the -1 entries of the template).
     pub fn n_images(&self) -> usize {
         self.ftact.template.iter().filter(|&&t| t == -1).count()

@@ -25,37 +25,42 @@ impl Grid {
     }
 }
 
-/// Checks caller-given grids (`image_grid_thw`) before anything is sized from them: still
-/// images (t = 1), h and w at least one merge block and at most the largest image side
-/// (`config::bounds::IMAGE_SIDE`) in patches, at most `config::bounds::IMAGES` images, and all
-/// image tokens together within `config::bounds::PROMPT_TOKENS`.
+/// Checks caller-given grids (`image_grid_thw`) before anything is sized from them: at most one
+/// per image block of the template, still images (t = 1), h and w multiples of
+/// spatial_merge_size between one merge block and the largest image side
+/// (`config::bounds::IMAGE_SIDE`) in patches, and all image tokens together (checked
+/// arithmetic) within [`Config::image_capacity`], so the prompt fits the KV cache.
 pub fn check_grids(cfg: &Config, grids: &[Grid]) -> Result<()> {
     use crate::config::bounds;
-    if grids.len() > bounds::IMAGES {
-        return Err(ModelError::input(format!("image_grid_thw has {} images, more than the bound {}", grids.len(), bounds::IMAGES)));
+    let n_img = cfg.n_images();
+    if grids.len() > n_img {
+        return Err(ModelError::input(format!("image_grid_thw has {} images; the template has {n_img} image block(s)", grids.len())));
     }
-    let (merge, side) = (cfg.vision.merge, bounds::IMAGE_SIDE / cfg.vision.patch.max(1));
+    let (merge, side, cap) = (cfg.vision.merge, bounds::IMAGE_SIDE / cfg.vision.patch.max(1), cfg.image_capacity());
     let mut total = 0usize;
     for (i, g) in grids.iter().enumerate() {
+        // built only for a refusal: the engine checks its grids on every plan, allocating nothing
+        let at = || format!("image_grid_thw[{i}] = [{}, {}, {}]", g.t, g.h, g.w);
         if g.t != 1 {
-            return Err(ModelError::input(format!("image_grid_thw[{i}] = [{}, {}, {}]: t must be 1 (still images)", g.t, g.h, g.w)));
+            return Err(ModelError::input(format!("{}: t must be 1 (still images)", at())));
         }
         for (axis, v) in [("h", g.h), ("w", g.w)] {
-            if v < merge || v > side {
+            if v < merge || v > side || v % merge != 0 {
                 return Err(ModelError::input(format!(
-                    "image_grid_thw[{i}] = [{}, {}, {}]: {axis} = {v} is outside [{merge}, {side}] patches (an image side of at most {} pixels)",
-                    g.t,
-                    g.h,
-                    g.w,
+                    "{}: {axis} = {v} must be a multiple of spatial_merge_size {merge} in [{merge}, {side}] patches (an image side of at most {} pixels)",
+                    at(),
                     bounds::IMAGE_SIDE
                 )));
             }
         }
         total = g.checked_tokens(merge).and_then(|n| total.checked_add(n)).unwrap_or(usize::MAX);
-        if total > bounds::PROMPT_TOKENS {
+        if total > cap {
             return Err(ModelError::input(format!(
-                "image_grid_thw: the images up to [{i}] give more than the bound of {} image tokens",
-                bounds::PROMPT_TOKENS
+                "{}: the images' tokens exceed the model's image capacity {cap} ({n_img} image(s) x {} tokens at {}x{})",
+                at(),
+                cfg.tokens_per_image(),
+                cfg.ftact.image_height,
+                cfg.ftact.image_width
             )));
         }
     }
