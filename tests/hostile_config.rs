@@ -289,7 +289,7 @@ fn the_budget_refuses_what_the_machine_cannot_hold_before_allocating() {
     set(&mut ft, "/prompt/max_instruction_tokens", json!(8192));
     set(&mut ft, "/plan/latent_steps", json!(256));
     let c = parse(&cfg, &ft).unwrap();
-    let b = budget::engine_scratch(&c, 256, 256, 16384, 16384).unwrap();
+    let b = budget::engine_scratch(&c, 256, 256, 16384, 16384, 0).unwrap();
     assert!(b.total > 1 << 40, "{b:?}");
     let e = b.check(ftact_model::engine::default_memory_limit()).unwrap_err().to_string();
     assert!(e.contains("memory limit") && e.contains("text KV cache") && e.contains(&b.total.to_string()), "{e}");
@@ -324,7 +324,7 @@ fn the_budget_bounds_what_the_engine_allocates() {
         for (pt, at, fw, fh) in [(1, 1, 1920, 1080), (3, 2, 640, 480), (2, 1, 4000, 3000)] {
             let opts = Options { plan_threads: pt, act_threads: at, max_frame_width: fw, max_frame_height: fh, ..Options::default() };
             let eng = Engine::open(&d, &opts).unwrap();
-            let b = budget::engine_scratch(eng.config(), pt, at, fw, fh).unwrap();
+            let b = budget::engine_scratch(eng.config(), pt, at, fw, fh, eng.tokenizer().map_or(0, |t| t.text_capacity(eng.config().ftact.max_instruction_tokens).unwrap())).unwrap();
             let used = eng.scratch_bytes() as u64;
             assert!(used <= b.total, "{}: engine holds {used} bytes, the bound is {} ({:?})", d.display(), b.total, b.parts);
             // close: the bound is for refusing models, not a guess
@@ -334,7 +334,7 @@ fn the_budget_bounds_what_the_engine_allocates() {
     // presets without weights: parse, and the 3b needs a few GiB
     for (name, c, f) in [("small", include_str!("../presets/small/config.json"), include_str!("../presets/small/ftact.json")), ("3b", include_str!("../presets/3b/config.json"), include_str!("../presets/3b/ftact.json"))] {
         let cfg = Config::parse(c, f).unwrap();
-        let b = budget::engine_scratch(&cfg, 2, 1, 1920, 1080).unwrap();
+        let b = budget::engine_scratch(&cfg, 2, 1, 1920, 1080, 0).unwrap();
         assert!(b.total > 1 << 20 && b.total < 8 << 30, "{name}: {b:?}");
     }
 }

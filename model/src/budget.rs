@@ -42,7 +42,9 @@ pub fn resolve_threads(plan_threads: usize, act_threads: usize) -> (usize, usize
 }
 
 /// The bound for a CPU engine over `c` with these pools and frame limits.
-pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_frame_w: usize, max_frame_h: usize) -> Result<Budget> {
+/// `text_bytes`: the longest instruction text the tokenizer's buffers hold (0 without
+/// tokenizer.json; `Tokenizer::text_capacity`).
+pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_frame_w: usize, max_frame_h: usize, text_bytes: usize) -> Result<Budget> {
     let overflow = |name: &'static str| ModelError::Unsupported { what: format!("the scratch for {name} overflows a 64-bit byte count") };
     let t = &c.text;
     let v = &c.vision;
@@ -133,6 +135,10 @@ pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_f
         add("noise and mask", mul(&[4, h * da + da]))?;
     }
     add("hand-off slots", mul(&[3, 4, p.spatial_tokens, 6]))?;
+    if text_bytes > 0 {
+        let ids = mul(&[16, f.max_instruction_tokens]);
+        add("tokenizer buffers", crate::tokenizer::Scratch::bytes_for(text_bytes).and_then(|b| sum(&[u64::try_from(b).ok(), ids])))?;
+    }
 
     let total = parts.iter().try_fold(0u64, |s, x| s.checked_add(x.bytes)).ok_or_else(|| overflow("the whole engine"))?;
     Ok(Budget { parts, total })

@@ -54,6 +54,8 @@ pub mod bounds {
     pub const IMAGES: usize = 16;
     /// `prompt.max_instruction_tokens` (64)
     pub const INSTRUCTION_TOKENS: usize = 8192;
+    /// bytes of `prompt.template_text` (Qwen2's chat template around one image: ~150)
+    pub const TEMPLATE_TEXT_BYTES: usize = 1 << 16;
     /// the longest prompt: template text + max instruction + every image block (~340)
     pub const PROMPT_TOKENS: usize = 65536;
     /// `plan.latent_steps` (6)
@@ -214,8 +216,11 @@ pub struct QuantConfig {
 pub struct FtactConfig {
     pub image_height: usize,
     pub image_width: usize,
-    /// token ids; -1 = an image block, -2 = the instruction
+    /// token ids; -1 = an image block, -2 = the instruction (from `prompt.template`, or
+    /// `prompt.template_text` tokenized at open)
     pub template: Vec<i64>,
+    /// `prompt.template_text` when the template was given as text
+    pub template_text: Option<String>,
     pub max_instruction_tokens: usize,
     pub plan: PlanConfig,
     pub action: Option<ActionConfig>,
@@ -233,12 +238,18 @@ pub struct Config {
 
 impl Config {
     pub fn parse(config_json: &str, ftact_json: &str) -> Result<Config> {
+        Config::parse_with(config_json, ftact_json, None)
+    }
+
+    /// [`Config::parse`] with the model directory's tokenizer, which `prompt.template_text`
+    /// needs (a template given as text is tokenized here, added tokens parsed).
+    pub fn parse_with(config_json: &str, ftact_json: &str, tokenizer: Option<&crate::tokenizer::Tokenizer>) -> Result<Config> {
         let cfg: Value = crate::json::parse_str(config_json).map_err(|e| ModelError::config(CFG, "(file)", format!("not valid JSON: {e}")))?;
         let cfg = cfg.as_object().ok_or_else(|| ModelError::config(CFG, "(file)", "not a JSON object"))?;
         let (text, tokens) = parse_text(cfg)?;
         let vision = parse_vision(cfg)?;
         let ft: Value = crate::json::parse_str(ftact_json).map_err(|e| ModelError::config(FT, "(file)", format!("not valid JSON: {e}")))?;
-        let ftact = parse_ftact(&ft)?;
+        let ftact = parse_ftact(&ft, tokenizer)?;
         let c = Config { text, vision, tokens, ftact };
         c.check()?;
         Ok(c)
@@ -699,7 +710,7 @@ fn path_or_file(p: &str) -> String {
     }
 }
 
-fn parse_ftact(v: &Value) -> Result<FtactConfig> {
+fn parse_ftact(v: &Value, tokenizer: Option<&crate::tokenizer::Tokenizer>) -> Result<FtactConfig> {
     let mut top = Obj::new("", v)?;
     let fmt = top.string("format")?;
     if fmt != "ftact/1" {
@@ -716,7 +727,25 @@ fn parse_ftact(v: &Value) -> Result<FtactConfig> {
     img.finish()?;
 
     let mut pr = Obj::new("prompt", top.req("prompt")?)?;
-    let template = pr.ids("template", bounds::TEMPLATE)?;
+    let (template, template_text) = match (pr.opt("template"), pr.opt("template_text")) {
+        (Some(_), None) => (pr.ids("template", bounds::TEMPLATE)?, None),
+        (None, Some(t)) => {
+            let text = t.as_str().ok_or_else(|| ModelError::config(FT, "prompt.template_text", format!("expected a string, found {t}")))?;
+            if text.len() > bounds::TEMPLATE_TEXT_BYTES {
+                return Err(ModelError::config(FT, "prompt.template_text", format!("{} bytes, more than the bound {}", text.len(), bounds::TEMPLATE_TEXT_BYTES)));
+            }
+            let tok = tokenizer.ok_or_else(|| {
+                ModelError::config(FT, "prompt.template_text", "a template written as text needs the model directory's tokenizer.json, which is missing; add it or give `prompt.template` as ids")
+            })?;
+            let ids = tok.encode_template(text)?;
+            if ids.len() > bounds::TEMPLATE {
+                return Err(ModelError::config(FT, "prompt.template_text", format!("tokenizes to {} entries, more than the bound {}", ids.len(), bounds::TEMPLATE)));
+            }
+            (ids, Some(text.to_string()))
+        }
+        (Some(_), Some(_)) => return Err(ModelError::config(FT, "prompt", "both `template` and `template_text` are given; exactly one of them is")),
+        (None, None) => return Err(ModelError::config(FT, "prompt.template", "missing (required: `template` as ids or `template_text` as text)")),
+    };
     let max_instruction_tokens = pr.int("max_instruction_tokens", 1, bounds::INSTRUCTION_TOKENS)?;
     pr.finish()?;
     let n_instr = template.iter().filter(|&&t| t == -2).count();
@@ -751,7 +780,7 @@ fn parse_ftact(v: &Value) -> Result<FtactConfig> {
         Some(q) => Some(parse_quant(q)?),
     };
     top.finish()?;
-    Ok(FtactConfig { image_height, image_width, template, max_instruction_tokens, plan, action, quant })
+    Ok(FtactConfig { image_height, image_width, template, template_text, max_instruction_tokens, plan, action, quant })
 }
 
 /// `quant`: `format` (required), `source_dtype` (optional string), `tensors` (q8_0 only:

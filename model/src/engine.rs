@@ -22,6 +22,7 @@ use crate::linear::Ctx;
 use crate::plan::{self, PlanState, Recorder};
 use crate::prompt::{self, Grid};
 use crate::rng::Xoshiro256;
+use crate::tokenizer::{Scratch, Specials, Tokenizer};
 use crate::vision::VisionState;
 use crate::wgpu_backend::{self, GpuAct, GpuStep};
 use crate::wgpu_vision::GpuVision;
@@ -187,6 +188,9 @@ struct PlanSide {
     grids: Vec<Grid>,       // the model resolution, once per image block
     prompt: Vec<i64>,       // i64 [L] built by set_instruction_ids
     has_instruction: bool,
+    instruction_ids: Vec<i64>, // i64 [max_instruction_tokens] what the last successful set_instruction tokenized
+    pending_ids: Vec<i64>,     // i64 [max_instruction_tokens] what set_instruction is tokenizing
+    text: Option<Scratch>,     // the tokenizer's buffers, with a tokenizer.json
     back: usize, // the slot the planner owns
     next_seq: u64,
 }
@@ -237,6 +241,13 @@ fn lock<'a, T>(m: &'a Mutex<T>, what: &'static str) -> Result<MutexGuard<'a, T>>
     }
 }
 
+/// The longest instruction text the engine's tokenizer buffers hold (see
+/// [`Tokenizer::text_capacity`]).
+fn instruction_text_capacity(t: &Tokenizer, c: &Config) -> Result<usize> {
+    t.text_capacity(c.ftact.max_instruction_tokens)
+        .ok_or_else(|| ModelError::Unsupported { what: "the instruction text buffers overflow a byte count".into() })
+}
+
 fn finite(what: &str, v: &[f32]) -> Result<()> {
     match v.iter().position(|x| !x.is_finite()) {
         None => Ok(()),
@@ -258,10 +269,14 @@ impl Engine {
     pub fn open(dir: &Path, opts: &Options) -> Result<Engine> {
         opts.check()?;
         // Nothing sized by the configuration is allocated (or even mapped) before this check.
-        let config = ModelDir::read_config(dir)?;
+        let (config, tokenizer) = ModelDir::read_config(dir)?;
         let (pt, at) = crate::budget::resolve_threads(opts.plan_threads, opts.act_threads);
-        crate::budget::engine_scratch(&config, pt, at, opts.max_frame_width, opts.max_frame_height)?.check(opts.memory_limit())?;
-        let md = Box::new(ModelDir::with_config(dir, config)?);
+        let text_bytes = match &tokenizer {
+            Some(t) => instruction_text_capacity(t, &config)?,
+            None => 0,
+        };
+        crate::budget::engine_scratch(&config, pt, at, opts.max_frame_width, opts.max_frame_height, text_bytes)?.check(opts.memory_limit())?;
+        let md = Box::new(ModelDir::with_config(dir, config, tokenizer)?);
         if opts.mlock {
             md.store.mlock()?;
         }
@@ -322,6 +337,11 @@ impl Engine {
             + slots.iter().map(|s| unsafe { &*s.get() }.mem.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
         let mut prompt = Vec::with_capacity(c.max_prompt_len());
         prompt.clear();
+        let text = match &md.tokenizer {
+            Some(t) => Some(Scratch::new(instruction_text_capacity(t, c)?)),
+            None => None,
+        };
+        let scratch = scratch + text.as_ref().map_or(0, |s| Scratch::bytes_for(s.max_bytes()).unwrap_or(0)) + 16 * f.max_instruction_tokens;
         Ok(Engine {
             model,
             planner: Mutex::new(PlanSide {
@@ -332,6 +352,9 @@ impl Engine {
                 grids,
                 prompt,
                 has_instruction: false,
+                instruction_ids: Vec::with_capacity(f.max_instruction_tokens),
+                pending_ids: Vec::with_capacity(f.max_instruction_tokens),
+                text,
                 back: 0,
                 next_seq: 1,
             }),
@@ -387,9 +410,62 @@ impl Engine {
         let p = &mut *p;
         let c = &self.md.config;
         prompt::build(c, ids, &p.grids, &mut p.prompt)?;
+        p.instruction_ids.clear();
         p.has_instruction = true;
         self.instruction.fetch_add(1, Ordering::AcqRel);
         Ok(())
+    }
+
+    /// Sets the instruction as text, tokenized with the model directory's tokenizer.json (no
+    /// allocation). Empty text, text holding an added token's text (`<|im_start|>`, ...) and
+    /// text past `max_instruction_tokens` tokens are refused, and the previous instruction stays
+    /// in force; without tokenizer.json this is `Unsupported`.
+    pub fn set_instruction(&self, text: &str) -> Result<()> {
+        let tok = self.md.tokenizer.as_ref().ok_or_else(|| ModelError::Unsupported {
+            what: format!(
+                "{} has no tokenizer.json, so instructions must be given as token ids (set_instruction_ids); add the checkpoint's tokenizer.json to use text",
+                self.md.dir.display()
+            ),
+        })?;
+        let max = self.md.config.ftact.max_instruction_tokens;
+        if text.is_empty() {
+            return Err(ModelError::input("the instruction is empty"));
+        }
+        let mut p = lock(&self.planner, "a plan is running on this engine")?;
+        let p = &mut *p;
+        let Some(s) = p.text.as_mut() else { return Err(ModelError::Unsupported { what: "no tokenizer buffers".into() }) };
+        if text.len() > s.max_bytes() {
+            return Err(ModelError::input(format!(
+                "the instruction is {} bytes: at most {} bytes per token, it cannot fit in prompt.max_instruction_tokens = {max} tokens",
+                text.len(),
+                tok.longest_token()
+            )));
+        }
+        let ids = &mut p.pending_ids;
+        ids.clear();
+        let n = tok.encode(text, Specials::Refuse, s, |id| {
+            if ids.len() < max {
+                ids.push(id as i64)
+            }
+        })?;
+        if n > max {
+            return Err(ModelError::input(format!("the instruction is {n} tokens, more than prompt.max_instruction_tokens = {max}")));
+        }
+        prompt::build(&self.md.config, ids, &p.grids, &mut p.prompt)?;
+        std::mem::swap(&mut p.instruction_ids, &mut p.pending_ids);
+        p.has_instruction = true;
+        self.instruction.fetch_add(1, Ordering::AcqRel);
+        Ok(())
+    }
+
+    /// The tokenizer of the model directory, if it has a tokenizer.json.
+    pub fn tokenizer(&self) -> Option<&Tokenizer> {
+        self.md.tokenizer.as_ref()
+    }
+
+    /// The ids the last successful [`Engine::set_instruction`] produced (empty after ids were set).
+    pub fn instruction_ids(&self) -> Result<Vec<i64>> {
+        Ok(lock(&self.planner, "a plan is running on this engine")?.instruction_ids.clone())
     }
 
     /// Checks an observation's act inputs and output sizes.

@@ -25,6 +25,7 @@ pub mod st_write;
 pub mod store;
 pub mod synth;
 pub mod text;
+pub mod tokenizer;
 pub mod torch_zip;
 pub mod vision;
 pub mod wgpu_backend;
@@ -46,6 +47,8 @@ pub struct ModelDir {
     pub dir: PathBuf,
     pub config: Config,
     pub store: Store,
+    /// `tokenizer.json`, when the directory has one (text instructions, `prompt.template_text`)
+    pub tokenizer: Option<tokenizer::Tokenizer>,
 }
 
 /// A JSON file of the model directory: a regular file, bounded in size, UTF-8.
@@ -55,27 +58,33 @@ fn read_json(path: &Path) -> Result<String> {
 
 impl ModelDir {
     pub fn open(dir: &Path) -> Result<ModelDir> {
-        let config = ModelDir::read_config(dir)?;
-        ModelDir::with_config(dir, config)
+        let (config, tokenizer) = ModelDir::read_config(dir)?;
+        ModelDir::with_config(dir, config, tokenizer)
     }
 
-    /// config.json + ftact.json of a model directory, parsed and bounded (nothing else is read).
-    pub fn read_config(dir: &Path) -> Result<Config> {
+    /// config.json + ftact.json of a model directory, parsed and bounded, and its tokenizer.json
+    /// if it has one, checked against the model (no weight is read).
+    pub fn read_config(dir: &Path) -> Result<(Config, Option<tokenizer::Tokenizer>)> {
         if !dir.is_dir() {
             return Err(ModelError::Io { path: dir.to_path_buf(), what: "not a directory (the model directory must exist)".into() });
         }
-        Config::parse(&read_json(&dir.join("config.json"))?, &read_json(&dir.join("ftact.json"))?)
+        let tok = tokenizer::Tokenizer::open_dir(dir)?;
+        let config = Config::parse_with(&read_json(&dir.join("config.json"))?, &read_json(&dir.join("ftact.json"))?, tok.as_ref())?;
+        if let Some(t) = &tok {
+            t.check_model(&config)?;
+        }
+        Ok((config, tok))
     }
 
     /// Maps the weights of `dir` for a configuration read by [`ModelDir::read_config`].
-    pub fn with_config(dir: &Path, config: Config) -> Result<ModelDir> {
+    pub fn with_config(dir: &Path, config: Config, tokenizer: Option<tokenizer::Tokenizer>) -> Result<ModelDir> {
         let mut store = store::open_dir(dir)?;
         // A converted model (`ftact convert`): q8_0 matrices are U8 blocks listed in the quant
         // section; they are checked here and then served zero-copy like any other weight.
         if let Some(q) = &config.ftact.quant {
             store.apply_quant(q)?;
         }
-        Ok(ModelDir { dir: dir.to_path_buf(), config, store })
+        Ok(ModelDir { dir: dir.to_path_buf(), config, store, tokenizer })
     }
 
     /// Views every weight the model uses; checks names, shapes and dtypes.
