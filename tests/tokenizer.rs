@@ -86,3 +86,126 @@ fn a_scratch_too_small_is_an_error_not_a_reallocation() {
     let e = t.encode("pick up the red block", Specials::Ordinary, &mut s, |_| {}).unwrap_err().to_string();
     assert!(e.contains("21 bytes") && e.contains("8 bytes"), "{e}");
 }
+
+const TINY_JSON: &str = include_str!("../presets/tiny/tokenizer.json");
+
+/// The tiny tokenizer.json after `f`, loaded; the error text.
+fn refused(f: impl Fn(&mut Value)) -> String {
+    let mut v: Value = serde_json::from_str(TINY_JSON).unwrap();
+    f(&mut v);
+    match Tokenizer::from_json(&serde_json::to_string(&v).unwrap()) {
+        Ok(_) => panic!("accepted: {v}"),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn has(e: &str, parts: &[&str]) {
+    assert!(e.starts_with("tokenizer.json: "), "{e}");
+    for p in parts {
+        assert!(e.contains(p), "{e:?} lacks {p:?}");
+    }
+}
+
+#[test]
+fn malformed_files_are_refused_with_the_field_named() {
+    // truncated anywhere: not JSON
+    for cut in [0, 1, TINY_JSON.len() / 3, TINY_JSON.len() - 2] {
+        let e = Tokenizer::from_json(&TINY_JSON[..cut]).err().unwrap().to_string();
+        has(&e, &["not valid JSON"]);
+    }
+    // a repeated key (strict JSON)
+    let dup = TINY_JSON.replacen("\"version\": \"1.0\"", "\"version\": \"1.0\", \"version\": \"1.0\"", 1);
+    has(&Tokenizer::from_json(&dup).err().unwrap().to_string(), &["version"]);
+    has(&refused(|v| drop(v["model"].as_object_mut().unwrap().remove("merges"))), &["model.merges", "missing"]);
+    has(&refused(|v| drop(v.as_object_mut().unwrap().remove("model"))), &["`model`", "missing"]);
+    has(&refused(|v| v["model"]["merges"][0] = "Ġ zzz".into()), &["model.merges[0]", "\"zzz\" is not in model.vocab"]);
+    has(&refused(|v| v["model"]["merges"][1] = "a b c".into()), &["model.merges[1]", "not two pieces"]);
+    has(&refused(|v| v["model"]["merges"][2] = serde_json::json!(["a"])), &["model.merges[2]", "pair of strings"]);
+    has(&refused(|v| v["model"]["merges"][3] = 7.into()), &["model.merges[3]", "found a number"]);
+    has(&refused(|v| v["model"]["merges"][4] = "! !".into()), &["model.merges[4]", "merged piece \"!!\" is not in model.vocab"]);
+    has(&refused(|v| { let m = v["model"]["merges"][0].clone(); v["model"]["merges"].as_array_mut().unwrap().push(m) }), &["listed twice"]);
+    has(&refused(|v| v["model"]["vocab"]["\""] = 0.into()), &["model.vocab", "id 0 is given to both"]);
+    has(&refused(|v| v["model"]["vocab"]["!"] = (-1).into()), &["model.vocab[\"!\"]", "not an id"]);
+    has(&refused(|v| v["model"]["vocab"]["!"] = (1u64 << 40).into()), &["model.vocab[\"!\"]", "not an id"]);
+    has(&refused(|v| drop(v["model"]["vocab"].as_object_mut().unwrap().remove("!"))), &["byte 0x21", "missing"]);
+    has(&refused(|v| v["model"]["vocab"]["☃"] = 510.into()), &["U+2603", "byte-level alphabet"]);
+    has(&refused(|v| v["added_tokens"][1]["id"] = 500.into()), &["added_tokens", "id 500 is given to both"]);
+    has(&refused(|v| v["added_tokens"][1]["id"] = 7.into()), &["added_tokens", "id 7", "model.vocab"]);
+    has(&refused(|v| v["added_tokens"][1]["content"] = v["added_tokens"][0]["content"].clone()), &["listed twice"]);
+    has(&refused(|v| v["added_tokens"][0]["content"] = "".into()), &["added_tokens[0].content"]);
+    has(&refused(|v| drop(v["added_tokens"][0].as_object_mut().unwrap().remove("id"))), &["added_tokens[0].id", "missing"]);
+    // what this tokenizer does not implement, by name
+    has(&refused(|v| v["model"]["type"] = "WordPiece".into()), &["model.type", "`WordPiece` is not implemented"]);
+    has(&refused(|v| v["model"]["byte_fallback"] = true.into()), &["model.byte_fallback"]);
+    has(&refused(|v| v["model"]["dropout"] = 0.1.into()), &["model.dropout"]);
+    has(&refused(|v| v["model"]["continuing_subword_prefix"] = "##".into()), &["model.continuing_subword_prefix"]);
+    has(&refused(|v| v["model"]["extra"] = 1.into()), &["model.extra", "unknown field"]);
+    has(&refused(|v| v["normalizer"] = serde_json::json!({"type": "NFKC"})), &["normalizer.type", "`NFKC`"]);
+    has(&refused(|v| v["normalizer"] = serde_json::json!({"type": "Sequence", "normalizers": []})), &["normalizer.normalizers", "unknown field"]);
+    has(&refused(|v| v["pre_tokenizer"]["pretokenizers"][0]["pattern"]["Regex"] = "\\s+".into()), &["pretokenizers[0].pattern.Regex", "Qwen2's pattern"]);
+    has(&refused(|v| v["pre_tokenizer"]["pretokenizers"][0]["behavior"] = "Removed".into()), &["behavior", "Removed"]);
+    has(&refused(|v| v["pre_tokenizer"]["pretokenizers"][1]["add_prefix_space"] = true.into()), &["add_prefix_space"]);
+    has(&refused(|v| v["pre_tokenizer"] = serde_json::json!({"type": "Whitespace"})), &["pre_tokenizer.type", "`Whitespace`"]);
+    has(&refused(|v| drop(v.as_object_mut().unwrap().remove("pre_tokenizer"))), &["pre_tokenizer", "missing"]);
+    has(&refused(|v| v["decoder"] = serde_json::json!({"type": "WordPiece"})), &["decoder", "not implemented"]);
+    has(&refused(|v| v["post_processor"] = serde_json::json!({"type": "TemplateProcessing"})), &["post_processor", "not implemented"]);
+    has(&refused(|v| v["truncation"] = serde_json::json!({"max_length": 8})), &["truncation"]);
+    has(&refused(|v| v["padding"] = serde_json::json!({})), &["padding"]);
+    has(&refused(|v| v["version"] = "2.0".into()), &["version"]);
+    for flag in ["lstrip", "rstrip", "single_word", "normalized"] {
+        has(&refused(|v| v["added_tokens"][3][flag] = true.into()), &[&format!("added_tokens[3].{flag}"), "not implemented"]);
+    }
+}
+
+#[test]
+fn both_merge_forms_and_ignore_merges_give_the_same_ids() {
+    let text = "Pick up the red block, then place it in the bowl!  \n\t 42 items; don't stop";
+    let want = tiny().encode_to_vec(text, Specials::Ordinary).unwrap();
+    let mut v: Value = serde_json::from_str(TINY_JSON).unwrap();
+    let pairs: Vec<Value> = v["model"]["merges"].as_array().unwrap().iter().map(|m| {
+        let (a, b) = m.as_str().unwrap().split_once(' ').unwrap();
+        serde_json::json!([a, b])
+    }).collect();
+    v["model"]["merges"] = Value::Array(pairs);
+    let t = Tokenizer::from_json(&v.to_string()).unwrap();
+    assert_eq!(t.encode_to_vec(text, Specials::Ordinary).unwrap(), want);
+    // with recovered merges every vocabulary piece is reachable, so ignore_merges changes nothing
+    v["model"]["ignore_merges"] = true.into();
+    let t = Tokenizer::from_json(&v.to_string()).unwrap();
+    assert_eq!(t.encode_to_vec(text, Specials::Ordinary).unwrap(), want);
+    // without a normalizer, NFC is not applied
+    v["normalizer"] = Value::Null;
+    let t = Tokenizer::from_json(&v.to_string()).unwrap();
+    assert_ne!(t.encode_to_vec("e\u{301}", Specials::Ordinary).unwrap(), tiny().encode_to_vec("e\u{301}", Specials::Ordinary).unwrap());
+}
+
+#[test]
+fn decode_names_unknown_ids_and_replaces_broken_utf8() {
+    let t = full();
+    let e = t.decode(&[9707, 151665]).unwrap_err().to_string();
+    assert!(e.contains("ids[1] = 151665") && e.contains("151665 ids"), "{e}");
+    assert_eq!(t.decode(&[9707, 1879]).unwrap(), "Hello world");
+    // one byte of a 3-byte character alone is not UTF-8
+    let ids = t.encode_to_vec("拿", Specials::Ordinary).unwrap();
+    let bytes: Vec<u8> = ids.iter().flat_map(|&i| t.piece(i).unwrap().to_vec()).collect();
+    assert_eq!(bytes, "拿".as_bytes());
+    let head = ["\u{1F600}", "\u{2A6D6}", "\u{10F46}", "\u{1E944}"]
+        .iter()
+        .map(|c| t.encode_to_vec(c, Specials::Ordinary).unwrap())
+        .find(|ids| ids.len() > 1)
+        .expect("a character of several byte tokens");
+    assert!(t.decode(&head[..1]).unwrap().contains('\u{FFFD}'));
+    assert_eq!(t.decode(&[151644, 872]).unwrap(), "<|im_start|>user");
+}
+
+#[test]
+fn hostile_texts_stay_linear_and_exact() {
+    let t = full();
+    // long runs: one piece of 20,000 bytes, 5,000 combining marks after one letter
+    let a = "a".repeat(20_000);
+    let ids = t.encode_to_vec(&a, Specials::Ordinary).unwrap();
+    assert_eq!(t.decode(&ids).unwrap(), a);
+    let marks: String = std::iter::once('e').chain((0..5000).map(|i| ['\u{301}', '\u{323}', '\u{302}'][i % 3])).collect();
+    let ids = t.encode_to_vec(&marks, Specials::Ordinary).unwrap();
+    assert_eq!(t.decode(&ids).unwrap(), marks.nfc().collect::<String>());
+}
