@@ -15,6 +15,11 @@
 //! absent or an empty directory, and may be neither the source, inside it, nor contain it. On
 //! any error the temporary is removed and nothing is left behind. The source's JSON files are
 //! read with the strict, bounded readers ([`crate::json`], [`crate::files::read_regular_string`]).
+//!
+//! The tokenizer files (DESIGN §2: `tokenizer.json`, `tokenizer_config.json`) are copied byte for
+//! byte when the source has them, through the same temporary directory; tokenizer.json must load
+//! first (and fit the model), so a bad one fails the conversion with the tokenizer's message
+//! before any weight is converted.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -27,6 +32,10 @@ use crate::error::{ModelError, Result};
 use crate::files::{self, PartialDir};
 use crate::st_write::{Decl, Writer};
 use crate::store::{self, StDType};
+use crate::tokenizer::{Tokenizer, TOKENIZER_JSON};
+
+/// The file the Hub ships beside tokenizer.json; copied as it is (ftact does not read it).
+pub const TOKENIZER_CONFIG_JSON: &str = "tokenizer_config.json";
 
 /// A target format of `ftact convert --weights`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -112,7 +121,11 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
     let t0 = std::time::Instant::now();
     let cfg_text = files::read_regular_string(&src.join("config.json"), files::MAX_JSON_BYTES)?;
     let ft_text = files::read_regular_string(&src.join("ftact.json"), files::MAX_JSON_BYTES)?;
-    let cfg = Config::parse(&cfg_text, &ft_text)?;
+    let (tok, tok_files) = tokenizer_files(src)?;
+    let cfg = Config::parse_with(&cfg_text, &ft_text, tok.as_ref())?;
+    if let Some(t) = &tok {
+        t.check_model(&cfg)?;
+    }
     if let Some(q) = &cfg.ftact.quant {
         return Err(ModelError::Unsupported {
             what: format!(
@@ -232,7 +245,10 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
     }
     let text = serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n";
     files::write_atomic(&tmp.join("ftact.json"), text.as_bytes())?;
-    // The result must open and bind every weight before it gets the final name.
+    for (name, bytes) in &tok_files {
+        files::write_atomic(&tmp.join(name), bytes)?;
+    }
+    // The result must open (its tokenizer too) and bind every weight before it gets the final name.
     let out_bytes = {
         let md = crate::ModelDir::open(&tmp)?;
         md.model()?;
@@ -253,6 +269,29 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
     );
     pd.commit()?;
     Ok(summary)
+}
+
+/// A file to copy into the output: its name and bytes.
+type Copied = (&'static str, Vec<u8>);
+
+/// The tokenizer files `src` has, read (bounded) for copying; tokenizer.json parsed from the
+/// very bytes that are copied.
+fn tokenizer_files(src: &Path) -> Result<(Option<Tokenizer>, Vec<Copied>)> {
+    let (mut tok, mut out) = (None, Vec::new());
+    for name in [TOKENIZER_JSON, TOKENIZER_CONFIG_JSON] {
+        let path = src.join(name);
+        if matches!(std::fs::symlink_metadata(&path), Err(e) if e.kind() == std::io::ErrorKind::NotFound) {
+            continue;
+        }
+        if name == TOKENIZER_JSON {
+            let text = files::read_regular_string(&path, files::MAX_JSON_BYTES)?;
+            tok = Some(Tokenizer::from_json(&text)?);
+            out.push((name, text.into_bytes()));
+        } else {
+            out.push((name, files::read_regular(&path, files::MAX_JSON_BYTES)?));
+        }
+    }
+    Ok((tok, out))
 }
 
 /// The output rules of `convert`: OUT is not the source, not inside it and does not contain it;
