@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use ftact_model::engine::{Backend, Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
+use ftact_model::tokenizer::TOKENIZER_JSON;
 
 use crate::outln;
 use crate::png_io::{self, FrameLimit, Rgb};
@@ -71,12 +72,74 @@ fn summary(actions: &[f32], h: usize, a: usize) -> String {
     s
 }
 
-pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps: usize, threads: usize, backend: Backend, out: &Path) -> Result<(), Fail> {
+/// The demo's instruction when none is given and the model has a tokenizer.json.
+pub const DEFAULT_INSTRUCTION: &str = "pick up the red block";
+
+/// An instruction as given on the command line.
+pub enum Instruction {
+    /// `--instruction TEXT`, tokenized by the model directory's tokenizer.json
+    Text(String),
+    /// `--instruction-ids IDS`
+    Ids(Vec<i64>),
+}
+
+/// Refuses text for a model directory without tokenizer.json, before the model is opened.
+fn check_tokenizer(dir: &Path, note: &str) -> Result<(), Fail> {
+    match std::fs::symlink_metadata(dir.join(TOKENIZER_JSON)) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(Fail::Run(format!(
+            "--instruction: {} has no {TOKENIZER_JSON}, so the text cannot be turned into token ids; give --instruction-ids, or add the checkpoint's {TOKENIZER_JSON} (and tokenizer_config.json) to the model directory{note}",
+            dir.display()
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// Sets `instr` on the engine (text through the engine's tokenizer, with its rules); returns
+/// the ids it became.
+fn set_instruction(eng: &Engine, instr: &Instruction) -> Result<Vec<i64>, Fail> {
+    match instr {
+        Instruction::Text(t) => {
+            eng.set_instruction(t)?;
+            Ok(eng.instruction_ids()?)
+        }
+        Instruction::Ids(ids) => {
+            eng.set_instruction_ids(ids)?;
+            Ok(ids.clone())
+        }
+    }
+}
+
+/// `instruction: "..."` (for text) and `instruction ids: [...]`.
+fn print_instruction(instr: &Instruction, ids: &[i64]) -> Result<(), Fail> {
+    if let Instruction::Text(t) = instr {
+        outln!("instruction: {t:?}")?;
+    }
+    outln!("instruction ids: {ids:?}")
+}
+
+/// What `ftact demo` runs: the model, the frame, the instruction (None: the default text with a
+/// tokenizer, illustrative ids without), how often and where.
+pub struct DemoArgs {
+    pub preset: String,
+    pub model: Option<PathBuf>,
+    pub image: Option<PathBuf>,
+    pub instruction: Option<Instruction>,
+    pub steps: usize,
+    pub threads: usize,
+    pub backend: Backend,
+    pub out: PathBuf,
+}
+
+pub fn demo(d: DemoArgs) -> Result<(), Fail> {
+    let DemoArgs { preset, model, image, instruction, steps, threads, backend, out } = d;
+    let (preset, out) = (preset.as_str(), out.as_path());
     let opts = Options { plan_threads: threads, act_threads: threads, backend, ..Options::default() };
     let img = match image {
         Some(p) => png_io::read_rgb(&p, limit(&opts))?,
         None => scene(),
     };
+    // a cache synthesized by an older ftact has no tokenizer.json
+    let stale = if model.is_none() { " (a cache from an older ftact: remove it and the demo synthesizes it again, with the tokenizer)" } else { "" };
     let dir = match model {
         Some(d) => d,
         None => {
@@ -90,20 +153,32 @@ pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps:
             d
         }
     };
+    if let Some(Instruction::Text(_)) = &instruction {
+        check_tokenizer(&dir, stale)?;
+    }
     let t0 = std::time::Instant::now();
     let eng = Engine::open(&dir, &opts)?;
     let c = eng.config().clone();
     outln!("opened {} in {:.0} ms ({:.1} MB scratch; {})", dir.display(), t0.elapsed().as_secs_f64() * 1e3, eng.scratch_bytes() as f64 / 1e6, eng.describe())?;
     let imgs: Vec<Rgb> = (0..c.n_images()).map(|_| Rgb { width: img.width, height: img.height, data: img.data.clone() }).collect();
     let fr = frames(&imgs);
-    // illustrative instruction ids: ordinary text ids, below the vocabulary and outside the vision ids
-    let t = &c.tokens;
-    let instr: Vec<i64> = (20..c.text.vocab as i64)
-        .filter(|&i| ![t.image, t.video, t.vision_start, t.vision_end].contains(&i))
-        .step_by(7)
-        .take(5.min(c.ftact.max_instruction_tokens))
-        .collect();
-    eng.set_instruction_ids(&instr)?;
+    let instruction = match instruction {
+        Some(i) => i,
+        None if eng.tokenizer().is_some() => Instruction::Text(DEFAULT_INSTRUCTION.into()),
+        None => {
+            // illustrative ids: ordinary text ids, below the vocabulary and outside the vision ids
+            let t = &c.tokens;
+            let ids = (20..c.text.vocab as i64)
+                .filter(|&i| ![t.image, t.video, t.vision_start, t.vision_end].contains(&i))
+                .step_by(7)
+                .take(5.min(c.ftact.max_instruction_tokens))
+                .collect();
+            outln!("{} has no {TOKENIZER_JSON}: illustrative instruction ids instead of text{stale}", dir.display())?;
+            Instruction::Ids(ids)
+        }
+    };
+    let ids = set_instruction(&eng, &instruction)?;
+    print_instruction(&instruction, &ids)?;
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
     let state: Vec<f32> = (0..a).map(|i| (i as f32 * 0.7).sin() * 0.5).collect();
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
@@ -141,7 +216,7 @@ pub fn demo(preset: &str, model: Option<PathBuf>, image: Option<PathBuf>, steps:
 pub struct RunArgs {
     pub model: PathBuf,
     pub images: Vec<PathBuf>,
-    pub instruction: Vec<i64>,
+    pub instruction: Instruction,
     pub state: Vec<f32>,
     pub seed: u64,
     pub overlay: Option<PathBuf>,
@@ -153,10 +228,13 @@ pub struct RunArgs {
 pub fn run(r: RunArgs) -> Result<(), Fail> {
     let opts = Options { plan_threads: r.threads, act_threads: r.threads, backend: r.backend, ..Options::default() };
     let imgs: Vec<Rgb> = r.images.iter().map(|p| png_io::read_rgb(p, limit(&opts))).collect::<Result<_, _>>()?;
+    if let Instruction::Text(_) = &r.instruction {
+        check_tokenizer(&r.model, "")?;
+    }
     let eng = Engine::open(&r.model, &opts)?;
     let c = eng.config().clone();
     let fr = frames(&imgs);
-    eng.set_instruction_ids(&r.instruction)?;
+    let ids = set_instruction(&eng, &r.instruction)?;
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
     let mut act = vec![0f32; h * a];
@@ -171,7 +249,13 @@ pub fn run(r: RunArgs) -> Result<(), Fail> {
     if r.json {
         let rows = |v: &[f32], w: usize| -> Vec<Vec<f32>> { v.chunks_exact(w.max(1)).map(|c| c.to_vec()).collect() };
         let t = info.stages;
+        let text = match &r.instruction {
+            Instruction::Text(t) => Some(t.as_str()),
+            Instruction::Ids(_) => None,
+        };
         let j = serde_json::json!({
+            "instruction": text,
+            "instruction_ids": ids,
             "waypoints": rows(&wp, 6),
             "actions": rows(&act, a),
             "plan_seq": info.plan_seq,
@@ -180,6 +264,9 @@ pub fn run(r: RunArgs) -> Result<(), Fail> {
         });
         outln!("{j}")?;
     } else {
+        if let Instruction::Text(_) = &r.instruction {
+            print_instruction(&r.instruction, &ids)?;
+        }
         outln!("waypoints:")?;
         for w in wp.chunks_exact(6) {
             outln!("  {:7.4} {:7.4} | {:7.4} {:7.4} | {:7.4} {:7.4}", w[0], w[1], w[2], w[3], w[4], w[5])?;

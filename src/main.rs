@@ -1,6 +1,7 @@
 //! `ftact`: the command-line tool. `trace` runs one step and writes every named intermediate
-//! (DESIGN §3), `synth` writes a random model of a preset, `demo` and `run` step the engine as a
-//! controller would.
+//! (DESIGN §3), `synth` writes a random model of a preset (with its tokenizer), `demo` and `run`
+//! step the engine as a controller would (the instruction as text or ids), `tokenize` shows what
+//! a tokenizer.json makes of a text.
 //!
 //! Arguments are split by `lexopt`; every value is then checked here (ranges, finiteness, list
 //! lengths) before anything is allocated or opened, and a refusal names the flag, the value and
@@ -10,7 +11,9 @@ mod convert;
 mod demo;
 mod inspect;
 mod png_io;
+mod presets;
 mod stdout;
+mod tokenize;
 mod trace;
 
 use std::ffi::{OsStr, OsString};
@@ -18,6 +21,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use ftact_model::engine::{Backend, MAX_THREADS};
+use ftact_model::tokenizer::Specials;
 use ftact_model::Config;
 use ftact_quant::WType;
 
@@ -32,13 +36,15 @@ const USAGE: &str = "\
 ftact — on-robot inference for Fast-ThinkAct-style VLA policies
 
 usage (no command: `ftact demo` with its defaults):
-  ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--steps N] [--threads N] [--out OUT.png]
-             [--backend cpu|wgpu]
-  ftact run --model DIR --image FRAME.png [--image ...] --instruction-ids 1,2,3 --state 0.1,0.2,...
-            [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
+  ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--instruction TEXT | --instruction-ids 1,2,3]
+             [--steps N] [--threads N] [--out OUT.png] [--backend cpu|wgpu]
+  ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT | --instruction-ids 1,2,3)
+            --state 0.1,0.2,... [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
   ftact import-rdt --rdt DIR --into MODEL_DIR
   ftact convert --model IN --out OUT --weights f16|q8_0
   ftact inspect DIR
+  ftact tokenize [--special] DIR TEXT
+  ftact tokenize [--special] --jsonl DIR < STRINGS.jsonl
   ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
   ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16|f16|q8_0]
   ftact help [COMMAND]          this text, or COMMAND's (also `ftact COMMAND --help`)
@@ -50,12 +56,18 @@ const DEMO_USAGE: &str = "\
 ftact demo: steps a model on a frame and draws the waypoints on it. Without --model, the preset is
 synthesized once (random bf16 weights) into $FTACT_CACHE (else $XDG_CACHE_HOME/ftact, ~/.cache/ftact).
 
-usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--steps N] [--threads N]
+usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png]
+                  [--instruction TEXT | --instruction-ids 1,2,3] [--steps N] [--threads N]
                   [--out OUT.png] [--backend cpu|wgpu]
 
   --preset P     tiny, small (default) or 3b
   --model DIR    a model directory instead of the preset
   --image FILE   a PNG frame, at most 1920x1080 (default: a built-in 640x480 scene)
+  --instruction TEXT
+                 the instruction, tokenized by the model's tokenizer.json (default \"pick up the red
+                 block\"; a model without tokenizer.json gets illustrative ids instead)
+  --instruction-ids IDS
+                 the instruction as comma-separated token ids (i64), at most 65536 of them
   --steps N      steps to run, 1..=10000 (default 3)
   --threads N    threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
   --out FILE     the overlay PNG (default ftact-demo.png); replaces only a regular file
@@ -67,16 +79,21 @@ usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--
 const RUN_USAGE: &str = "\
 ftact run: one step on a model and PNG frames; prints the waypoints and the action chunk.
 
-usage: ftact run --model DIR --image FRAME.png [--image ...] --instruction-ids 1,2,3 [--state 0.1,0.2,...]
-                 [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
+usage: ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT | --instruction-ids 1,2,3)
+                 [--state 0.1,0.2,...] [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
 
   --model DIR            the model directory
   --image FILE           a PNG frame, once per image block of the template, at most 1920x1080
-  --instruction-ids IDS  comma-separated token ids (i64), at most 65536 of them
+  --instruction TEXT     the instruction, tokenized by the model's tokenizer.json (refused: empty text,
+                         the text of an added token such as <|im_start|>, more than
+                         prompt.max_instruction_tokens tokens; `ftact tokenize` shows the ids)
+  --instruction-ids IDS  the instruction as comma-separated token ids (i64), at most 65536 of them;
+                         exactly one of --instruction and --instruction-ids
   --state VALUES         comma-separated f32 values (finite), one per action dimension
   --seed N               the initial noise's seed, 0..=18446744073709551615 (default 0)
   --overlay FILE         also write the first frame with the waypoints drawn; replaces only a regular file
-  --json                 print one JSON object instead of text
+  --json                 print one JSON object instead of text (instruction, instruction_ids, waypoints,
+                         actions, plan_seq, ms)
   --threads N            threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
   --backend B            cpu (default) or wgpu
   -h, --help             this text
@@ -90,8 +107,10 @@ Exits 1 (after writing OUT, for debugging) when an output tensor holds NaN or In
 usage: ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
 
   --model DIR     the model directory
-  --inputs FILE   the inputs (image | pixel_values | vision_embeds, image_grid_thw, instruction_ids | input_ids,
-                  state, action_mask, noise | seed)
+  --inputs FILE   the inputs (image | pixel_values | vision_embeds, image_grid_thw,
+                  instruction_ids | instruction | input_ids, state, action_mask, noise | seed);
+                  `instruction` is text as UTF-8 bytes (U8 [n]), tokenized by the model's tokenizer.json
+                  under the rules of `run --instruction`, its ids written as the output `instruction_ids`
   --out FILE      the outputs; replaces only a regular file
   --threads N     0..=256 (0: one per core)
   --backend B     cpu (default) or wgpu
@@ -144,17 +163,37 @@ usage: ftact inspect DIR
 
 ";
 
+const TOKENIZE_USAGE: &str = "\
+ftact tokenize: token ids of a text, with the tokenizer.json of a directory (no weights are read).
+
+usage: ftact tokenize [--special] DIR TEXT
+       ftact tokenize [--special] --jsonl DIR < STRINGS.jsonl
+
+  DIR          a directory holding tokenizer.json (a model directory, or the checkpoint's)
+  TEXT         the text (any UTF-8); after `--` when it starts with `-`: ftact tokenize DIR -- -text
+  --special    parse the text of added tokens (<|im_start|>, <tool_call>, ...) as those tokens;
+               without it, their text is ordinary text, as tiktoken's encode_ordinary
+  --jsonl      batch: read one JSON string per line from stdin, write one JSON array of ids per
+               line (each written before ftact waits for more input); a line that is not a JSON
+               string (strict JSON) fails with its line number, after the lines before it were written
+  -h, --help   this text
+
+output: a line `ID<TAB>PIECE` per token, then `N tokens: ID,ID,...` (the list as --instruction-ids
+takes it). PIECE is the token's bytes in double quotes, with Rust's string escapes (\\n, \\t, \\\", \\\\,
+\\u{..} for unprintable characters and combining marks) and \\xNN for each byte that is not valid
+UTF-8 on its own (a byte-level token can hold part of a character):
+
+  $ ftact tokenize DIR 'pick up the red block'
+  29245\t\"pick\"
+  705\t\" up\"
+  ...
+
+";
+
 const HELP_USAGE: &str = "\
 usage: ftact help [COMMAND]
 
 ";
-
-/// Presets are compiled in so that `synth` works from any directory.
-pub const PRESETS: &[(&str, &str, &str)] = &[
-    ("tiny", include_str!("../presets/tiny/config.json"), include_str!("../presets/tiny/ftact.json")),
-    ("small", include_str!("../presets/small/config.json"), include_str!("../presets/small/ftact.json")),
-    ("3b", include_str!("../presets/3b/config.json"), include_str!("../presets/3b/ftact.json")),
-];
 
 /// Most values in one comma-separated list (`--instruction-ids`, `--state`), checked before the
 /// list is allocated; real lists are tens of values.
@@ -172,6 +211,7 @@ const COMMANDS: &[(&str, &str, Runner)] = &[
     ("import-rdt", IMPORT_USAGE, cmd_import_rdt),
     ("convert", CONVERT_USAGE, cmd_convert),
     ("inspect", INSPECT_USAGE, cmd_inspect),
+    ("tokenize", TOKENIZE_USAGE, cmd_tokenize),
     ("help", HELP_USAGE, cmd_help),
 ];
 
@@ -275,11 +315,17 @@ fn parse(cmd: &'static str, args: Vec<OsString>, valued: &[&'static str], repeat
                     }
                 } else if let Some(&s) = switches.iter().find(|&&v| v == name) {
                     f.switches.push(s);
+                } else if max_pos > 0 {
+                    err.get_or_insert(format!("unknown flag `--{}` (a value that starts with `-` goes after `--`)", shown(name)));
                 } else {
                     err.get_or_insert(format!("unknown flag `--{}`", shown(name)));
                 }
             }
             Value(v) if f.pos.len() < max_pos => f.pos.push(v),
+            // a positional that starts with `-` (a text, a path) is given after `--`
+            other @ Short(_) if max_pos > 0 => {
+                err.get_or_insert(format!("{} (a value that starts with `-` goes after `--`)", other.unexpected()));
+            }
             other => {
                 err.get_or_insert(other.unexpected().to_string());
             }
@@ -311,9 +357,6 @@ impl Flags {
             None => Ok(None),
             Some(v) => v.to_str().map(Some).ok_or_else(|| usage_err(self.cmd, format!("--{flag}: `{}` is not UTF-8 text", shown(&v.to_string_lossy())))),
         }
-    }
-    fn need_text(&self, flag: &str) -> Result<&str, Fail> {
-        self.text(flag)?.ok_or_else(|| usage_err(self.cmd, format!("--{flag} is required")))
     }
     fn switch(&self, s: &str) -> bool {
         self.switches.contains(&s)
@@ -447,11 +490,23 @@ fn cmd_trace(args: Vec<OsString>) -> Result<(), Fail> {
     stdout::print(&summary)
 }
 
+/// `--instruction TEXT` / `--instruction-ids IDS`: at most one of them.
+fn instruction(f: &Flags) -> Result<Option<demo::Instruction>, Fail> {
+    match (f.text("instruction")?, f.text("instruction-ids")?) {
+        (Some(_), Some(_)) => Err(usage_err(f.cmd, "give --instruction or --instruction-ids, not both")),
+        (Some(t), None) => Ok(Some(demo::Instruction::Text(t.to_string()))),
+        (None, Some(ids)) => Ok(Some(demo::Instruction::Ids(ids_list(f.cmd, "instruction-ids", ids)?))),
+        (None, None) => Ok(None),
+    }
+}
+
 fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
-    let Some(f) = parse("demo", args, &["preset", "model", "image", "steps", "threads", "out", "backend"], &[], &[], 0)? else { return Ok(()) };
-    let preset = f.choice("preset", "preset", &["tiny", "small", "3b"], Some("small"))?.unwrap_or("small").to_string();
+    let valued = ["preset", "model", "image", "instruction", "instruction-ids", "steps", "threads", "out", "backend"];
+    let Some(f) = parse("demo", args, &valued, &[], &[], 0)? else { return Ok(()) };
+    let preset = f.choice("preset", "preset", presets::NAMES, Some("small"))?.unwrap_or("small").to_string();
     let model = f.path("model");
     let image = f.path("image");
+    let instruction = instruction(&f)?;
     let steps = f.int("steps", 1, MAX_STEPS as u64, 3)?;
     let steps = usize::try_from(steps).map_err(|_| usage_err("demo", format!("--steps: {steps} does not fit this machine")))?;
     let out = f.path("out").unwrap_or_else(|| PathBuf::from("ftact-demo.png"));
@@ -461,18 +516,18 @@ fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
         check_input_dir("--model", m)?;
     }
     check_output_file(&out)?;
-    demo::demo(&preset, model, image, steps, threads, backend, &out)
+    demo::demo(demo::DemoArgs { preset, model, image, instruction, steps, threads, backend, out })
 }
 
 fn cmd_run(args: Vec<OsString>) -> Result<(), Fail> {
-    let valued = ["model", "image", "instruction-ids", "state", "seed", "overlay", "threads", "backend"];
+    let valued = ["model", "image", "instruction", "instruction-ids", "state", "seed", "overlay", "threads", "backend"];
     let Some(f) = parse("run", args, &valued, &["image"], &["json"], 0)? else { return Ok(()) };
     let model = f.need_path("model")?;
     let images: Vec<PathBuf> = f.vals.iter().filter(|(n, _)| *n == "image").map(|(_, v)| PathBuf::from(v)).collect();
     if images.is_empty() {
         return Err(usage_err("run", "--image is required (once per image block of the template)"));
     }
-    let instruction = ids_list("run", "instruction-ids", f.need_text("instruction-ids")?)?;
+    let instruction = instruction(&f)?.ok_or_else(|| usage_err("run", "--instruction or --instruction-ids is required (one of them)"))?;
     let state = f32_list("run", "state", f.text("state")?.unwrap_or(""))?;
     let seed = f.int("seed", 0, u64::MAX, 0)?;
     let overlay = f.path("overlay");
@@ -513,9 +568,24 @@ fn cmd_inspect(args: Vec<OsString>) -> Result<(), Fail> {
     stdout::print(&inspect::inspect(&dir)?)
 }
 
+fn cmd_tokenize(args: Vec<OsString>) -> Result<(), Fail> {
+    let Some(f) = parse("tokenize", args, &[], &[], &["special", "jsonl"], 2)? else { return Ok(()) };
+    let specials = if f.switch("special") { Specials::Parse } else { Specials::Ordinary };
+    let dir = f.pos.first().map(PathBuf::from).ok_or_else(|| usage_err("tokenize", "tokenize needs DIR (a directory holding tokenizer.json)"))?;
+    match (f.switch("jsonl"), f.pos.get(1)) {
+        (true, None) => tokenize::jsonl(&dir, specials),
+        (true, Some(_)) => Err(usage_err("tokenize", "--jsonl reads the texts from stdin: give DIR only, no TEXT")),
+        (false, None) => Err(usage_err("tokenize", "tokenize needs TEXT after DIR (or --jsonl to read JSON strings from stdin)")),
+        (false, Some(t)) => {
+            let t = t.to_str().ok_or_else(|| usage_err("tokenize", format!("TEXT `{}` is not UTF-8", shown(&t.to_string_lossy()))))?;
+            tokenize::text(&dir, t, specials)
+        }
+    }
+}
+
 fn cmd_synth(args: Vec<OsString>) -> Result<(), Fail> {
     let Some(f) = parse("synth", args, &["preset", "out", "seed", "dtype"], &[], &[], 0)? else { return Ok(()) };
-    let preset = f.choice("preset", "preset", &["tiny", "small", "3b"], None)?.ok_or_else(|| usage_err("synth", "--preset is required"))?;
+    let preset = f.choice("preset", "preset", presets::NAMES, None)?.ok_or_else(|| usage_err("synth", "--preset is required"))?;
     let out = f.need_path("out")?;
     let seed = f.int("seed", 0, u64::MAX, 0)?;
     let dtype = f.choice("dtype", "dtype", &["f32", "bf16", "f16", "q8_0"], Some("f32"))?.unwrap_or("f32");
@@ -524,10 +594,13 @@ fn cmd_synth(args: Vec<OsString>) -> Result<(), Fail> {
         "bf16" => synth(preset, &out, seed, WType::BF16).map_err(Fail::Run),
         // straight into the converted format (the 3b preset in q8_0 is 5.3 GB; no 20 GB f32 file first)
         t @ ("q8_0" | "f16") => {
-            let (_, c, j) = PRESETS.iter().find(|p| p.0 == preset).ok_or_else(|| usage_err("synth", format!("unknown preset `{preset}`")))?;
-            let cfg = Config::parse(c, j).map_err(|e| format!("preset `{preset}`: {e}"))?;
+            let p = presets::find(preset).ok_or_else(|| usage_err("synth", format!("unknown preset `{preset}`")))?;
+            let cfg = Config::parse(p.config_json, p.ftact_json).map_err(|e| format!("preset `{preset}`: {e}"))?;
             let target = ftact_model::convert::Target::parse(t).ok_or_else(|| usage_err("synth", format!("--dtype `{t}`")))?;
-            ftact_model::convert::synth_converted(&cfg, c, j, &out, seed, target, |_, _| {})?;
+            std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+            // the tokenizer first: the directory is a model once ftact.json, written last, is there
+            p.write_tokenizer(&out)?;
+            ftact_model::convert::synth_converted(&cfg, p.config_json, p.ftact_json, &out, seed, target, |_, _| {})?;
             Ok(())
         }
         _ => synth(preset, &out, seed, WType::F32).map_err(Fail::Run),
@@ -545,14 +618,14 @@ fn check_synth_out(out: &Path) -> Result<(), String> {
     }
 }
 
+/// Writes a random model of `preset` into `out`: the preset's tokenizer, the weights, then
+/// config.json and ftact.json (a directory is a model only once its weights are complete).
 pub(crate) fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result<(), String> {
-    let (_, cfg_json, ft_json) = PRESETS
-        .iter()
-        .find(|p| p.0 == preset)
-        .ok_or_else(|| format!("unknown preset `{preset}` (expected tiny, small or 3b)"))?;
-    let cfg = Config::parse(cfg_json, ft_json).map_err(|e| format!("preset `{preset}`: {e}"))?;
+    let p = presets::find(preset).ok_or_else(|| format!("unknown preset `{preset}` (expected {})", presets::NAMES.join(", ")))?;
+    let cfg = Config::parse(p.config_json, p.ftact_json).map_err(|e| format!("preset `{preset}`: {e}"))?;
     check_synth_out(out)?;
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    p.write_tokenizer(out).map_err(|e| e.to_string())?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut last = 0usize;
     ftact_model::synth::write_weights(&cfg, out, seed, wtype, |done, total| {
@@ -566,9 +639,9 @@ pub(crate) fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result
     if tty {
         eprint_quiet("\n");
     }
-    // The JSON files last: a directory is a model only once its weights are complete. Written
-    // through an exclusive temporary, never through a symlink or over a special file.
-    ftact_model::files::write_atomic(&out.join("config.json"), cfg_json.as_bytes()).map_err(|e| e.to_string())?;
-    ftact_model::files::write_atomic(&out.join("ftact.json"), ft_json.as_bytes()).map_err(|e| e.to_string())?;
+    // The JSON files last. Written through an exclusive temporary, never through a symlink or
+    // over a special file.
+    ftact_model::files::write_atomic(&out.join("config.json"), p.config_json.as_bytes()).map_err(|e| e.to_string())?;
+    ftact_model::files::write_atomic(&out.join("ftact.json"), p.ftact_json.as_bytes()).map_err(|e| e.to_string())?;
     Ok(())
 }

@@ -22,6 +22,7 @@ use ftact_model::st_write::{self, Data};
 use ftact_model::action::{ActionState, PlanMemory};
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::engine::Options;
+use ftact_model::tokenizer::{Specials, TOKENIZER_JSON};
 use ftact_model::vision::VisionState;
 use ftact_model::{store, wgpu_backend, Config, ModelDir, ModelError, Result};
 
@@ -48,8 +49,6 @@ fn shape_within(inp: &store::Store, name: &str, max: usize, why: &str) -> Result
     }
 }
 
-/// Image tokens the model's template holds: n_images × tokens_per_image (checked).
-
 /// `image_grid_thw` I64 [n, 3], n in 1..=n_images; the rows are then checked by
 /// [`prompt::check_grids`] (still images, merge-block multiples, tokens within the model's
 /// image capacity, so the prompt fits `Config::max_prompt_len`).
@@ -71,6 +70,36 @@ fn grids(inp: &store::Store, cfg: &Config) -> Result<Vec<Grid>> {
     }
     prompt::check_grids(cfg, &g)?;
     Ok(g)
+}
+
+/// The ids of input `instruction` (UTF-8 bytes, U8 [n]) by the model directory's tokenizer.json,
+/// under `Engine::set_instruction`'s rules: the text must be UTF-8, not empty, hold no added
+/// token's text (`Specials::Refuse`) and give at most `prompt.max_instruction_tokens` ids. The
+/// byte count is bounded by what that many tokens can cover before the tensor is read.
+fn instruction_text(md: &ModelDir, inp: &store::Store) -> Result<Vec<i64>> {
+    let tok = md.tokenizer.as_ref().ok_or_else(|| {
+        bad(format!("`instruction`: {} has no {TOKENIZER_JSON}, so the text cannot be turned into token ids; give `instruction_ids`", md.dir.display()))
+    })?;
+    let max = md.config.ftact.max_instruction_tokens;
+    let cap = tok.text_capacity(max).unwrap_or(usize::MAX);
+    let why = format!("the most bytes prompt.max_instruction_tokens = {max} tokens of at most {} bytes can cover", tok.longest_token());
+    let shape = shape_within(inp, "instruction", cap, &why)?.unwrap_or_default();
+    if shape.len() != 1 {
+        return Err(bad(format!("`instruction`: expected U8 [n] (UTF-8 bytes), found shape {shape:?}")));
+    }
+    let (_, bytes) = inp.read_u8("instruction")?.unwrap_or_default();
+    let text = std::str::from_utf8(bytes).map_err(|e| bad(format!("`instruction` is not UTF-8 (invalid byte at offset {})", e.valid_up_to())))?;
+    if text.is_empty() {
+        return Err(bad("`instruction`: the instruction is empty".into()));
+    }
+    let ids = tok.encode_to_vec(text, Specials::Refuse).map_err(|e| match e {
+        ModelError::Input { what } => bad(format!("`instruction`: {what}")),
+        e => e,
+    })?;
+    if ids.len() > max {
+        return Err(bad(format!("`instruction`: the instruction is {} tokens, more than prompt.max_instruction_tokens = {max}", ids.len())));
+    }
+    Ok(ids.into_iter().map(i64::from).collect())
 }
 
 /// Where the step runs (`--backend`): the engine's choice, one enum.
@@ -190,9 +219,19 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             return Err(bad(format!("`input_ids`: expected shape [L], found {shape:?}")));
         }
         ids = inp.read_i64("input_ids")?.map(|(_, v)| v).unwrap_or_default();
+        if inp.info("instruction").is_some() {
+            return Err(bad("`instruction` builds the prompt from the template, `input_ids` replaces it: give one of them".into()));
+        }
+    } else if inp.info("instruction").is_some() {
+        if inp.info("instruction_ids").is_some() {
+            return Err(bad("give `instruction` (text) or `instruction_ids`, not both".into()));
+        }
+        let instr = instruction_text(&md, &inp)?;
+        prompt::build(cfg, &instr, &grids, &mut ids)?;
+        outs.push(("instruction_ids".into(), vec![instr.len()], Data::I64(instr)));
     } else {
         let shape = shape_within(&inp, "instruction_ids", max_instr, "prompt.max_instruction_tokens")?
-            .ok_or_else(|| bad("`input_ids` or `instruction_ids` is required".into()))?;
+            .ok_or_else(|| bad("`input_ids`, `instruction_ids` or `instruction` is required".into()))?;
         if shape.len() != 1 {
             return Err(bad(format!("`instruction_ids`: expected shape [n], found {shape:?}")));
         }

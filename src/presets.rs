@@ -1,0 +1,74 @@
+//! The presets compiled into the binary, so that `synth` and the demo work from any directory:
+//! each preset's config.json and ftact.json, and the tokenizer its directory gets. `small` and
+//! `3b` share the full Qwen2 vocabulary (presets/qwen2-tokenizer, 151,665 ids), embedded gzipped
+//! (2.5 MB instead of 11 MB) here in the CLI and not in the library, which must not carry it;
+//! `tiny` has its own truncated one (512 ids).
+
+use std::io::Read;
+use std::path::Path;
+
+use ftact_model::convert::TOKENIZER_CONFIG_JSON;
+use ftact_model::files::{self, PartialFile};
+use ftact_model::tokenizer::TOKENIZER_JSON;
+use ftact_model::{ModelError, Result};
+
+/// How a preset's tokenizer.json is stored in the binary.
+enum TokenizerJson {
+    Text(&'static str),
+    Gzip(&'static [u8]),
+}
+
+pub struct Preset {
+    pub name: &'static str,
+    pub config_json: &'static str,
+    pub ftact_json: &'static str,
+    tokenizer_json: TokenizerJson,
+    tokenizer_config_json: &'static str,
+}
+
+const QWEN2_TOKENIZER: &[u8] = include_bytes!("../presets/qwen2-tokenizer/tokenizer.json.gz");
+const QWEN2_TOKENIZER_CONFIG: &str = include_str!("../presets/qwen2-tokenizer/tokenizer_config.json");
+
+pub const PRESETS: &[Preset] = &[
+    Preset {
+        name: "tiny",
+        config_json: include_str!("../presets/tiny/config.json"),
+        ftact_json: include_str!("../presets/tiny/ftact.json"),
+        tokenizer_json: TokenizerJson::Text(include_str!("../presets/tiny/tokenizer.json")),
+        tokenizer_config_json: include_str!("../presets/tiny/tokenizer_config.json"),
+    },
+    qwen2("small", include_str!("../presets/small/config.json"), include_str!("../presets/small/ftact.json")),
+    qwen2("3b", include_str!("../presets/3b/config.json"), include_str!("../presets/3b/ftact.json")),
+];
+
+/// A preset with the full Qwen2 tokenizer.
+const fn qwen2(name: &'static str, config_json: &'static str, ftact_json: &'static str) -> Preset {
+    Preset { name, config_json, ftact_json, tokenizer_json: TokenizerJson::Gzip(QWEN2_TOKENIZER), tokenizer_config_json: QWEN2_TOKENIZER_CONFIG }
+}
+
+/// The names, for usage texts and refusals.
+pub const NAMES: &[&str] = &["tiny", "small", "3b"];
+
+pub fn find(name: &str) -> Option<&'static Preset> {
+    PRESETS.iter().find(|p| p.name == name)
+}
+
+impl Preset {
+    /// Writes the preset's tokenizer.json and tokenizer_config.json into `dir`, each through an
+    /// exclusive temporary renamed when complete (never through a symlink or over a special file).
+    pub fn write_tokenizer(&self, dir: &Path) -> Result<()> {
+        let dest = dir.join(TOKENIZER_JSON);
+        match self.tokenizer_json {
+            TokenizerJson::Text(t) => files::write_atomic(&dest, t.as_bytes())?,
+            TokenizerJson::Gzip(gz) => {
+                let mut p = PartialFile::create(&dest)?;
+                let io = |e: std::io::Error| ModelError::Io { path: dest.clone(), what: e.to_string() };
+                // inflated as it is written (bounded as any tokenizer.json ftact reads)
+                let mut json = flate2::read::GzDecoder::new(gz).take(files::MAX_JSON_BYTES);
+                std::io::copy(&mut json, p.file()).map_err(io)?;
+                p.commit()?;
+            }
+        }
+        files::write_atomic(&dir.join(TOKENIZER_CONFIG_JSON), self.tokenizer_config_json.as_bytes())
+    }
+}
