@@ -30,7 +30,7 @@ fn demo_runs_from_nothing() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}\n{}", stdout, String::from_utf8_lossy(&o.stderr));
-    for needle in ["synthesizing the `tiny` model", "waypoints", "action chunk [8 x 7]", "vision", "prefill", "latents", "spatial", "action"] {
+    for needle in ["synthesizing the `tiny` model", "instruction: \"pick up the red block\"\ninstruction ids: [", "waypoints", "action chunk [8 x 7]", "vision", "prefill", "latents", "spatial", "action"] {
         assert!(stdout.contains(needle), "demo output lacks `{needle}`:\n{stdout}");
     }
     let img = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&out).unwrap())).read_info().unwrap();
@@ -134,4 +134,224 @@ fn run_on_the_wgpu_backend_agrees_with_the_cpu() {
         assert!(rel <= 1e-4, "{key}: wgpu vs cpu relative L2 {rel:.2e}");
         eprintln!("{key}: wgpu vs cpu relative L2 {rel:.2e}");
     }
+}
+
+/// `ftact synth --preset tiny` into a fresh directory (with the preset's tokenizer.json), and a
+/// copy of it without tokenizer.json.
+fn tiny_with_and_without_tokenizer(name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let d = scratch(name);
+    let with = d.join("tiny");
+    let o = Command::new(ftact_bin()).args(["synth", "--preset", "tiny", "--out", with.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(with.join("tokenizer.json").is_file());
+    let without = d.join("no-tokenizer");
+    std::fs::create_dir(&without).unwrap();
+    for f in ["config.json", "ftact.json", "model.safetensors"] {
+        std::fs::copy(with.join(f), without.join(f)).unwrap();
+    }
+    (with, without)
+}
+
+fn tiny_ids(text: &str) -> Vec<i64> {
+    let t = ftact_model::tokenizer::Tokenizer::open(Path::new("presets/tiny/tokenizer.json")).unwrap();
+    t.encode_to_vec(text, ftact_model::tokenizer::Specials::Ordinary).unwrap().into_iter().map(i64::from).collect()
+}
+
+fn ids_arg(ids: &[i64]) -> String {
+    ids.iter().map(i64::to_string).collect::<Vec<_>>().join(",")
+}
+
+#[test]
+fn run_and_demo_take_instruction_text() {
+    let (model, bare) = tiny_with_and_without_tokenizer("instr-model");
+    let dir = scratch("instr-run");
+    let frame = dir.join("frame.png");
+    let rgb: Vec<u8> = (0..64 * 48 * 3).map(|i| (i * 11 % 253) as u8).collect();
+    write_png(&frame, 64, 48, png::ColorType::Rgb, png::BitDepth::Eight, &rgb);
+    let run = |model: &Path, extra: &[&str]| {
+        Command::new(ftact_bin())
+            .args(["run", "--model", model.to_str().unwrap(), "--image", frame.to_str().unwrap(), "--state", "0.1,0.2,0.3,0.4,0.5,0.6,0.7", "--seed", "3"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let text = "pick up the red block";
+    let ids = tiny_ids(text);
+    let o = run(&model, &["--instruction", text, "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["instruction"], text);
+    assert_eq!(j["instruction_ids"], serde_json::json!(ids));
+    // the same step as the ids themselves
+    let o = run(&model, &["--instruction-ids", &ids_arg(&ids), "--json"]);
+    let k: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((&j["waypoints"], &j["actions"]), (&k["waypoints"], &k["actions"]));
+    assert_eq!((k["instruction"].clone(), k["instruction_ids"].clone()), (serde_json::Value::Null, serde_json::json!(ids)));
+    let o = run(&model, &["--instruction", text]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.starts_with(&format!("instruction: \"{text}\"\ninstruction ids: {ids:?}\nwaypoints:")), "{out}");
+
+    // the engine's rules, exit 1; the flags' rules, exit 2
+    let refused: &[(&str, &str)] = &[
+        ("", "the instruction is empty"),
+        ("pick <|im_start|> up", "<|im_start|>"),
+        ("<|image_pad|>", "<|image_pad|>"),
+        (&"zq".repeat(40), "more than prompt.max_instruction_tokens = 16"),
+    ];
+    for (t, needle) in refused {
+        let o = run(&model, &["--instruction", t]);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code() == Some(1) && e.contains(needle), "{t:?}: {e}");
+    }
+    for (extra, needle) in [(&["--instruction", "a", "--instruction-ids", "20"][..], "not both"), (&[][..], "--instruction or --instruction-ids is required")] {
+        let o = run(&model, extra);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code() == Some(2) && e.contains(needle), "{extra:?}: {e}");
+    }
+    use std::os::unix::ffi::OsStrExt;
+    let o = run(&model, &["--instruction"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = Command::new(ftact_bin())
+        .args(["run", "--model", model.to_str().unwrap(), "--image", frame.to_str().unwrap(), "--instruction"])
+        .arg(std::ffi::OsStr::from_bytes(b"pick \xff"))
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(2) && e.contains("--instruction") && e.contains("not UTF-8"), "{e}");
+    // without tokenizer.json: ids still work, text is refused saying what is missing
+    assert!(run(&bare, &["--instruction-ids", &ids_arg(&ids)]).status.success());
+    let o = run(&bare, &["--instruction", text]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && e.contains("has no tokenizer.json") && e.contains("--instruction-ids"), "{e}");
+
+    let demo = |model: &Path, extra: &[&str]| {
+        Command::new(ftact_bin()).args(["demo", "--model", model.to_str().unwrap(), "--steps", "1", "--out", dir.join("demo.png").to_str().unwrap()]).args(extra).output().unwrap()
+    };
+    // the demo's default instruction is text when the model has a tokenizer
+    let o = demo(&model, &[]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && out.contains(&format!("instruction: \"{text}\"\ninstruction ids: {ids:?}\n")), "{out}");
+    let o = demo(&model, &["--instruction", "stack the blocks"]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && out.contains(&format!("instruction: \"stack the blocks\"\ninstruction ids: {:?}\n", tiny_ids("stack the blocks"))), "{out}");
+    let o = demo(&model, &["--instruction-ids", "20,21"]);
+    assert!(o.status.success() && String::from_utf8_lossy(&o.stdout).contains("instruction ids: [20, 21]\n"));
+    // and illustrative ids without one; text is refused
+    let o = demo(&bare, &[]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && out.contains("has no tokenizer.json: illustrative instruction ids") && out.contains("instruction ids: ["), "{out}");
+    let o = demo(&bare, &["--instruction", text]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && e.contains("has no tokenizer.json"), "{e}");
+}
+
+#[test]
+fn trace_tokenizes_the_instruction_input() {
+    use ftact_model::st_write::{self, Data};
+    let (model, bare) = tiny_with_and_without_tokenizer("instr-trace-model");
+    let dir = scratch("instr-trace");
+    let (inp, out) = (dir.join("in.safetensors"), dir.join("out.safetensors"));
+    let write = |instr: Vec<(&str, Vec<usize>, Data)>| {
+        let mut t: Vec<(String, Vec<usize>, Data)> = vec![
+            ("vision_embeds".into(), vec![4, 64], Data::F32((0..256).map(|i| (i as f32 * 0.37).sin()).collect())),
+            ("image_grid_thw".into(), vec![1, 3], Data::I64(vec![1, 4, 4])),
+            ("state".into(), vec![7], Data::F32(vec![0.1; 7])),
+            ("seed".into(), vec![1], Data::I64(vec![5])),
+        ];
+        t.extend(instr.into_iter().map(|(n, s, d)| (n.to_string(), s, d)));
+        st_write::write_all(&inp, &t).unwrap();
+    };
+    let trace = |model: &Path, out: &Path| Command::new(ftact_bin()).args(["trace", "--model", model.to_str().unwrap(), "--inputs", inp.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
+    let text = "pick up the red block";
+    let ids = tiny_ids(text);
+    write(vec![("instruction", vec![text.len()], Data::U8(text.as_bytes().to_vec()))]);
+    let o = trace(&model, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got = read_all(&out);
+    let (shape, v) = &got["instruction_ids"];
+    assert_eq!((shape.clone(), v.iter().map(|&x| x as i64).collect::<Vec<_>>()), (vec![ids.len()], ids.clone()));
+    // the same step as the ids given as `instruction_ids`
+    write(vec![("instruction_ids", vec![ids.len()], Data::I64(ids.clone()))]);
+    let out2 = dir.join("out-ids.safetensors");
+    assert!(trace(&model, &out2).status.success());
+    let mut want = read_all(&out2);
+    assert!(!want.contains_key("instruction_ids"), "written only when tokenized");
+    want.insert("instruction_ids".into(), got["instruction_ids"].clone());
+    assert_eq!(got, want);
+
+    // refusals: the engine's text rules, the input rules; nothing written
+    let _ = std::fs::remove_file(&out);
+    let u8s = |b: &[u8]| vec![("instruction", vec![b.len()], Data::U8(b.to_vec()))];
+    let long = "zq".repeat(40);
+    let cases: Vec<(Vec<(&str, Vec<usize>, Data)>, &str)> = vec![
+        (u8s(b""), "the instruction is empty"),
+        (u8s(b"pick \xff up"), "not UTF-8 (invalid byte at offset 5)"),
+        (u8s(b"a <|im_start|>"), "<|im_start|>"),
+        (u8s(long.as_bytes()), "more than prompt.max_instruction_tokens = 16"),
+        (u8s(&vec![b'a'; 1 << 16]), "bound"),
+        (vec![("instruction", vec![1, 4], Data::U8(b"pick".to_vec()))], "expected U8 [n]"),
+        (vec![("instruction", vec![4], Data::F32(vec![0.0; 4]))], "U8"),
+        (vec![("instruction", vec![4], Data::U8(b"pick".to_vec())), ("instruction_ids", vec![1], Data::I64(vec![20]))], "not both"),
+        (vec![("instruction", vec![4], Data::U8(b"pick".to_vec())), ("input_ids", vec![3], Data::I64(vec![20, 21, 22]))], "give one of them"),
+    ];
+    for (instr, needle) in cases {
+        let what = format!("{:?}", instr.iter().map(|(n, s, _)| (n, s)).collect::<Vec<_>>());
+        write(instr);
+        let o = trace(&model, &out);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code() == Some(1) && e.contains(needle) && e.contains("instruction"), "{what}: {e}");
+        assert!(!out.exists(), "{what}: nothing written");
+    }
+    write(u8s(text.as_bytes()));
+    let o = trace(&bare, &out);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && e.contains("has no tokenizer.json") && e.contains("`instruction_ids`"), "{e}");
+}
+
+#[test]
+fn convert_copies_the_tokenizer_files_after_checking_them() {
+    let (model, bare) = tiny_with_and_without_tokenizer("convert-tok-model");
+    let dir = scratch("convert-tok");
+    let convert = |src: &Path, out: &Path| Command::new(ftact_bin()).args(["convert", "--model", src.to_str().unwrap(), "--out", out.to_str().unwrap(), "--weights", "q8_0"]).output().unwrap();
+    let out = dir.join("q8");
+    let o = convert(&model, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["tokenizer.json", "tokenizer_config.json"] {
+        assert_eq!(std::fs::read(out.join(f)).unwrap(), std::fs::read(model.join(f)).unwrap(), "{f}");
+    }
+    // without them, none are written
+    let out = dir.join("q8-bare");
+    assert!(convert(&bare, &out).status.success());
+    assert!(!out.join("tokenizer.json").exists() && !out.join("tokenizer_config.json").exists());
+    // a template given as text needs the tokenizer: it converts (the result is re-opened with it)
+    let text_model = dir.join("template-text");
+    std::fs::create_dir(&text_model).unwrap();
+    for f in ["config.json", "model.safetensors", "tokenizer.json", "tokenizer_config.json"] {
+        std::fs::copy(model.join(f), text_model.join(f)).unwrap();
+    }
+    let mut ft: serde_json::Value = serde_json::from_str(TINY_FTACT).unwrap();
+    let p = ft["prompt"].as_object_mut().unwrap();
+    p.remove("template");
+    p.insert("template_text".into(), "<|im_start|>user\n{image}{instruction}<|im_end|>\n".into());
+    std::fs::write(text_model.join("ftact.json"), ft.to_string()).unwrap();
+    let out = dir.join("q8-text");
+    let o = convert(&text_model, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(out.join("tokenizer.json")).unwrap(), std::fs::read(model.join("tokenizer.json")).unwrap());
+    // a tokenizer.json that does not load fails the conversion with the tokenizer's message,
+    // leaving nothing behind
+    let broken = dir.join("broken");
+    std::fs::create_dir(&broken).unwrap();
+    for f in ["config.json", "ftact.json", "model.safetensors"] {
+        std::fs::copy(model.join(f), broken.join(f)).unwrap();
+    }
+    let mut j: serde_json::Value = serde_json::from_slice(&std::fs::read(model.join("tokenizer.json")).unwrap()).unwrap();
+    j["pre_tokenizer"] = serde_json::Value::Null;
+    std::fs::write(broken.join("tokenizer.json"), j.to_string()).unwrap();
+    let out = dir.join("q8-broken");
+    let o = convert(&broken, &out);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && e.contains("tokenizer.json") && e.contains("pre_tokenizer"), "{e}");
+    assert!(!out.exists());
+    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".partial")));
 }

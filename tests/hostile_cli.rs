@@ -173,7 +173,7 @@ fn run_on(image: &Path) -> Out {
 
 // ---- usage: --help, --version, no command, exit codes
 
-const COMMANDS: &[&str] = &["demo", "run", "trace", "synth", "import-rdt", "convert", "inspect", "help"];
+const COMMANDS: &[&str] = &["demo", "run", "trace", "synth", "import-rdt", "convert", "inspect", "tokenize", "help"];
 
 #[test]
 fn help_for_every_subcommand() {
@@ -245,6 +245,10 @@ fn usage_errors_exit_2_and_name_the_flag() {
         (vec!["convert", "--model", m, "--out", "x", "--weights", "q4"], vec!["--weights", "`q4`", "f16, q8_0"]),
         (vec!["convert", "--model", m, "--out", "x"], vec!["--weights is required"]),
         (vec!["import-rdt", "--rdt", "x"], vec!["--into is required"]),
+        (vec!["run", "--model", m, "--image", "x.png", "--instruction", "a", "--instruction-ids", "1"], vec!["--instruction or --instruction-ids, not both"]),
+        (vec!["demo", "--instruction", "a", "--instruction-ids", "1"], vec!["not both"]),
+        (vec!["tokenize"], vec!["tokenize needs DIR"]),
+        (vec!["tokenize", m, "-x"], vec!["after `--`"]),
     ];
     for (args, needles) in &cases {
         expect(&ftact(args), 2, needles, &args.join(" "));
@@ -350,6 +354,7 @@ fn special_files_for_every_file_flag() {
                 vec!["demo", "--model", p],
                 vec!["trace", "--model", p, "--inputs", "i", "--out", s(&out)],
                 vec!["inspect", p],
+                vec!["tokenize", p, "text"],
                 vec!["convert", "--model", p, "--out", s(&conv), "--weights", "f16"],
                 vec!["import-rdt", "--rdt", p, "--into", m],
                 vec!["import-rdt", "--rdt", m, "--into", p],
@@ -360,8 +365,9 @@ fn special_files_for_every_file_flag() {
         }
     }
     assert!(!out.exists() && !d.join("demo.png").exists() && !d.join("conv").exists());
-    // special files inside a model directory: config.json, ftact.json or a weight file
-    for name in ["config.json", "ftact.json", "model.safetensors"] {
+    // special files inside a model directory: config.json, ftact.json, a weight file or a
+    // tokenizer file
+    for name in ["config.json", "ftact.json", "model.safetensors", "tokenizer.json", "tokenizer_config.json"] {
         let md = scratch("hostile-special-model");
         for f in ["config.json", "ftact.json", "model.safetensors"] {
             if f != name {
@@ -373,12 +379,15 @@ fn special_files_for_every_file_flag() {
         std::fs::write(&frame, rgb_png(8, 8)).unwrap();
         let fifo_path = md.join(name);
         let fp = s(&fifo_path);
-        let cases: Vec<Vec<&str>> = vec![
+        let mut cases: Vec<Vec<&str>> = vec![
             vec!["run", "--model", s(&md), "--image", s(&frame), "--instruction-ids", "20", "--state", "0,0,0,0,0,0,0"],
             vec!["inspect", s(&md)],
             vec!["trace", "--model", s(&md), "--inputs", "i", "--out", s(&out)],
             vec!["convert", "--model", s(&md), "--out", s(&conv2), "--weights", "f16"],
         ];
+        if name == "tokenizer.json" {
+            cases.push(vec!["tokenize", s(&md), "text"]);
+        }
         for args in &cases {
             expect(&ftact(args), 1, &[fp, "a FIFO", "only regular files"], &args.join(" "));
         }
@@ -483,6 +492,7 @@ fn broken_pipe_for_every_printing_subcommand() {
         ["demo", "--model", m, "--steps", "1", "--out", s(&d.join("demo.png"))].iter().map(|x| x.to_string()).collect(),
         ["trace", "--model", m, "--inputs", s(&inputs), "--out", s(&d.join("t.safetensors"))].iter().map(|x| x.to_string()).collect(),
         vec!["inspect".into(), m.into()],
+        vec!["tokenize".into(), "presets/tiny".into(), "pick up the red block".into()],
         ["convert", "--model", m, "--out", s(&d.join("conv")), "--weights", "q8_0"].iter().map(|x| x.to_string()).collect(),
     ];
     // import-rdt prints its report: a model directory without action tensors, as tests/import_rdt.rs makes it
