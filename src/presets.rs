@@ -7,7 +7,7 @@
 use std::io::Read;
 use std::path::Path;
 
-use ftact_model::convert::TOKENIZER_CONFIG_JSON;
+use ftact_model::tokenizer::TOKENIZER_CONFIG_JSON;
 use ftact_model::files::{self, PartialFile};
 use ftact_model::tokenizer::TOKENIZER_JSON;
 use ftact_model::{ModelError, Result};

@@ -22,7 +22,7 @@ use ftact_model::st_write::{self, Data};
 use ftact_model::action::{ActionState, PlanMemory};
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::engine::Options;
-use ftact_model::tokenizer::{Specials, TOKENIZER_JSON};
+use ftact_model::tokenizer::{Scratch, TOKENIZER_JSON};
 use ftact_model::vision::VisionState;
 use ftact_model::{store, wgpu_backend, Config, ModelDir, ModelError, Result};
 
@@ -89,17 +89,12 @@ fn instruction_text(md: &ModelDir, inp: &store::Store) -> Result<Vec<i64>> {
     }
     let (_, bytes) = inp.read_u8("instruction")?.unwrap_or_default();
     let text = std::str::from_utf8(bytes).map_err(|e| bad(format!("`instruction` is not UTF-8 (invalid byte at offset {})", e.valid_up_to())))?;
-    if text.is_empty() {
-        return Err(bad("`instruction`: the instruction is empty".into()));
-    }
-    let ids = tok.encode_to_vec(text, Specials::Refuse).map_err(|e| match e {
+    let mut ids = Vec::with_capacity(max);
+    tok.encode_instruction(text, max, &mut Scratch::new(text.len()), &mut ids).map_err(|e| match e {
         ModelError::Input { what } => bad(format!("`instruction`: {what}")),
         e => e,
     })?;
-    if ids.len() > max {
-        return Err(bad(format!("`instruction`: the instruction is {} tokens, more than prompt.max_instruction_tokens = {max}", ids.len())));
-    }
-    Ok(ids.into_iter().map(i64::from).collect())
+    Ok(ids)
 }
 
 /// Where the step runs (`--backend`): the engine's choice, one enum.

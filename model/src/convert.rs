@@ -32,10 +32,7 @@ use crate::error::{ModelError, Result};
 use crate::files::{self, PartialDir};
 use crate::st_write::{Decl, Writer};
 use crate::store::{self, StDType};
-use crate::tokenizer::{Tokenizer, TOKENIZER_JSON};
-
-/// The file the Hub ships beside tokenizer.json; copied as it is (ftact does not read it).
-pub const TOKENIZER_CONFIG_JSON: &str = "tokenizer_config.json";
+use crate::tokenizer::{Tokenizer, TOKENIZER_CONFIG_JSON, TOKENIZER_JSON};
 
 /// A target format of `ftact convert --weights`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -22,7 +22,7 @@ use crate::linear::Ctx;
 use crate::plan::{self, PlanState, Recorder};
 use crate::prompt::{self, Grid};
 use crate::rng::Xoshiro256;
-use crate::tokenizer::{Scratch, Specials, Tokenizer};
+use crate::tokenizer::{Scratch, Tokenizer};
 use crate::vision::VisionState;
 use crate::wgpu_backend::{self, GpuAct, GpuStep};
 use crate::wgpu_vision::GpuVision;
@@ -428,29 +428,11 @@ impl Engine {
             ),
         })?;
         let max = self.md.config.ftact.max_instruction_tokens;
-        if text.is_empty() {
-            return Err(ModelError::input("the instruction is empty"));
-        }
         let mut p = lock(&self.planner, "a plan is running on this engine")?;
         let p = &mut *p;
         let Some(s) = p.text.as_mut() else { return Err(ModelError::Unsupported { what: "no tokenizer buffers".into() }) };
-        if text.len() > s.max_bytes() {
-            return Err(ModelError::input(format!(
-                "the instruction is {} bytes: at most {} bytes per token, it cannot fit in prompt.max_instruction_tokens = {max} tokens",
-                text.len(),
-                tok.longest_token()
-            )));
-        }
         let ids = &mut p.pending_ids;
-        ids.clear();
-        let n = tok.encode(text, Specials::Refuse, s, |id| {
-            if ids.len() < max {
-                ids.push(id as i64)
-            }
-        })?;
-        if n > max {
-            return Err(ModelError::input(format!("the instruction is {n} tokens, more than prompt.max_instruction_tokens = {max}")));
-        }
+        tok.encode_instruction(text, max, s, ids)?;
         prompt::build(&self.md.config, ids, &p.grids, &mut p.prompt)?;
         std::mem::swap(&mut p.instruction_ids, &mut p.pending_ids);
         p.has_instruction = true;

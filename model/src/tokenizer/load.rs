@@ -14,6 +14,8 @@ use crate::config::bounds;
 use crate::error::{ModelError, Result};
 
 pub const TOKENIZER_JSON: &str = "tokenizer.json";
+/// Copied beside tokenizer.json (synth, convert) as the Hub ships it; ftact does not read it.
+pub const TOKENIZER_CONFIG_JSON: &str = "tokenizer_config.json";
 
 /// Most merges (Qwen2's recovered from tiktoken ranks: ~151k+; the bound is 16× the vocabulary bound's share).
 const MAX_MERGES: usize = 1 << 24;

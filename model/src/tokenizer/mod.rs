@@ -21,7 +21,7 @@ use std::path::Path;
 
 use crate::error::{ModelError, Result};
 
-pub use load::TOKENIZER_JSON;
+pub use load::{TOKENIZER_CONFIG_JSON, TOKENIZER_JSON};
 
 /// How the text of added tokens (such as `<|im_start|>`) inside a text is treated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -227,6 +227,35 @@ impl Tokenizer {
             }
             bpe::merge(b, &self.byte_id, &self.merges, bpe, emit);
         }
+    }
+
+    /// An instruction (`Engine::set_instruction`, `ftact_set_instruction`, trace's `instruction`):
+    /// non-empty, at most [`Tokenizer::text_capacity`]`(max_tokens)` bytes (checked before the
+    /// text is read), no added token's text ([`Specials::Refuse`]) and at most `max_tokens` ids,
+    /// whose count the error gives exactly. `out` is cleared and receives the ids; give it room
+    /// for `max_tokens` and `s` room for the capacity, and nothing is allocated.
+    pub fn encode_instruction(&self, text: &str, max_tokens: usize, s: &mut Scratch, out: &mut Vec<i64>) -> Result<()> {
+        if text.is_empty() {
+            return Err(ModelError::input("the instruction is empty"));
+        }
+        let cap = self.text_capacity(max_tokens).unwrap_or(usize::MAX);
+        if text.len() > cap {
+            return Err(ModelError::input(format!(
+                "the instruction is {} bytes: at most {} bytes per token, it cannot fit in prompt.max_instruction_tokens = {max_tokens} tokens",
+                text.len(),
+                self.longest
+            )));
+        }
+        out.clear();
+        let n = self.encode(text, Specials::Refuse, s, |id| {
+            if out.len() < max_tokens {
+                out.push(id as i64)
+            }
+        })?;
+        if n > max_tokens {
+            return Err(ModelError::input(format!("the instruction is {n} tokens, more than prompt.max_instruction_tokens = {max_tokens}")));
+        }
+        Ok(())
     }
 
     /// Encodes `text` into a new vector (allocates; for tools and tests).
