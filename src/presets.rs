@@ -1,15 +1,14 @@
 //! The presets compiled into the binary, so that `synth` and the demo work from any directory:
 //! each preset's config.json and ftact.json, and the tokenizer its directory gets. `small` and
 //! `3b` share the full Qwen2 vocabulary (presets/qwen2-tokenizer, 151,665 ids), embedded gzipped
-//! (2.5 MB instead of 11 MB) here in the CLI and not in the library, which must not carry it;
+//! (2.5 MB instead of 8.0 MB) here in the CLI and not in the library, which must not carry it;
 //! `tiny` has its own truncated one (512 ids).
 
 use std::io::Read;
 use std::path::Path;
 
-use ftact_model::tokenizer::TOKENIZER_CONFIG_JSON;
 use ftact_model::files::{self, PartialFile};
-use ftact_model::tokenizer::TOKENIZER_JSON;
+use ftact_model::tokenizer::{TOKENIZER_CONFIG_JSON, TOKENIZER_JSON};
 use ftact_model::{ModelError, Result};
 
 /// How a preset's tokenizer.json is stored in the binary.
