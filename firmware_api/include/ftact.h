@@ -14,6 +14,11 @@
 #include <stddef.h>
 #include <stdint.h>
 
+/* Versioning: the major version changes only with an incompatible change (and with it the
+ * SONAME, libftact.so.<major>); the minor version counts additions (new functions, fields
+ * appended to a struct). 1.0 is DESIGN section 4's list, ftact_set_instruction included; the
+ * next addition is 1.1, and a controller that needs it checks at run time that
+ * ftact_abi_version() >> 16 == 1 and (ftact_abi_version() & 0xffff) >= 1. */
 #define FTACT_ABI_VERSION ((1u << 16) | 0u)              /* major << 16 | minor */
 
 enum { FTACT_OK = 0, FTACT_E_INVALID_ARGUMENT = -1, FTACT_E_IO = -2, FTACT_E_MODEL_FORMAT = -3,
@@ -191,6 +196,23 @@ int32_t ftact_info(const struct ftact_engine *engine, struct ftact_model_info *o
  * Sets the instruction (token ids). `act` is NOT_READY until a plan for it has completed.
  */
 int32_t ftact_set_instruction_ids(struct ftact_engine *engine, const int64_t *ids, size_t n);
+
+/**
+ * Sets the instruction as text, tokenized with the model directory's tokenizer.json: `len`
+ * bytes of UTF-8 at `utf8`, not NUL-terminated (pass strlen(text), not sizeof: a NUL byte is
+ * text, U+0000, a C0 control character tokenized like any other). The caller guarantees `len`
+ * readable bytes at `utf8`; `utf8` may be NULL only with `len` 0. `len` is checked before
+ * anything is read: one past the most bytes max_instruction_tokens tokens can cover is refused
+ * from its value alone. FTACT_E_INVALID_ARGUMENT: NULL engine, NULL utf8 with len > 0, a len
+ * past that bound, invalid UTF-8 (the message names the byte offset), an empty instruction,
+ * text holding the text of a special or added token (`<|im_start|>`, `<tool_call>`, ...), more
+ * than max_instruction_tokens tokens. FTACT_E_UNSUPPORTED: the model directory has no
+ * tokenizer.json (give ids with ftact_set_instruction_ids). FTACT_E_BUSY: a plan or step is
+ * running on the engine. On failure the previous instruction stays in force; on success, as
+ * with ftact_set_instruction_ids, `act` is NOT_READY until a plan for the new instruction has
+ * completed. Allocates nothing on success.
+ */
+int32_t ftact_set_instruction(struct ftact_engine *engine, const char *utf8, size_t len);
 
 /**
  * Vision + VLM + plan on the observation's frames; publishes the plan for act.

@@ -3,8 +3,9 @@
 //! fails when the committed header is stale).
 //!
 //! This layer checks everything only C can get wrong — NULL pointers, struct sizes, lengths given
-//! as (pointer, count), pixel formats, the number of frames and instruction ids, misaligned or
-//! overlapping buffers — and only then builds Rust slices and calls [`Engine`], which checks the
+//! as (pointer, count), pixel formats, the number of frames and instruction ids, the length and
+//! UTF-8 of an instruction text, misaligned or overlapping buffers — and only then builds Rust
+//! slices and calls [`Engine`], which checks the
 //! rest (frame sizes, strides, finiteness, capacities, readiness, overlap of calls) and writes
 //! outputs only on success. Every entry point runs inside `catch_unwind`: a panic is
 //! `FTACT_E_INTERNAL` with the panic's message in `ftact_last_error`, and nothing is printed.
@@ -14,13 +15,16 @@
 //! take their defaults), its counts are mapped without truncating casts and refused past
 //! `MAX_THREADS` / `MAX_FRAME_SIDE` as `options->FIELD`; `n_state`, `n_action_mask`,
 //! `n_noise`, `n_images` and the number of instruction ids are compared with the model's sizes,
-//! and a frame with the max frame size, before any slice is made over the caller's memory
+//! the length of an instruction text with the most bytes `max_instruction_tokens` tokens can
+//! cover, and a frame with the max frame size, before any slice is made over the caller's memory
 //! (with checked arithmetic for stride x height). A stride itself is believed: the ABI carries
 //! no buffer length.
 //!
-//! Nothing on the success path of `ftact_plan`, `ftact_act` or `ftact_step` allocates: frames are
-//! gathered into a per-engine vector reserved at open (the plan side is single-entrant), act
-//! passes no frames at all, and the error message (which allocates) is built only on failure.
+//! Nothing on the success path of `ftact_plan`, `ftact_act`, `ftact_step` or
+//! `ftact_set_instruction` allocates: frames are gathered into a per-engine vector reserved at
+//! open (the plan side is single-entrant), act passes no frames at all, an instruction text is
+//! validated in place (`std::str::from_utf8`) and tokenized into buffers the engine sized at
+//! open, and the error message (which allocates) is built only on failure.
 
 #![allow(non_camel_case_types)]
 #![allow(clippy::missing_safety_doc)]
@@ -43,7 +47,10 @@ pub mod test_hooks;
 // macro, written verbatim by cbindgen.toml's `after_includes`); these Rust copies are excluded
 // from the generated part and checked against the compiled header by tests/layout.rs.
 
-/// major << 16 | minor
+/// major << 16 | minor. The major version changes only with an incompatible change (and with it
+/// the SONAME, libftact.so.<major>); the minor version counts additions (a new function, a field
+/// appended to a struct). 1.0 is DESIGN §4's list, which names `ftact_set_instruction` (so adding
+/// it, before any release, completes 1.0 rather than making 1.1); the next addition is 1.1.
 pub const FTACT_ABI_VERSION: u32 = 1 << 16;
 
 pub const FTACT_OK: i32 = 0;
@@ -180,6 +187,12 @@ pub struct ftact_engine {
     ad: usize,
     /// max_instruction_tokens
     max_ids: usize,
+    /// With a tokenizer.json: the most bytes an instruction text of max_instruction_tokens
+    /// tokens can have (`Tokenizer::text_capacity`, what the engine's text buffers hold); a
+    /// longer `len` is refused before the text is read. None: no tokenizer.json.
+    text_bytes: Option<usize>,
+    /// The model directory as given to ftact_open (for the message of a missing tokenizer.json).
+    dir: Box<str>,
     /// Frames of the running plan / step, borrowed from the caller for the length of one call
     /// only (cleared before the lock is released, also on unwind); capacity n_images from open.
     frames: Mutex<Vec<Frame<'static>>>,
@@ -733,6 +746,8 @@ pub unsafe extern "C" fn ftact_open(
         let ha = horizon.checked_mul(action_dim).ok_or_else(outputs_too_large)?;
         let frames = Mutex::new(Vec::with_capacity(c.n_images()));
         let max_ids = f.max_instruction_tokens;
+        // the engine sized its text buffers for this at open (an overflow failed the open)
+        let text_bytes = eng.tokenizer().map(|t| t.text_capacity(max_ids).unwrap_or(0).min(isize::MAX.unsigned_abs()));
         let e = Box::new(ftact_engine {
             eng,
             info,
@@ -741,6 +756,8 @@ pub unsafe extern "C" fn ftact_open(
             ha,
             ad: action_dim,
             max_ids,
+            text_bytes,
+            dir: dir.into(),
             frames,
             #[cfg(feature = "test-hooks")]
             hooks,
@@ -805,6 +822,68 @@ pub unsafe extern "C" fn ftact_set_instruction_ids(
         e.eng.set_instruction_ids(ids)?;
         Ok(())
     })
+}
+
+/// Sets the instruction as text, tokenized with the model directory's tokenizer.json: `len`
+/// bytes of UTF-8 at `utf8`, not NUL-terminated (pass strlen(text), not sizeof: a NUL byte is
+/// text, U+0000, a C0 control character tokenized like any other). The caller guarantees `len`
+/// readable bytes at `utf8`; `utf8` may be NULL only with `len` 0. `len` is checked before
+/// anything is read: one past the most bytes max_instruction_tokens tokens can cover is refused
+/// from its value alone. FTACT_E_INVALID_ARGUMENT: NULL engine, NULL utf8 with len > 0, a len
+/// past that bound, invalid UTF-8 (the message names the byte offset), an empty instruction,
+/// text holding the text of a special or added token (`<|im_start|>`, `<tool_call>`, ...), more
+/// than max_instruction_tokens tokens. FTACT_E_UNSUPPORTED: the model directory has no
+/// tokenizer.json (give ids with ftact_set_instruction_ids). FTACT_E_BUSY: a plan or step is
+/// running on the engine. On failure the previous instruction stays in force; on success, as
+/// with ftact_set_instruction_ids, `act` is NOT_READY until a plan for the new instruction has
+/// completed. Allocates nothing on success.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_set_instruction(
+    engine: *mut ftact_engine,
+    utf8: *const c_char,
+    len: usize,
+) -> i32 {
+    guard(|| {
+        let e = unsafe { engine_ref(engine)? };
+        if utf8.is_null() && len > 0 {
+            return Err(invalid(format!("utf8 is NULL but len is {len}")));
+        }
+        let Some(max) = e.text_bytes else {
+            return Err(Fail {
+                status: FTACT_E_UNSUPPORTED,
+                msg: format!(
+                    "the model directory {} has no tokenizer.json, so instructions must be given as token ids \
+                     (ftact_set_instruction_ids); add the checkpoint's tokenizer.json to it to use text",
+                    e.dir
+                ),
+            });
+        };
+        if len > max {
+            return Err(invalid(format!(
+                "len is {len}: an instruction of at most max_instruction_tokens = {} tokens has at most {max} bytes \
+                 (the text was not read)",
+                e.max_ids
+            )));
+        }
+        // SAFETY: non-NULL (checked above when len > 0) and, as documented, len readable bytes;
+        // len <= max <= isize::MAX
+        let bytes: &[u8] = if len == 0 { &[] } else { unsafe { std::slice::from_raw_parts(utf8.cast::<u8>(), len) } };
+        let text = std::str::from_utf8(bytes).map_err(|err| invalid(utf8_error(bytes, err)))?;
+        e.eng.set_instruction(text)?;
+        Ok(())
+    })
+}
+
+/// The message for text that is not UTF-8: the byte offset and the bytes at fault.
+fn utf8_error(b: &[u8], err: std::str::Utf8Error) -> String {
+    let at = err.valid_up_to();
+    let n = err.error_len().unwrap_or(b.len() - at);
+    let hex: Vec<String> = b[at..at + n].iter().map(|x| format!("{x:02x}")).collect();
+    let hex = hex.join(" ");
+    match err.error_len() {
+        Some(_) => format!("the instruction is not valid UTF-8: the bytes [{hex}] at byte offset {at} are not a UTF-8 sequence"),
+        None => format!("the instruction is not valid UTF-8: it ends inside a sequence, the bytes [{hex}] at byte offset {at}"),
+    }
 }
 
 /// Vision + VLM + plan on the observation's frames; publishes the plan for act.

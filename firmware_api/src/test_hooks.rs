@@ -1,13 +1,14 @@
 //! Test-only exports (cargo feature `test-hooks`; not in `ftact.h`, never in a release build):
-//! park the next plan after a stage until released, or make it panic there. The engine calls the
-//! stage hook after "vision", "prefill", "latents" and "spatial" on the planning thread.
+//! park the next plan after a stage until released, or make it panic there (the engine calls the
+//! stage hook after "vision", "prefill", "latents" and "spatial" on the planning thread), and read
+//! the ids of the instruction text in force.
 
 use std::ffi::{c_char, CStr};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::{engine_ref, ftact_engine, guard, invalid, FTACT_E_NOT_READY};
+use crate::{engine_ref, ftact_engine, guard, invalid, Fail, FTACT_E_BUFFER_TOO_SMALL, FTACT_E_NOT_READY};
 
 #[derive(Default)]
 struct State {
@@ -100,7 +101,7 @@ pub unsafe extern "C" fn ftact_test_wait_parked(engine: *mut ftact_engine, timeo
         while !s.parked {
             let now = Instant::now();
             if now >= end {
-                return Err(crate::Fail {
+                return Err(Fail {
                     status: FTACT_E_NOT_READY,
                     msg: "no plan parked in time".into(),
                 });
@@ -140,6 +141,37 @@ pub unsafe extern "C" fn ftact_test_panic_plan(
         let n = unsafe { stage_name(stage)? };
         lock(&e.hooks.st).panic_at = Some(n);
         e.hooks.armed.store(true, Ordering::Release);
+        Ok(())
+    })
+}
+
+/// The token ids of the last successful ftact_set_instruction (`Engine::instruction_ids`; none
+/// after ftact_set_instruction_ids): `*n` is their number, the ids go to `out` (NULL with
+/// `cap` 0 asks for the number only; FTACT_E_BUFFER_TOO_SMALL when `cap` is smaller). Allocates.
+#[no_mangle]
+pub unsafe extern "C" fn ftact_test_instruction_ids(
+    engine: *const ftact_engine,
+    out: *mut i64,
+    cap: usize,
+    n: *mut usize,
+) -> i32 {
+    guard(|| {
+        let e = unsafe { engine_ref(engine)? };
+        if n.is_null() {
+            return Err(invalid("n is NULL"));
+        }
+        let ids = e.eng.instruction_ids()?;
+        unsafe { n.write(ids.len()) };
+        if out.is_null() && cap == 0 {
+            return Ok(());
+        }
+        if cap < ids.len() || out.is_null() {
+            return Err(Fail {
+                status: FTACT_E_BUFFER_TOO_SMALL,
+                msg: format!("{} instruction ids, out holds {cap}", ids.len()),
+            });
+        }
+        unsafe { std::ptr::copy_nonoverlapping(ids.as_ptr(), out, ids.len()) };
         Ok(())
     })
 }

@@ -25,7 +25,7 @@ fn committed_header_is_fresh() {
         "firmware_api/include/ftact.h is stale: run `FTACT_UPDATE_HEADER=1 cargo test -p firmware_api --test header` \
          and commit it\n--- fresh ---\n{fresh}"
     );
-    for name in ["ftact_test_park_plan", "ftact_test_release"] {
+    for name in ["ftact_test_park_plan", "ftact_test_release", "ftact_test_instruction_ids"] {
         assert!(
             !fresh.contains(name),
             "test hook {name} leaked into the public header"
