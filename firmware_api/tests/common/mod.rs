@@ -281,6 +281,19 @@ pub fn tiny_model(dir: &Path) -> PathBuf {
     dir.to_path_buf()
 }
 
+/// The `tiny` preset's tokenizer.json (a truncated Qwen2 vocabulary matching its 512 ids).
+pub fn tiny_tokenizer_json() -> PathBuf {
+    repo_dir().join("presets/tiny/tokenizer.json")
+}
+
+/// A random `tiny` model that takes instructions as text: [`tiny_model`] plus the preset's
+/// tokenizer.json.
+pub fn text_model(dir: &Path) -> PathBuf {
+    tiny_model(dir);
+    std::fs::copy(tiny_tokenizer_json(), dir.join("tokenizer.json")).unwrap();
+    dir.to_path_buf()
+}
+
 /// Whether the wgpu backend has an adapter. Without one the GPU tests are skipped, saying so —
 /// except under FTACT_REQUIRE_GPU=1 (CI, with Mesa's llvmpipe installed), where they fail.
 pub fn gpu_available() -> bool {
