@@ -2,7 +2,9 @@
 //! and library, calls `ftact_open` on hostile model directories prepared here (missing files,
 //! bad JSON, duplicate keys at several depths, sizes past every bound, wrapping products,
 //! special files, truncated and inconsistent safetensors), `ftact_open` with hostile option
-//! structs, and hostile calls on an open engine. For each: a negative status (the one listed),
+//! structs, hostile calls on an open engine, and hostile instruction texts through
+//! `ftact_set_instruction` (invalid UTF-8 of every kind, lengths past the bound over a buffer at
+//! the end of a page, NULL, special tokens, too many tokens, no tokenizer.json). For each: a negative status (the one listed),
 //! `ftact_last_error(NULL)` naming the problem, the out-parameter untouched, and the process
 //! still alive. Each directory runs first in a forked child, so that a case that still crashes
 //! or hangs is reported by name (`NAME: crashed with signal N`) and the rest still run; the cases
@@ -328,4 +330,16 @@ fn a_c_host_survives_hostile_calls_on_an_open_engine() {
     let exe = compile(&[crate_dir().join("tests/c/test_hostile.c")], &d.join("test_hostile"), false, &[]);
     let out = run(Command::new(&exe).arg("calls").arg(&m));
     assert!(out.contains(", 0 failed") && !out.contains("FAIL"), "{out}");
+}
+
+#[test]
+fn a_c_host_survives_hostile_instruction_texts() {
+    let d = scratch("hostile-text");
+    let m = text_model(&d.join("tiny"));
+    let plain = tiny_model(&d.join("tiny-ids-only"));
+    let tok = ftact_model::tokenizer::Tokenizer::open(&tiny_tokenizer_json()).unwrap();
+    let bound = tok.text_capacity(16).unwrap();
+    let exe = compile(&[crate_dir().join("tests/c/test_hostile.c")], &d.join("test_hostile"), false, &[]);
+    let out = run(Command::new(&exe).arg("text").arg(&m).arg(&plain).arg(bound.to_string()));
+    assert!(out.contains("test_hostile text: ") && out.contains(", 0 failed") && !out.contains("FAIL"), "{out}");
 }

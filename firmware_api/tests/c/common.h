@@ -14,6 +14,9 @@ int32_t ftact_test_park_plan(ftact_engine *engine, const char *stage);
 int32_t ftact_test_wait_parked(ftact_engine *engine, uint32_t timeout_ms);
 int32_t ftact_test_release(ftact_engine *engine);
 int32_t ftact_test_panic_plan(ftact_engine *engine, const char *stage);
+/* The token ids of the last successful ftact_set_instruction (none after ids were set): *n is
+   their number; out NULL with cap 0 asks for the number only. Allocates. */
+int32_t ftact_test_instruction_ids(const ftact_engine *engine, int64_t *out, size_t cap, size_t *n);
 
 static int failures = 0;
 

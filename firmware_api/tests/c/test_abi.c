@@ -2,6 +2,9 @@
  *
  *   test_abi MODEL_DIR EXPORT_DIR                       reference, determinism, pixel formats
  *   test_abi MODEL_DIR EXPORT_DIR CORRUPT_DIR MISSING   ... and the misuse cases
+ *   test_abi --text MODEL_DIR TEXT_DIR                  instructions as text (MODEL_DIR has a
+ *                                                       tokenizer.json; TEXT_DIR: texts.txt, one
+ *                                                       text a line, and ids.txt, their ids)
  *
  * EXPORT_DIR holds the fixture's raw inputs and reference outputs (written by the Rust harness).
  * Prints "N passed, N failed"-style totals; exits non-zero on any failure. */
@@ -353,6 +356,13 @@ static void misuse_checks(ftact_engine *e, const char *model_dir, const char *co
         int64_t neg = -5;
         expect_status(ftact_set_instruction_ids(e, &neg, 1), FTACT_E_INVALID_ARGUMENT, "instruction_ids[0]",
                       "bad id");
+        /* the fixtures have no tokenizer.json: text is unsupported, and names what is missing */
+        const char *text = "pick up the red block";
+        expect_status(ftact_set_instruction(e, text, strlen(text)), FTACT_E_UNSUPPORTED, "has no tokenizer.json",
+                      "text without tokenizer.json");
+        expect_status(ftact_set_instruction(NULL, text, strlen(text)), FTACT_E_INVALID_ARGUMENT, "engine is NULL",
+                      "text NULL engine");
+        expect_status(ftact_set_instruction(e, NULL, 4), FTACT_E_INVALID_ARGUMENT, "utf8 is NULL", "NULL text");
     }
 
     /* the published plan survived all that: act gives the first good result, bit for bit */
@@ -486,9 +496,99 @@ static void static_checks(void) {
     ftact_options_init(NULL);
 }
 
+/* ---- instructions as text (test_abi --text) -------------------------------------------------- */
+
+/* ftact_set_instruction on each text of TEXT_DIR/texts.txt: the ids in force are the tokenizer's
+ * (TEXT_DIR/ids.txt, written by the Rust harness), act is NOT_READY until a plan for it has
+ * completed, and plan + act (and step) give what the same ids through ftact_set_instruction_ids
+ * give, bit for bit. */
+static int text_checks(const char *model_dir, const char *text_dir) {
+    size_t n_texts, n_ids_text;
+    char *texts = (char *)read_all(text_dir, "texts.txt", &n_texts);
+    char *ids_text = (char *)read_all(text_dir, "ids.txt", &n_ids_text);
+    if (!texts || !ids_text) {
+        fprintf(stderr, "FATAL: no texts.txt / ids.txt in %s\n", text_dir);
+        return 2;
+    }
+    texts = (char *)realloc(texts, n_texts + 1);
+    texts[n_texts] = 0;
+    ids_text = (char *)realloc(ids_text, n_ids_text + 1);
+    ids_text[n_ids_text] = 0;
+    ftact_engine *e = open_engine(model_dir, 1);
+    memset(&info, 0, sizeof info);
+    info.struct_size = sizeof info;
+    REQUIRE_OK(ftact_info(e, &info));
+    K6 = (size_t)info.spatial_tokens * 6;
+    HA = (size_t)info.horizon * info.action_dim;
+    if (K6 > 1024 || HA > 1024 || info.n_images > 8 || info.action_dim > 64) {
+        fprintf(stderr, "FATAL: model larger than the test's buffers\n");
+        return 2;
+    }
+    uint8_t *px = (uint8_t *)malloc((size_t)info.image_width * info.image_height * 3);
+    for (size_t i = 0; i < (size_t)info.image_width * info.image_height * 3; i++) px[i] = (uint8_t)(i * 53 % 241);
+    ftact_image im[8];
+    for (size_t i = 0; i < info.n_images; i++) {
+        ftact_image x = {px, info.image_width, info.image_height, 0, FTACT_PIXEL_RGB8};
+        im[i] = x;
+    }
+    float state[64];
+    for (size_t i = 0; i < 64; i++) state[i] = 0.05f * (float)i;
+    ftact_observation obs;
+    memset(&obs, 0, sizeof obs);
+    obs.struct_size = sizeof obs;
+    obs.images = im;
+    obs.n_images = info.n_images;
+    obs.state = state;
+    obs.n_state = info.action_dim;
+    obs.seed = 77;
+    int n = 0;
+    char *save_t = NULL, *save_i = NULL;
+    for (char *t = strtok_r(texts, "\n", &save_t), *l = strtok_r(ids_text, "\n", &save_i); t && l;
+         t = strtok_r(NULL, "\n", &save_t), l = strtok_r(NULL, "\n", &save_i), n++) {
+        int64_t want[64], got[64];
+        size_t n_want = 0, n_got = 0;
+        for (char *p = l, *end; n_want < 64; p = end) {
+            long long v = strtoll(p, &end, 10);
+            if (end == p) break;
+            want[n_want++] = v;
+        }
+        REQUIRE_OK(ftact_set_instruction(e, t, strlen(t)));
+        REQUIRE_OK(ftact_test_instruction_ids(e, got, 64, &n_got));
+        CHECK(n_got == n_want && memcmp(got, want, n_got * 8) == 0, "text \"%s\": %zu ids in force, %zu from the tokenizer", t,
+              n_got, n_want);
+        result a, b, c;
+        prep(&a);
+        misuse(e, ACT, &obs, K6, HA, FTACT_E_NOT_READY, "not ready", "act after a text instruction");
+        REQUIRE_OK(ftact_plan(e, &obs));
+        REQUIRE_OK(ftact_act(e, &obs, &a.out));
+        CHECK(a.out.plan_seq >= 1, "plan_seq %llu", (unsigned long long)a.out.plan_seq);
+        /* the same ids as ids: the same plan and actions */
+        REQUIRE_OK(ftact_set_instruction_ids(e, want, n_want));
+        misuse(e, ACT, &obs, K6, HA, FTACT_E_NOT_READY, "not ready", "act after the same ids");
+        prep(&b);
+        REQUIRE_OK(ftact_step(e, &obs, &b.out));
+        CHECK(same(&a, &b), "text \"%s\" and its ids give different results", t);
+        /* and a step right after the text */
+        REQUIRE_OK(ftact_set_instruction(e, t, strlen(t)));
+        prep(&c);
+        REQUIRE_OK(ftact_step(e, &obs, &c.out));
+        CHECK(same(&a, &c), "text \"%s\": step differs from plan + act", t);
+        CHECK(c.out.plan_seq == b.out.plan_seq + 1, "plan_seq %llu after %llu", (unsigned long long)c.out.plan_seq,
+              (unsigned long long)b.out.plan_seq);
+    }
+    CHECK(n >= 2, "only %d texts", n);
+    ftact_close(e);
+    free(px);
+    free(texts);
+    free(ids_text);
+    printf("test_abi --text: %d texts, %d failed checks\n", n, failures);
+    return failures ? 1 : 0;
+}
+
 int main(int argc, char **argv) {
+    if (argc == 4 && strcmp(argv[1], "--text") == 0) return text_checks(argv[2], argv[3]);
     if (argc != 3 && argc != 5) {
-        fprintf(stderr, "usage: %s MODEL_DIR EXPORT_DIR [CORRUPT_DIR MISSING_DIR]\n", argv[0]);
+        fprintf(stderr, "usage: %s MODEL_DIR EXPORT_DIR [CORRUPT_DIR MISSING_DIR] | --text MODEL_DIR TEXT_DIR\n", argv[0]);
         return 2;
     }
     static_checks();

@@ -5,7 +5,13 @@
  * planner thread (frames that need resizing, BGRA8 with padded rows) beside the control thread
  * acting with explicit and with seeded noise, then full steps.
  *
- *   test_alloc MODEL_DIR */
+ * With --text, the same for ftact_set_instruction: after one text instruction and one step,
+ * setting each text of TEXT_DIR/texts.txt (one a line, 16 tokens each: the model's
+ * max_instruction_tokens)
+ * and stepping on it makes no heap call.
+ *
+ *   test_alloc MODEL_DIR
+ *   test_alloc --text MODEL_DIR TEXT_DIR */
 #include <errno.h>
 #include <pthread.h>
 #include <stdatomic.h>
@@ -80,9 +86,92 @@ static void *planner(void *arg) {
     return NULL;
 }
 
+/* ftact_set_instruction (then a step on it) on each line of TEXT_DIR/texts.txt, after a warm-up. */
+static int text_alloc(const char *model_dir, const char *text_dir) {
+    size_t n_bytes = 0;
+    char *texts = (char *)read_all(text_dir, "texts.txt", &n_bytes);
+    if (!texts) {
+        fprintf(stderr, "FATAL: no texts.txt in %s\n", text_dir);
+        return 2;
+    }
+    texts = (char *)realloc(texts, n_bytes + 1);
+    texts[n_bytes] = 0;
+    const char *lines[64];
+    size_t lens[64], n = 0;
+    char *save = NULL;
+    for (char *t = strtok_r(texts, "\n", &save); t && n < 64; t = strtok_r(NULL, "\n", &save)) {
+        lines[n] = t;
+        lens[n++] = strlen(t);
+    }
+    ftact_options op;
+    ftact_options_init(&op);
+    op.plan_threads = 2;
+    REQUIRE_OK(ftact_open(model_dir, &op, &eng));
+    ftact_model_info info;
+    info.struct_size = sizeof info;
+    REQUIRE_OK(ftact_info(eng, &info));
+    size_t k6 = (size_t)info.spatial_tokens * 6, ha = (size_t)info.horizon * info.action_dim;
+    size_t npx = (size_t)info.image_width * info.image_height * 3;
+    uint8_t *px = (uint8_t *)malloc(npx);
+    for (size_t i = 0; i < npx; i++) px[i] = (uint8_t)(i * 131 % 253);
+    ftact_image fr[8];
+    for (uint32_t i = 0; i < info.n_images; i++) {
+        ftact_image a = {px, info.image_width, info.image_height, 0, FTACT_PIXEL_RGB8};
+        fr[i] = a;
+    }
+    float *state = (float *)calloc(info.action_dim, 4), *wp = (float *)malloc(k6 * 4), *ac = (float *)malloc(ha * 4);
+    memset(&obs, 0, sizeof obs);
+    obs.struct_size = sizeof obs;
+    obs.images = fr;
+    obs.n_images = info.n_images;
+    obs.state = state;
+    obs.n_state = info.action_dim;
+    obs.seed = 9;
+    ftact_step_output out;
+    memset(&out, 0, sizeof out);
+    out.struct_size = sizeof out;
+    out.waypoints = wp;
+    out.waypoints_capacity = k6;
+    out.actions = ac;
+    out.actions_capacity = ha;
+    REQUIRE_OK(ftact_set_instruction(eng, lines[0], lens[0])); /* warm-up */
+    REQUIRE_OK(ftact_step(eng, &obs, &out));
+    int errors = 0;
+    atomic_store(&counting, 1);
+    for (size_t r = 0; r < 2; r++)
+        for (size_t i = 0; i < n; i++) {
+            if (ftact_set_instruction(eng, lines[i], lens[i]) != FTACT_OK) errors++;
+            if (ftact_step(eng, &obs, &out) != FTACT_OK) errors++;
+        }
+    atomic_store(&counting, 0);
+    long total = n_malloc + n_calloc + n_realloc + n_free + n_memalign;
+    printf("test_alloc --text: %zu texts set twice, each with a step: malloc %ld, calloc %ld, realloc %ld, free %ld, "
+           "memalign %ld\n",
+           n, (long)n_malloc, (long)n_calloc, (long)n_realloc, (long)n_free, (long)n_memalign);
+    CHECK(n >= 2, "only %zu texts", n);
+    CHECK(errors == 0, "%d errors: %s", errors, ftact_last_error(NULL));
+    CHECK(total == 0, "%ld heap calls while setting text instructions", total);
+    /* the counters do see the library: a refused text allocates its message */
+    long before = n_malloc + n_realloc + n_memalign + n_calloc;
+    atomic_store(&counting, 1);
+    int32_t st = ftact_set_instruction(eng, "\xff", 1);
+    atomic_store(&counting, 0);
+    long after = n_malloc + n_realloc + n_memalign + n_calloc;
+    CHECK(st == FTACT_E_INVALID_ARGUMENT && after > before, "control: status %d, %ld heap calls", st, after - before);
+    ftact_close(eng);
+    free(px);
+    free(state);
+    free(wp);
+    free(ac);
+    free(texts);
+    printf("test_alloc: %d failed checks\n", failures);
+    return failures ? 1 : 0;
+}
+
 int main(int argc, char **argv) {
+    if (argc == 4 && strcmp(argv[1], "--text") == 0) return text_alloc(argv[2], argv[3]);
     if (argc != 2) {
-        fprintf(stderr, "usage: %s MODEL_DIR\n", argv[0]);
+        fprintf(stderr, "usage: %s MODEL_DIR | --text MODEL_DIR TEXT_DIR\n", argv[0]);
         return 2;
     }
     ftact_options op;

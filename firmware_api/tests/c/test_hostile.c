@@ -4,6 +4,9 @@
  *   test_hostile dirs CASES_FILE      ftact_open on each hostile model directory of CASES_FILE
  *   test_hostile options MODEL_DIR    ftact_open of a good model with hostile option structs
  *   test_hostile calls MODEL_DIR      hostile calls on an open engine
+ *   test_hostile text MODEL_DIR NO_TOKENIZER_DIR BOUND
+ *                                     hostile ftact_set_instruction calls: MODEL_DIR has a
+ *                                     tokenizer.json, BOUND is the most bytes it takes
  *
  * CASES_FILE (written by tests/hostile.rs) has one case a line, tab-separated:
  *   NAME <TAB> EXPECTED <TAB> NEEDLE <TAB> MODEL_DIR
@@ -616,9 +619,220 @@ static int run_calls(const char *model) {
     return failures;
 }
 
+/* ---- ftact_set_instruction ------------------------------------------------------------------ */
+
+/* `n` bytes at the very end of a readable page, the next page inaccessible: a library reading
+ * past `len` (or looking for a NUL) crashes here. */
+static char *text_at_page_end(const void *bytes, size_t n) {
+    size_t page = (size_t)sysconf(_SC_PAGESIZE);
+    size_t pages = (n + page - 1) / page + 1;
+    char *m = (char *)mmap(NULL, (pages + 1) * page, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (m == MAP_FAILED || mprotect(m + pages * page, page, PROT_NONE) != 0) {
+        perror("mmap");
+        exit(2);
+    }
+    char *p = m + pages * page - n;
+    memcpy(p, bytes, n);
+    return p;
+}
+
+typedef struct in_force {
+    int64_t ids[64];
+    size_t n_ids;
+    outs act; /* what act gave on the plan of this instruction */
+} in_force;
+
+static ftact_observation text_obs;
+
+/* The instruction in force: its ids (test hook) and act on its plan. */
+static int same_in_force(ftact_engine *e, const in_force *f) {
+    int64_t ids[64];
+    size_t n = 0;
+    if (ftact_test_instruction_ids(e, ids, 64, &n) != FTACT_OK || n != f->n_ids || memcmp(ids, f->ids, n * 8) != 0)
+        return 0;
+    outs r;
+    prep(&r, K6, HA);
+    if (ftact_act(e, &text_obs, &r.out) != FTACT_OK) return 0;
+    return memcmp(r.wp, f->act.wp, K6 * 4) == 0 && memcmp(r.ac, f->act.ac, HA * 4) == 0;
+}
+
+/* One refused ftact_set_instruction: status, message, and the previous instruction in force. */
+static void refused_text(ftact_engine *e, const in_force *f, const char *text, size_t len, int32_t want,
+                         const char *needle, const char *what) {
+    int32_t st = ftact_set_instruction(e, text, len);
+    char msg[1024];
+    snprintf(msg, sizeof msg, "%s", ftact_last_error(NULL));
+    n_checks++;
+    /* judge reads ftact_last_error: check the instruction after it */
+    int ok = judge(what, st, want, 0, needle, 1);
+    if (!same_in_force(e, f)) {
+        printf("FAIL %s: the previous instruction is no longer in force (message was: %s)\n", what, msg);
+        ok = 0;
+    }
+    failures += !ok;
+}
+
+static void accepted_text(ftact_engine *e, const char *text, size_t len, size_t min_ids, const char *what) {
+    int32_t st = ftact_set_instruction(e, text, len);
+    size_t n = 0;
+    n_checks++;
+    if (st != FTACT_OK) {
+        printf("FAIL %s: status %d (%s): %s\n", what, st, ftact_status_string(st), ftact_last_error(NULL));
+        failures++;
+    } else if (ftact_test_instruction_ids(e, NULL, 0, &n) != FTACT_OK || n < min_ids) {
+        printf("FAIL %s: %zu ids in force, want at least %zu\n", what, n, min_ids);
+        failures++;
+    } else {
+        printf("ok   %s: accepted, %zu ids\n", what, n);
+    }
+}
+
+/* Sets `text` and plans on it: the instruction in force afterwards. */
+static void set_in_force(ftact_engine *e, const char *text, in_force *f) {
+    REQUIRE_OK(ftact_set_instruction(e, text, strlen(text)));
+    REQUIRE_OK(ftact_plan(e, &text_obs));
+    REQUIRE_OK(ftact_test_instruction_ids(e, f->ids, 64, &f->n_ids));
+    prep(&f->act, K6, HA);
+    REQUIRE_OK(ftact_act(e, &text_obs, &f->act.out));
+}
+
+static int run_text(const char *model, const char *no_tokenizer, size_t bound) {
+    ftact_options o;
+    ftact_options_init(&o);
+    o.plan_threads = 1;
+    ftact_engine *e = NULL;
+    REQUIRE_OK(ftact_open(model, &o, &e));
+    ftact_model_info info;
+    memset(&info, 0, sizeof info);
+    info.struct_size = sizeof info;
+    REQUIRE_OK(ftact_info(e, &info));
+    K6 = (size_t)info.spatial_tokens * 6;
+    HA = (size_t)info.horizon * info.action_dim;
+    if (K6 > 4096 || HA > 4096 || info.n_images > 8 || info.action_dim > 64) {
+        fprintf(stderr, "FATAL: model larger than the test's buffers\n");
+        return 2;
+    }
+    size_t w = info.image_width, h = info.image_height;
+    uint8_t *px = (uint8_t *)malloc(w * h * 3);
+    for (size_t i = 0; i < w * h * 3; i++) px[i] = (uint8_t)(i * 37 % 251);
+    ftact_image imgs[8];
+    for (size_t i = 0; i < info.n_images; i++) {
+        ftact_image im = {px, (uint32_t)w, (uint32_t)h, 0, FTACT_PIXEL_RGB8};
+        imgs[i] = im;
+    }
+    float state[64] = {0};
+    memset(&text_obs, 0, sizeof text_obs);
+    text_obs.struct_size = sizeof text_obs;
+    text_obs.images = imgs;
+    text_obs.n_images = info.n_images;
+    text_obs.state = state;
+    text_obs.n_state = info.action_dim;
+    text_obs.seed = 3;
+    in_force f;
+    set_in_force(e, "pick up the red block", &f);
+    char what[160], needle[160];
+
+    /* invalid UTF-8: every kind of bad byte sequence, at the start, inside and at the end; the
+       message names the byte offset of the first bad byte */
+    static const struct { const char *name, *bytes; size_t len, at; } bad[] = {
+        {"lone continuation byte 0x80", "ab\x80" "cd", 5, 2},
+        {"lone continuation byte 0xBF at the start", "\xbf" "abc", 4, 0},
+        {"two continuation bytes", "a\x80\x80", 3, 1},
+        {"0xFF", "\xff", 1, 0},
+        {"0xFE inside", "pick\xfeup", 7, 4},
+        {"0xF5 (past U+10FFFF)", "x\xf5\x80\x80\x80", 5, 1},
+        {"U+110000 as F4 90 80 80", "x\xf4\x90\x80\x80", 5, 1},
+        {"overlong '/' C0 AF", "a\xc0\xaf", 3, 1},
+        {"overlong C1 BF", "\xc1\xbf", 2, 0},
+        {"overlong 3-byte E0 80 AF", "ab\xe0\x80\xaf", 5, 2},
+        {"overlong 4-byte F0 80 80 AF", "abc\xf0\x80\x80\xaf", 7, 3},
+        {"surrogate U+D800 as ED A0 80", "x\xed\xa0\x80y", 5, 1},
+        {"surrogate U+DFFF as ED BF BF", "\xed\xbf\xbf", 3, 0},
+        {"truncated 2-byte sequence at the end", "go\xc3", 3, 2},
+        {"truncated 3-byte sequence at the end", "go\xe6\x8b", 4, 2},
+        {"truncated 4-byte sequence at the end", "go \xf0\x9f\x98", 6, 3},
+        {"truncated 4-byte sequence inside", "go \xf0\x9f\x98 now", 10, 3},
+        {"a start byte where a continuation belongs", "\xe6\x8b\xe6\x8b\xbf", 5, 0},
+        {"bad byte after multi-byte text", "\xe6\x8b\xbf\xe8\xb5\xb7\x80", 7, 6},
+    };
+    for (size_t k = 0; k < sizeof bad / sizeof bad[0]; k++) {
+        snprintf(what, sizeof what, "invalid UTF-8: %s", bad[k].name);
+        snprintf(needle, sizeof needle, "not valid UTF-8");
+        refused_text(e, &f, bad[k].bytes, bad[k].len, FTACT_E_INVALID_ARGUMENT, needle, what);
+        snprintf(needle, sizeof needle, "at byte offset %zu", bad[k].at);
+        refused_text(e, &f, text_at_page_end(bad[k].bytes, bad[k].len), bad[k].len, FTACT_E_INVALID_ARGUMENT, needle, what);
+    }
+    /* lengths past the bound over 8 bytes at the end of a page: refused from len alone */
+    const size_t lens[] = {bound + 1, bound * 2, (size_t)1 << 40, SIZE_MAX / 2, SIZE_MAX - 1, SIZE_MAX};
+    char *eight = text_at_page_end("pick up ", 8);
+    for (size_t k = 0; k < sizeof lens / sizeof lens[0]; k++) {
+        snprintf(what, sizeof what, "len %zu over 8 readable bytes", lens[k]);
+        snprintf(needle, sizeof needle, "len is %zu", lens[k]);
+        refused_text(e, &f, eight, lens[k], FTACT_E_INVALID_ARGUMENT, needle, what);
+    }
+    /* len exactly the bound, all of it readable up to the page end: read, and too many tokens */
+    char *full = (char *)malloc(bound);
+    memset(full, 'a', bound);
+    for (size_t i = 1; i < bound; i += 2) full[i] = ' ';
+    refused_text(e, &f, text_at_page_end(full, bound), bound, FTACT_E_INVALID_ARGUMENT, "tokens, more than", "len = the bound, too many tokens");
+    free(full);
+    /* empty, NULL */
+    refused_text(e, &f, eight, 0, FTACT_E_INVALID_ARGUMENT, "empty", "len 0");
+    refused_text(e, &f, NULL, 0, FTACT_E_INVALID_ARGUMENT, "empty", "NULL, len 0");
+    refused_text(e, &f, NULL, 1, FTACT_E_INVALID_ARGUMENT, "utf8 is NULL but len is 1", "NULL, len 1");
+    refused_text(e, &f, NULL, SIZE_MAX, FTACT_E_INVALID_ARGUMENT, "utf8 is NULL", "NULL, len SIZE_MAX");
+    n_checks++;
+    failures += !judge("NULL engine", ftact_set_instruction(NULL, "pick", 4), FTACT_E_INVALID_ARGUMENT, 0, "engine is NULL", 1);
+    /* the text of every special and added token, alone and inside text */
+    static const char *specials[] = {"<|vision_start|>", "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>",
+                                     "<|im_start|>", "<|im_end|>", "<|endoftext|>", "<tool_call>", "</tool_call>"};
+    for (size_t k = 0; k < sizeof specials / sizeof specials[0]; k++) {
+        char t[128];
+        snprintf(what, sizeof what, "special token %s", specials[k]);
+        refused_text(e, &f, specials[k], strlen(specials[k]), FTACT_E_INVALID_ARGUMENT, specials[k], what);
+        snprintf(t, sizeof t, "go %s now", specials[k]);
+        snprintf(what, sizeof what, "special token inside \"%s\"", t);
+        refused_text(e, &f, t, strlen(t), FTACT_E_INVALID_ARGUMENT, "at byte 3", what);
+    }
+    /* too many tokens */
+    const char *long_text = "pick up the red block and put it in the green bowl on the left side of the table";
+    refused_text(e, &f, long_text, strlen(long_text), FTACT_E_INVALID_ARGUMENT, "more than prompt.max_instruction_tokens",
+                 "too many tokens");
+    /* a failure never published a plan: act is still ready on the old one (checked by each
+       refusal); now the accepted texts, each at the end of a page (no NUL after it) */
+    accepted_text(e, text_at_page_end("pick up", 7), 7, 1, "text at the end of a page, no NUL after it");
+    accepted_text(e, "pick\0up", 7, 3, "an embedded NUL is text (U+0000)");
+    accepted_text(e, "pick up\0", 8, 2, "sizeof instead of strlen: the NUL is tokenized too");
+    accepted_text(e, "<|im_start", 10, 1, "an incomplete special token is text");
+    accepted_text(e, "\xe6\x8b\xbf\xe8\xb5\xb7", 6, 1, "CJK");
+    n_checks++;
+    outs r;
+    prep(&r, K6, HA);
+    int32_t st = ftact_act(e, &text_obs, &r.out);
+    failures += !judge("act after a new instruction, before its plan", st, FTACT_E_NOT_READY, 0, "not ready", untouched(&r));
+    ftact_close(e);
+
+    /* no tokenizer.json: unsupported, whatever the text */
+    REQUIRE_OK(ftact_open(no_tokenizer, &o, &e));
+    const char *texts[] = {"pick up", "", "\xff", "<|im_start|>"};
+    for (size_t k = 0; k < 4; k++) {
+        n_checks++;
+        snprintf(what, sizeof what, "no tokenizer.json, text %zu", k);
+        failures += !judge(what, ftact_set_instruction(e, texts[k], strlen(texts[k])), FTACT_E_UNSUPPORTED, 0, "has no tokenizer.json", 1);
+    }
+    n_checks++;
+    failures += !judge("no tokenizer.json, len SIZE_MAX", ftact_set_instruction(e, eight, SIZE_MAX), FTACT_E_UNSUPPORTED, 0,
+                       "ftact_set_instruction_ids", 1);
+    ftact_close(e);
+    free(px);
+    printf("test_hostile text: %d cases, %d failed\n", n_checks, failures);
+    return failures;
+}
+
 int main(int argc, char **argv) {
-    if (argc != 3) {
-        fprintf(stderr, "usage: %s dirs CASES_FILE | options MODEL_DIR | calls MODEL_DIR\n", argv[0]);
+    if (argc != 3 && !(argc == 5 && strcmp(argv[1], "text") == 0)) {
+        fprintf(stderr, "usage: %s dirs CASES_FILE | options MODEL_DIR | calls MODEL_DIR | text MODEL_DIR NO_TOKENIZER_DIR BOUND\n",
+                argv[0]);
         return 2;
     }
     setvbuf(stdout, NULL, _IOLBF, 0);
@@ -633,6 +847,8 @@ int main(int argc, char **argv) {
         failed = run_options(argv[2]);
     else if (strcmp(argv[1], "calls") == 0)
         failed = run_calls(argv[2]);
+    else if (strcmp(argv[1], "text") == 0)
+        failed = run_text(argv[2], argv[3], (size_t)strtoull(argv[4], NULL, 10));
     else {
         fprintf(stderr, "unknown mode %s\n", argv[1]);
         return 2;
