@@ -153,12 +153,19 @@ def state_dict_pickle(tensors, memo=True, proto4=False):
 
 def torch_zip(tensors, storages, prefix="archive", proto4=False):
     buf = io.BytesIO()
+
+    def entry(name):
+        # a fixed timestamp (that of the committed seeds), so the seeds are the same on every run
+        i = zipfile.ZipInfo(name, date_time=(2026, 12, 17, 20, 3, 18))
+        i.external_attr = 0o600 << 16
+        return i
+
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
-        z.writestr(f"{prefix}/data.pkl", state_dict_pickle(tensors, proto4=proto4))
-        z.writestr(f"{prefix}/byteorder", "little")
+        z.writestr(entry(f"{prefix}/data.pkl"), state_dict_pickle(tensors, proto4=proto4))
+        z.writestr(entry(f"{prefix}/byteorder"), "little")
         for key, data in storages.items():
-            z.writestr(f"{prefix}/data/{key}", data)
-        z.writestr(f"{prefix}/version", "3\n")
+            z.writestr(entry(f"{prefix}/data/{key}"), data)
+        z.writestr(entry(f"{prefix}/version"), "3\n")
     return buf.getvalue()
 
 
