@@ -6,7 +6,7 @@
 #
 #   fuzz/run.sh SECONDS [TARGET...]       # CI: fuzz/run.sh 20 ; longer: fuzz/run.sh 600
 #
-# Targets: safetensors index config torch_zip png abi (default: all). Needs a nightly toolchain
+# Targets: safetensors index config torch_zip png abi tokenizer (default: all). Needs a nightly toolchain
 # and cargo-fuzz (`cargo install cargo-fuzz --locked`). Bounds: a target's process may use
 # 2 GiB RSS and single mallocs up to 2 GiB, and one input may take 10 s; beyond any of them it
 # is a find. Environment: FUZZ_JOBS=N runs N processes per target (libFuzzer -jobs/-workers,
@@ -19,7 +19,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 FUZZ_DIR=$(pwd)
 
-ALL=(safetensors index config torch_zip png abi)
+ALL=(safetensors index config torch_zip png abi tokenizer)
 if [ $# -lt 1 ] || ! [[ "$1" =~ ^[0-9]+$ ]]; then
   sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//' >&2
   exit 2
@@ -41,6 +41,7 @@ flags() {
     torch_zip) echo "-dict=$FUZZ_DIR/torch_zip.dict -max_len=131072" ;;
     png) echo "-dict=$FUZZ_DIR/png.dict -max_len=65536" ;;
     abi) echo "-max_len=4096" ;;
+    tokenizer) echo "-dict=$FUZZ_DIR/tokenizer.dict -max_len=32768" ;;
   esac
 }
 

@@ -30,6 +30,7 @@ pub mod config;
 pub mod index;
 pub mod png_frame;
 pub mod safetensors;
+pub mod tokenizer;
 pub mod torch_zip;
 
 /// A fresh directory of this process for `target`'s files, created exclusively (an existing
