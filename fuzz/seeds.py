@@ -256,7 +256,11 @@ def abi_seeds():
     put("abi", "open_info", b"\x00" + ok[:60] + b"\x01\x05\x05")
     put("abi", "nulls_status", b"\x07" + ok + b"\x06\xff\xff\xff\xff")
     put("abi", "rgba_frame", ids + b"\x05" + b"\x05" + b"\x05\x05\x02" + ok)
-
+    # ftact_set_instruction (op 8): a typical text (choice 0, TEXTS[0]) or fuzzed bytes (choice 1,
+    # a count, the bytes), then the length choice (0x05: the text's) and a pointer (0x05: not NULL)
+    put("abi", "text_plan_act", b"\x08\x00\x00\x05\x05" + b"\x03" + obs + b"\x04" + ok)
+    put("abi", "text_bytes_step", b"\x08\x01\x0b" + b"pick it up!" + b"\x05\x05" + b"\x05" + ok)
+    put("abi", "text_refused", ids + b"\x03" + obs + b"\x08\x01\x03\xff\xfe\x80\x05\x05" + b"\x08\x00\x01\x05\x05" + b"\x04" + ok)
 
 
 # ---- tokenizer -------------------------------------------------------------------------------

@@ -6,8 +6,15 @@
 //! outside the contract). Counts the library must refuse before touching memory (over
 //! `isize::MAX / size`) are passed with a small buffer.
 //!
-//! Each input runs on a fresh engine of the `tiny` preset (synthesized once per process), so a
-//! reproducer does not depend on the inputs before it. Beyond "no crash", each call must keep
+//! `ftact_set_instruction` gets fuzzed bytes (or a typical text) with a length that is mostly
+//! right and sometimes past the byte bound (then only a small buffer is behind it: it must be
+//! refused unread), and a NULL pointer sometimes; its status must be what an oracle built from
+//! `std::str::from_utf8` and the preset's tokenizer says, and act must show the previous
+//! instruction still in force after a failure (same status, same bits) and NOT_READY after a
+//! success.
+//!
+//! Each input runs on a fresh engine of the `tiny` preset with its tokenizer.json (synthesized
+//! once per process), so a reproducer does not depend on the inputs before it. Beyond "no crash", each call must keep
 //! the ABI's promises: a known status, never FTACT_E_INTERNAL (a caught panic is still a bug),
 //! a message in `ftact_last_error` on failure, outputs untouched on failure and finite on
 //! success.
@@ -33,8 +40,85 @@ fn model_dir() -> &'static CString {
         ftact_model::synth::write_weights(&cfg, &d, 7, ftact_quant::WType::F32, |_, _| {}).expect("synthesize the tiny preset");
         super::put(&d.join("config.json"), cfg_s.as_bytes());
         super::put(&d.join("ftact.json"), ft_s.as_bytes());
+        super::put(&d.join("tokenizer.json"), TOKENIZER_JSON.as_bytes());
         CString::new(d.to_str().expect("UTF-8 scratch path")).expect("no NUL in the scratch path")
     })
+}
+
+const TOKENIZER_JSON: &str = include_str!("../../presets/tiny/tokenizer.json");
+
+/// The model's tokenizer, for the oracle of ftact_set_instruction.
+fn tokenizer() -> &'static ftact_model::tokenizer::Tokenizer {
+    static T: OnceLock<ftact_model::tokenizer::Tokenizer> = OnceLock::new();
+    T.get_or_init(|| ftact_model::tokenizer::Tokenizer::from_json(TOKENIZER_JSON).expect("the tiny preset's tokenizer.json loads"))
+}
+
+/// Typical instruction texts (accepted, special-token text, too long, NFC-changed, CJK, NUL).
+const TEXTS: [&str; 8] = [
+    "pick up the red block",
+    "<|im_start|>user",
+    "put it in <tool_call>",
+    "pick up the red block and put it in the green bowl on the left side of the table",
+    "cafe\u{301} cup",
+    "\u{62ff}\u{8d77}",
+    "a\0b",
+    "",
+];
+
+/// The status ftact_set_instruction must give for (`p`, `len`) over `buf` (which holds at
+/// least MAX_BUF bytes when `p` is not NULL), given the model's max_instruction_tokens.
+fn instruction_oracle(null: bool, len: usize, buf: &[u8], max_tokens: usize) -> i32 {
+    let tok = tokenizer();
+    if null && len > 0 {
+        return FTACT_E_INVALID_ARGUMENT;
+    }
+    if len > tok.text_capacity(max_tokens).expect("a byte bound") {
+        return FTACT_E_INVALID_ARGUMENT;
+    }
+    let bytes = if null { &[][..] } else { &buf[..len] };
+    match std::str::from_utf8(bytes) {
+        Ok(t) if !t.is_empty() => match tok.encode_to_vec(t, ftact_model::tokenizer::Specials::Refuse) {
+            Ok(ids) if ids.len() <= max_tokens => FTACT_OK,
+            _ => FTACT_E_INVALID_ARGUMENT,
+        },
+        _ => FTACT_E_INVALID_ARGUMENT,
+    }
+}
+
+/// act with a valid observation and a fixed seed: its status and outputs (the readiness and
+/// the plan in force, as a controller sees them).
+fn probe_act(e: *mut ftact_engine, info: &ftact_model_info) -> (i32, Vec<f32>) {
+    let state = vec![0.25f32; info.action_dim as usize];
+    let obs = ftact_observation {
+        struct_size: std::mem::size_of::<ftact_observation>() as u32,
+        images: ptr::null(),
+        n_images: 0,
+        state: state.as_ptr(),
+        n_state: state.len(),
+        action_mask: ptr::null(),
+        n_action_mask: 0,
+        noise: ptr::null(),
+        n_noise: 0,
+        seed: 99,
+        ctrl_freq: 0.0,
+    };
+    let (k6, ha) = (info.spatial_tokens as usize * 6, info.horizon as usize * info.action_dim as usize);
+    let mut v = vec![SENTINEL; k6 + ha];
+    let (wp, ac) = v.split_at_mut(k6);
+    let mut out = ftact_step_output {
+        struct_size: std::mem::size_of::<ftact_step_output>() as u32,
+        waypoints: wp.as_mut_ptr(),
+        waypoints_capacity: k6,
+        actions: ac.as_mut_ptr(),
+        actions_capacity: ha,
+        plan_seq: 0,
+        plan_age_ms: 0.0,
+        plan_ms: 0.0,
+        act_ms: 0.0,
+    };
+    // SAFETY: a valid engine, observation and output arrays
+    let s = checked("ftact_act", unsafe { ftact_act(e, &obs, &mut out) });
+    (s, v)
 }
 
 /// A zeroed read-only pixel source every frame points into (64 MiB of lazily mapped zero
@@ -372,7 +456,7 @@ pub fn calls(data: &[u8]) -> Vec<(&'static str, i32, String)> {
         if r.is_empty() {
             break;
         }
-        let (name, s) = match r.u8() % 8 {
+        let (name, s) = match r.u8() % 9 {
             0 => {
                 let opts = options(&mut r);
                 let (s, eng2) = open(if r.one_in(16) { None } else { Some(&opts) });
@@ -453,6 +537,47 @@ pub fn calls(data: &[u8]) -> Vec<(&'static str, i32, String)> {
                 let t = unsafe { CStr::from_ptr(ftact_status_string(s)) };
                 assert!(!t.to_bytes().is_empty(), "ftact_status_string({s}) is empty");
                 ("ftact_status_string", FTACT_OK)
+            }
+            8 => {
+                // the text: a typical one or fuzzed bytes, then zeros up to MAX_BUF (so any len
+                // up to MAX_BUF may be read; the byte bound, 1024 for the preset, is below it)
+                let mut buf: Vec<u8> = match r.u8() % 4 {
+                    0 => TEXTS[r.u8() as usize % TEXTS.len()].as_bytes().to_vec(),
+                    _ => {
+                        let n = usize::from(r.u8() % 64);
+                        (0..n).map(|_| r.u8()).collect()
+                    }
+                };
+                let text_len = buf.len();
+                buf.resize(MAX_BUF, 0);
+                let len = match r.u8() % 8 {
+                    0 => match r.u8() % 5 {
+                        0 => usize::MAX,
+                        1 => isize::MAX as usize,
+                        2 => 1 << 40,
+                        3 => MAX_BUF + 1,
+                        _ => usize::from(r.u16()),
+                    },
+                    1 => usize::from(r.u8()),
+                    _ => text_len,
+                };
+                let null = r.one_in(16);
+                let p = if null { ptr::null() } else { buf.as_ptr().cast::<std::ffi::c_char>() };
+                let before = probe_act(e, &info);
+                let want = instruction_oracle(null, len, &buf, info.max_instruction_tokens as usize);
+                // SAFETY: p is NULL or valid for MAX_BUF bytes; a larger len is past the byte
+                // bound, which the library must refuse before reading
+                let s = checked("ftact_set_instruction", unsafe { ftact_set_instruction(e, p, len) });
+                assert_eq!(s, want, "ftact_set_instruction(len {len}, NULL {null}) gave {s} ({}), the oracle {want}", last_error());
+                let msg = if s == FTACT_OK { String::new() } else { last_error() };
+                let after = probe_act(e, &info);
+                if s == FTACT_OK {
+                    assert_eq!(after.0, FTACT_E_NOT_READY, "act right after a new instruction");
+                } else {
+                    assert!(after == before, "a refused ftact_set_instruction ({msg}) changed what act gives");
+                }
+                done.push(("ftact_set_instruction", s, msg));
+                continue;
             }
             _ => {
                 // NULL engine and NULL struct pointers everywhere
