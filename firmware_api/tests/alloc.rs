@@ -39,7 +39,7 @@ fn no_heap_calls_setting_text_instructions() {
     let d = scratch("alloc-text");
     let exe = compile(&[crate_dir().join("tests/c/test_alloc.c")], &d.join("test_alloc"), false, &[]);
     let m = text_model(&d.join("tiny"));
-    let tok = ftact_model::tokenizer::Tokenizer::open(&tiny_tokenizer_json()).unwrap();
+    let tok = tiny_tokenizer();
     // 16 tokens each (the tiny model's max_instruction_tokens): ASCII; text NFC changes (combining
     // marks: the normalization buffers are used); CJK; digits and punctuation
     let seeds = [
@@ -52,9 +52,7 @@ fn no_heap_calls_setting_text_instructions() {
     eprintln!("16-token texts: {texts:?}");
     assert_eq!(texts.len(), seeds.len(), "a seed has no 16-token prefix: {texts:?}");
     assert!(texts.iter().any(|t| !ftact_model::tokenizer::nfc::is_nfc(t)), "no text needs normalization: {texts:?}");
-    let td = d.join("texts");
-    std::fs::create_dir_all(&td).unwrap();
-    std::fs::write(td.join("texts.txt"), texts.join("\n") + "\n").unwrap();
+    let td = export_texts(&d.join("texts"), &texts.iter().map(String::as_str).collect::<Vec<_>>());
     let out = run(Command::new(&exe).arg("--text").arg(&m).arg(&td));
     assert!(out.contains("test_alloc: 0 failed checks"), "{out}");
 }

@@ -40,21 +40,9 @@ fn c_program_sets_instructions_as_text() {
     let d = scratch("abi-text");
     let exe = compile(&[crate_dir().join("tests/c/test_abi.c")], &d.join("test_abi"), false, &[]);
     let m = text_model(&d.join("tiny"));
-    let tok = ftact_model::tokenizer::Tokenizer::open(&tiny_tokenizer_json()).unwrap();
     // ASCII, digits and an apostrophe, CJK, text NFC changes (e + combining acute), a tab
     let texts = ["pick up the red block", "don't move 25 cm", "拿起", "cafe\u{301} cup", "go\tnow"];
-    let ids: Vec<String> = texts
-        .iter()
-        .map(|t| {
-            let v = tok.encode_to_vec(t, ftact_model::tokenizer::Specials::Refuse).unwrap();
-            assert!(v.len() <= 16, "{t:?}: {} tokens", v.len());
-            v.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(" ")
-        })
-        .collect();
-    let td = d.join("texts");
-    std::fs::create_dir_all(&td).unwrap();
-    std::fs::write(td.join("texts.txt"), texts.join("\n") + "\n").unwrap();
-    std::fs::write(td.join("ids.txt"), ids.join("\n") + "\n").unwrap();
+    let td = export_texts(&d.join("texts"), &texts);
     let out = run(Command::new(&exe).arg("--text").arg(&m).arg(&td));
     assert!(out.contains(&format!("test_abi --text: {} texts, 0 failed checks", texts.len())), "{out}");
 }

@@ -337,8 +337,7 @@ fn a_c_host_survives_hostile_instruction_texts() {
     let d = scratch("hostile-text");
     let m = text_model(&d.join("tiny"));
     let plain = tiny_model(&d.join("tiny-ids-only"));
-    let tok = ftact_model::tokenizer::Tokenizer::open(&tiny_tokenizer_json()).unwrap();
-    let bound = tok.text_capacity(16).unwrap();
+    let bound = tiny_tokenizer().text_capacity(16).unwrap();
     let exe = compile(&[crate_dir().join("tests/c/test_hostile.c")], &d.join("test_hostile"), false, &[]);
     let out = run(Command::new(&exe).arg("text").arg(&m).arg(&plain).arg(bound.to_string()));
     assert!(out.contains("test_hostile text: ") && out.contains(", 0 failed") && !out.contains("FAIL"), "{out}");

@@ -17,7 +17,7 @@ use std::ptr;
 
 use ftact::test_hooks::*;
 use ftact::*;
-use ftact_model::tokenizer::{Specials, Tokenizer};
+use ftact_model::tokenizer::Specials;
 
 /// An engine closed when dropped.
 struct Abi(*mut ftact_engine);
@@ -103,23 +103,25 @@ fn act(e: &Abi, inp: &Inputs) -> (i32, Vec<f32>) {
     (s, wp)
 }
 
-fn tiny_tokenizer() -> Tokenizer {
-    Tokenizer::open(&tiny_tokenizer_json()).unwrap()
-}
-
 /// Texts the tiny model takes (at most 16 tokens each): ASCII, an apostrophe, digits, CJK,
 /// text that NFC changes (e + combining acute), a NUL byte inside (text: U+0000), newlines.
 const GOOD: &[&str] = &["pick up the red block", "don't drop it", "move 25 cm left", "拿起", "cafe\u{301} cup", "a\0b", "go\n\tnow"];
 
+/// A scratch `tiny` model with tokenizer.json (or without: `text` false), an engine on it and
+/// plan / act inputs.
+fn setup(name: &str, text: bool) -> (std::path::PathBuf, Abi, Box<Inputs>) {
+    let d = scratch(name).join("tiny");
+    let m = if text { text_model(&d) } else { tiny_model(&d) };
+    let e = open(&m);
+    (m, e, Inputs::new())
+}
+
 #[test]
 fn text_sets_the_tokenizers_ids_and_plans_use_them() {
-    let d = scratch("instruction-ok");
-    let m = text_model(&d.join("tiny"));
+    let (m, e, inp) = setup("instruction-ok", true);
     let tok = tiny_tokenizer();
-    let e = open(&m);
     let twin = open(&m); // the same ids through ftact_set_instruction_ids
     let eng = ftact_model::engine::Engine::open(&m, &ftact_model::engine::Options { plan_threads: 1, ..Default::default() }).unwrap();
-    let inp = Inputs::new();
     for text in GOOD {
         let want: Vec<i64> = tok.encode_to_vec(text, Specials::Refuse).unwrap().into_iter().map(i64::from).collect();
         assert!(!want.is_empty() && want.len() <= 16, "{text:?}: {} tokens", want.len());
@@ -170,11 +172,8 @@ fn refused(e: &Abi, inp: &Inputs, s: i32, want: i32, needle: &str, what: &str, b
 
 #[test]
 fn refusals_name_the_problem_and_keep_the_previous_instruction() {
-    let d = scratch("instruction-refused");
-    let m = text_model(&d.join("tiny"));
+    let (m, e, inp) = setup("instruction-refused", true);
     let tok = tiny_tokenizer();
-    let e = open(&m);
-    let inp = Inputs::new();
     assert_eq!(set(&e, GOOD[0].as_bytes()), FTACT_OK, "{}", last_error());
     assert_eq!(plan(&e, &inp), FTACT_OK, "{}", last_error());
     let (s, good) = act(&e, &inp);
@@ -241,10 +240,7 @@ fn refusals_name_the_problem_and_keep_the_previous_instruction() {
 
 #[test]
 fn without_tokenizer_json_text_is_unsupported() {
-    let d = scratch("instruction-unsupported");
-    let m = tiny_model(&d.join("tiny"));
-    let e = open(&m);
-    let inp = Inputs::new();
+    let (m, e, inp) = setup("instruction-unsupported", false);
     let ids3 = [20i64, 21, 22];
     assert_eq!(unsafe { ftact_set_instruction_ids(e.0, ids3.as_ptr(), 3) }, FTACT_OK);
     assert_eq!(plan(&e, &inp), FTACT_OK, "{}", last_error());
@@ -267,10 +263,7 @@ fn without_tokenizer_json_text_is_unsupported() {
 
 #[test]
 fn a_running_plan_makes_it_busy_and_the_instruction_stays() {
-    let d = scratch("instruction-busy");
-    let m = text_model(&d.join("tiny"));
-    let e = open(&m);
-    let inp = Inputs::new();
+    let (_, e, inp) = setup("instruction-busy", true);
     assert_eq!(set(&e, GOOD[0].as_bytes()), FTACT_OK, "{}", last_error());
     let old = ids(&e);
     assert_eq!(unsafe { ftact_test_park_plan(e.0, c"prefill".as_ptr()) }, FTACT_OK);

@@ -136,6 +136,46 @@ static inline ftact_observation fixture_obs(const fixture *fx, const ftact_image
     return o;
 }
 
+/* Synthetic inputs for an open engine: its info and output sizes, RGB8 frames of a fixed
+ * pattern (every image the same), a state of action_dim values 0.1 * i and the observation over
+ * them (no mask, noise from `seed`). */
+typedef struct synthetic {
+    ftact_model_info info;
+    size_t k6, ha; /* spatial_tokens * 6, horizon * action_dim */
+    uint8_t *pixels;
+    ftact_image images[8];
+    float state[64];
+    ftact_observation obs; /* points into this struct: it must stay where it is */
+} synthetic;
+
+/* Fills `s` for engine `e`; exits when the model is larger than the buffers (8 images,
+ * action_dim 64, outputs of `max_out` floats). */
+static inline void synthetic_inputs(ftact_engine *e, synthetic *s, size_t max_out, uint64_t seed) {
+    memset(s, 0, sizeof *s);
+    s->info.struct_size = sizeof s->info;
+    REQUIRE_OK(ftact_info(e, &s->info));
+    s->k6 = (size_t)s->info.spatial_tokens * 6;
+    s->ha = (size_t)s->info.horizon * s->info.action_dim;
+    if (s->k6 > max_out || s->ha > max_out || s->info.n_images > 8 || s->info.action_dim > 64) {
+        fprintf(stderr, "FATAL: model larger than the test's buffers\n");
+        exit(2);
+    }
+    size_t n = (size_t)s->info.image_width * s->info.image_height * 3;
+    s->pixels = (uint8_t *)malloc(n);
+    for (size_t i = 0; i < n; i++) s->pixels[i] = (uint8_t)(i * 37 % 251);
+    for (size_t i = 0; i < s->info.n_images; i++) {
+        ftact_image im = {s->pixels, s->info.image_width, s->info.image_height, 0, FTACT_PIXEL_RGB8};
+        s->images[i] = im;
+    }
+    for (size_t i = 0; i < s->info.action_dim; i++) s->state[i] = 0.1f * (float)i;
+    s->obs.struct_size = sizeof s->obs;
+    s->obs.images = s->images;
+    s->obs.n_images = s->info.n_images;
+    s->obs.state = s->state;
+    s->obs.n_state = s->info.action_dim;
+    s->obs.seed = seed;
+}
+
 /* FTACT_TEST_BACKEND=wgpu runs a test program's engines on the GPU backend (the Rust harness
    sets it where an adapter exists). */
 static inline uint32_t test_backend(void) {

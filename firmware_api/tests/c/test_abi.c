@@ -515,32 +515,12 @@ static int text_checks(const char *model_dir, const char *text_dir) {
     ids_text = (char *)realloc(ids_text, n_ids_text + 1);
     ids_text[n_ids_text] = 0;
     ftact_engine *e = open_engine(model_dir, 1);
-    memset(&info, 0, sizeof info);
-    info.struct_size = sizeof info;
-    REQUIRE_OK(ftact_info(e, &info));
-    K6 = (size_t)info.spatial_tokens * 6;
-    HA = (size_t)info.horizon * info.action_dim;
-    if (K6 > 1024 || HA > 1024 || info.n_images > 8 || info.action_dim > 64) {
-        fprintf(stderr, "FATAL: model larger than the test's buffers\n");
-        return 2;
-    }
-    uint8_t *px = (uint8_t *)malloc((size_t)info.image_width * info.image_height * 3);
-    for (size_t i = 0; i < (size_t)info.image_width * info.image_height * 3; i++) px[i] = (uint8_t)(i * 53 % 241);
-    ftact_image im[8];
-    for (size_t i = 0; i < info.n_images; i++) {
-        ftact_image x = {px, info.image_width, info.image_height, 0, FTACT_PIXEL_RGB8};
-        im[i] = x;
-    }
-    float state[64];
-    for (size_t i = 0; i < 64; i++) state[i] = 0.05f * (float)i;
-    ftact_observation obs;
-    memset(&obs, 0, sizeof obs);
-    obs.struct_size = sizeof obs;
-    obs.images = im;
-    obs.n_images = info.n_images;
-    obs.state = state;
-    obs.n_state = info.action_dim;
-    obs.seed = 77;
+    static synthetic in;
+    synthetic_inputs(e, &in, 1024, 77);
+    info = in.info;
+    K6 = in.k6;
+    HA = in.ha;
+    ftact_observation obs = in.obs;
     int n = 0;
     char *save_t = NULL, *save_i = NULL;
     for (char *t = strtok_r(texts, "\n", &save_t), *l = strtok_r(ids_text, "\n", &save_i); t && l;
@@ -578,7 +558,7 @@ static int text_checks(const char *model_dir, const char *text_dir) {
     }
     CHECK(n >= 2, "only %d texts", n);
     ftact_close(e);
-    free(px);
+    free(in.pixels);
     free(texts);
     free(ids_text);
     printf("test_abi --text: %d texts, %d failed checks\n", n, failures);

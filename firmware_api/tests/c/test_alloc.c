@@ -68,6 +68,18 @@ void *valloc(size_t n) {
 }
 
 static ftact_engine *eng;
+
+/* A version-1 step output writing `k6` waypoints to `wp` and `ha` actions to `ac`. */
+static ftact_step_output step_output(float *wp, size_t k6, float *ac, size_t ha) {
+    ftact_step_output out;
+    memset(&out, 0, sizeof out);
+    out.struct_size = sizeof out;
+    out.waypoints = wp;
+    out.waypoints_capacity = k6;
+    out.actions = ac;
+    out.actions_capacity = ha;
+    return out;
+}
 static ftact_observation obs, obs2;
 static atomic_int go, ready, done, may_exit;
 static int plan_errors;
@@ -107,33 +119,11 @@ static int text_alloc(const char *model_dir, const char *text_dir) {
     ftact_options_init(&op);
     op.plan_threads = 2;
     REQUIRE_OK(ftact_open(model_dir, &op, &eng));
-    ftact_model_info info;
-    info.struct_size = sizeof info;
-    REQUIRE_OK(ftact_info(eng, &info));
-    size_t k6 = (size_t)info.spatial_tokens * 6, ha = (size_t)info.horizon * info.action_dim;
-    size_t npx = (size_t)info.image_width * info.image_height * 3;
-    uint8_t *px = (uint8_t *)malloc(npx);
-    for (size_t i = 0; i < npx; i++) px[i] = (uint8_t)(i * 131 % 253);
-    ftact_image fr[8];
-    for (uint32_t i = 0; i < info.n_images; i++) {
-        ftact_image a = {px, info.image_width, info.image_height, 0, FTACT_PIXEL_RGB8};
-        fr[i] = a;
-    }
-    float *state = (float *)calloc(info.action_dim, 4), *wp = (float *)malloc(k6 * 4), *ac = (float *)malloc(ha * 4);
-    memset(&obs, 0, sizeof obs);
-    obs.struct_size = sizeof obs;
-    obs.images = fr;
-    obs.n_images = info.n_images;
-    obs.state = state;
-    obs.n_state = info.action_dim;
-    obs.seed = 9;
-    ftact_step_output out;
-    memset(&out, 0, sizeof out);
-    out.struct_size = sizeof out;
-    out.waypoints = wp;
-    out.waypoints_capacity = k6;
-    out.actions = ac;
-    out.actions_capacity = ha;
+    static synthetic in;
+    synthetic_inputs(eng, &in, 4096, 9);
+    obs = in.obs;
+    float *wp = (float *)malloc(in.k6 * 4), *ac = (float *)malloc(in.ha * 4);
+    ftact_step_output out = step_output(wp, in.k6, ac, in.ha);
     REQUIRE_OK(ftact_set_instruction(eng, lines[0], lens[0])); /* warm-up */
     REQUIRE_OK(ftact_step(eng, &obs, &out));
     int errors = 0;
@@ -159,8 +149,7 @@ static int text_alloc(const char *model_dir, const char *text_dir) {
     long after = n_malloc + n_realloc + n_memalign + n_calloc;
     CHECK(st == FTACT_E_INVALID_ARGUMENT && after > before, "control: status %d, %ld heap calls", st, after - before);
     ftact_close(eng);
-    free(px);
-    free(state);
+    free(in.pixels);
     free(wp);
     free(ac);
     free(texts);
@@ -212,13 +201,7 @@ int main(int argc, char **argv) {
     ftact_observation obs_noise = obs;
     obs_noise.noise = noise;
     obs_noise.n_noise = ha;
-    ftact_step_output out;
-    memset(&out, 0, sizeof out);
-    out.struct_size = sizeof out;
-    out.waypoints = wp;
-    out.waypoints_capacity = k6;
-    out.actions = ac;
-    out.actions_capacity = ha;
+    ftact_step_output out = step_output(wp, k6, ac, ha);
     int64_t ids[3] = {20, 21, 22};
     REQUIRE_OK(ftact_set_instruction_ids(eng, ids, 3));
     REQUIRE_OK(ftact_step(eng, &obs, &out)); /* warm-up */

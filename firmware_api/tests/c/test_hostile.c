@@ -425,43 +425,26 @@ static void hostile(ftact_engine *e, int calls, const ftact_observation *obs, in
     }
 }
 
-static int run_calls(const char *model) {
+/* An engine on `model` with one plan thread, synthetic inputs for it in `in`, K6 and HA set. */
+static ftact_engine *open_synthetic(const char *model, synthetic *in, uint64_t seed) {
     ftact_options o;
     ftact_options_init(&o);
     o.plan_threads = 1;
     ftact_engine *e = NULL;
     REQUIRE_OK(ftact_open(model, &o, &e));
-    ftact_model_info info;
-    memset(&info, 0, sizeof info);
-    info.struct_size = sizeof info;
-    REQUIRE_OK(ftact_info(e, &info));
-    K6 = (size_t)info.spatial_tokens * 6;
-    HA = (size_t)info.horizon * info.action_dim;
-    if (K6 > 4096 || HA > 4096 || info.n_images > 8 || info.action_dim > 64) {
-        fprintf(stderr, "FATAL: model larger than the test's buffers\n");
-        return 2;
-    }
-    size_t w = info.image_width, h = info.image_height, ni = info.n_images, ad = info.action_dim;
-    uint8_t *px = (uint8_t *)malloc(w * h * 4);
-    for (size_t i = 0; i < w * h * 4; i++) px[i] = (uint8_t)(i * 37 % 251);
-    ftact_image imgs[8];
-    for (size_t i = 0; i < ni; i++) {
-        imgs[i].data = px;
-        imgs[i].width = (uint32_t)w;
-        imgs[i].height = (uint32_t)h;
-        imgs[i].stride_bytes = 0;
-        imgs[i].format = FTACT_PIXEL_RGB8;
-    }
-    float state[64], bad[64];
-    for (size_t i = 0; i < ad; i++) state[i] = 0.1f * (float)i;
-    ftact_observation obs;
-    memset(&obs, 0, sizeof obs);
-    obs.struct_size = sizeof obs;
-    obs.images = imgs;
-    obs.n_images = ni;
-    obs.state = state;
-    obs.n_state = ad;
-    obs.seed = 5;
+    synthetic_inputs(e, in, 4096, seed);
+    K6 = in->k6;
+    HA = in->ha;
+    return e;
+}
+
+static int run_calls(const char *model) {
+    static synthetic in;
+    ftact_engine *e = open_synthetic(model, &in, 5);
+    size_t w = in.info.image_width, h = in.info.image_height, ni = in.info.n_images, ad = in.info.action_dim;
+    ftact_image *imgs = in.images;
+    float *state = in.state, bad[64];
+    ftact_observation obs = in.obs;
     int64_t ids[3] = {20, 21, 22};
     REQUIRE_OK(ftact_set_instruction_ids(e, ids, 3));
     outs good;
@@ -614,7 +597,7 @@ static int run_calls(const char *model) {
         failures++;
     }
     ftact_close(e);
-    free(px);
+    free(in.pixels);
     printf("test_hostile calls: %d cases, %d failed\n", n_checks, failures);
     return failures;
 }
@@ -697,37 +680,9 @@ static void set_in_force(ftact_engine *e, const char *text, in_force *f) {
 }
 
 static int run_text(const char *model, const char *no_tokenizer, size_t bound) {
-    ftact_options o;
-    ftact_options_init(&o);
-    o.plan_threads = 1;
-    ftact_engine *e = NULL;
-    REQUIRE_OK(ftact_open(model, &o, &e));
-    ftact_model_info info;
-    memset(&info, 0, sizeof info);
-    info.struct_size = sizeof info;
-    REQUIRE_OK(ftact_info(e, &info));
-    K6 = (size_t)info.spatial_tokens * 6;
-    HA = (size_t)info.horizon * info.action_dim;
-    if (K6 > 4096 || HA > 4096 || info.n_images > 8 || info.action_dim > 64) {
-        fprintf(stderr, "FATAL: model larger than the test's buffers\n");
-        return 2;
-    }
-    size_t w = info.image_width, h = info.image_height;
-    uint8_t *px = (uint8_t *)malloc(w * h * 3);
-    for (size_t i = 0; i < w * h * 3; i++) px[i] = (uint8_t)(i * 37 % 251);
-    ftact_image imgs[8];
-    for (size_t i = 0; i < info.n_images; i++) {
-        ftact_image im = {px, (uint32_t)w, (uint32_t)h, 0, FTACT_PIXEL_RGB8};
-        imgs[i] = im;
-    }
-    float state[64] = {0};
-    memset(&text_obs, 0, sizeof text_obs);
-    text_obs.struct_size = sizeof text_obs;
-    text_obs.images = imgs;
-    text_obs.n_images = info.n_images;
-    text_obs.state = state;
-    text_obs.n_state = info.action_dim;
-    text_obs.seed = 3;
+    static synthetic in;
+    ftact_engine *e = open_synthetic(model, &in, 3);
+    text_obs = in.obs;
     in_force f;
     set_in_force(e, "pick up the red block", &f);
     char what[160], needle[160];
@@ -813,7 +768,7 @@ static int run_text(const char *model, const char *no_tokenizer, size_t bound) {
     ftact_close(e);
 
     /* no tokenizer.json: unsupported, whatever the text */
-    REQUIRE_OK(ftact_open(no_tokenizer, &o, &e));
+    REQUIRE_OK(ftact_open(no_tokenizer, NULL, &e));
     const char *texts[] = {"pick up", "", "\xff", "<|im_start|>"};
     for (size_t k = 0; k < 4; k++) {
         n_checks++;
@@ -824,7 +779,7 @@ static int run_text(const char *model, const char *no_tokenizer, size_t bound) {
     failures += !judge("no tokenizer.json, len SIZE_MAX", ftact_set_instruction(e, eight, SIZE_MAX), FTACT_E_UNSUPPORTED, 0,
                        "ftact_set_instruction_ids", 1);
     ftact_close(e);
-    free(px);
+    free(in.pixels);
     printf("test_hostile text: %d cases, %d failed\n", n_checks, failures);
     return failures;
 }

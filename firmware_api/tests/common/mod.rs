@@ -286,6 +286,30 @@ pub fn tiny_tokenizer_json() -> PathBuf {
     repo_dir().join("presets/tiny/tokenizer.json")
 }
 
+/// The `tiny` preset's tokenizer.
+pub fn tiny_tokenizer() -> ftact_model::tokenizer::Tokenizer {
+    ftact_model::tokenizer::Tokenizer::open(&tiny_tokenizer_json()).unwrap()
+}
+
+/// Writes `texts` for the C programs into `dir`: texts.txt, one a line, and ids.txt, the tiny
+/// tokenizer's ids of each (at most 16, the tiny model's max_instruction_tokens), space-separated.
+pub fn export_texts(dir: &Path, texts: &[&str]) -> PathBuf {
+    let tok = tiny_tokenizer();
+    let ids: Vec<String> = texts
+        .iter()
+        .map(|t| {
+            assert!(!t.contains('\n'), "{t:?}: one text a line");
+            let v = tok.encode_to_vec(t, ftact_model::tokenizer::Specials::Refuse).unwrap();
+            assert!(v.len() <= 16, "{t:?}: {} tokens", v.len());
+            v.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(" ")
+        })
+        .collect();
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join("texts.txt"), texts.join("\n") + "\n").unwrap();
+    std::fs::write(dir.join("ids.txt"), ids.join("\n") + "\n").unwrap();
+    dir.to_path_buf()
+}
+
 /// A random `tiny` model that takes instructions as text: [`tiny_model`] plus the preset's
 /// tokenizer.json.
 pub fn text_model(dir: &Path) -> PathBuf {
