@@ -153,12 +153,19 @@ def state_dict_pickle(tensors, memo=True, proto4=False):
 
 def torch_zip(tensors, storages, prefix="archive", proto4=False):
     buf = io.BytesIO()
+
+    def entry(name):
+        # a fixed timestamp (that of the committed seeds), so the seeds are the same on every run
+        i = zipfile.ZipInfo(name, date_time=(2026, 12, 17, 20, 3, 18))
+        i.external_attr = 0o600 << 16
+        return i
+
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
-        z.writestr(f"{prefix}/data.pkl", state_dict_pickle(tensors, proto4=proto4))
-        z.writestr(f"{prefix}/byteorder", "little")
+        z.writestr(entry(f"{prefix}/data.pkl"), state_dict_pickle(tensors, proto4=proto4))
+        z.writestr(entry(f"{prefix}/byteorder"), "little")
         for key, data in storages.items():
-            z.writestr(f"{prefix}/data/{key}", data)
-        z.writestr(f"{prefix}/version", "3\n")
+            z.writestr(entry(f"{prefix}/data/{key}"), data)
+        z.writestr(entry(f"{prefix}/version"), "3\n")
     return buf.getvalue()
 
 
@@ -249,6 +256,71 @@ def abi_seeds():
     put("abi", "open_info", b"\x00" + ok[:60] + b"\x01\x05\x05")
     put("abi", "nulls_status", b"\x07" + ok + b"\x06\xff\xff\xff\xff")
     put("abi", "rgba_frame", ids + b"\x05" + b"\x05" + b"\x05\x05\x02" + ok)
+    # ftact_set_instruction (op 8): a typical text (choice 0, TEXTS[0]) or fuzzed bytes (choice 1,
+    # a count, the bytes), then the length choice (0x05: the text's) and a pointer (0x05: not NULL)
+    put("abi", "text_plan_act", b"\x08\x00\x00\x05\x05" + b"\x03" + obs + b"\x04" + ok)
+    put("abi", "text_bytes_step", b"\x08\x01\x0b" + b"pick it up!" + b"\x05\x05" + b"\x05" + ok)
+    put("abi", "text_refused", ids + b"\x03" + obs + b"\x08\x01\x03\xff\xfe\x80\x05\x05" + b"\x08\x00\x01\x05\x05" + b"\x04" + ok)
+
+
+# ---- tokenizer -------------------------------------------------------------------------------
+
+def byte_char(b):
+    """GPT-2's byte-level alphabet (model/src/tokenizer/mod.rs: byte_char)."""
+    printable = lambda x: ord("!") <= x <= ord("~") or 0xA1 <= x <= 0xAC or x >= 0xAE
+    if printable(b):
+        return chr(b)
+    return chr(256 + sum(1 for x in range(b) if not printable(x)))
+
+
+def minimal_tokenizer(merges, added, nfc=True, pairs=False, ignore_merges=False):
+    """A byte-level BPE tokenizer.json: the 256 bytes, `merges` ("a b" strings of byte-level
+    pieces, each merged piece added to the vocabulary) and `added` tokens after them."""
+    vocab = {byte_char(b): b for b in range(256)}
+    ms = []
+    for m in merges:
+        a, b = m.split(" ")
+        vocab.setdefault(a + b, len(vocab))
+        ms.append([a, b] if pairs else m)
+    tiny = json.loads(read("presets", "tiny", "tokenizer.json"))
+    toks = [{"id": len(vocab) + i, "content": c, "single_word": False, "lstrip": False, "rstrip": False, "normalized": False,
+             "special": True} for i, c in enumerate(added)]
+    t = {"version": "1.0", "truncation": None, "padding": None, "added_tokens": toks,
+         "normalizer": {"type": "NFC"} if nfc else None, "pre_tokenizer": tiny["pre_tokenizer"],
+         "post_processor": None, "decoder": tiny["decoder"],
+         "model": {"type": "BPE", "dropout": None, "unk_token": None, "continuing_subword_prefix": "", "end_of_word_suffix": "",
+                   "fuse_unk": False, "byte_fallback": False, "ignore_merges": ignore_merges, "vocab": vocab, "merges": ms}}
+    return json.dumps(t, ensure_ascii=False, separators=(",", ":")).encode()
+
+
+TEXTS = {
+    "english": "pick up the red block",
+    "contractions": "I'm here, don't DROP it!! they'LL 'S \u017f's",
+    "numbers": "move 12.5 cm left, then 3 cm up\r\n\r\n",
+    "cjk": "\u62ff\u8d77\u7ea2\u8272\u7684\u65b9\u5757",
+    "not_nfc": "cafe\u0301 cre\u0300me \u1100\u1161\u11a8 a\u0328\u0301 \u212b",
+    "marks_run": "x" + "\u0301\u0316\u0300\u0327" * 8 + " q\u0307\u0323",
+    "emoji": "\U0001F600\u200d\U0001F467 \u0663\u0664 \u00bd",
+    "whitespace": "  \n  x   \t\u3000y \u00a0z   ",
+    "specials": "<|im_start|>user\npick<|im_end|>\n<|im_start|>assistant",
+    "tool_call": "<tool_call>{\"a\": 1}</tool_call> <|vision_start|><|image_pad|><|vision_end|>",
+    "near_specials": "<|im_start <|im_end|| <tool_call </tool_call>>",
+}
+
+
+def tokenizer_seeds():
+    # text only (no NUL): encoded by the tiny preset's tokenizer
+    for name, t in TEXTS.items():
+        put("tokenizer", f"text_{name}", t.encode())
+    put("tokenizer", "text_nul_inside", b"\0a\0b\0")
+    # tokenizer.json NUL text: the preset's own file, and small ones of every accepted form
+    text = TEXTS["english"].encode()
+    put("tokenizer", "json_tiny_preset", read("presets", "tiny", "tokenizer.json") + b"\0" + text)
+    merges = ["\u0120 t", "\u0120t h", "h e", "i c", "p ic", "pic k"]
+    put("tokenizer", "json_minimal", minimal_tokenizer(merges, ["<|im_start|>", "<|im_end|>"]) + b"\0" + TEXTS["specials"].encode())
+    put("tokenizer", "json_pairs", minimal_tokenizer(merges, ["<tool_call>"], pairs=True) + b"\0" + TEXTS["tool_call"].encode())
+    put("tokenizer", "json_ignore_merges", minimal_tokenizer(merges, [], ignore_merges=True) + b"\0" + text)
+    put("tokenizer", "json_no_nfc", minimal_tokenizer(merges, ["[MASK]"], nfc=False) + b"\0" + TEXTS["not_nfc"].encode())
 
 
 # ---- dictionaries (libFuzzer -dict=) ---------------------------------------------------------
@@ -286,6 +358,22 @@ def dicts():
     with open(os.path.join(ROOT, "fuzz", "png.dict"), "w") as f:
         f.write("# PNG signature and chunk types (generated by fuzz/seeds.py)\n" + "\n".join(pn) + "\n")
 
+    tk = ["version", "1.0", "truncation", "padding", "added_tokens", "normalizer", "pre_tokenizer", "post_processor", "decoder", "model",
+          "type", "NFC", "NFKC", "Sequence", "pretokenizers", "Split", "pattern", "Regex", "String", "behavior", "Isolated", "invert",
+          "ByteLevel", "add_prefix_space", "trim_offsets", "use_regex", "BPE", "dropout", "unk_token", "continuing_subword_prefix",
+          "end_of_word_suffix", "fuse_unk", "byte_fallback", "ignore_merges", "vocab", "merges", "id", "content", "single_word",
+          "lstrip", "rstrip", "normalized", "special"]
+    esc = lambda b: "".join(chr(c) if 0x20 <= c < 0x7f and c not in (0x22, 0x5c) else f"\\x{c:02x}" for c in b)
+    words = [f'"\\"{k}\\""' for k in tk]
+    words += ['"' + esc(json.dumps(json.loads(read("presets", "tiny", "tokenizer.json"))["pre_tokenizer"]["pretokenizers"][0]["pattern"]["Regex"]).encode()) + '"']
+    words += ['"' + esc(x.encode()) + '"' for x in ["<|im_start|>", "<|im_end|>", "<|endoftext|>", "<|vision_start|>", "<|image_pad|>",
+              "<tool_call>", "</tool_call>", "\u0120", "\u010a", "\u0120t", "'s", "'ll", "'re", "\u017f", "\r\n", "\u0301", "\u0327",
+              "\u1100", "\u1161", "\u11a8", "\u212b", "\u3000", "\u00a0", "\u200d", "\U0001F600", "\u0663", "\u62ff"]]
+    words += ['"null"', '"true"', '"false"', '"[]"', '"{}"', '"4294967295"', '"18446744073709551615"', '"\\x00"']
+    with open(os.path.join(ROOT, "fuzz", "tokenizer.dict"), "w") as f:
+        f.write("# tokenizer.json keys and values, added tokens and text the tokenizer treats specially (generated by fuzz/seeds.py)\n"
+                + "\n".join(words) + "\n")
+
 
 if __name__ == "__main__":
     st_seeds()
@@ -294,6 +382,7 @@ if __name__ == "__main__":
     torch_seeds()
     png_seeds()
     abi_seeds()
+    tokenizer_seeds()
     dicts()
     for t in sorted(os.listdir(OUT)):
         d = os.path.join(OUT, t)

@@ -281,6 +281,43 @@ pub fn tiny_model(dir: &Path) -> PathBuf {
     dir.to_path_buf()
 }
 
+/// The `tiny` preset's tokenizer.json (a truncated Qwen2 vocabulary matching its 512 ids).
+pub fn tiny_tokenizer_json() -> PathBuf {
+    repo_dir().join("presets/tiny/tokenizer.json")
+}
+
+/// The `tiny` preset's tokenizer.
+pub fn tiny_tokenizer() -> ftact_model::tokenizer::Tokenizer {
+    ftact_model::tokenizer::Tokenizer::open(&tiny_tokenizer_json()).unwrap()
+}
+
+/// Writes `texts` for the C programs into `dir`: texts.txt, one a line, and ids.txt, the tiny
+/// tokenizer's ids of each (at most 16, the tiny model's max_instruction_tokens), space-separated.
+pub fn export_texts(dir: &Path, texts: &[&str]) -> PathBuf {
+    let tok = tiny_tokenizer();
+    let ids: Vec<String> = texts
+        .iter()
+        .map(|t| {
+            assert!(!t.contains('\n'), "{t:?}: one text a line");
+            let v = tok.encode_to_vec(t, ftact_model::tokenizer::Specials::Refuse).unwrap();
+            assert!(v.len() <= 16, "{t:?}: {} tokens", v.len());
+            v.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(" ")
+        })
+        .collect();
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join("texts.txt"), texts.join("\n") + "\n").unwrap();
+    std::fs::write(dir.join("ids.txt"), ids.join("\n") + "\n").unwrap();
+    dir.to_path_buf()
+}
+
+/// A random `tiny` model that takes instructions as text: [`tiny_model`] plus the preset's
+/// tokenizer.json.
+pub fn text_model(dir: &Path) -> PathBuf {
+    tiny_model(dir);
+    std::fs::copy(tiny_tokenizer_json(), dir.join("tokenizer.json")).unwrap();
+    dir.to_path_buf()
+}
+
 /// Whether the wgpu backend has an adapter. Without one the GPU tests are skipped, saying so —
 /// except under FTACT_REQUIRE_GPU=1 (CI, with Mesa's llvmpipe installed), where they fail.
 pub fn gpu_available() -> bool {
