@@ -92,6 +92,11 @@ fn abi() {
     replay("abi", ftact_fuzz::abi::run);
 }
 
+#[test]
+fn tokenizer() {
+    replay("tokenizer", ftact_fuzz::tokenizer::run);
+}
+
 /// The seeds are accepted inputs, not just survivable ones: a body that rejects every valid
 /// seed (a broken harness) would make the fuzzing worthless without any test failing.
 #[test]
@@ -117,6 +122,9 @@ fn valid_seeds_are_accepted() {
     ok("png", ftact_fuzz::png_frame::run, "rgb8_56");
     ok("png", ftact_fuzz::png_frame::run, "palette8_17x9_adam7");
     ok("png", ftact_fuzz::png_frame::run, "gray4_3x3_adam7");
+    for s in ["json_tiny_preset", "json_minimal", "json_pairs", "json_ignore_merges", "json_no_nfc", "text_not_nfc"] {
+        ok("tokenizer", ftact_fuzz::tokenizer::run, s);
+    }
     // the abi seeds' trailing calls may run out of bytes (and be refused): their first calls succeed
     let calls = |name: &str| {
         let v = ftact_fuzz::abi::calls(&std::fs::read(c.join("abi").join(name)).unwrap());
@@ -125,6 +133,7 @@ fn valid_seeds_are_accepted() {
     let ok = |c: &'static str| (c, ftact::FTACT_OK, String::new());
     assert_eq!(calls("step")[..2], [ok("ftact_set_instruction_ids"), ok("ftact_step")], "seed abi/step");
     assert_eq!(calls("plan_then_act")[..3], [ok("ftact_set_instruction_ids"), ok("ftact_plan"), ok("ftact_act")], "seed abi/plan_then_act");
+    assert_eq!(calls("text_plan_act")[..3], [ok("ftact_set_instruction"), ok("ftact_plan"), ok("ftact_act")], "seed abi/text_plan_act");
     let (c0, s0, _) = calls("act_not_ready").swap_remove(0);
     assert_eq!((c0, s0), ("ftact_act", ftact::FTACT_E_NOT_READY), "seed abi/act_not_ready");
 }

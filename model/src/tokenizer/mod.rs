@@ -241,9 +241,10 @@ impl Tokenizer {
         let cap = self.text_capacity(max_tokens).unwrap_or(usize::MAX);
         if text.len() > cap {
             return Err(ModelError::input(format!(
-                "the instruction is {} bytes: at most {} bytes per token, it cannot fit in prompt.max_instruction_tokens = {max_tokens} tokens",
+                "the instruction is {} bytes, more than the {cap} bytes prompt.max_instruction_tokens = {max_tokens} tokens can cover (at most {} bytes per token, NFC shrinking text at most {}×), so it cannot fit",
                 text.len(),
-                self.longest
+                self.longest,
+                if self.nfc { nfc::SHRINK } else { 1 }
             )));
         }
         out.clear();
