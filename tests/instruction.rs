@@ -68,7 +68,7 @@ fn refusals_keep_the_previous_instruction() {
         ("go <|im_start|> now", "`<|im_start|>` at byte 3"),
         ("<tool_call>", "the added token 508"),
         (long.as_str(), "more than prompt.max_instruction_tokens = 16"),
-        (huge.as_str(), "cannot fit in prompt.max_instruction_tokens = 16 tokens"),
+        (huge.as_str(), "more than the 1024 bytes prompt.max_instruction_tokens = 16 tokens can cover"),
     ] {
         let e = eng.set_instruction(text).unwrap_err();
         assert!(matches!(e, ModelError::Input { .. }), "{e}");

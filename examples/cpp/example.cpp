@@ -11,6 +11,8 @@
 
 #include "ftact.hpp"
 
+#include <string_view>
+
 int main(int argc, char **argv) {
     if (argc < 2) {
         std::fprintf(stderr, "usage: %s MODEL_DIR [ACTS=10]\n", argv[0]);
@@ -25,7 +27,15 @@ int main(int argc, char **argv) {
         const ftact_model_info &mi = engine.info();
         std::printf("model %ux%u, %u image(s), action chunk %u x %u\n", mi.image_width, mi.image_height, mi.n_images,
                     mi.horizon, mi.action_dim);
-        engine.set_instruction({20, 21, 22});
+        // text needs the model directory's tokenizer.json; without one, token ids
+        try {
+            engine.set_instruction(std::string_view("pick up the red block"));
+            std::printf("instruction: text\n");
+        } catch (const ftact::Error &e) {
+            if (e.status() != FTACT_E_UNSUPPORTED) throw;
+            engine.set_instruction(std::vector<int64_t>{20, 21, 22});
+            std::printf("instruction: ids (no tokenizer.json)\n");
+        }
 
         std::vector<uint8_t> pixels(size_t(mi.image_width) * mi.image_height * 3);
         for (size_t i = 0; i < pixels.size(); i++) pixels[i] = uint8_t(i * 31);

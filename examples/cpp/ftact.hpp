@@ -5,6 +5,7 @@
 #include <cstdint>
 #include <stdexcept>
 #include <string>
+#include <string_view>
 #include <utility>
 #include <vector>
 
@@ -67,6 +68,11 @@ public:
 
     void set_instruction(const std::vector<int64_t> &ids) {
         check(ftact_set_instruction_ids(e_, ids.data(), ids.size()), "ftact_set_instruction_ids");
+    }
+    /// The instruction as UTF-8 text (needs the model directory's tokenizer.json); allocates
+    /// nothing in the library on success.
+    void set_instruction(std::string_view text) {
+        check(ftact_set_instruction(e_, text.data(), text.size()), "ftact_set_instruction");
     }
     /// Vision + VLM + plan (the planner thread).
     void plan(const ftact_observation &obs) { check(ftact_plan(e_, &obs), "ftact_plan"); }
