@@ -3,6 +3,13 @@
 # aarch64 (the Jetson target) and run under qemu. Under CI=true a missing cross toolchain fails.
 set -euo pipefail
 cd "$(dirname "$0")"
+# formatting (rustfmt.toml), the fuzz workspace included
+if cargo fmt --version >/dev/null 2>&1; then
+  cargo fmt --all --check
+  (cd fuzz && cargo fmt --all --check)
+else
+  echo "SKIPPED: cargo fmt --check (no rustfmt on this machine)" >&2
+fi
 cargo test --workspace --release
 # which SIMD variants this machine ran against the scalar reference
 cargo test --release -p ftact-kernels --test matmul all_variants_edge_shapes -- --nocapture 2>&1 | grep "variants run" || true

@@ -281,7 +281,14 @@ fn usage_err(cmd: &str, msg: impl std::fmt::Display) -> Fail {
 /// Splits `args` for `cmd`: `valued` flags take a value (those in `repeatable` may repeat),
 /// `switches` take none, at most `max_pos` positionals. `-h`/`--help` anywhere prints the usage
 /// and yields `None`, even after an error (so `ftact run --threads x --help` helps).
-fn parse(cmd: &'static str, args: Vec<OsString>, valued: &[&'static str], repeatable: &[&'static str], switches: &[&'static str], max_pos: usize) -> Result<Option<Flags>, Fail> {
+fn parse(
+    cmd: &'static str,
+    args: Vec<OsString>,
+    valued: &[&'static str],
+    repeatable: &[&'static str],
+    switches: &[&'static str],
+    max_pos: usize,
+) -> Result<Option<Flags>, Fail> {
     use lexopt::Arg::{Long, Short, Value};
     let usage = COMMANDS.iter().find(|c| c.0 == cmd).map_or("", |c| c.1);
     let mut p = lexopt::Parser::from_args(args);
@@ -394,7 +401,9 @@ fn int_in(raw: &str, lo: u64, hi: u64) -> Result<u64, String> {
     match raw.parse::<i128>() {
         Ok(v) if v >= i128::from(lo) && v <= i128::from(hi) => u64::try_from(v).map_err(|_| format!("is out of range {lo}..={hi}")),
         Ok(_) => Err(format!("is out of range; expected an integer in {lo}..={hi}")),
-        Err(e) if matches!(e.kind(), IntErrorKind::PosOverflow | IntErrorKind::NegOverflow) => Err(format!("is out of range; expected an integer in {lo}..={hi}")),
+        Err(e) if matches!(e.kind(), IntErrorKind::PosOverflow | IntErrorKind::NegOverflow) => {
+            Err(format!("is out of range; expected an integer in {lo}..={hi}"))
+        }
         Err(_) => Err(format!("is not an integer; expected an integer in {lo}..={hi}")),
     }
 }
@@ -428,7 +437,6 @@ fn f32_list(cmd: &str, flag: &str, raw: &str) -> Result<Vec<f32>, Fail> {
     list(cmd, flag, raw, "a finite f32 (|x| <= 3.4028235e38, not NaN or Inf)", |x| x.parse::<f32>().ok().filter(|v| v.is_finite()))
 }
 
-
 /// A directory input (`--model`, `--rdt`, `inspect DIR`): it must be a directory, and every
 /// file in it a regular file (or a symlink to one), so no loader can block on a FIFO or read a
 /// device. `stat` never blocks, whatever the file is; the loaders open with the same rule
@@ -445,7 +453,11 @@ pub(crate) fn check_input_dir(flag: &str, dir: &Path) -> Result<(), Fail> {
         // a dangling link is left to the loader (it says so if it needs the file)
         if let Ok(m) = std::fs::metadata(&p) {
             if !m.is_file() && !m.is_dir() {
-                return Err(Fail::Run(format!("{}: is {}; only regular files (or symlinks to them) are read", p.display(), ftact_model::files::kind_name(m.file_type()))));
+                return Err(Fail::Run(format!(
+                    "{}: is {}; only regular files (or symlinks to them) are read",
+                    p.display(),
+                    ftact_model::files::kind_name(m.file_type())
+                )));
             }
         }
     }
@@ -614,7 +626,11 @@ fn check_synth_out(out: &Path) -> Result<(), String> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
         Err(e) => Err(format!("--out {}: {e}", out.display())),
         Ok(m) if m.is_dir() => Ok(()),
-        Ok(m) => Err(format!("--out {}: exists and is {}; synth writes a model directory (absent or a directory)", out.display(), if m.is_file() { "a regular file" } else { ftact_model::files::kind_name(m.file_type()) })),
+        Ok(m) => Err(format!(
+            "--out {}: exists and is {}; synth writes a model directory (absent or a directory)",
+            out.display(),
+            if m.is_file() { "a regular file" } else { ftact_model::files::kind_name(m.file_type()) }
+        )),
     }
 }
 

@@ -37,7 +37,8 @@ pub fn open(dir: &Path) -> Result<Tokenizer, Fail> {
         }
         Ok(_) => {}
     }
-    Tokenizer::open_dir(dir)?.ok_or_else(|| Fail::Run(format!("{} has no {TOKENIZER_JSON}; tokenize reads the checkpoint's {TOKENIZER_JSON} as the Hub ships it", dir.display())))
+    Tokenizer::open_dir(dir)?
+        .ok_or_else(|| Fail::Run(format!("{} has no {TOKENIZER_JSON}; tokenize reads the checkpoint's {TOKENIZER_JSON} as the Hub ships it", dir.display())))
 }
 
 /// A token's bytes for a human: in double quotes, each valid UTF-8 run as Rust's `{:?}` shows a

@@ -15,13 +15,13 @@
 
 use std::path::Path;
 
+use ftact_model::action::{ActionState, PlanMemory};
+use ftact_model::engine::Options;
+use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::linear::Ctx;
 use ftact_model::plan::{self, PlanState, Recorder};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::st_write::{self, Data};
-use ftact_model::action::{ActionState, PlanMemory};
-use ftact_model::image::{Frame, PixelFormat, Preprocessor};
-use ftact_model::engine::Options;
 use ftact_model::tokenizer::{Scratch, TOKENIZER_JSON};
 use ftact_model::vision::VisionState;
 use ftact_model::{store, wgpu_backend, Config, ModelDir, ModelError, Result};
@@ -404,5 +404,10 @@ fn wgpu_trace(
         outs.push(("actions".into(), vec![h, ad], Data::F32(g.actions.clone())));
     }
     let wp = g.waypoints.clone();
-    finish(out, &outs, &wp, &format!(" on {adapter} (wgpu: vision tower, text decoder, plan, action model; CPU: preprocessing, embedding gather, sampler update)"))
+    finish(
+        out,
+        &outs,
+        &wp,
+        &format!(" on {adapter} (wgpu: vision tower, text decoder, plan, action model; CPU: preprocessing, embedding gather, sampler update)"),
+    )
 }

@@ -22,7 +22,14 @@ static GLOBAL: counting::Counting = counting::Counting;
 fn tiny_with_qwen2_vocabulary() -> std::path::PathBuf {
     let d = common::scratch("alloc-instr-qwen2");
     let mut cfg: serde_json::Value = serde_json::from_str(common::TINY_CONFIG).unwrap();
-    for (k, v) in [("vocab_size", 151936), ("vision_start_token_id", 151652), ("vision_end_token_id", 151653), ("vision_token_id", 151654), ("image_token_id", 151655), ("video_token_id", 151656)] {
+    for (k, v) in [
+        ("vocab_size", 151936),
+        ("vision_start_token_id", 151652),
+        ("vision_end_token_id", 151653),
+        ("vision_token_id", 151654),
+        ("image_token_id", 151655),
+        ("video_token_id", 151656),
+    ] {
         cfg[k] = v.into();
     }
     let cfg = cfg.to_string();
@@ -48,13 +55,7 @@ fn set_instruction_allocates_nothing_after_open() {
     let qwen2 = Engine::open(&tiny_with_qwen2_vocabulary(), &Options::default()).unwrap();
     // the most bytes 32 tokens can cover (128-byte tokens, 4× NFC shrink): fills every buffer
     let long = "=".repeat(32 * 128 * 4);
-    let tiny_texts = [
-        "pick up the red block",
-        "the cafe\u{301} cup",
-        "\u{1100}\u{1161}\u{11a8} \u{1112}\u{1161}\u{11ab}",
-        "拿起",
-        "Don't go!!  \t\n  42",
-    ];
+    let tiny_texts = ["pick up the red block", "the cafe\u{301} cup", "\u{1100}\u{1161}\u{11a8} \u{1112}\u{1161}\u{11ab}", "拿起", "Don't go!!  \t\n  42"];
     let qwen2_texts = [
         "pick up the red block on the left side of the table and place it gently into the blue bowl",
         "把红色的方块放进蓝色的碗里",

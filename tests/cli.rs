@@ -30,13 +30,27 @@ fn demo_runs_from_nothing() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}\n{}", stdout, String::from_utf8_lossy(&o.stderr));
-    for needle in ["synthesizing the `tiny` model", "instruction: \"pick up the red block\"\ninstruction ids: [", "waypoints", "action chunk [8 x 7]", "vision", "prefill", "latents", "spatial", "action"] {
+    for needle in [
+        "synthesizing the `tiny` model",
+        "instruction: \"pick up the red block\"\ninstruction ids: [",
+        "waypoints",
+        "action chunk [8 x 7]",
+        "vision",
+        "prefill",
+        "latents",
+        "spatial",
+        "action",
+    ] {
         assert!(stdout.contains(needle), "demo output lacks `{needle}`:\n{stdout}");
     }
     let img = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&out).unwrap())).read_info().unwrap();
     assert_eq!((img.info().width, img.info().height), (640, 480));
     // second run uses the cached model
-    let o = Command::new(ftact_bin()).args(["demo", "--preset", "tiny", "--steps", "1", "--out", out.to_str().unwrap()]).env("FTACT_CACHE", &cache).output().unwrap();
+    let o = Command::new(ftact_bin())
+        .args(["demo", "--preset", "tiny", "--steps", "1", "--out", out.to_str().unwrap()])
+        .env("FTACT_CACHE", &cache)
+        .output()
+        .unwrap();
     assert!(o.status.success());
     assert!(!String::from_utf8_lossy(&o.stdout).contains("synthesizing"));
 }
@@ -125,7 +139,9 @@ fn run_on_the_wgpu_backend_agrees_with_the_cpu() {
     assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
     let (jg, jc): (serde_json::Value, serde_json::Value) = (serde_json::from_slice(&gpu.stdout).unwrap(), serde_json::from_slice(&cpu.stdout).unwrap());
     for key in ["waypoints", "actions"] {
-        let flat = |j: &serde_json::Value| -> Vec<f64> { j[key].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect() };
+        let flat = |j: &serde_json::Value| -> Vec<f64> {
+            j[key].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect()
+        };
         let (g, c) = (flat(&jg), flat(&jc));
         assert_eq!(g.len(), c.len(), "{key}");
         let num: f64 = g.iter().zip(&c).map(|(a, b)| (a - b) * (a - b)).sum();
@@ -225,7 +241,11 @@ fn run_and_demo_take_instruction_text() {
     assert!(o.status.code() == Some(1) && e.contains("has no tokenizer.json") && e.contains("--instruction-ids"), "{e}");
 
     let demo = |model: &Path, extra: &[&str]| {
-        Command::new(ftact_bin()).args(["demo", "--model", model.to_str().unwrap(), "--steps", "1", "--out", dir.join("demo.png").to_str().unwrap()]).args(extra).output().unwrap()
+        Command::new(ftact_bin())
+            .args(["demo", "--model", model.to_str().unwrap(), "--steps", "1", "--out", dir.join("demo.png").to_str().unwrap()])
+            .args(extra)
+            .output()
+            .unwrap()
     };
     // the demo's default instruction is text when the model has a tokenizer
     let o = demo(&model, &[]);
@@ -261,7 +281,12 @@ fn trace_tokenizes_the_instruction_input() {
         t.extend(instr.into_iter().map(|(n, s, d)| (n.to_string(), s, d)));
         st_write::write_all(&inp, &t).unwrap();
     };
-    let trace = |model: &Path, out: &Path| Command::new(ftact_bin()).args(["trace", "--model", model.to_str().unwrap(), "--inputs", inp.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
+    let trace = |model: &Path, out: &Path| {
+        Command::new(ftact_bin())
+            .args(["trace", "--model", model.to_str().unwrap(), "--inputs", inp.to_str().unwrap(), "--out", out.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
     let text = "pick up the red block";
     let ids = tiny_ids(text);
     write(vec![("instruction", vec![text.len()], Data::U8(text.as_bytes().to_vec()))]);
@@ -312,7 +337,9 @@ fn trace_tokenizes_the_instruction_input() {
 fn convert_copies_the_tokenizer_files_after_checking_them() {
     let (model, bare) = tiny_with_and_without_tokenizer("convert-tok-model");
     let dir = scratch("convert-tok");
-    let convert = |src: &Path, out: &Path| Command::new(ftact_bin()).args(["convert", "--model", src.to_str().unwrap(), "--out", out.to_str().unwrap(), "--weights", "q8_0"]).output().unwrap();
+    let convert = |src: &Path, out: &Path| {
+        Command::new(ftact_bin()).args(["convert", "--model", src.to_str().unwrap(), "--out", out.to_str().unwrap(), "--weights", "q8_0"]).output().unwrap()
+    };
     let out = dir.join("q8");
     let o = convert(&model, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -108,8 +108,7 @@ fn malformed_headers() {
 /// Rewrites the model's weights from the manifest, with `edit` applied to the entries.
 fn rewrite(d: &Path, edit: impl Fn(&mut Vec<(String, String, Vec<usize>)>)) {
     let cfg = Config::parse(&std::fs::read_to_string(d.join("config.json")).unwrap(), &std::fs::read_to_string(d.join("ftact.json")).unwrap()).unwrap();
-    let mut e: Vec<(String, String, Vec<usize>)> =
-        ftact_model::synth::manifest(&cfg).into_iter().map(|e| (e.name, "F32".to_string(), e.shape)).collect();
+    let mut e: Vec<(String, String, Vec<usize>)> = ftact_model::synth::manifest(&cfg).into_iter().map(|e| (e.name, "F32".to_string(), e.shape)).collect();
     edit(&mut e);
     let mut entries = Vec::new();
     let mut off = 0;
@@ -175,7 +174,11 @@ fn shard_index_errors() {
     let d = tiny_model("shards", WType::F32);
     std::fs::write(d.join("model.safetensors.index.json"), r#"{"weight_map": {"model.norm.weight": "model-00002-of-00002.safetensors"}}"#).unwrap();
     expect_err(&d, &["model-00002-of-00002.safetensors"]);
-    std::fs::write(d.join("model.safetensors.index.json"), r#"{"weight_map": {"model.norm.weight": "model.safetensors", "extra.weight": "model.safetensors"}}"#).unwrap();
+    std::fs::write(
+        d.join("model.safetensors.index.json"),
+        r#"{"weight_map": {"model.norm.weight": "model.safetensors", "extra.weight": "model.safetensors"}}"#,
+    )
+    .unwrap();
     expect_err(&d, &["model.safetensors.index.json", "`extra.weight`", "does not contain it"]);
     std::fs::write(d.join("model.safetensors.index.json"), r#"{"weight_map": {"model.norm.weight": "../x.safetensors"}}"#).unwrap();
     expect_err(&d, &["not a file in the directory"]);
@@ -200,7 +203,12 @@ fn ftact_json_fields_are_checked() {
         (Box::new(|v| v["plan"]["waypoint_head"]["depth"] = json!(2)), vec!["`plan.waypoint_head.depth`", "unknown field"]),
         (Box::new(|v| v["image"]["height"] = json!(50)), vec!["`image.height`", "multiple of 28"]),
         (Box::new(|v| v["image"]["width"] = json!("56")), vec!["`image.width`", "expected an integer"]),
-        (Box::new(|v| { v["plan"].as_object_mut().unwrap().remove("latent_steps"); }), vec!["`plan.latent_steps`", "missing"]),
+        (
+            Box::new(|v| {
+                v["plan"].as_object_mut().unwrap().remove("latent_steps");
+            }),
+            vec!["`plan.latent_steps`", "missing"],
+        ),
         (Box::new(|v| v["plan"]["spatial_tokens"] = json!(0)), vec!["`plan.spatial_tokens`", "0 is out of range: expected an integer in [1, 256]"]),
         (Box::new(|v| v["plan"]["waypoint_head"]["activation"] = json!("tanh")), vec!["`plan.waypoint_head.activation`", "tanh"]),
         (Box::new(|v| v["plan"]["waypoint_head"]["output"] = json!("softmax")), vec!["`plan.waypoint_head.output`"]),
@@ -274,17 +282,38 @@ fn config_json_rules() {
     let cases: Vec<(Box<dyn Fn(&mut serde_json::Value)>, Vec<&str>)> = vec![
         (Box::new(|v| v["text_config"] = json!({"hidden_size": 128})), vec!["config.json", "`hidden_size`", "given twice with different values"]),
         (Box::new(|v| v["text_config"] = json!({"hidden_size": 64, "rope_theta": 1000000})), vec!["ok"]),
-        (Box::new(|v| { v.as_object_mut().unwrap().remove("num_key_value_heads"); }), vec!["`num_key_value_heads`", "missing"]),
+        (
+            Box::new(|v| {
+                v.as_object_mut().unwrap().remove("num_key_value_heads");
+            }),
+            vec!["`num_key_value_heads`", "missing"],
+        ),
         (Box::new(|v| v["num_key_value_heads"] = json!(3)), vec!["`num_key_value_heads`", "does not divide"]),
-        (Box::new(|v| v["rope_scaling"] = json!({"type": "mrope", "mrope_section": [2, 3, 4]})), vec!["`rope_scaling.mrope_section`", "summing to head_dim/2 = 8"]),
+        (
+            Box::new(|v| v["rope_scaling"] = json!({"type": "mrope", "mrope_section": [2, 3, 4]})),
+            vec!["`rope_scaling.mrope_section`", "summing to head_dim/2 = 8"],
+        ),
         (Box::new(|v| v["rope_scaling"] = json!({"type": "yarn", "mrope_section": [2, 3, 3]})), vec!["`rope_scaling.type`", "yarn"]),
-        (Box::new(|v| { v.as_object_mut().unwrap().remove("rope_scaling"); }), vec!["rope_scaling", "missing"]),
+        (
+            Box::new(|v| {
+                v.as_object_mut().unwrap().remove("rope_scaling");
+            }),
+            vec!["rope_scaling", "missing"],
+        ),
         (Box::new(|v| v["rope_parameters"] = json!({"mrope_section": [2, 3, 3], "rope_theta": 5.0})), vec!["`rope_theta`", "given twice"]),
         (Box::new(|v| v["hidden_act"] = json!("gelu")), vec!["`hidden_act`", "gelu"]),
-        (Box::new(|v| v["vision_config"]["out_hidden_size"] = json!(32)), vec!["`vision_config.out_hidden_size`", "expected the text hidden_size 64, found 32"]),
+        (
+            Box::new(|v| v["vision_config"]["out_hidden_size"] = json!(32)),
+            vec!["`vision_config.out_hidden_size`", "expected the text hidden_size 64, found 32"],
+        ),
         (Box::new(|v| v["vision_config"]["fullatt_block_indexes"] = json!([5])), vec!["`vision_config.fullatt_block_indexes[0]`"]),
         (Box::new(|v| v["image_token_id"] = json!(9999)), vec!["`image_token_id`", "9999"]),
-        (Box::new(|v| { v.as_object_mut().unwrap().remove("vision_config"); }), vec!["`vision_config`", "missing"]),
+        (
+            Box::new(|v| {
+                v.as_object_mut().unwrap().remove("vision_config");
+            }),
+            vec!["`vision_config`", "missing"],
+        ),
     ];
     for (i, (edit, needles)) in cases.into_iter().enumerate() {
         let d = with_config(&format!("cfg{i}"), edit);
@@ -355,11 +384,7 @@ fn trace_cli_reports_bad_inputs() {
     data.extend_from_slice(&[20i64].iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>());
     raw_safetensors(
         &inp,
-        &[
-            ("vision_embeds", "F32", vec![3, 64], [0, 768]),
-            ("image_grid_thw", "I64", vec![1, 3], [768, 792]),
-            ("instruction_ids", "I64", vec![1], [792, 800]),
-        ],
+        &[("vision_embeds", "F32", vec![3, 64], [0, 768]), ("image_grid_thw", "I64", vec![1, 3], [768, 792]), ("instruction_ids", "I64", vec![1], [792, 800])],
         &data,
     );
     let out = std::process::Command::new(ftact_bin())

@@ -23,7 +23,19 @@ const QUANT_COMPARED: &[&str] = &["latents", "spatial_hidden", "waypoints", "pla
 
 fn trace_wgpu(model: &Path, inputs: &Path, out: &Path) {
     let o = std::process::Command::new(ftact_bin())
-        .args(["trace", "--backend", "wgpu", "--model", model.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--threads", "2"])
+        .args([
+            "trace",
+            "--backend",
+            "wgpu",
+            "--model",
+            model.to_str().unwrap(),
+            "--inputs",
+            inputs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--threads",
+            "2",
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "wgpu trace of {} failed: {}", model.display(), String::from_utf8_lossy(&o.stderr));

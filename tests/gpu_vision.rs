@@ -85,7 +85,11 @@ fn check_model(label: &str, gpu: &GpuContext, md: &ModelDir, grids: &[Grid], pv:
             }
         }
         if let (0, Some(r)) = (run, reference) {
-            eprintln!("  {label:<44} run 0 vs float64 reference: rel L2 {:.2e} (GPU {gpu_ms:.1} ms, {} ops, planned in {plan_ms:.0} ms)", rel_l2(&f64s(&got), r), vis.ops());
+            eprintln!(
+                "  {label:<44} run 0 vs float64 reference: rel L2 {:.2e} (GPU {gpu_ms:.1} ms, {} ops, planned in {plan_ms:.0} ms)",
+                rel_l2(&f64s(&got), r),
+                vis.ops()
+            );
         }
     }
     // run() leaves the tokens on the device for a prefill on the same context

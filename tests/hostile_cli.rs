@@ -263,7 +263,22 @@ fn usage_errors_exit_2_and_name_the_flag() {
 #[test]
 fn bad_numbers_for_every_numeric_flag() {
     let m = s(model());
-    let common_bad = ["-1", "NaN", "nan", "inf", "", " ", "1.5", "1e3", "0x10", "abc", "1 2", "18446744073709551616", "-18446744073709551616", "340282366920938463463374607431768211456"];
+    let common_bad = [
+        "-1",
+        "NaN",
+        "nan",
+        "inf",
+        "",
+        " ",
+        "1.5",
+        "1e3",
+        "0x10",
+        "abc",
+        "1 2",
+        "18446744073709551616",
+        "-18446744073709551616",
+        "340282366920938463463374607431768211456",
+    ];
     // (base command line, flag, range text, extra bad values)
     let flags: Vec<(Vec<&str>, &str, &str, Vec<&str>)> = vec![
         (vec!["demo", "--model", m], "--steps", "1..=10000", vec!["0", "10001", "18446744073709551615"]),
@@ -334,7 +349,12 @@ fn special_files_for_every_file_flag() {
     let dir = d.join("a-dir.png");
     std::fs::create_dir(&dir).unwrap();
     let m = s(model());
-    let specials: Vec<(PathBuf, &str)> = vec![(fifo.clone(), "a FIFO"), (PathBuf::from("/dev/zero"), "a character device"), (PathBuf::from("/dev/null"), "a character device"), (dir.clone(), "a directory")];
+    let specials: Vec<(PathBuf, &str)> = vec![
+        (fifo.clone(), "a FIFO"),
+        (PathBuf::from("/dev/zero"), "a character device"),
+        (PathBuf::from("/dev/null"), "a character device"),
+        (dir.clone(), "a directory"),
+    ];
     let out = d.join("o.safetensors");
     let (demo_png, conv, conv2) = (d.join("demo.png"), d.join("conv"), d.join("conv2"));
     for (p, kind) in &specials {
@@ -414,7 +434,13 @@ fn outputs_never_replace_links_or_special_files() {
     let inputs = d.join("in.safetensors");
     trace_inputs(&inputs, &[1, 4, 4], None);
     let m = s(model());
-    let dests: Vec<(&Path, &str)> = vec![(&link, "a symbolic link"), (&dangling, "a symbolic link"), (&fifo, "a FIFO"), (&dir, "a directory"), (Path::new("/dev/null"), "a character device")];
+    let dests: Vec<(&Path, &str)> = vec![
+        (&link, "a symbolic link"),
+        (&dangling, "a symbolic link"),
+        (&fifo, "a FIFO"),
+        (&dir, "a directory"),
+        (Path::new("/dev/null"), "a character device"),
+    ];
     for (p, kind) in &dests {
         let ps = s(p);
         let cases: Vec<Vec<&str>> = vec![
@@ -560,7 +586,8 @@ fn png_dimensions_are_refused_before_decoding() {
     std::fs::write(&bomb, png(100_000, 100_000, 8, 2, None, None, &vec![0u8; 65_000])).unwrap();
     expect(&run_on(&bomb), 1, &["bomb.png", "100000x100000", "frame limit 1920x1080", "before decoding"], "100000x100000");
     // around the limit (declared only: refused before the data is looked at)
-    for (w, h) in [(1921, 1080), (1920, 1081), (1921, 1081), (1, 1081), (1921, 1), (4096, 4096), (20000, 20000), (65535, 1), (0x7fff_ffff, 1), (1, 0x7fff_ffff)] {
+    for (w, h) in [(1921, 1080), (1920, 1081), (1921, 1081), (1, 1081), (1921, 1), (4096, 4096), (20000, 20000), (65535, 1), (0x7fff_ffff, 1), (1, 0x7fff_ffff)]
+    {
         let p = d.join(format!("dims-{w}x{h}.png"));
         std::fs::write(&p, png(w, h, 8, 2, None, None, &[0u8; 64])).unwrap();
         expect(&run_on(&p), 1, &[&format!("{w}x{h}"), "frame limit 1920x1080"], &format!("{w}x{h}"));
@@ -602,7 +629,9 @@ fn palette_lengths_are_checked() {
             expect(&o, 1, &[&format!("plte-{len}.png"), &format!("PLTE is {len} bytes"), "multiple of 3"], &format!("PLTE of {len} bytes"));
         }
     }
-    for (depth, len, ok) in [(8u8, 768usize, true), (8, 771, false), (8, 769, false), (1, 6, true), (1, 9, false), (2, 12, true), (2, 15, false), (4, 48, true), (4, 51, false)] {
+    for (depth, len, ok) in
+        [(8u8, 768usize, true), (8, 771, false), (8, 769, false), (1, 6, true), (1, 9, false), (2, 12, true), (2, 15, false), (4, 48, true), (4, 51, false)]
+    {
         let plte = vec![7u8; len];
         let row_bytes = (28 * depth as usize).div_ceil(8);
         let raw = vec![0u8; 28 * (1 + row_bytes)];
@@ -763,9 +792,17 @@ fn trace_inputs_are_bounded_by_the_model() {
     };
     // (tensors replaced or added, tensors dropped, message needles)
     let cases: Vec<(Tensors, Vec<&str>, Vec<String>)> = vec![
-        (vec![("input_ids".into(), vec![max_prompt + 1], Data::I64(vec![20; max_prompt + 1]))], vec![], vec!["input_ids".into(), format!("bound {max_prompt}"), "max_prompt_len".into()]),
+        (
+            vec![("input_ids".into(), vec![max_prompt + 1], Data::I64(vec![20; max_prompt + 1]))],
+            vec![],
+            vec!["input_ids".into(), format!("bound {max_prompt}"), "max_prompt_len".into()],
+        ),
         (vec![("input_ids".into(), vec![1 << 20], Data::I64(vec![20; 1 << 20]))], vec![], vec!["input_ids".into(), format!("bound {max_prompt}")]),
-        (vec![("instruction_ids".into(), vec![max_instr + 1], Data::I64(vec![20; max_instr + 1]))], vec![], vec!["instruction_ids".into(), format!("bound {max_instr}"), "max_instruction_tokens".into()]),
+        (
+            vec![("instruction_ids".into(), vec![max_instr + 1], Data::I64(vec![20; max_instr + 1]))],
+            vec![],
+            vec!["instruction_ids".into(), format!("bound {max_instr}"), "max_instruction_tokens".into()],
+        ),
         (vec![("state".into(), vec![8], Data::F32(vec![0.0; 8]))], vec![], vec!["`state`".into(), "expected shape [7]".into()]),
         (vec![("state".into(), vec![1 << 16], Data::F32(vec![0.0; 1 << 16]))], vec![], vec!["`state`".into(), "expected shape [7]".into()]),
         (vec![("action_mask".into(), vec![6], Data::F32(vec![1.0; 6]))], vec![], vec!["`action_mask`".into(), "expected shape [7]".into()]),
@@ -777,9 +814,21 @@ fn trace_inputs_are_bounded_by_the_model() {
             vec![],
             vec!["vision_embeds".into(), format!("bound {}", cap * 64)],
         ),
-        (vec![("image".into(), vec![1, 1921, 3], Data::U8(vec![0; 1921 * 3]))], vec!["vision_embeds", "image_grid_thw"], vec!["`image`".into(), "1921x1".into(), "1920x1080".into()]),
-        (vec![("image".into(), vec![1082, 1, 3], Data::U8(vec![0; 1082 * 3]))], vec!["vision_embeds", "image_grid_thw"], vec!["`image`".into(), "1x1082".into()]),
-        (vec![("image".into(), vec![2, 4, 4, 3], Data::U8(vec![0; 96]))], vec!["vision_embeds", "image_grid_thw"], vec!["`image`".into(), "2 frame(s)".into(), "1..=1 frames".into()]),
+        (
+            vec![("image".into(), vec![1, 1921, 3], Data::U8(vec![0; 1921 * 3]))],
+            vec!["vision_embeds", "image_grid_thw"],
+            vec!["`image`".into(), "1921x1".into(), "1920x1080".into()],
+        ),
+        (
+            vec![("image".into(), vec![1082, 1, 3], Data::U8(vec![0; 1082 * 3]))],
+            vec!["vision_embeds", "image_grid_thw"],
+            vec!["`image`".into(), "1x1082".into()],
+        ),
+        (
+            vec![("image".into(), vec![2, 4, 4, 3], Data::U8(vec![0; 96]))],
+            vec!["vision_embeds", "image_grid_thw"],
+            vec!["`image`".into(), "2 frame(s)".into(), "1..=1 frames".into()],
+        ),
         (vec![("image".into(), vec![0, 4, 4, 3], Data::U8(vec![]))], vec!["vision_embeds", "image_grid_thw"], vec!["`image`".into(), "0 frame(s)".into()]),
     ];
     for (extra, drop, needles) in cases {

@@ -98,7 +98,19 @@ const CONFIG_OTHER_INTS: &[&str] = &[
 ];
 
 fn huge_values() -> Vec<Value> {
-    vec![json!(1u64 << 32), json!(1u64 << 62), json!(1u64 << 63), json!(u64::MAX), json!(1e12), json!(28e6), json!(1e300), json!(-1), json!(1.5), json!("7"), json!(null)]
+    vec![
+        json!(1u64 << 32),
+        json!(1u64 << 62),
+        json!(1u64 << 63),
+        json!(u64::MAX),
+        json!(1e12),
+        json!(28e6),
+        json!(1e300),
+        json!(-1),
+        json!(1.5),
+        json!("7"),
+        json!(null),
+    ]
 }
 
 #[test]
@@ -206,7 +218,9 @@ fn with_duplicate(v: &Value, ptr: &str, here: &str, same: bool) -> String {
             }
             format!("{{{}}}", parts.join(","))
         }
-        Value::Array(a) => format!("[{}]", a.iter().enumerate().map(|(i, x)| with_duplicate(x, ptr, &format!("{here}/{i}"), same)).collect::<Vec<_>>().join(",")),
+        Value::Array(a) => {
+            format!("[{}]", a.iter().enumerate().map(|(i, x)| with_duplicate(x, ptr, &format!("{here}/{i}"), same)).collect::<Vec<_>>().join(","))
+        }
         x => x.to_string(),
     }
 }
@@ -281,7 +295,9 @@ fn image_grids_from_a_caller_are_bounded_before_the_prompt_is_built() {
 #[test]
 fn the_budget_refuses_what_the_machine_cannot_hold_before_allocating() {
     let (mut cfg, mut ft) = base();
-    for (p, x) in [("/hidden_size", 32768), ("/intermediate_size", 262144), ("/num_hidden_layers", 1024), ("/num_attention_heads", 256), ("/num_key_value_heads", 256)] {
+    for (p, x) in
+        [("/hidden_size", 32768), ("/intermediate_size", 262144), ("/num_hidden_layers", 1024), ("/num_attention_heads", 256), ("/num_key_value_heads", 256)]
+    {
         set(&mut cfg, p, json!(x));
     }
     set(&mut cfg, "/vision_config/out_hidden_size", json!(32768));
@@ -310,7 +326,8 @@ fn the_memory_limit_option_is_honoured() {
     let used = eng.scratch_bytes() as u64;
     drop(eng);
     for limit in [1u64, 1000, used / 2] {
-        let e = Engine::open(&d, &Options { plan_threads: 2, act_threads: 1, max_memory_bytes: limit, ..Options::default() }).err().expect("opened").to_string();
+        let e =
+            Engine::open(&d, &Options { plan_threads: 2, act_threads: 1, max_memory_bytes: limit, ..Options::default() }).err().expect("opened").to_string();
         assert!(e.contains(&format!("limit of {limit} bytes")), "{e}");
     }
     Engine::open(&d, &Options { plan_threads: 2, act_threads: 1, max_memory_bytes: 4 * used, ..Options::default() }).unwrap();
@@ -324,7 +341,15 @@ fn the_budget_bounds_what_the_engine_allocates() {
         for (pt, at, fw, fh) in [(1, 1, 1920, 1080), (3, 2, 640, 480), (2, 1, 4000, 3000)] {
             let opts = Options { plan_threads: pt, act_threads: at, max_frame_width: fw, max_frame_height: fh, ..Options::default() };
             let eng = Engine::open(&d, &opts).unwrap();
-            let b = budget::engine_scratch(eng.config(), pt, at, fw, fh, eng.tokenizer().map_or(0, |t| t.text_capacity(eng.config().ftact.max_instruction_tokens).unwrap())).unwrap();
+            let b = budget::engine_scratch(
+                eng.config(),
+                pt,
+                at,
+                fw,
+                fh,
+                eng.tokenizer().map_or(0, |t| t.text_capacity(eng.config().ftact.max_instruction_tokens).unwrap()),
+            )
+            .unwrap();
             let used = eng.scratch_bytes() as u64;
             assert!(used <= b.total, "{}: engine holds {used} bytes, the bound is {} ({:?})", d.display(), b.total, b.parts);
             // close: the bound is for refusing models, not a guess
@@ -332,7 +357,10 @@ fn the_budget_bounds_what_the_engine_allocates() {
         }
     }
     // presets without weights: parse, and the 3b needs a few GiB
-    for (name, c, f) in [("small", include_str!("../presets/small/config.json"), include_str!("../presets/small/ftact.json")), ("3b", include_str!("../presets/3b/config.json"), include_str!("../presets/3b/ftact.json"))] {
+    for (name, c, f) in [
+        ("small", include_str!("../presets/small/config.json"), include_str!("../presets/small/ftact.json")),
+        ("3b", include_str!("../presets/3b/config.json"), include_str!("../presets/3b/ftact.json")),
+    ] {
         let cfg = Config::parse(c, f).unwrap();
         let b = budget::engine_scratch(&cfg, 2, 1, 1920, 1080, 0).unwrap();
         assert!(b.total > 1 << 20 && b.total < 8 << 30, "{name}: {b:?}");

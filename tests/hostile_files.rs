@@ -175,7 +175,15 @@ fn exact_tiling_opens_and_every_break_of_it_is_refused() {
     for k in 1..=16usize {
         for pad in [0, 5] {
             let e = st_err(&d, &raw_file(&three([0, 8], [8, 12], [12, 16], 2), pad, 0, &data[..16 + k]));
-            has(&e, &[&format!("{k} trailing bytes"), "`c` ends at data offset 16", &format!("the data section is {} bytes", 16 + k), "end exactly at the end of the file"]);
+            has(
+                &e,
+                &[
+                    &format!("{k} trailing bytes"),
+                    "`c` ends at data offset 16",
+                    &format!("the data section is {} bytes", 16 + k),
+                    "end exactly at the end of the file",
+                ],
+            );
         }
     }
     // overlaps: `b` starts inside `a`, `c` inside `b`, a tensor repeated at the same offsets
@@ -249,7 +257,8 @@ fn a_stale_header_length_is_refused_in_both_directions() {
     let d = scratch("hf-stale");
     let data: Vec<u8> = (1..=16u8).collect();
     // as the format's writers lay it out: the header padded with spaces to a multiple of 8
-    st_write::write_all(&d.join("w.safetensors"), &[("a".into(), vec![2], Data::F32(vec![1.0, 2.0])), ("b".into(), vec![8], Data::U8(data[..8].to_vec()))]).unwrap();
+    st_write::write_all(&d.join("w.safetensors"), &[("a".into(), vec![2], Data::F32(vec![1.0, 2.0])), ("b".into(), vec![8], Data::U8(data[..8].to_vec()))])
+        .unwrap();
     let good = std::fs::read(d.join("w.safetensors")).unwrap();
     let hlen = u64::from_le_bytes(good[..8].try_into().unwrap());
     assert_eq!(hlen % 8, 0);
@@ -321,11 +330,17 @@ fn duplicate_keys_and_metadata_rules() {
 fn names_ranks_dtypes_and_counts_are_bounded() {
     let d = scratch("hf-bounds");
     let long = "n".repeat(MAX_NAME_BYTES + 1);
-    has(&st_err(&d, &raw_file(&obj(&[entry(&long, "U8", &[1], 0, 1)]), 0, 0, &[1])), &[&format!("{} bytes", MAX_NAME_BYTES + 1), &format!("{MAX_NAME_BYTES}-byte limit")]);
+    has(
+        &st_err(&d, &raw_file(&obj(&[entry(&long, "U8", &[1], 0, 1)]), 0, 0, &[1])),
+        &[&format!("{} bytes", MAX_NAME_BYTES + 1), &format!("{MAX_NAME_BYTES}-byte limit")],
+    );
     let ok_name = "n".repeat(MAX_NAME_BYTES);
     let _ = st_ok(&d, &raw_file(&obj(&[entry(&ok_name, "U8", &[1], 0, 1)]), 0, 0, &[1]));
     let rank = vec![1u64; MAX_RANK + 1];
-    has(&st_err(&d, &raw_file(&obj(&[entry("r", "U8", &rank, 0, 1)]), 0, 0, &[1])), &["`r`", &format!("{} dimensions", MAX_RANK + 1), &format!("limit is {MAX_RANK}")]);
+    has(
+        &st_err(&d, &raw_file(&obj(&[entry("r", "U8", &rank, 0, 1)]), 0, 0, &[1])),
+        &["`r`", &format!("{} dimensions", MAX_RANK + 1), &format!("limit is {MAX_RANK}")],
+    );
     let _ = st_ok(&d, &raw_file(&obj(&[entry("r", "U8", &vec![1u64; MAX_RANK], 0, 1)]), 0, 0, &[1]));
     for dt in ["F128", "f32", "", "Q8_0", "U8 "] {
         has(&st_err(&d, &raw_file(&obj(&[entry("t", dt, &[1], 0, 1)]), 0, 0, &[1])), &["`t`", &format!("dtype `{dt}` is not a safetensors dtype"), "BF16"]);
@@ -393,7 +408,10 @@ fn index_duplicates_and_names_are_refused() {
         (r#"{"metadata":{},"metadata":{},"weight_map":{"a":"s1.safetensors","model.b":"s2.safetensors"}}"#, &["duplicate key `metadata`"][..]),
         (r#"{"metadata":{"total_size":8,"total_size":9},"weight_map":{"a":"s1.safetensors","model.b":"s2.safetensors"}}"#, &["duplicate key `total_size`"][..]),
         (r#"{"metadata":{"x":[{"y":1,"y":1}]},"weight_map":{"a":"s1.safetensors","model.b":"s2.safetensors"}}"#, &["duplicate key `y`"][..]),
-        (r#"{"weight_map":{"a":"s1.safetensors","model.b":"s2.safetensors","model.language_model.b":"s2.safetensors"}}"#, &["one tensor twice", "`model.b`", "`model.language_model.b`"][..]),
+        (
+            r#"{"weight_map":{"a":"s1.safetensors","model.b":"s2.safetensors","model.language_model.b":"s2.safetensors"}}"#,
+            &["one tensor twice", "`model.b`", "`model.language_model.b`"][..],
+        ),
         (r#"{"weight_map":{"a":"../s1.safetensors","model.b":"s2.safetensors"}}"#, &["`../s1.safetensors` is not a file in the directory"][..]),
         (r#"{"weight_map":{"a":"","model.b":"s2.safetensors"}}"#, &["`` is not a file"][..]),
         (r#"{"weight_map":{"a":"..","model.b":"s2.safetensors"}}"#, &["`..` is not a file"][..]),
@@ -478,7 +496,6 @@ fn special_files_as_torch_checkpoints_never_block() {
 // ---------------------------------------------------------------------------------------------
 // torch zip / pickle
 // ---------------------------------------------------------------------------------------------
-
 
 fn x(s: &str) -> Vec<u8> {
     let mut v = vec![b'X'];
@@ -626,7 +643,21 @@ fn pickle_stack_memo_and_work_are_bounded() {
     p.push(b'.');
     has(&torch_zip::check_pickle(&p).unwrap_err(), &[&format!("more than {MAX_PICKLE_OBJECTS} objects")]);
     // malformed programs: errors, not panics
-    for code in [&b""[..], b"\x80", b"X\xff\xff\xff\xff", b"\x8a\x09\x00", b"h\x05.", b"a.", b"s.", b"t.", b"(.", b"]N\x93.", b"\x95\x01", b"cos\nsystem\n.", b"\x80\x06."] {
+    for code in [
+        &b""[..],
+        b"\x80",
+        b"X\xff\xff\xff\xff",
+        b"\x8a\x09\x00",
+        b"h\x05.",
+        b"a.",
+        b"s.",
+        b"t.",
+        b"(.",
+        b"]N\x93.",
+        b"\x95\x01",
+        b"cos\nsystem\n.",
+        b"\x80\x06.",
+    ] {
         assert!(torch_zip::check_pickle(code).is_err(), "{code:?}");
     }
 }
@@ -809,7 +840,9 @@ fn writers_never_replace_links_or_special_files() {
         // synth's writer too
         let cfg = ftact_model::Config::parse(TINY_CONFIG, TINY_FTACT).unwrap();
         let pp = p.clone();
-        let r = within(&format!("synth to {name}"), move || ftact_model::synth::write_filtered(&cfg, &pp, 1, WType::F32, |n| n.starts_with("plan."), |_, _| {}).is_err());
+        let r = within(&format!("synth to {name}"), move || {
+            ftact_model::synth::write_filtered(&cfg, &pp, 1, WType::F32, |n| n.starts_with("plan."), |_, _| {}).is_err()
+        });
         assert!(r, "{name}");
         assert_eq!(listing(&d), before, "{name}");
     }

@@ -136,8 +136,18 @@ fn valid_checkpoints_import_and_open() {
             unused.sort();
             assert_eq!(
                 unused,
-                ["img_adaptor.0.bias", "img_adaptor.0.weight", "img_adaptor.2.bias", "img_adaptor.2.weight", "lang_adaptor.0.bias", "lang_adaptor.0.weight",
-                 "lang_adaptor.2.bias", "lang_adaptor.2.weight", "model.img_cond_pos_embed", "model.lang_cond_pos_embed"],
+                [
+                    "img_adaptor.0.bias",
+                    "img_adaptor.0.weight",
+                    "img_adaptor.2.bias",
+                    "img_adaptor.2.weight",
+                    "lang_adaptor.0.bias",
+                    "lang_adaptor.0.weight",
+                    "lang_adaptor.2.bias",
+                    "lang_adaptor.2.weight",
+                    "model.img_cond_pos_embed",
+                    "model.lang_cond_pos_embed"
+                ],
                 "{case}"
             );
             let text = r.to_string();
@@ -151,10 +161,15 @@ fn valid_checkpoints_import_and_open() {
                     assert_eq!(a["norm"], "timm_var");
                     assert_eq!(a["norm_eps"], 1e-6);
                     assert_eq!(a["ctrl_freq"], 25.0);
-                    assert_eq!(a["sampler"], json!({"kind": "dpmsolver++", "steps": 5, "train_timesteps": 1000,
-                        "beta_schedule": "squaredcos_cap_v2", "prediction": "sample", "clip_sample": false}));
-                    assert_eq!((a["hidden_size"].as_u64(), a["depth"].as_u64(), a["num_heads"].as_u64(), a["horizon"].as_u64(), a["action_dim"].as_u64()),
-                        (Some(16), Some(2), Some(4), Some(6), Some(5)));
+                    assert_eq!(
+                        a["sampler"],
+                        json!({"kind": "dpmsolver++", "steps": 5, "train_timesteps": 1000,
+                        "beta_schedule": "squaredcos_cap_v2", "prediction": "sample", "clip_sample": false})
+                    );
+                    assert_eq!(
+                        (a["hidden_size"].as_u64(), a["depth"].as_u64(), a["num_heads"].as_u64(), a["horizon"].as_u64(), a["action_dim"].as_u64()),
+                        (Some(16), Some(2), Some(4), Some(6), Some(5))
+                    );
                 }
                 Some(s) => {
                     assert!(!r.action_section_created);
@@ -165,8 +180,14 @@ fn valid_checkpoints_import_and_open() {
             let names: Vec<String> = snapshot(&d).into_keys().collect();
             let want: Vec<&str> = match layout {
                 Layout::Single => vec!["action.safetensors", "config.json", "ftact.json", "model.safetensors", "model.safetensors.index.json"],
-                Layout::Sharded => vec!["action.safetensors", "config.json", "ftact.json", "model-00001-of-00002.safetensors",
-                                        "model-00002-of-00002.safetensors", "model.safetensors.index.json"],
+                Layout::Sharded => vec![
+                    "action.safetensors",
+                    "config.json",
+                    "ftact.json",
+                    "model-00001-of-00002.safetensors",
+                    "model-00002-of-00002.safetensors",
+                    "model.safetensors.index.json",
+                ],
             };
             assert_eq!(names, want);
             if layout == Layout::Sharded {
@@ -306,7 +327,15 @@ fn cli_import_then_trace_gives_actions() {
     )
     .unwrap();
     let o = std::process::Command::new(ftact_bin())
-        .args(["trace", "--model", d.to_str().unwrap(), "--inputs", io.join("in.safetensors").to_str().unwrap(), "--out", io.join("out.safetensors").to_str().unwrap()])
+        .args([
+            "trace",
+            "--model",
+            d.to_str().unwrap(),
+            "--inputs",
+            io.join("in.safetensors").to_str().unwrap(),
+            "--out",
+            io.join("out.safetensors").to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "trace failed: {}", String::from_utf8_lossy(&o.stderr));
@@ -403,7 +432,6 @@ fn special_files_as_checkpoints_never_block_and_change_nothing() {
     }
 }
 
-
 #[test]
 fn deeply_nested_pickles_are_refused_and_change_nothing() {
     let bound = format!("deeper than {} levels", ftact_model::torch_zip::MAX_PICKLE_DEPTH);
@@ -437,7 +465,13 @@ fn deeply_nested_pickles_are_refused_and_change_nothing() {
 #[test]
 fn unrelated_temporaries_survive_and_links_are_not_replaced() {
     // files named as the importer's temporaries once were: never touched, on success or failure
-    let names = [".action.safetensors.import", ".model.safetensors.index.json.import", ".ftact.json.import", ".action.safetensors.import.partial", "action.safetensors.partial"];
+    let names = [
+        ".action.safetensors.import",
+        ".model.safetensors.index.json.import",
+        ".ftact.json.import",
+        ".action.safetensors.import.partial",
+        "action.safetensors.partial",
+    ];
     for case in ["bad_global", "torch_f32"] {
         let d = model_dir(&format!("rdt-tmp-{case}"), None, Layout::Single, true);
         for n in names {

@@ -81,7 +81,10 @@ fn unaligned_weights_give_identical_results() {
 #[test]
 fn synth_cli_writes_a_model_that_traces() {
     let d = scratch("synth-cli");
-    let o = std::process::Command::new(ftact_bin()).args(["synth", "--preset", "tiny", "--out", d.to_str().unwrap(), "--seed", "5", "--dtype", "bf16"]).output().unwrap();
+    let o = std::process::Command::new(ftact_bin())
+        .args(["synth", "--preset", "tiny", "--out", d.to_str().unwrap(), "--seed", "5", "--dtype", "bf16"])
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let io = scratch("synth-io");
     random_inputs(&io.join("in.safetensors"), 64, 4, [1, 4, 4]);
@@ -89,9 +92,12 @@ fn synth_cli_writes_a_model_that_traces() {
     let r = read_all(&io.join("o.safetensors"));
     assert_eq!(r["plan_kv"].0, vec![2, 2, 2, 5, 16]);
     assert_eq!(r["prefill_hidden"].0, vec![14, 64]); // 3 + (2 + 4 image) + 3 instruction + 2
-    // same seed: same bytes
+                                                     // same seed: same bytes
     let d2 = scratch("synth-cli2");
-    let o = std::process::Command::new(ftact_bin()).args(["synth", "--preset", "tiny", "--out", d2.to_str().unwrap(), "--seed", "5", "--dtype", "bf16"]).output().unwrap();
+    let o = std::process::Command::new(ftact_bin())
+        .args(["synth", "--preset", "tiny", "--out", d2.to_str().unwrap(), "--seed", "5", "--dtype", "bf16"])
+        .output()
+        .unwrap();
     assert!(o.status.success());
     assert_eq!(std::fs::read(d.join("model.safetensors")).unwrap(), std::fs::read(d2.join("model.safetensors")).unwrap());
     let o = std::process::Command::new(ftact_bin()).args(["synth", "--preset", "huge", "--out", d2.to_str().unwrap()]).output().unwrap();

@@ -15,7 +15,6 @@ use ftact_model::store;
 const TOL: f64 = 1e-4;
 const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];
 
-
 /// Trace inputs of the template path: one image source (`vision_embeds` or `pixel_values`) with
 /// its grid, the instruction ids, the robot state and mask, and `noise_source` (`seed` or `noise`).
 fn template_inputs(fx: &Path, source: &str, noise_source: &str, out: &Path) {

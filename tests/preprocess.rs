@@ -18,10 +18,8 @@ fn frame(w: usize, h: usize, seed: u32) -> Vec<u8> {
     for y in 0..h {
         for x in 0..w {
             for c in 0..3 {
-                let mut hs = (x as u32).wrapping_mul(73856093)
-                    ^ (y as u32).wrapping_mul(19349663)
-                    ^ (c as u32).wrapping_mul(83492791)
-                    ^ seed.wrapping_mul(2654435761);
+                let mut hs =
+                    (x as u32).wrapping_mul(73856093) ^ (y as u32).wrapping_mul(19349663) ^ (c as u32).wrapping_mul(83492791) ^ seed.wrapping_mul(2654435761);
                 hs ^= hs >> 13;
                 hs = hs.wrapping_mul(0x5bd1e995);
                 hs ^= hs >> 15;
@@ -70,9 +68,7 @@ struct Case {
 
 fn resize_cases() -> Vec<Case> {
     // FTACT_RESIZE_FIXTURE: another file from gen_resize.py (e.g. `--random 300`).
-    let path = std::env::var_os("FTACT_RESIZE_FIXTURE")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| fixtures().join("resize/expected.safetensors"));
+    let path = std::env::var_os("FTACT_RESIZE_FIXTURE").map(PathBuf::from).unwrap_or_else(|| fixtures().join("resize/expected.safetensors"));
     let st = store::open_file(&path).unwrap_or_else(|e| panic!("{e}"));
     let (shape, rows) = st.read_i64("cases").unwrap().expect("cases");
     assert_eq!(shape[1], 7);
@@ -109,10 +105,7 @@ fn resize_matches_pillow_bicubic() {
         let mut pre = Preprocessor::new(c.in_w, c.in_h, c.out_h, c.out_w, 14, 2, 2);
         let got = pre.resize(0, &rgb_frame(&f, c.in_w, c.in_h)).unwrap_or_else(|e| panic!("{e}")).to_vec();
         let s = compare(&got, &c.expected);
-        println!(
-            "resize {}x{} -> {}x{}: {:.3}% exact, {:.3}% within ±1, max diff {}",
-            c.in_w, c.in_h, c.out_w, c.out_h, s.exact, s.within1, s.max
-        );
+        println!("resize {}x{} -> {}x{}: {:.3}% exact, {:.3}% within ±1, max diff {}", c.in_w, c.in_h, c.out_w, c.out_h, s.exact, s.within1, s.max);
         all_exact &= s.max == 0;
         assert!(s.within1 >= 99.0 && s.max <= 2, "{}x{} -> {}x{}: not within PIL tolerance", c.in_w, c.in_h, c.out_w, c.out_h);
         // The same frame again (cached coefficients) gives the same bits.
@@ -192,10 +185,7 @@ fn pixel_formats_and_strides_agree() {
                 got.fill(f32::NAN);
                 let fr = Frame { data: &data, width: w, height: h, stride, format: fmt };
                 pre.pixel_values(3, &fr, &mut got).unwrap_or_else(|e| panic!("{fmt:?} pad {pad}: {e}"));
-                assert!(
-                    got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "{w}x{h} {fmt:?} pad {pad}: pixel_values differ from RGB8"
-                );
+                assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "{w}x{h} {fmt:?} pad {pad}: pixel_values differ from RGB8");
             }
         }
     }
@@ -247,8 +237,7 @@ fn pixel_values_match_the_hf_processor() {
         for i in 0..n {
             let img = &image[i * h * w * 3..(i + 1) * h * w * 3];
             patchify_rgb(img, h, w, patch, merge, temporal, &mut via_patchify[i * per * row..(i + 1) * per * row]);
-            pre.pixel_values(i, &rgb_frame(img, w, h), &mut via_frame[i * per * row..(i + 1) * per * row])
-                .unwrap_or_else(|e| panic!("{e}"));
+            pre.pixel_values(i, &rgb_frame(img, w, h), &mut via_frame[i * per * row..(i + 1) * per * row]).unwrap_or_else(|e| panic!("{e}"));
         }
         for (name, got) in [("patchify_rgb", &via_patchify), ("Preprocessor::pixel_values", &via_frame)] {
             let max = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);

@@ -10,7 +10,8 @@ use ftact_model::tokenizer::Tokenizer;
 use ftact_model::Config;
 
 /// Qwen2's chat template for one user turn: an image, then the instruction.
-const QWEN2_CHAT: &str = "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\n{image}{instruction}<|im_end|>\n<|im_start|>assistant\n";
+const QWEN2_CHAT: &str =
+    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\n{image}{instruction}<|im_end|>\n<|im_start|>assistant\n";
 
 fn full() -> Tokenizer {
     let f = std::fs::File::open("presets/qwen2-tokenizer/tokenizer.json.gz").unwrap();

@@ -140,7 +140,16 @@ fn pieces_are_shown_quoted_with_escapes() {
 #[test]
 fn jsonl_gives_the_librarys_ids_line_by_line() {
     let (dir, tok) = qwen2();
-    let texts = ["pick up the red block", "", "naïve café — 東京タワー", "tab\tnew\nline \"q\" \\ /", "<|im_start|>user", "🤖🦾 x²", "   leading and trailing   ", "e\u{301}"];
+    let texts = [
+        "pick up the red block",
+        "",
+        "naïve café — 東京タワー",
+        "tab\tnew\nline \"q\" \\ /",
+        "<|im_start|>user",
+        "🤖🦾 x²",
+        "   leading and trailing   ",
+        "e\u{301}",
+    ];
     let mut input = String::new();
     for t in texts {
         input += &serde_json::to_string(t).unwrap();
@@ -291,7 +300,8 @@ fn a_closed_stdout_ends_tokenize_quietly() {
     for args in [&["tokenize", "--jsonl", "presets/tiny"][..], &["tokenize", "presets/tiny", "pick up the red block"]] {
         let (r, w) = std::io::pipe().unwrap();
         drop(r);
-        let o = Command::new(ftact_bin()).args(args).stdin(std::fs::File::open(&input).unwrap()).stdout(Stdio::from(w)).stderr(Stdio::piped()).output().unwrap();
+        let o =
+            Command::new(ftact_bin()).args(args).stdin(std::fs::File::open(&input).unwrap()).stdout(Stdio::from(w)).stderr(Stdio::piped()).output().unwrap();
         assert_eq!(o.status.code(), Some(141), "{args:?}");
         assert!(o.stderr.is_empty(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
     }

@@ -123,7 +123,13 @@ fn malformed_files_are_refused_with_the_field_named() {
     has(&refused(|v| v["model"]["merges"][2] = serde_json::json!(["a"])), &["model.merges[2]", "pair of strings"]);
     has(&refused(|v| v["model"]["merges"][3] = 7.into()), &["model.merges[3]", "found a number"]);
     has(&refused(|v| v["model"]["merges"][4] = "! !".into()), &["model.merges[4]", "merged piece \"!!\" is not in model.vocab"]);
-    has(&refused(|v| { let m = v["model"]["merges"][0].clone(); v["model"]["merges"].as_array_mut().unwrap().push(m) }), &["listed twice"]);
+    has(
+        &refused(|v| {
+            let m = v["model"]["merges"][0].clone();
+            v["model"]["merges"].as_array_mut().unwrap().push(m)
+        }),
+        &["listed twice"],
+    );
     has(&refused(|v| v["model"]["vocab"]["\""] = 0.into()), &["model.vocab", "id 0 is given to both"]);
     has(&refused(|v| v["model"]["vocab"]["!"] = (-1).into()), &["model.vocab[\"!\"]", "not an id"]);
     has(&refused(|v| v["model"]["vocab"]["!"] = (1u64 << 40).into()), &["model.vocab[\"!\"]", "not an id"]);
@@ -162,10 +168,15 @@ fn both_merge_forms_and_ignore_merges_give_the_same_ids() {
     let text = "Pick up the red block, then place it in the bowl!  \n\t 42 items; don't stop";
     let want = tiny().encode_to_vec(text, Specials::Ordinary).unwrap();
     let mut v: Value = serde_json::from_str(TINY_JSON).unwrap();
-    let pairs: Vec<Value> = v["model"]["merges"].as_array().unwrap().iter().map(|m| {
-        let (a, b) = m.as_str().unwrap().split_once(' ').unwrap();
-        serde_json::json!([a, b])
-    }).collect();
+    let pairs: Vec<Value> = v["model"]["merges"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            let (a, b) = m.as_str().unwrap().split_once(' ').unwrap();
+            serde_json::json!([a, b])
+        })
+        .collect();
     v["model"]["merges"] = Value::Array(pairs);
     let t = Tokenizer::from_json(&v.to_string()).unwrap();
     assert_eq!(t.encode_to_vec(text, Specials::Ordinary).unwrap(), want);

@@ -23,7 +23,6 @@ use ftact_model::prompt::Grid;
 use ftact_model::wgpu_backend::{self, GpuStep};
 use ftact_model::{store, ModelDir};
 
-
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/f32_hub_cfg4_gqa2_1img");

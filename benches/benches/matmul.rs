@@ -16,7 +16,13 @@ fn time_median(mut f: impl FnMut()) -> Duration {
     let t0 = Instant::now();
     f();
     let once = t0.elapsed();
-    let reps = if once > Duration::from_millis(200) { 3 } else if once > Duration::from_millis(20) { 7 } else { 25 };
+    let reps = if once > Duration::from_millis(200) {
+        3
+    } else if once > Duration::from_millis(20) {
+        7
+    } else {
+        25
+    };
     let mut ts: Vec<Duration> = (0..reps)
         .map(|_| {
             let t = Instant::now();
@@ -72,11 +78,7 @@ fn main() {
             let diff = y.iter().zip(&y_faer).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             let flop = 2.0 * (m * n * k) as f64;
             let (gf, gfr) = (flop / ft.as_secs_f64() / 1e9, flop / faer_t.as_secs_f64() / 1e9);
-            println!(
-                "{m:>6} {k:>6} {n:>6} {:>5} | {gf:>12.1} {gfr:>12.1} | {:>7.2} | {diff:>9.2e}",
-                wtype.name(),
-                gf / gfr
-            );
+            println!("{m:>6} {k:>6} {n:>6} {:>5} | {gf:>12.1} {gfr:>12.1} | {:>7.2} | {diff:>9.2e}", wtype.name(), gf / gfr);
         }
     }
 }

@@ -20,12 +20,10 @@ use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::Config;
 
-
 /// Buffers far beyond any cache (the VM reports a 480 MiB L3): 3 × 512 MB for the triad,
 /// ≥ 1 GB of weight copies cycled through for the matrix-vector products.
 const TRIAD_FLOATS: usize = 128 << 20;
 const STREAM_BYTES: usize = 1 << 30;
-
 
 fn fill(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed | 1;

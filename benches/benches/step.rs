@@ -15,8 +15,6 @@ use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::Config;
 use ftact_quant::WType;
 
-
-
 fn faer_gflops(threads: usize) -> f64 {
     let (m, k, n) = (256, 2048, 2048);
     let a = faer::Mat::<f32>::from_fn(m, k, |i, j| ((i + j) % 7) as f32 * 0.1);

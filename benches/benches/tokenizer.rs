@@ -50,7 +50,14 @@ fn model_dir(tok_json: &str) -> PathBuf {
     }
     std::fs::create_dir_all(&d).expect("bench dir");
     let mut cfg: serde_json::Value = serde_json::from_str(include_str!("../../presets/tiny/config.json")).expect("tiny");
-    for (k, v) in [("vocab_size", 151936), ("vision_start_token_id", 151652), ("vision_end_token_id", 151653), ("vision_token_id", 151654), ("image_token_id", 151655), ("video_token_id", 151656)] {
+    for (k, v) in [
+        ("vocab_size", 151936),
+        ("vision_start_token_id", 151652),
+        ("vision_end_token_id", 151653),
+        ("vision_token_id", 151654),
+        ("image_token_id", 151655),
+        ("video_token_id", 151656),
+    ] {
         cfg[k] = v.into();
     }
     let mut ft: serde_json::Value = serde_json::from_str(include_str!("../../presets/tiny/ftact.json")).expect("tiny");
@@ -71,10 +78,8 @@ fn main() {
     let tok = Tokenizer::from_json(&json).expect("tokenizer");
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let corpus = gunzip(&root.join("tests/fixtures/tokenizer/corpus.jsonl.gz"));
-    let texts: Vec<String> = corpus
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("line")["text"].as_str().expect("text").to_string())
-        .collect();
+    let texts: Vec<String> =
+        corpus.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).expect("line")["text"].as_str().expect("text").to_string()).collect();
     let longest = texts.iter().map(String::len).max().unwrap_or(0);
     let mut s = Scratch::new(longest);
     let mut n_ids = 0usize;
@@ -89,10 +94,18 @@ fn main() {
     let eng = Engine::open(&model_dir(&json), &Options { plan_threads: 1, ..Options::default() }).expect("engine");
     let set_s = time(5, 10_000, || eng.set_instruction(INSTRUCTION).expect("set_instruction"));
 
-    let cpu = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|c| c.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())).unwrap_or_default();
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|c| c.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .unwrap_or_default();
     println!("tokenizer ({cpu}; one core): load {load_ms:.0} ms ({} vocabulary pieces, {} ids)", tok.vocab_len(), tok.n_ids());
     println!("{:<44} {:>12} {:>12}", "", "Mtokens/s", "µs/call");
-    println!("{:<44} {:>12.2} {:>12.2}", format!("ftact encode, corpus ({} strings, {n_ids} ids)", texts.len()), n_ids as f64 / corpus_s / 1e6, corpus_s / texts.len() as f64 * 1e6);
+    println!(
+        "{:<44} {:>12.2} {:>12.2}",
+        format!("ftact encode, corpus ({} strings, {n_ids} ids)", texts.len()),
+        n_ids as f64 / corpus_s / 1e6,
+        corpus_s / texts.len() as f64 * 1e6
+    );
     println!("{:<44} {:>12.2} {:>12.2}", format!("ftact encode, 20-word instruction ({n_instr} ids)"), n_instr as f64 / instr_s / 1e6, instr_s * 1e6);
     println!("{:<44} {:>12} {:>12.2}", "ftact Engine::set_instruction, same text", "", set_s * 1e6);
 
@@ -100,10 +113,8 @@ fn main() {
         println!("(references: set FTACT_QWEN_WHEEL to the dashscope wheel to time tiktoken and HF tokenizers in this run)");
         return;
     };
-    let out = std::process::Command::new("python3")
-        .arg(root.join("tools/reference/bench_tokenizer.py"))
-        .args(["--wheel", &wheel, "--json", "--no-batch"])
-        .output();
+    let out =
+        std::process::Command::new("python3").arg(root.join("tools/reference/bench_tokenizer.py")).args(["--wheel", &wheel, "--json", "--no-batch"]).output();
     let out = match out {
         Ok(o) if o.status.success() => o.stdout,
         Ok(o) => return println!("(references failed: {})", String::from_utf8_lossy(&o.stderr).trim()),
@@ -124,5 +135,8 @@ fn main() {
         let ratio = if per_corpus { ours_corpus / tps(k) } else { us(k) / ours_instr };
         println!("{:<44} {:>12.2} {:>12.2}   ftact is {ratio:.1}× as fast", name, tps(k) / 1e6, us(k));
     }
-    println!("(references from Python {}, tiktoken {}, tokenizers {}; Python call overhead included in theirs)", r["machine"]["python"], r["machine"]["tiktoken"], r["machine"]["tokenizers"]);
+    println!(
+        "(references from Python {}, tiktoken {}, tokenizers {}; Python call overhead included in theirs)",
+        r["machine"]["python"], r["machine"]["tiktoken"], r["machine"]["tokenizers"]
+    );
 }

@@ -18,7 +18,6 @@ use ftact_model::vision::{VisionModel, VisionState};
 use ftact_model::{store, Config};
 use ftact_quant::WType;
 
-
 fn main() {
     let cfg = Config::parse(include_str!("../../presets/3b/config.json"), include_str!("../../presets/3b/ftact.json")).expect("3b preset");
     let threads = std::env::var("FTACT_BENCH_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(0);

@@ -211,20 +211,15 @@ struct Fail {
 type R<T> = std::result::Result<T, Fail>;
 
 fn invalid(msg: impl Into<String>) -> Fail {
-    Fail {
-        status: FTACT_E_INVALID_ARGUMENT,
-        msg: msg.into(),
-    }
+    Fail { status: FTACT_E_INVALID_ARGUMENT, msg: msg.into() }
 }
 
 fn status_of(e: &ModelError) -> i32 {
     match e {
         ModelError::Io { .. } => FTACT_E_IO,
-        ModelError::SafeTensors { .. }
-        | ModelError::MissingTensor { .. }
-        | ModelError::Shape { .. }
-        | ModelError::DType { .. }
-        | ModelError::Config { .. } => FTACT_E_MODEL_FORMAT,
+        ModelError::SafeTensors { .. } | ModelError::MissingTensor { .. } | ModelError::Shape { .. } | ModelError::DType { .. } | ModelError::Config { .. } => {
+            FTACT_E_MODEL_FORMAT
+        }
         ModelError::Input { .. } => FTACT_E_INVALID_ARGUMENT,
         ModelError::BufferTooSmall { .. } => FTACT_E_BUFFER_TOO_SMALL,
         ModelError::NotReady { .. } => FTACT_E_NOT_READY,
@@ -237,10 +232,7 @@ fn status_of(e: &ModelError) -> i32 {
 
 impl From<ModelError> for Fail {
     fn from(e: ModelError) -> Fail {
-        Fail {
-            status: status_of(&e),
-            msg: e.to_string(),
-        }
+        Fail { status: status_of(&e), msg: e.to_string() }
     }
 }
 
@@ -315,10 +307,7 @@ fn guard(f: impl FnOnce() -> R<()>) -> i32 {
 /// them within any accepted `struct_size`), byte by byte: a controller built against the
 /// version 1 header may pass a 4-aligned struct.
 unsafe fn read_options(p: *const ftact_options) -> R<ftact_options> {
-    let mut o = ftact_options {
-        struct_size: size_of_u32::<ftact_options>(),
-        ..Default::default()
-    };
+    let mut o = ftact_options { struct_size: size_of_u32::<ftact_options>(), ..Default::default() };
     if p.is_null() {
         return Ok(o);
     }
@@ -334,10 +323,7 @@ unsafe fn read_options(p: *const ftact_options) -> R<ftact_options> {
 /// `options->field` as a count of at most `max`: no truncating cast, and refused (naming the
 /// field, the value and the bound) before the engine allocates anything sized by it.
 fn bounded(field: &str, v: u32, max: usize) -> R<usize> {
-    usize::try_from(v)
-        .ok()
-        .filter(|&n| n <= max)
-        .ok_or_else(|| invalid(format!("options->{field} is {v}, more than the bound {max}")))
+    usize::try_from(v).ok().filter(|&n| n <= max).ok_or_else(|| invalid(format!("options->{field} is {v}, more than the bound {max}")))
 }
 
 /// The engine's options from the caller's (NULL: defaults), every field checked.
@@ -349,10 +335,7 @@ unsafe fn engine_options(options: *const ftact_options) -> R<Options> {
         b => return Err(invalid(format!("options->backend {b} is not a FTACT_BACKEND_* value (CPU 0, WGPU 1)"))),
     };
     if opt.flags & !FTACT_FLAG_MLOCK != 0 {
-        return Err(invalid(format!(
-            "options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1)",
-            opt.flags
-        )));
+        return Err(invalid(format!("options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1)", opt.flags)));
     }
     let frame = |field: &str, v: u32, default: usize| -> R<usize> {
         if v == 0 {
@@ -396,9 +379,7 @@ fn aligned<T>(what: &str, p: *const T) -> R<()> {
 
 fn check_size(what: &str, found: u32, need: usize) -> R<()> {
     if usize::try_from(found).unwrap_or(usize::MAX) < need {
-        return Err(invalid(format!(
-            "{what}.struct_size is {found}, smaller than version 1's {need} (set it to sizeof({what}))"
-        )));
+        return Err(invalid(format!("{what}.struct_size is {found}, smaller than version 1's {need} (set it to sizeof({what}))")));
     }
     Ok(())
 }
@@ -415,10 +396,7 @@ unsafe fn in_slice<'a, T>(what: &str, p: *const T, n: usize) -> R<Option<&'a [T]
         return Err(invalid(format!("{what}: count {n} is too large")));
     }
     if !(p as usize).is_multiple_of(std::mem::align_of::<T>()) {
-        return Err(invalid(format!(
-            "{what} is not aligned to {} bytes",
-            std::mem::align_of::<T>()
-        )));
+        return Err(invalid(format!("{what} is not aligned to {} bytes", std::mem::align_of::<T>())));
     }
     Ok(Some(unsafe { std::slice::from_raw_parts(p, n) }))
 }
@@ -426,10 +404,7 @@ unsafe fn in_slice<'a, T>(what: &str, p: *const T, n: usize) -> R<Option<&'a [T]
 /// Byte range of a C array.
 fn span<T>(p: *const T, n: usize) -> (usize, usize) {
     let a = p as usize;
-    (
-        a,
-        a.saturating_add(n.saturating_mul(std::mem::size_of::<T>())),
-    )
+    (a, a.saturating_add(n.saturating_mul(std::mem::size_of::<T>())))
 }
 
 fn overlap(a: (usize, usize), b: (usize, usize)) -> bool {
@@ -451,14 +426,7 @@ impl<'a> ActIn<'a> {
     where
         'a: 'f,
     {
-        Observation {
-            images,
-            state: self.state,
-            action_mask: self.mask,
-            noise: self.noise,
-            seed: self.seed,
-            ctrl_freq: self.ctrl_freq,
-        }
+        Observation { images, state: self.state, action_mask: self.mask, noise: self.noise, seed: self.seed, ctrl_freq: self.ctrl_freq }
     }
 }
 
@@ -468,11 +436,7 @@ unsafe fn obs_ref<'a>(o: *const ftact_observation) -> R<&'a ftact_observation> {
     }
     aligned("obs", o)?;
     let o = unsafe { &*o };
-    check_size(
-        "ftact_observation",
-        o.struct_size,
-        std::mem::size_of::<ftact_observation>(),
-    )?;
+    check_size("ftact_observation", o.struct_size, std::mem::size_of::<ftact_observation>())?;
     Ok(o)
 }
 
@@ -516,12 +480,8 @@ unsafe fn act_in<'a>(e: &ftact_engine, o: &ftact_observation) -> R<ActIn<'a>> {
 /// with no data so that the engine reports it: no slice is ever built over more bytes than a
 /// frame the engine would accept.
 unsafe fn frame<'a>(i: usize, im: &ftact_image, max: (usize, usize)) -> R<Frame<'a>> {
-    let format = PixelFormat::from_u32(im.format).ok_or_else(|| {
-        invalid(format!(
-            "frame {i}: unknown pixel format {} (FTACT_PIXEL_RGB8 0, BGR8 1, RGBA8 2, BGRA8 3)",
-            im.format
-        ))
-    })?;
+    let format = PixelFormat::from_u32(im.format)
+        .ok_or_else(|| invalid(format!("frame {i}: unknown pixel format {} (FTACT_PIXEL_RGB8 0, BGR8 1, RGBA8 2, BGRA8 3)", im.format)))?;
     let too_large = || invalid(format!("frame {i}: {}x{} with stride {} is too large", im.width, im.height, im.stride_bytes));
     let usz = |v: u32| usize::try_from(v).map_err(|_| too_large());
     let (w, h, given_stride) = (usz(im.width)?, usz(im.height)?, usz(im.stride_bytes)?);
@@ -530,11 +490,7 @@ unsafe fn frame<'a>(i: usize, im: &ftact_image, max: (usize, usize)) -> R<Frame<
     let len = if w == 0 || h == 0 || stride < row || w > max.0 || h > max.1 {
         0
     } else {
-        stride
-            .checked_mul(h - 1)
-            .and_then(|s| s.checked_add(row))
-            .filter(|&n| n <= isize::MAX.unsigned_abs())
-            .ok_or_else(too_large)?
+        stride.checked_mul(h - 1).and_then(|s| s.checked_add(row)).filter(|&n| n <= isize::MAX.unsigned_abs()).ok_or_else(too_large)?
     };
     let data: &[u8] = if len == 0 {
         &[]
@@ -543,13 +499,7 @@ unsafe fn frame<'a>(i: usize, im: &ftact_image, max: (usize, usize)) -> R<Frame<
     } else {
         unsafe { std::slice::from_raw_parts(im.data, len) }
     };
-    Ok(Frame {
-        data,
-        width: w,
-        height: h,
-        stride: given_stride,
-        format,
-    })
+    Ok(Frame { data, width: w, height: h, stride: given_stride, format })
 }
 
 /// The engine's frame vector, filled from the observation; cleared when dropped.
@@ -565,21 +515,13 @@ impl ftact_engine {
     unsafe fn frames(&self, o: &ftact_observation) -> R<Frames<'_>> {
         let n = usize::try_from(self.info.n_images).unwrap_or(usize::MAX);
         if o.n_images != n {
-            return Err(invalid(format!(
-                "obs->n_images is {}, the model's template takes {n} images",
-                o.n_images
-            )));
+            return Err(invalid(format!("obs->n_images is {}, the model's template takes {n} images", o.n_images)));
         }
         let imgs = unsafe { in_slice("obs->images", o.images, o.n_images)? }.unwrap_or(&[]);
         let g = match self.frames.try_lock() {
             Ok(g) => g,
             Err(TryLockError::Poisoned(p)) => p.into_inner(),
-            Err(TryLockError::WouldBlock) => {
-                return Err(Fail {
-                    status: FTACT_E_BUSY,
-                    msg: "busy: another plan or step is running on this engine".into(),
-                })
-            }
+            Err(TryLockError::WouldBlock) => return Err(Fail { status: FTACT_E_BUSY, msg: "busy: another plan or step is running on this engine".into() }),
         };
         let mut f = Frames(g);
         f.0.clear();
@@ -597,20 +539,14 @@ impl ftact_engine {
 /// Output arrays of a step output; checked for NULL, alignment and overlap with each other and
 /// with the inputs. Each slice is at most as long as needed (`need`), never longer than the
 /// caller's capacity, so a too-small capacity still reaches the engine's size check.
-unsafe fn outputs<'a>(
-    e: &ftact_engine,
-    out: &ftact_step_output,
-    inputs: &[(usize, usize)],
-) -> R<(&'a mut [f32], &'a mut [f32])> {
+unsafe fn outputs<'a>(e: &ftact_engine, out: &ftact_step_output, inputs: &[(usize, usize)]) -> R<(&'a mut [f32], &'a mut [f32])> {
     let (k6, ha) = (e.k6, e.ha);
     let one = |what: &str, p: *mut f32, cap: usize, need: usize| -> R<&'a mut [f32]> {
         if cap == 0 || need == 0 {
             return Ok(&mut []);
         }
         if p.is_null() {
-            return Err(invalid(format!(
-                "out->{what} is NULL but out->{what}_capacity is {cap}"
-            )));
+            return Err(invalid(format!("out->{what} is NULL but out->{what}_capacity is {cap}")));
         }
         if !(p as usize).is_multiple_of(std::mem::align_of::<f32>()) {
             return Err(invalid(format!("out->{what} is not aligned to 4 bytes")));
@@ -636,11 +572,7 @@ unsafe fn out_ref<'a>(out: *mut ftact_step_output) -> R<&'a mut ftact_step_outpu
     }
     aligned("out", out)?;
     let o = unsafe { &mut *out };
-    check_size(
-        "ftact_step_output",
-        o.struct_size,
-        std::mem::size_of::<ftact_step_output>(),
-    )?;
+    check_size("ftact_step_output", o.struct_size, std::mem::size_of::<ftact_step_output>())?;
     Ok(o)
 }
 
@@ -683,22 +615,13 @@ pub extern "C" fn ftact_status_string(status: i32) -> *const c_char {
 pub unsafe extern "C" fn ftact_options_init(options: *mut ftact_options) {
     if !options.is_null() {
         // SAFETY: the caller passes a writable ftact_options (version 1 at least).
-        unsafe {
-            options.write_unaligned(ftact_options {
-                struct_size: size_of_u32::<ftact_options>(),
-                ..Default::default()
-            })
-        };
+        unsafe { options.write_unaligned(ftact_options { struct_size: size_of_u32::<ftact_options>(), ..Default::default() }) };
     }
 }
 
 /// Opens a model directory. `options` NULL: defaults. `*out` is written only on success.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_open(
-    model_dir: *const c_char,
-    options: *const ftact_options,
-    out: *mut *mut ftact_engine,
-) -> i32 {
+pub unsafe extern "C" fn ftact_open(model_dir: *const c_char, options: *const ftact_options, out: *mut *mut ftact_engine) -> i32 {
     guard(|| {
         if out.is_null() {
             return Err(invalid("out is NULL"));
@@ -707,9 +630,7 @@ pub unsafe extern "C" fn ftact_open(
             return Err(invalid("model_dir is NULL"));
         }
         let o = unsafe { engine_options(options)? };
-        let dir = unsafe { CStr::from_ptr(model_dir) }
-            .to_str()
-            .map_err(|e| invalid(format!("model_dir is not valid UTF-8 ({e})")))?;
+        let dir = unsafe { CStr::from_ptr(model_dir) }.to_str().map_err(|e| invalid(format!("model_dir is not valid UTF-8 ({e})")))?;
         #[allow(unused_mut)]
         let mut eng = Engine::open(Path::new(dir), &o)?;
         #[cfg(feature = "test-hooks")]
@@ -781,10 +702,7 @@ pub unsafe extern "C" fn ftact_close(engine: *mut ftact_engine) {
 
 /// The model's sizes; `*out` is written only on success.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_info(
-    engine: *const ftact_engine,
-    out: *mut ftact_model_info,
-) -> i32 {
+pub unsafe extern "C" fn ftact_info(engine: *const ftact_engine, out: *mut ftact_model_info) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         if out.is_null() {
@@ -792,26 +710,15 @@ pub unsafe extern "C" fn ftact_info(
         }
         aligned("out", out)?;
         let o = unsafe { &mut *out };
-        check_size(
-            "ftact_model_info",
-            o.struct_size,
-            std::mem::size_of::<ftact_model_info>(),
-        )?;
-        *o = ftact_model_info {
-            struct_size: o.struct_size,
-            ..e.info
-        };
+        check_size("ftact_model_info", o.struct_size, std::mem::size_of::<ftact_model_info>())?;
+        *o = ftact_model_info { struct_size: o.struct_size, ..e.info };
         Ok(())
     })
 }
 
 /// Sets the instruction (token ids). `act` is NOT_READY until a plan for it has completed.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_set_instruction_ids(
-    engine: *mut ftact_engine,
-    ids: *const i64,
-    n: usize,
-) -> i32 {
+pub unsafe extern "C" fn ftact_set_instruction_ids(engine: *mut ftact_engine, ids: *const i64, n: usize) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         let max = e.max_ids;
@@ -838,11 +745,7 @@ pub unsafe extern "C" fn ftact_set_instruction_ids(
 /// with ftact_set_instruction_ids, `act` is NOT_READY until a plan for the new instruction has
 /// completed. Allocates nothing on success.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_set_instruction(
-    engine: *mut ftact_engine,
-    utf8: *const c_char,
-    len: usize,
-) -> i32 {
+pub unsafe extern "C" fn ftact_set_instruction(engine: *mut ftact_engine, utf8: *const c_char, len: usize) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         if utf8.is_null() && len > 0 {
@@ -888,22 +791,12 @@ fn utf8_error(b: &[u8], err: std::str::Utf8Error) -> String {
 
 /// Vision + VLM + plan on the observation's frames; publishes the plan for act.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_plan(
-    engine: *mut ftact_engine,
-    obs: *const ftact_observation,
-) -> i32 {
+pub unsafe extern "C" fn ftact_plan(engine: *mut ftact_engine, obs: *const ftact_observation) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         let o = unsafe { obs_ref(obs)? };
         let f = unsafe { e.frames(o)? };
-        let obs = Observation {
-            images: &f.0,
-            state: &[],
-            action_mask: None,
-            noise: None,
-            seed: o.seed,
-            ctrl_freq: None,
-        };
+        let obs = Observation { images: &f.0, state: &[], action_mask: None, noise: None, seed: o.seed, ctrl_freq: None };
         e.eng.plan(&obs)?;
         Ok(())
     })
@@ -918,11 +811,7 @@ fn write_info(out: &mut ftact_step_output, i: &ftact_model::engine::ActInfo) {
 
 /// Samples an action chunk on the newest completed plan (wait-free hand-off; allocates nothing).
 #[no_mangle]
-pub unsafe extern "C" fn ftact_act(
-    engine: *mut ftact_engine,
-    obs: *const ftact_observation,
-    out: *mut ftact_step_output,
-) -> i32 {
+pub unsafe extern "C" fn ftact_act(engine: *mut ftact_engine, obs: *const ftact_observation, out: *mut ftact_step_output) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         let o = unsafe { obs_ref(obs)? };
@@ -938,11 +827,7 @@ pub unsafe extern "C" fn ftact_act(
 /// Plan, then act on that plan; every argument is checked first, and on failure the published
 /// plan is unchanged.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_step(
-    engine: *mut ftact_engine,
-    obs: *const ftact_observation,
-    out: *mut ftact_step_output,
-) -> i32 {
+pub unsafe extern "C" fn ftact_step(engine: *mut ftact_engine, obs: *const ftact_observation, out: *mut ftact_step_output) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         let o = unsafe { obs_ref(obs)? };
@@ -962,12 +847,5 @@ pub unsafe extern "C" fn ftact_step(
 #[no_mangle]
 pub extern "C" fn ftact_last_error(engine: *const ftact_engine) -> *const c_char {
     let _ = engine;
-    catch_unwind(|| {
-        LAST.try_with(|l| l.borrow().as_ref().map(|c| c.as_ptr()))
-            .ok()
-            .flatten()
-    })
-    .ok()
-    .flatten()
-    .unwrap_or(c"".as_ptr())
+    catch_unwind(|| LAST.try_with(|l| l.borrow().as_ref().map(|c| c.as_ptr())).ok().flatten()).ok().flatten().unwrap_or(c"".as_ptr())
 }

@@ -66,20 +66,12 @@ unsafe fn stage_name(stage: *const c_char) -> crate::R<&'static str> {
         .iter()
         .copied()
         .find(|n| n.as_bytes() == s)
-        .ok_or_else(|| {
-            invalid(format!(
-                "unknown stage {:?} (vision, prefill, latents, spatial)",
-                String::from_utf8_lossy(s)
-            ))
-        })
+        .ok_or_else(|| invalid(format!("unknown stage {:?} (vision, prefill, latents, spatial)", String::from_utf8_lossy(s))))
 }
 
 /// The next plan (or step) on `engine` stops after `stage` until ftact_test_release.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_test_park_plan(
-    engine: *mut ftact_engine,
-    stage: *const c_char,
-) -> i32 {
+pub unsafe extern "C" fn ftact_test_park_plan(engine: *mut ftact_engine, stage: *const c_char) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         let n = unsafe { stage_name(stage)? };
@@ -101,17 +93,9 @@ pub unsafe extern "C" fn ftact_test_wait_parked(engine: *mut ftact_engine, timeo
         while !s.parked {
             let now = Instant::now();
             if now >= end {
-                return Err(Fail {
-                    status: FTACT_E_NOT_READY,
-                    msg: "no plan parked in time".into(),
-                });
+                return Err(Fail { status: FTACT_E_NOT_READY, msg: "no plan parked in time".into() });
             }
-            s = e
-                .hooks
-                .cv
-                .wait_timeout(s, end - now)
-                .unwrap_or_else(|p| p.into_inner())
-                .0;
+            s = e.hooks.cv.wait_timeout(s, end - now).unwrap_or_else(|p| p.into_inner()).0;
         }
         Ok(())
     })
@@ -132,10 +116,7 @@ pub unsafe extern "C" fn ftact_test_release(engine: *mut ftact_engine) -> i32 {
 
 /// The next plan (or step) on `engine` panics after `stage` (to test FTACT_E_INTERNAL).
 #[no_mangle]
-pub unsafe extern "C" fn ftact_test_panic_plan(
-    engine: *mut ftact_engine,
-    stage: *const c_char,
-) -> i32 {
+pub unsafe extern "C" fn ftact_test_panic_plan(engine: *mut ftact_engine, stage: *const c_char) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         let n = unsafe { stage_name(stage)? };
@@ -149,12 +130,7 @@ pub unsafe extern "C" fn ftact_test_panic_plan(
 /// after ftact_set_instruction_ids): `*n` is their number, the ids go to `out` (NULL with
 /// `cap` 0 asks for the number only; FTACT_E_BUFFER_TOO_SMALL when `cap` is smaller). Allocates.
 #[no_mangle]
-pub unsafe extern "C" fn ftact_test_instruction_ids(
-    engine: *const ftact_engine,
-    out: *mut i64,
-    cap: usize,
-    n: *mut usize,
-) -> i32 {
+pub unsafe extern "C" fn ftact_test_instruction_ids(engine: *const ftact_engine, out: *mut i64, cap: usize, n: *mut usize) -> i32 {
     guard(|| {
         let e = unsafe { engine_ref(engine)? };
         if n.is_null() {
@@ -166,10 +142,7 @@ pub unsafe extern "C" fn ftact_test_instruction_ids(
             return Ok(());
         }
         if cap < ids.len() || out.is_null() {
-            return Err(Fail {
-                status: FTACT_E_BUFFER_TOO_SMALL,
-                msg: format!("{} instruction ids, out holds {cap}", ids.len()),
-            });
+            return Err(Fail { status: FTACT_E_BUFFER_TOO_SMALL, msg: format!("{} instruction ids, out holds {cap}", ids.len()) });
         }
         unsafe { std::ptr::copy_nonoverlapping(ids.as_ptr(), out, ids.len()) };
         Ok(())

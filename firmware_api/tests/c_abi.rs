@@ -14,12 +14,7 @@ use std::process::Command;
 #[test]
 fn c_program_matches_the_reference_and_refuses_misuse() {
     let d = scratch("abi");
-    let exe = compile(
-        &[crate_dir().join("tests/c/test_abi.c")],
-        &d.join("test_abi"),
-        false,
-        &[],
-    );
+    let exe = compile(&[crate_dir().join("tests/c/test_abi.c")], &d.join("test_abi"), false, &[]);
     let corrupt = corrupt_model(&d.join("corrupt"));
     let missing = d.join("no-such-model");
     for (i, name) in FIXTURES.iter().enumerate() {
@@ -50,23 +45,13 @@ fn c_program_sets_instructions_as_text() {
 #[test]
 fn c_program_linked_statically() {
     let d = scratch("abi-static");
-    let exe = compile(
-        &[crate_dir().join("tests/c/test_abi.c")],
-        &d.join("test_abi_static"),
-        true,
-        &[],
-    );
+    let exe = compile(&[crate_dir().join("tests/c/test_abi.c")], &d.join("test_abi_static"), true, &[]);
     // no libftact.so among the needed libraries
     let dyns = run(Command::new("readelf").arg("-d").arg(&exe));
-    assert!(
-        !dyns.contains("libftact"),
-        "the static build needs libftact.so:\n{dyns}"
-    );
+    assert!(!dyns.contains("libftact"), "the static build needs libftact.so:\n{dyns}");
     let ex = d.join("fx");
     export_fixture(FIXTURES[1], &ex);
-    let out = run(Command::new(&exe)
-        .arg(fixture(FIXTURES[1]).join("model"))
-        .arg(&ex));
+    let out = run(Command::new(&exe).arg(fixture(FIXTURES[1]).join("model")).arg(&ex));
     assert!(out.contains("test_abi (cpu backend): 0 failed checks"), "{out}");
 }
 

@@ -23,12 +23,7 @@ fn plan_beside_act_on_the_wgpu_backend() {
 
 fn dual_rate(dir: &str, backend: Option<&str>) {
     let d = scratch(dir);
-    let exe = compile(
-        &[crate_dir().join("tests/c/test_dual_rate.c")],
-        &d.join("test_dual_rate"),
-        false,
-        &[],
-    );
+    let exe = compile(&[crate_dir().join("tests/c/test_dual_rate.c")], &d.join("test_dual_rate"), false, &[]);
     for name in [FIXTURES[0], FIXTURES[1]] {
         let ex = d.join(format!("fx-{name}"));
         export_fixture(name, &ex);

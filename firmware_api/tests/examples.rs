@@ -10,26 +10,13 @@ use std::process::Command;
 fn c_controller_runs() {
     let d = scratch("controller");
     let model = tiny_model(&d.join("tiny"));
-    let exe = compile(
-        &[repo_dir().join("examples/c/controller.c")],
-        &d.join("controller"),
-        false,
-        &[],
-    );
+    let exe = compile(&[repo_dir().join("examples/c/controller.c")], &d.join("controller"), false, &[]);
     let out = run(Command::new(&exe).arg(&model).args(["12", "20", "5", "2"]));
-    assert!(
-        out.contains("12 ticks:") && out.contains(" 0 errors"),
-        "{out}"
-    );
+    assert!(out.contains("12 ticks:") && out.contains(" 0 errors"), "{out}");
     assert!(out.contains("plan_seq"), "{out}");
     if have_valgrind() {
         let out = run(Command::new("valgrind")
-            .args([
-                "--error-exitcode=1",
-                "--leak-check=full",
-                "--errors-for-leak-kinds=definite",
-                "--quiet",
-            ])
+            .args(["--error-exitcode=1", "--leak-check=full", "--errors-for-leak-kinds=definite", "--quiet"])
             .arg(&exe)
             .arg(&model)
             .args(["4", "5", "2", "1"]));
@@ -43,17 +30,9 @@ fn c_controller_runs() {
 fn c_controller_linked_statically() {
     let d = scratch("controller-static");
     let model = tiny_model(&d.join("tiny"));
-    let exe = compile(
-        &[repo_dir().join("examples/c/controller.c")],
-        &d.join("controller"),
-        true,
-        &[],
-    );
+    let exe = compile(&[repo_dir().join("examples/c/controller.c")], &d.join("controller"), true, &[]);
     let out = run(Command::new(&exe).arg(&model).args(["3", "20", "5", "1"]));
-    assert!(
-        out.contains("3 ticks:") && out.contains(" 0 errors"),
-        "{out}"
-    );
+    assert!(out.contains("3 ticks:") && out.contains(" 0 errors"), "{out}");
 }
 
 #[test]
@@ -61,12 +40,7 @@ fn cpp_example_runs() {
     let d = scratch("cpp");
     let model = tiny_model(&d.join("tiny"));
     let inc = format!("-I{}", repo_dir().join("examples/cpp").display());
-    let exe = compile(
-        &[repo_dir().join("examples/cpp/example.cpp")],
-        &d.join("example"),
-        false,
-        &[&inc],
-    );
+    let exe = compile(&[repo_dir().join("examples/cpp/example.cpp")], &d.join("example"), false, &[&inc]);
     let out = run(Command::new(&exe).arg(&model).arg("6"));
     assert!(out.contains("example: ok"), "{out}");
 }

@@ -167,11 +167,19 @@ fn build_cases(root: &Path) -> Cases {
     // ---- duplicate keys at several depths
     let cfg = std::fs::read_to_string(base.join("config.json")).unwrap();
     let ft = std::fs::read_to_string(base.join("ftact.json")).unwrap();
-    for (anchor, key, other) in [("{", "hidden_size", "128"), ("\"vision_config\"", "depth", "3"), ("\"rope_scaling\"", "mrope_section", "[4, 2, 2]"), ("{", "vocab_size", "512")] {
+    for (anchor, key, other) in
+        [("{", "hidden_size", "128"), ("\"vision_config\"", "depth", "3"), ("\"rope_scaling\"", "mrope_section", "[4, 2, 2]"), ("{", "vocab_size", "512")]
+    {
         let t = duplicate(&cfg, anchor, key, other);
         cs.text(&format!("config.json: duplicate {key} (in {anchor})"), "config.json", t.as_bytes(), FORMAT, key);
     }
-    for (anchor, key, other) in [("{", "format", "\"ftact/1\""), ("\"plan\"", "latent_steps", "7"), ("\"sampler\"", "steps", "5"), ("\"image\"", "height", "56"), ("\"waypoint_head\"", "activation", "\"relu\"")] {
+    for (anchor, key, other) in [
+        ("{", "format", "\"ftact/1\""),
+        ("\"plan\"", "latent_steps", "7"),
+        ("\"sampler\"", "steps", "5"),
+        ("\"image\"", "height", "56"),
+        ("\"waypoint_head\"", "activation", "\"relu\""),
+    ] {
         let t = duplicate(&ft, anchor, key, other);
         cs.text(&format!("ftact.json: duplicate {key} (in {anchor})"), "ftact.json", t.as_bytes(), FORMAT, key);
     }
@@ -270,10 +278,20 @@ fn build_cases(root: &Path) -> Cases {
     // ---- truncated and inconsistent safetensors
     let st = std::fs::read(base.join("model.safetensors")).unwrap();
     let hlen = u64::from_le_bytes(st[..8].try_into().unwrap()) as usize;
-    for (what, cut) in [("0 bytes", 0), ("4 bytes", 4), ("8 bytes", 8), ("half the header", 8 + hlen / 2), ("the header only", 8 + hlen), ("half the data", 8 + hlen + (st.len() - 8 - hlen) / 2), ("one byte short", st.len() - 1)] {
+    for (what, cut) in [
+        ("0 bytes", 0),
+        ("4 bytes", 4),
+        ("8 bytes", 8),
+        ("half the header", 8 + hlen / 2),
+        ("the header only", 8 + hlen),
+        ("half the data", 8 + hlen + (st.len() - 8 - hlen) / 2),
+        ("one byte short", st.len() - 1),
+    ] {
         cs.text(&format!("safetensors truncated to {what}"), "model.safetensors", &st[..cut], FORMAT, "safetensors");
     }
-    for (what, n) in [("2^64-1", u64::MAX), ("2^63", 1u64 << 63), ("the file length", st.len() as u64), ("hlen + 4 (stale)", hlen as u64 + 4), ("hlen - 4", hlen as u64 - 4)] {
+    for (what, n) in
+        [("2^64-1", u64::MAX), ("2^63", 1u64 << 63), ("the file length", st.len() as u64), ("hlen + 4 (stale)", hlen as u64 + 4), ("hlen - 4", hlen as u64 - 4)]
+    {
         let mut b = st.clone();
         b[..8].copy_from_slice(&n.to_le_bytes());
         cs.text(&format!("safetensors header length {what}"), "model.safetensors", &b, FORMAT, "safetensors");

@@ -201,7 +201,13 @@ fn refusals_name_the_problem_and_keep_the_previous_instruction() {
     bad(unsafe { ftact_set_instruction(e.0, c"pick".as_ptr(), 0) }, "empty", "len 0");
     bad(unsafe { ftact_set_instruction(e.0, ptr::null(), 0) }, "empty", "NULL, len 0");
     // the text of special / added tokens
-    for (text, token) in [("<|im_start|>", "<|im_start|>"), ("pick it <tool_call>", "<tool_call>"), ("</tool_call>", "</tool_call>"), ("a<|endoftext|>", "<|endoftext|>"), ("<|image_pad|>", "<|image_pad|>")] {
+    for (text, token) in [
+        ("<|im_start|>", "<|im_start|>"),
+        ("pick it <tool_call>", "<tool_call>"),
+        ("</tool_call>", "</tool_call>"),
+        ("a<|endoftext|>", "<|endoftext|>"),
+        ("<|image_pad|>", "<|image_pad|>"),
+    ] {
         bad(set(&e, text.as_bytes()), token, &format!("special token in {text:?}"));
         bad(set(&e, text.as_bytes()), "not accepted", &format!("special token in {text:?}"));
     }

@@ -74,24 +74,8 @@ fn header_values_and_layouts() {
         ],
         [0, -1, -2, -3, -4, -5, -6, -7, -8, -9, -99]
     );
-    assert_eq!(
-        [
-            FTACT_BACKEND_CPU,
-            FTACT_BACKEND_WGPU,
-            FTACT_FLAG_MLOCK,
-            FTACT_ABI_VERSION
-        ],
-        [0, 1, 1, 0x10000]
-    );
-    assert_eq!(
-        [
-            FTACT_PIXEL_RGB8,
-            FTACT_PIXEL_BGR8,
-            FTACT_PIXEL_RGBA8,
-            FTACT_PIXEL_BGRA8
-        ],
-        [0, 1, 2, 3]
-    );
+    assert_eq!([FTACT_BACKEND_CPU, FTACT_BACKEND_WGPU, FTACT_FLAG_MLOCK, FTACT_ABI_VERSION], [0, 1, 1, 0x10000]);
+    assert_eq!([FTACT_PIXEL_RGB8, FTACT_PIXEL_BGR8, FTACT_PIXEL_RGBA8, FTACT_PIXEL_BGRA8], [0, 1, 2, 3]);
     let d = scratch("layout");
     let want = expected();
     let src = crate_dir().join("tests/c/layout.c");
@@ -99,12 +83,7 @@ fn header_values_and_layouts() {
     assert_eq!(run(&mut Command::new(c)), want, "C");
     let cxx = d.join("layout_cxx");
     let inc = format!("-I{}", crate_dir().join("include").display());
-    run(Command::new("g++")
-        .args(["-std=c++17", "-Wall", "-Wextra", "-Werror", "-x", "c++"])
-        .arg(&src)
-        .arg(&inc)
-        .arg("-o")
-        .arg(&cxx));
+    run(Command::new("g++").args(["-std=c++17", "-Wall", "-Wextra", "-Werror", "-x", "c++"]).arg(&src).arg(&inc).arg("-o").arg(&cxx));
     assert_eq!(run(&mut Command::new(cxx)), want, "C++");
 }
 
@@ -112,10 +91,7 @@ fn header_values_and_layouts() {
 fn only_ftact_symbols_and_a_versioned_soname() {
     let so = build_dir().join("libftact.so");
     let syms = run(Command::new("nm").args(["-D", "--defined-only"]).arg(&so));
-    let names: Vec<&str> = syms
-        .lines()
-        .filter_map(|l| l.split_whitespace().nth(2))
-        .collect();
+    let names: Vec<&str> = syms.lines().filter_map(|l| l.split_whitespace().nth(2)).collect();
     assert!(names.len() >= 11, "{syms}");
     for n in &names {
         assert!(n.starts_with("ftact_"), "libftact.so exports {n}");
@@ -139,21 +115,8 @@ fn only_ftact_symbols_and_a_versioned_soname() {
     assert!(dy.contains("Library soname: [libftact.so.1]"), "{dy}");
     // the installed links: libftact.so -> libftact.so.1 -> libftact.so.1.0
     let lib = prefix().join("lib");
-    assert_eq!(
-        std::fs::read_link(lib.join("libftact.so"))
-            .unwrap()
-            .to_str(),
-        Some("libftact.so.1")
-    );
-    assert_eq!(
-        std::fs::read_link(lib.join("libftact.so.1"))
-            .unwrap()
-            .to_str(),
-        Some("libftact.so.1.0")
-    );
+    assert_eq!(std::fs::read_link(lib.join("libftact.so")).unwrap().to_str(), Some("libftact.so.1"));
+    assert_eq!(std::fs::read_link(lib.join("libftact.so.1")).unwrap().to_str(), Some("libftact.so.1.0"));
     let pc = std::fs::read_to_string(lib.join("pkgconfig/ftact.pc")).unwrap();
-    assert!(
-        pc.contains("Libs: -L${libdir} -lftact") && pc.contains("Libs.private: -l"),
-        "{pc}"
-    );
+    assert!(pc.contains("Libs: -L${libdir} -lftact") && pc.contains("Libs.private: -l"), "{pc}");
 }

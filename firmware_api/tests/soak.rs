@@ -215,8 +215,18 @@ fn soak_plan_beside_act_at_500_hz() {
         sorted.sort_by(|a, b| a.total_cmp(b));
         let q = |p: f64| sorted[((sorted.len() - 1) as f64 * p).round() as usize];
         let distinct = seqs.windows(2).filter(|w| w[1] != w[0]).count() + 1;
-        println!("soak on {} ({} steps at {hz} Hz, {:.2} s; tiny preset, CPU backend, plan_threads 1, act on the control thread)", cpu_name(), steps, elapsed.as_secs_f64());
-        println!("  RSS at start {:.2} MiB, at end {:.2} MiB (delta {:+} KiB)", rss0 as f64 / 1048576.0, rss1 as f64 / 1048576.0, (rss1 as i64 - rss0 as i64) / 1024);
+        println!(
+            "soak on {} ({} steps at {hz} Hz, {:.2} s; tiny preset, CPU backend, plan_threads 1, act on the control thread)",
+            cpu_name(),
+            steps,
+            elapsed.as_secs_f64()
+        );
+        println!(
+            "  RSS at start {:.2} MiB, at end {:.2} MiB (delta {:+} KiB)",
+            rss0 as f64 / 1048576.0,
+            rss1 as f64 / 1048576.0,
+            (rss1 as i64 - rss0 as i64) / 1024
+        );
         println!("  heap allocations during the steps (whole process, planner included): {allocs}");
         println!("  act latency: p50 {:.1} us, p99 {:.1} us, max {:.1} us; the control thread's CPU time per step {act_cpu_us:.1} us", q(0.5), q(0.99), q(1.0));
         println!("  deadline misses: {misses} of {steps} (an act ending after its {:.2} ms period; the next step then waits for the next boundary); worst start lateness {late_max_us:.1} us", 1e3 / hz);

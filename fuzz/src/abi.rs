@@ -308,8 +308,8 @@ fn output(r: &mut Bytes, info: &ftact_model_info, obs: &Obs) -> Out {
     let pick = |r: &mut Bytes, own: *mut f32, other: *mut f32| match r.u8() % 16 {
         0 => ptr::null_mut(),
         1 => own.cast::<u8>().wrapping_add(1).cast::<f32>(), // misaligned: refused before use
-        2 => other,                                           // overlaps the other output
-        3 => obs.state.ptr.cast_mut(),                        // overlaps an input
+        2 => other,                                          // overlaps the other output
+        3 => obs.state.ptr.cast_mut(),                       // overlaps an input
         _ => own,
     };
     let (wpp, acp) = (wp.as_mut_ptr(), ac.as_mut_ptr());
@@ -522,11 +522,7 @@ pub fn calls(data: &[u8]) -> Vec<(&'static str, i32, String)> {
                             }
                         }
                     } else {
-                        assert!(
-                            out.wp.iter().chain(&out.ac).all(|&x| x == SENTINEL),
-                            "{call} failed ({s}: {}) but wrote an output",
-                            last_error()
-                        );
+                        assert!(out.wp.iter().chain(&out.ac).all(|&x| x == SENTINEL), "{call} failed ({s}: {}) but wrote an output", last_error());
                     }
                 }
                 (call, s)

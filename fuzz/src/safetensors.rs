@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-use ftact_model::store::{self, Store, StDType};
+use ftact_model::store::{self, StDType, Store};
 
 use super::Outcome;
 

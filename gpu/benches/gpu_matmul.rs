@@ -39,34 +39,20 @@ fn main() {
         }
         Err(e) => panic!("{e}"),
     };
-    let threads = std::env::var("FTACT_BENCH_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads =
+        std::env::var("FTACT_BENCH_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let pool = ThreadPool::new(threads);
     let cpu = Kernels::detect();
     println!("adapter: {}", ctx.report());
     println!("cpu: {} threads, {}", threads, cpu.describe());
     println!(
         "{:<6} {:>4} {:>6} {:>5} {:<16} {:>10} {:>9} {:>8} | {:>10} {:>9} {:>8}",
-        "format",
-        "m",
-        "n",
-        "k",
-        "gpu kernel",
-        "gpu ms",
-        "GFLOP/s",
-        "GB/s",
-        "cpu ms",
-        "GFLOP/s",
-        "GB/s"
+        "format", "m", "n", "k", "gpu kernel", "gpu ms", "GFLOP/s", "GB/s", "cpu ms", "GFLOP/s", "GB/s"
     );
     let k = 2048;
     for f in WFormat::ALL {
         for n in [2048usize, 11008] {
-            let wf: Vec<f32> = (0..n * k)
-                .map(|i| ((i * 2654435761usize) % 1000) as f32 / 1000.0 - 0.5)
-                .collect();
+            let wf: Vec<f32> = (0..n * k).map(|i| ((i * 2654435761usize) % 1000) as f32 / 1000.0 - 0.5).collect();
             let mut bytes = Vec::new();
             ftact_quant::encode_mat(wt(f), &wf, k, &mut bytes);
             drop(wf);
@@ -78,20 +64,7 @@ fn main() {
                 let flop = 2.0 * (m * n * k) as f64;
                 let bytes_moved = (bytes.len() + 4 * (m * k + m * n)) as f64;
                 let mut y = vec![0.0f32; m * n];
-                let tc = time(|| {
-                    cpu.matmul(
-                        &pool,
-                        &x,
-                        m,
-                        WMat {
-                            bytes: &bytes,
-                            wtype: wt(f),
-                            rows: n,
-                            cols: k,
-                        },
-                        &mut y,
-                    )
-                });
+                let tc = time(|| cpu.matmul(&pool, &x, m, WMat { bytes: &bytes, wtype: wt(f), rows: n, cols: k }, &mut y));
                 let mut kernels = vec![MatmulKernel::Tiled];
                 if m <= 8 {
                     kernels = vec![MatmulKernel::MatvecWorkgroup];

@@ -287,9 +287,7 @@ impl GpuContext {
         let captured = capture.map(StderrCapture::finish).unwrap_or_default();
         let (adapter, device, queue, features, limits) = match created {
             Ok(c) => c,
-            Err(GpuError::NoAdapter { backends, detail }) => {
-                return Err(GpuError::NoAdapter { backends, detail: with_driver_output(detail, &captured) })
-            }
+            Err(GpuError::NoAdapter { backends, detail }) => return Err(GpuError::NoAdapter { backends, detail: with_driver_output(detail, &captured) }),
             Err(GpuError::RequestDevice { requested, detail }) => {
                 return Err(GpuError::RequestDevice { requested, detail: with_driver_output(detail, &captured) })
             }
@@ -322,15 +320,7 @@ impl GpuContext {
             driver_messages: captured,
         };
         static NEXT_ID: AtomicU64 = AtomicU64::new(1);
-        Ok(GpuContext {
-            device,
-            queue,
-            pipelines,
-            limits,
-            report,
-            uncaptured,
-            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-        })
+        Ok(GpuContext { device, queue, pipelines, limits, report, uncaptured, id: NEXT_ID.fetch_add(1, Ordering::Relaxed) })
     }
 
     /// Instance, adapter and device (inside the stderr capture of [`GpuContext::new`]).
@@ -344,10 +334,7 @@ impl GpuContext {
             compatible_surface: None,
             apply_limit_buckets: false,
         }))
-        .map_err(|e| GpuError::NoAdapter {
-            backends,
-            detail: e.to_string(),
-        })?;
+        .map_err(|e| GpuError::NoAdapter { backends, detail: e.to_string() })?;
         let af = adapter.features();
         let wanted = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let features = af & wanted;
@@ -360,10 +347,7 @@ impl GpuContext {
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
-        .map_err(|e| GpuError::RequestDevice {
-            requested: format!("features {features:?}, the adapter's limits"),
-            detail: e.to_string(),
-        })?;
+        .map_err(|e| GpuError::RequestDevice { requested: format!("features {features:?}, the adapter's limits"), detail: e.to_string() })?;
         Ok((adapter, device, queue, features, limits))
     }
 
@@ -376,16 +360,9 @@ impl GpuContext {
     }
 
     fn check_size(&self, what: &str, bytes: u64) -> Result<(), GpuError> {
-        let limit = self
-            .limits
-            .max_storage_buffer_binding_size
-            .min(self.limits.max_buffer_size);
+        let limit = self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size);
         if bytes > limit {
-            return Err(GpuError::TooLarge {
-                what: what.to_string(),
-                bytes,
-                limit,
-            });
+            return Err(GpuError::TooLarge { what: what.to_string(), bytes, limit });
         }
         Ok(())
     }
@@ -397,9 +374,7 @@ impl GpuContext {
         Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_DST
-                | wgpu::BufferUsages::COPY_SRC,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
         }))
     }
@@ -419,11 +394,7 @@ impl GpuContext {
 
     /// A zero-filled buffer of `len` f32 (or i32) elements (setup only).
     pub fn tensor(&self, label: &str, len: usize) -> Result<GpuBuffer, GpuError> {
-        Ok(GpuBuffer {
-            buf: self.storage(label, len as u64 * 4)?,
-            len,
-            ctx: self.id,
-        })
+        Ok(GpuBuffer { buf: self.storage(label, len as u64 * 4)?, len, ctx: self.id })
     }
 
     /// A buffer holding `data` (setup only).
@@ -435,14 +406,7 @@ impl GpuContext {
 
     /// Uploads weights once: `bytes` are the raw little-endian bytes of a row-major
     /// [rows, cols] matrix in `format` (any alignment; padded to whole words on the device).
-    pub fn upload_weight(
-        &self,
-        label: &str,
-        bytes: &[u8],
-        format: WFormat,
-        rows: usize,
-        cols: usize,
-    ) -> Result<GpuWeight, GpuError> {
+    pub fn upload_weight(&self, label: &str, bytes: &[u8], format: WFormat, rows: usize, cols: usize) -> Result<GpuWeight, GpuError> {
         let expected = format
             .matrix_bytes(rows, cols)
             .ok_or_else(|| GpuError::shape("upload_weight", format!("{label} size"), "< 2^64 bytes", format!("[{rows}, {cols}]")))?;
@@ -451,22 +415,11 @@ impl GpuContext {
         }
         let buf = self.storage(label, bytes.len() as u64)?;
         self.write_bytes(&buf, bytes);
-        Ok(GpuWeight {
-            buf,
-            format,
-            rows,
-            cols,
-        })
+        Ok(GpuWeight { buf, format, rows, cols })
     }
 
     /// Uploads a weight vector (norm weight, bias) of `len` elements.
-    pub fn upload_vector(
-        &self,
-        label: &str,
-        bytes: &[u8],
-        format: WFormat,
-        len: usize,
-    ) -> Result<GpuWeight, GpuError> {
+    pub fn upload_vector(&self, label: &str, bytes: &[u8], format: WFormat, len: usize) -> Result<GpuWeight, GpuError> {
         if format == WFormat::Q8_0 {
             return Err(GpuError::shape("upload_vector", label, "F32, F16 or BF16", "Q8_0"));
         }
@@ -507,13 +460,7 @@ impl GpuContext {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        Ok(Readback {
-            src: t.buf.clone(),
-            staging,
-            len,
-            state: Arc::new(AtomicU8::new(0)),
-            ctx: self.id,
-        })
+        Ok(Readback { src: t.buf.clone(), staging, len, state: Arc::new(AtomicU8::new(0)), ctx: self.id })
     }
 
     /// Records `ops` in order into one compute pass and submits once (no wait).
@@ -524,11 +471,7 @@ impl GpuContext {
     /// [`GpuContext::run`], then copies each readback's source to its staging buffer in the
     /// same submission, waits, and copies the values into the caller's slices
     /// (`out.len()` ≤ the readback's length).
-    pub fn run_and_read(
-        &self,
-        ops: &[&Op],
-        reads: &mut [(&Readback, &mut [f32])],
-    ) -> Result<(), GpuError> {
+    pub fn run_and_read(&self, ops: &[&Op], reads: &mut [(&Readback, &mut [f32])]) -> Result<(), GpuError> {
         self.submit(ops.iter().copied(), reads)
     }
 
@@ -540,20 +483,12 @@ impl GpuContext {
 
     /// [`GpuContext::run_and_read`] over any sequence of ops (e.g. chained lists, a list
     /// repeated per sampler step), recorded in order into one pass, one submit; no allocation.
-    pub fn run_iter_and_read<'o>(
-        &self,
-        ops: impl Iterator<Item = &'o Op> + Clone,
-        reads: &mut [(&Readback, &mut [f32])],
-    ) -> Result<(), GpuError> {
+    pub fn run_iter_and_read<'o>(&self, ops: impl Iterator<Item = &'o Op> + Clone, reads: &mut [(&Readback, &mut [f32])]) -> Result<(), GpuError> {
         self.submit(ops, reads)
     }
 
     /// [`GpuContext::run_and_read`] over an owned op list (`&[Op]`).
-    pub fn run_list_and_read(
-        &self,
-        ops: &[Op],
-        reads: &mut [(&Readback, &mut [f32])],
-    ) -> Result<(), GpuError> {
+    pub fn run_list_and_read(&self, ops: &[Op], reads: &mut [(&Readback, &mut [f32])]) -> Result<(), GpuError> {
         self.submit(ops.iter(), reads)
     }
 
@@ -570,11 +505,7 @@ impl GpuContext {
         Ok(())
     }
 
-    fn submit<'o>(
-        &self,
-        ops: impl Iterator<Item = &'o Op> + Clone,
-        reads: &mut [(&Readback, &mut [f32])],
-    ) -> Result<(), GpuError> {
+    fn submit<'o>(&self, ops: impl Iterator<Item = &'o Op> + Clone, reads: &mut [(&Readback, &mut [f32])]) -> Result<(), GpuError> {
         // An op planned on another context would be a device mismatch inside wgpu.
         if ops.clone().any(|op| !self.owns(op)) || reads.iter().any(|(rb, _)| rb.ctx != self.id) {
             return Err(GpuError::shape("run", "ops / readbacks", "ops and readbacks planned on this context", "one planned on another context"));
@@ -584,29 +515,16 @@ impl GpuContext {
                 return Err(GpuError::shape("run_and_read", "output slice", format!("<= {}", rb.len), out.len().to_string()));
             }
         }
-        let mut enc = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("step"),
-            });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("step"),
-                timestamp_writes: None,
-            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("step"), timestamp_writes: None });
             for op in ops {
                 op.record(&mut pass);
             }
         }
         for (rb, out) in reads.iter() {
             if !out.is_empty() {
-                enc.copy_buffer_to_buffer(
-                    &rb.src,
-                    0,
-                    &rb.staging,
-                    0,
-                    (out.len() as u64 * 4).div_ceil(4) * 4,
-                );
+                enc.copy_buffer_to_buffer(&rb.src, 0, &rb.staging, 0, (out.len() as u64 * 4).div_ceil(4) * 4);
             }
         }
         self.queue.submit(Some(enc.finish()));
@@ -619,17 +537,9 @@ impl GpuContext {
             }
             rb.state.store(0, Ordering::Release);
             let st = rb.state.clone();
-            rb.staging
-                .map_async(wgpu::MapMode::Read, ..(out.len() as u64 * 4), move |r| {
-                    st.store(if r.is_ok() { 1 } else { 2 }, Ordering::Release)
-                });
+            rb.staging.map_async(wgpu::MapMode::Read, ..(out.len() as u64 * 4), move |r| st.store(if r.is_ok() { 1 } else { 2 }, Ordering::Release));
         }
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| GpuError::Device {
-                during: "run_and_read (poll)",
-                message: e.to_string(),
-            })?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Device { during: "run_and_read (poll)", message: e.to_string() })?;
         self.take_error("run_and_read")?;
         for (rb, out) in reads.iter_mut() {
             if out.is_empty() {
@@ -638,24 +548,15 @@ impl GpuContext {
             // When several threads share the device, another thread's poll may be the one
             // running our map callback; wait for it (bounded) instead of failing.
             let t0 = std::time::Instant::now();
-            while rb.state.load(Ordering::Acquire) == 0
-                && t0.elapsed() < std::time::Duration::from_secs(30)
-            {
+            while rb.state.load(Ordering::Acquire) == 0 && t0.elapsed() < std::time::Duration::from_secs(30) {
                 std::thread::yield_now();
                 let _ = self.device.poll(wgpu::PollType::Poll);
             }
             if rb.state.load(Ordering::Acquire) != 1 {
-                return Err(GpuError::Map {
-                    message: "staging buffer was not mapped after the wait".into(),
-                });
+                return Err(GpuError::Map { message: "staging buffer was not mapped after the wait".into() });
             }
             {
-                let view = rb
-                    .staging
-                    .get_mapped_range(..(out.len() as u64 * 4))
-                    .map_err(|e| GpuError::Map {
-                        message: e.to_string(),
-                    })?;
+                let view = rb.staging.get_mapped_range(..(out.len() as u64 * 4)).map_err(|e| GpuError::Map { message: e.to_string() })?;
                 out.copy_from_slice(bytemuck::cast_slice(&view[..out.len() * 4]));
             }
             rb.staging.unmap();
@@ -665,12 +566,7 @@ impl GpuContext {
 
     /// Waits until all submitted work has finished (benchmarks).
     pub fn wait(&self) -> Result<(), GpuError> {
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| GpuError::Device {
-                during: "wait",
-                message: e.to_string(),
-            })?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Device { during: "wait", message: e.to_string() })?;
         self.take_error("wait")
     }
 
@@ -691,18 +587,11 @@ impl GpuContext {
     }
 
     /// Runs `f` (which creates wgpu objects) inside a validation error scope.
-    pub(crate) fn scoped<T>(
-        &self,
-        during: &'static str,
-        f: impl FnOnce() -> T,
-    ) -> Result<T, GpuError> {
+    pub(crate) fn scoped<T>(&self, during: &'static str, f: impl FnOnce() -> T) -> Result<T, GpuError> {
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let v = f();
         match block_on(scope.pop()) {
-            Some(e) => Err(GpuError::Device {
-                during,
-                message: e.to_string(),
-            }),
+            Some(e) => Err(GpuError::Device { during, message: e.to_string() }),
             None => Ok(v),
         }
     }

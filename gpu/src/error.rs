@@ -13,25 +13,13 @@ pub enum GpuError {
     /// A WGSL module or compute pipeline failed validation at context creation.
     Shader { pipeline: String, message: String },
     /// A buffer or parameter does not match the op's shape.
-    Shape {
-        op: &'static str,
-        what: String,
-        expected: String,
-        found: String,
-    },
+    Shape { op: &'static str, what: String, expected: String, found: String },
     /// A buffer exceeds what the device allows.
-    TooLarge {
-        what: String,
-        bytes: u64,
-        limit: u64,
-    },
+    TooLarge { what: String, bytes: u64, limit: u64 },
     /// The op needs an adapter feature that is missing.
     Unsupported { what: String, needs: &'static str },
     /// An error reported by the device after setup (validation, out of memory, lost device).
-    Device {
-        during: &'static str,
-        message: String,
-    },
+    Device { during: &'static str, message: String },
     /// Mapping a readback buffer failed.
     Map { message: String },
 }

@@ -57,9 +57,7 @@ impl WFormat {
     /// Inverse of [`WFormat::name`] (case-insensitive), so the engine maps its weight type by
     /// name without this crate depending on the CPU crates.
     pub fn from_name(s: &str) -> Option<WFormat> {
-        WFormat::ALL
-            .into_iter()
-            .find(|f| f.name().eq_ignore_ascii_case(s))
+        WFormat::ALL.into_iter().find(|f| f.name().eq_ignore_ascii_case(s))
     }
 
     /// Bytes of a row-major [rows, cols] matrix (None on overflow).

@@ -31,13 +31,7 @@ pub enum Act {
 }
 
 impl Act {
-    pub const ALL: [Act; 5] = [
-        Act::Silu,
-        Act::Sigmoid,
-        Act::Relu,
-        Act::GeluErf,
-        Act::GeluTanh,
-    ];
+    pub const ALL: [Act; 5] = [Act::Silu, Act::Sigmoid, Act::Relu, Act::GeluErf, Act::GeluTanh];
     pub(crate) fn entry(self) -> &'static str {
         match self {
             Act::Silu => "silu",
@@ -157,12 +151,16 @@ impl Op {
     /// source offset of a copy, for the next run — the one parameter that changes from step
     /// to step. Checked against the cache capacity (the source length for a copy).
     pub fn set_start(&self, start: usize) -> Result<(), GpuError> {
-        let slot = self.start.ok_or(GpuError::shape("set_start", format!("{:?}", self.kernel), "an attention, KV-append, KV-extract or copy op", "an op without a start position"))?;
+        let slot = self.start.ok_or(GpuError::shape(
+            "set_start",
+            format!("{:?}", self.kernel),
+            "an attention, KV-append, KV-extract or copy op",
+            "an op without a start position",
+        ))?;
         if start > slot.max_start {
             return Err(GpuError::shape("set_start", "start + rows", format!("start <= {}", slot.max_start), start));
         }
-        self.queue
-            .write_buffer(&self.params, slot.word * 4, &(start as u32).to_le_bytes());
+        self.queue.write_buffer(&self.params, slot.word * 4, &(start as u32).to_le_bytes());
         Ok(())
     }
 
@@ -214,14 +212,7 @@ impl GpuContext {
         Ok([x as u32, y as u32, 1])
     }
 
-    fn plan(
-        &self,
-        key: PipelineKey,
-        params: &[u32],
-        bindings: &[&wgpu::Buffer],
-        groups: [u32; 3],
-        start: Option<StartSlot>,
-    ) -> Result<Op, GpuError> {
+    fn plan(&self, key: PipelineKey, params: &[u32], bindings: &[&wgpu::Buffer], groups: [u32; 3], start: Option<StartSlot>) -> Result<Op, GpuError> {
         let cached = self.pipelines.get(&key)?;
         let sig = signature(key.kernel);
         debug_assert_eq!(sig.len(), bindings.len() + 1);
@@ -234,68 +225,31 @@ impl GpuContext {
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            self.queue
-                .write_buffer(&pbuf, 0, bytemuck::cast_slice(&words));
-            let mut entries = vec![wgpu::BindGroupEntry {
-                binding: 0,
-                resource: pbuf.as_entire_binding(),
-            }];
+            self.queue.write_buffer(&pbuf, 0, bytemuck::cast_slice(&words));
+            let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: pbuf.as_entire_binding() }];
             for (&(binding, _), b) in sig[1..].iter().zip(bindings) {
-                entries.push(wgpu::BindGroupEntry {
-                    binding,
-                    resource: b.as_entire_binding(),
-                });
+                entries.push(wgpu::BindGroupEntry { binding, resource: b.as_entire_binding() });
             }
-            let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: None,
-                layout: &cached.layout,
-                entries: &entries,
-            });
+            let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &cached.layout, entries: &entries });
             (pbuf, bg)
         })?;
-        Ok(Op {
-            kernel: key.kernel,
-            pipeline: cached.pipeline.clone(),
-            bind_group: bg,
-            params: pbuf,
-            queue: self.queue.clone(),
-            groups,
-            start,
-            ctx: self.id,
-        })
+        Ok(Op { kernel: key.kernel, pipeline: cached.pipeline.clone(), bind_group: bg, params: pbuf, queue: self.queue.clone(), groups, start, ctx: self.id })
     }
 
     /// y[m, n] = x[m, k] · Wᵀ (W = `w` [n, k]); y fully overwritten. Matvec for m ≤ 8, tiled
     /// above.
-    pub fn matmul_op(
-        &self,
-        w: &GpuWeight,
-        x: &GpuBuffer,
-        y: &GpuBuffer,
-        m: usize,
-    ) -> Result<Op, GpuError> {
+    pub fn matmul_op(&self, w: &GpuWeight, x: &GpuBuffer, y: &GpuBuffer, m: usize) -> Result<Op, GpuError> {
         self.matmul_op_with(MatmulKernel::Auto, w, x, y, m)
     }
 
     /// [`GpuContext::matmul_op`] with an explicit kernel (tests, benchmarks).
-    pub fn matmul_op_with(
-        &self,
-        kernel: MatmulKernel,
-        w: &GpuWeight,
-        x: &GpuBuffer,
-        y: &GpuBuffer,
-        m: usize,
-    ) -> Result<Op, GpuError> {
+    pub fn matmul_op_with(&self, kernel: MatmulKernel, w: &GpuWeight, x: &GpuBuffer, y: &GpuBuffer, m: usize) -> Result<Op, GpuError> {
         const OP: &str = "matmul";
         let (n, k) = (w.rows, w.cols);
         need(OP, "x [m, k]", x.len, m * k)?;
         need(OP, "y [m, n]", y.len, m * n)?;
         distinct(OP, x, y, "x and y")?;
-        let (m32, n32, k32) = (
-            fits_u32(OP, "m", m)?,
-            fits_u32(OP, "n", n)?,
-            fits_u32(OP, "k", k)?,
-        );
+        let (m32, n32, k32) = (fits_u32(OP, "m", m)?, fits_u32(OP, "n", n)?, fits_u32(OP, "k", k)?);
         fits_u32(OP, "m * k", m * k)?;
         fits_u32(OP, "m * n", m * n)?;
         let kernel = match kernel {
@@ -322,94 +276,34 @@ impl GpuContext {
             g[2] = m.div_ceil(8).max(1) as u32;
             g
         };
-        let key = PipelineKey {
-            kernel,
-            format: Some(w.format),
-            aligned: k % 4 == 0,
-        };
-        self.plan(
-            key,
-            &[m32, n32, k32, 0],
-            &[&w.buf, &x.buf, &y.buf],
-            groups,
-            None,
-        )
+        let key = PipelineKey { kernel, format: Some(w.format), aligned: k % 4 == 0 };
+        self.plan(key, &[m32, n32, k32, 0], &[&w.buf, &x.buf, &y.buf], groups, None)
     }
 
-    fn norm_op(
-        &self,
-        kernel: Kernel,
-        x: &GpuBuffer,
-        w: &GpuWeight,
-        eps: f32,
-        out: &GpuBuffer,
-        m: usize,
-    ) -> Result<Op, GpuError> {
+    fn norm_op(&self, kernel: Kernel, x: &GpuBuffer, w: &GpuWeight, eps: f32, out: &GpuBuffer, m: usize) -> Result<Op, GpuError> {
         const OP: &str = "norm";
         let d = vector(OP, w)?;
         need(OP, "x [m, d]", x.len, m * d)?;
         need(OP, "out [m, d]", out.len, m * d)?;
         distinct(OP, x, out, "x and out")?;
-        let key = PipelineKey {
-            kernel,
-            format: Some(w.format),
-            aligned: false,
-        };
+        let key = PipelineKey { kernel, format: Some(w.format), aligned: false };
         let groups = self.groups_linear(OP, m)?;
-        self.plan(
-            key,
-            &[
-                fits_u32(OP, "d", d)?,
-                fits_u32(OP, "m", m)?,
-                eps.to_bits(),
-                0,
-            ],
-            &[&w.buf, &x.buf, &out.buf],
-            groups,
-            None,
-        )
+        self.plan(key, &[fits_u32(OP, "d", d)?, fits_u32(OP, "m", m)?, eps.to_bits(), 0], &[&w.buf, &x.buf, &out.buf], groups, None)
     }
 
     /// out[m, d] = RMSNorm(x[m, d]) · w (d = w's length; x and out distinct).
-    pub fn rmsnorm_op(
-        &self,
-        x: &GpuBuffer,
-        w: &GpuWeight,
-        eps: f32,
-        out: &GpuBuffer,
-        m: usize,
-    ) -> Result<Op, GpuError> {
+    pub fn rmsnorm_op(&self, x: &GpuBuffer, w: &GpuWeight, eps: f32, out: &GpuBuffer, m: usize) -> Result<Op, GpuError> {
         self.norm_op(Kernel::RmsNorm, x, w, eps, out, m)
     }
 
     /// out[m, d] = x · rsqrt(var(x) + eps) · w (timm ≤ 1.0.12 RmsNorm, `ops::varnorm`).
-    pub fn varnorm_op(
-        &self,
-        x: &GpuBuffer,
-        w: &GpuWeight,
-        eps: f32,
-        out: &GpuBuffer,
-        m: usize,
-    ) -> Result<Op, GpuError> {
+    pub fn varnorm_op(&self, x: &GpuBuffer, w: &GpuWeight, eps: f32, out: &GpuBuffer, m: usize) -> Result<Op, GpuError> {
         self.norm_op(Kernel::VarNorm, x, w, eps, out, m)
     }
 
-    fn elementwise(
-        &self,
-        op: &'static str,
-        key: PipelineKey,
-        len: usize,
-        n: u32,
-        bufs: &[&wgpu::Buffer],
-    ) -> Result<Op, GpuError> {
+    fn elementwise(&self, op: &'static str, key: PipelineKey, len: usize, n: u32, bufs: &[&wgpu::Buffer]) -> Result<Op, GpuError> {
         let groups = self.groups_linear(op, len.div_ceil(256))?;
-        self.plan(
-            key,
-            &[fits_u32(op, "len", len)?, n, 0, 0],
-            bufs,
-            groups,
-            None,
-        )
+        self.plan(key, &[fits_u32(op, "len", len)?, n, 0, 0], bufs, groups, None)
     }
 
     /// y[m, n] += b (n = b's length).
@@ -417,52 +311,23 @@ impl GpuContext {
         const OP: &str = "add_bias";
         let n = vector(OP, b)?;
         need(OP, "y [m, n]", y.len, m * n)?;
-        let key = PipelineKey {
-            kernel: Kernel::AddBias,
-            format: Some(b.format),
-            aligned: false,
-        };
+        let key = PipelineKey { kernel: Kernel::AddBias, format: Some(b.format), aligned: false };
         self.elementwise(OP, key, m * n, fits_u32(OP, "n", n)?, &[&b.buf, &y.buf])
     }
 
     /// x[..len] = act(x) in place.
     pub fn act_op(&self, act: Act, x: &GpuBuffer, len: usize) -> Result<Op, GpuError> {
         need("act", "x", x.len, len)?;
-        self.elementwise(
-            "act",
-            PipelineKey {
-                kernel: Kernel::Act(act),
-                format: None,
-                aligned: false,
-            },
-            len,
-            0,
-            &[&x.buf],
-        )
+        self.elementwise("act", PipelineKey { kernel: Kernel::Act(act), format: None, aligned: false }, len, 0, &[&x.buf])
     }
 
     /// gate[..len] = silu(gate) · up (SwiGLU).
-    pub fn silu_mul_op(
-        &self,
-        gate: &GpuBuffer,
-        up: &GpuBuffer,
-        len: usize,
-    ) -> Result<Op, GpuError> {
+    pub fn silu_mul_op(&self, gate: &GpuBuffer, up: &GpuBuffer, len: usize) -> Result<Op, GpuError> {
         const OP: &str = "silu_mul";
         need(OP, "gate", gate.len, len)?;
         need(OP, "up", up.len, len)?;
         distinct(OP, gate, up, "gate and up")?;
-        self.elementwise(
-            OP,
-            PipelineKey {
-                kernel: Kernel::SiluMul,
-                format: None,
-                aligned: false,
-            },
-            len,
-            0,
-            &[&gate.buf, &up.buf],
-        )
+        self.elementwise(OP, PipelineKey { kernel: Kernel::SiluMul, format: None, aligned: false }, len, 0, &[&gate.buf, &up.buf])
     }
 
     /// y[..len] += x (residual).
@@ -471,17 +336,7 @@ impl GpuContext {
         need(OP, "y", y.len, len)?;
         need(OP, "x", x.len, len)?;
         distinct(OP, y, x, "y and x")?;
-        self.elementwise(
-            OP,
-            PipelineKey {
-                kernel: Kernel::Add,
-                format: None,
-                aligned: false,
-            },
-            len,
-            0,
-            &[&y.buf, &x.buf],
-        )
+        self.elementwise(OP, PipelineKey { kernel: Kernel::Add, format: None, aligned: false }, len, 0, &[&y.buf, &x.buf])
     }
 
     /// Softmax of each row of x [rows, n] in place.
@@ -490,11 +345,7 @@ impl GpuContext {
         need(OP, "x [rows, n]", x.len, rows * n)?;
         let groups = self.groups_linear(OP, rows)?;
         self.plan(
-            PipelineKey {
-                kernel: Kernel::Softmax,
-                format: None,
-                aligned: false,
-            },
+            PipelineKey { kernel: Kernel::Softmax, format: None, aligned: false },
             &[fits_u32(OP, "n", n)?, fits_u32(OP, "rows", rows)?],
             &[&x.buf],
             groups,
@@ -514,11 +365,7 @@ impl GpuContext {
                 t.push(a.sin() as f32);
             }
         }
-        Ok(RopeTable {
-            buf: self.tensor_from("rope table", &t)?,
-            half,
-            npos,
-        })
+        Ok(RopeTable { buf: self.tensor_from("rope table", &t)?, half, npos })
     }
 
     /// M-RoPE in place on x [m, heads, head_dim]; pos: i32 [3, m] (written per step);
@@ -533,17 +380,7 @@ impl GpuContext {
         sections: [usize; 3],
         table: &RopeTable,
     ) -> Result<Op, GpuError> {
-        self.mrope_strided_op(
-            x,
-            0,
-            heads * head_dim,
-            m,
-            heads,
-            head_dim,
-            pos,
-            sections,
-            table,
-        )
+        self.mrope_strided_op(x, 0, heads * head_dim, m, heads, head_dim, pos, sections, table)
     }
 
     /// [`GpuContext::mrope_op`] on rows that start at x[off + r * stride] (f32 elements), so the
@@ -582,28 +419,8 @@ impl GpuContext {
         need(OP, "pos [3, m]", pos.len, 3 * m)?;
         fits_u32(OP, "x extent", off + (m - 1) * stride + width)?;
         let groups = self.groups_linear(OP, (m * heads * half).div_ceil(256))?;
-        let p = [
-            m,
-            heads,
-            head_dim,
-            table.npos,
-            sections[0],
-            sections[1],
-            off,
-            stride,
-        ]
-        .map(|v| v as u32);
-        self.plan(
-            PipelineKey {
-                kernel: Kernel::Mrope,
-                format: None,
-                aligned: false,
-            },
-            &p,
-            &[&x.buf, &pos.buf, &table.buf.buf],
-            groups,
-            None,
-        )
+        let p = [m, heads, head_dim, table.npos, sections[0], sections[1], off, stride].map(|v| v as u32);
+        self.plan(PipelineKey { kernel: Kernel::Mrope, format: None, aligned: false }, &p, &[&x.buf, &pos.buf, &table.buf.buf], groups, None)
     }
 
     /// Causal GQA attention of `s.m` query rows over one layer's KV cache (`ops::attention`):
@@ -619,27 +436,9 @@ impl GpuContext {
         start: usize,
     ) -> Result<Op, GpuError> {
         const OP: &str = "attention";
-        let AttentionShape {
-            m,
-            n_heads,
-            kv_heads,
-            head_dim: hd,
-            cap,
-        } = s;
-        if kv_heads == 0
-            || n_heads % kv_heads != 0
-            || hd == 0
-            || hd > 256
-            || m == 0
-            || m > cap
-            || start + m > cap
-        {
-            return Err(GpuError::shape(
-                OP,
-                "shape",
-                "n_heads % kv_heads == 0, 0 < head_dim <= 256, 0 < start + m <= cap",
-                format!("{s:?}, start {start}"),
-            ));
+        let AttentionShape { m, n_heads, kv_heads, head_dim: hd, cap } = s;
+        if kv_heads == 0 || n_heads % kv_heads != 0 || hd == 0 || hd > 256 || m == 0 || m > cap || start + m > cap {
+            return Err(GpuError::shape(OP, "shape", "n_heads % kv_heads == 0, 0 < head_dim <= 256, 0 < start + m <= cap", format!("{s:?}, start {start}")));
         }
         need(OP, "q", q.len, m * n_heads * hd)?;
         need(OP, "k_cache", k_cache.len, kv_heads * cap * hd)?;
@@ -668,39 +467,19 @@ impl GpuContext {
             0,
         ];
         self.plan(
-            PipelineKey {
-                kernel: Kernel::Attention,
-                format: None,
-                aligned: false,
-            },
+            PipelineKey { kernel: Kernel::Attention, format: None, aligned: false },
             &p,
             &[&q.buf, &k_cache.buf, &v_cache.buf, &out.buf],
             groups,
-            Some(StartSlot {
-                word: 5,
-                max_start: cap - m,
-            }),
+            Some(StartSlot { word: 5, max_start: cap - m }),
         )
     }
 
     /// Checks a non-causal attention's operands (keys up to row `n_rows`) and builds its
     /// parameter block (`attention.wgsl`'s Params).
-    fn attention_full_params(
-        &self,
-        op: &'static str,
-        a: &AttentionFull<'_>,
-        n_rows: usize,
-        out: &GpuBuffer,
-    ) -> Result<Vec<u32>, GpuError> {
+    fn attention_full_params(&self, op: &'static str, a: &AttentionFull<'_>, n_rows: usize, out: &GpuBuffer) -> Result<Vec<u32>, GpuError> {
         let width = a.heads * a.head_dim;
-        if a.m == 0
-            || a.n == 0
-            || a.heads == 0
-            || a.head_dim == 0
-            || a.head_dim > 256
-            || a.q_stride < width
-            || a.kv_stride < width
-        {
+        if a.m == 0 || a.n == 0 || a.heads == 0 || a.head_dim == 0 || a.head_dim > 256 || a.q_stride < width || a.kv_stride < width {
             return Err(GpuError::shape(
                 op,
                 "shape",
@@ -709,18 +488,8 @@ impl GpuContext {
             ));
         }
         need(op, "q", a.q.len, a.q_off + (a.m - 1) * a.q_stride + width)?;
-        need(
-            op,
-            "k",
-            a.k.len,
-            a.k_off + (n_rows - 1) * a.kv_stride + width,
-        )?;
-        need(
-            op,
-            "v",
-            a.v.len,
-            a.v_off + (n_rows - 1) * a.kv_stride + width,
-        )?;
+        need(op, "k", a.k.len, a.k_off + (n_rows - 1) * a.kv_stride + width)?;
+        need(op, "v", a.v.len, a.v_off + (n_rows - 1) * a.kv_stride + width)?;
         need(op, "out", out.len, a.m * width)?;
         for b in [a.q, a.k, a.v] {
             distinct(op, b, out, "inputs and out")?;
@@ -733,23 +502,7 @@ impl GpuContext {
         ] {
             fits_u32(op, what, v)?;
         }
-        let p = [
-            a.m,
-            a.heads,
-            1,
-            a.head_dim,
-            0,
-            0,
-            a.n,
-            a.q_off,
-            a.q_stride,
-            a.k_off,
-            a.v_off,
-            a.head_dim,
-            a.kv_stride,
-            width,
-        ]
-        .map(|v| v as u32);
+        let p = [a.m, a.heads, 1, a.head_dim, 0, 0, a.n, a.q_off, a.q_stride, a.k_off, a.v_off, a.head_dim, a.kv_stride, width].map(|v| v as u32);
         let mut p = p.to_vec();
         p.push((1.0 / (a.head_dim as f32).sqrt()).to_bits());
         p.push(0);
@@ -761,33 +514,24 @@ impl GpuContext {
         const OP: &str = "attention_full";
         let p = self.attention_full_params(OP, &a, a.n.max(1), out)?;
         let groups = self.groups_linear(OP, a.heads * a.m)?;
-        self.plan(
-            PipelineKey {
-                kernel: Kernel::Attention,
-                format: None,
-                aligned: false,
-            },
-            &p,
-            &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf],
-            groups,
-            None,
-        )
+        self.plan(PipelineKey { kernel: Kernel::Attention, format: None, aligned: false }, &p, &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf], groups, None)
     }
 
     /// The segment table of `segments` = [(start, len)], consecutive runs partitioning
     /// 0..rows in order (setup): the windows of the ViT in window order, or its images.
-    pub fn segment_table(
-        &self,
-        segments: &[(usize, usize)],
-        rows: usize,
-    ) -> Result<SegmentTable, GpuError> {
+    pub fn segment_table(&self, segments: &[(usize, usize)], rows: usize) -> Result<SegmentTable, GpuError> {
         const OP: &str = "segment_table";
         let mut next = 0usize;
         let mut per_row = Vec::with_capacity(2 * rows);
         let mut longest = 0;
         for (i, &(start, len)) in segments.iter().enumerate() {
             if start != next || len == 0 || start + len > rows {
-                return Err(GpuError::shape(OP, format!("segment {i}"), format!("start {next}, 0 < len, start + len <= rows {rows}"), format!("start {start}, len {len}")));
+                return Err(GpuError::shape(
+                    OP,
+                    format!("segment {i}"),
+                    format!("start {next}, 0 < len, start + len <= rows {rows}"),
+                    format!("start {start}, len {len}"),
+                ));
             }
             let (s32, l32) = (fits_u32(OP, "start", start)?, fits_u32(OP, "len", len)?);
             for _ in 0..len {
@@ -802,12 +546,7 @@ impl GpuContext {
         }
         let buf = self.tensor("segment table", 2 * rows)?;
         self.write_i32(&buf, &per_row)?;
-        Ok(SegmentTable {
-            buf,
-            rows,
-            segments: segments.len(),
-            longest,
-        })
+        Ok(SegmentTable { buf, rows, segments: segments.len(), longest })
     }
 
     /// Block-diagonal non-causal attention in one dispatch: query row r (r < `a.m` =
@@ -815,24 +554,20 @@ impl GpuContext {
     /// `ops::attention_full` over the segment's rows of q, k and v (offsets and strides as
     /// [`GpuContext::attention_full_op`]; `a.n` = key rows present, >= `table.rows`).
     /// out [m, heads * hd].
-    pub fn attention_segments_op(
-        &self,
-        a: AttentionFull<'_>,
-        table: &SegmentTable,
-        out: &GpuBuffer,
-    ) -> Result<Op, GpuError> {
+    pub fn attention_segments_op(&self, a: AttentionFull<'_>, table: &SegmentTable, out: &GpuBuffer) -> Result<Op, GpuError> {
         const OP: &str = "attention_segments";
         if table.rows != a.m || a.n < table.rows {
-            return Err(GpuError::shape(OP, "segment table", format!("a table of m = {} rows, n >= m", a.m), format!("a table of {} rows, n = {}", table.rows, a.n)));
+            return Err(GpuError::shape(
+                OP,
+                "segment table",
+                format!("a table of m = {} rows, n >= m", a.m),
+                format!("a table of {} rows, n = {}", table.rows, a.n),
+            ));
         }
         let p = self.attention_full_params(OP, &a, table.rows, out)?;
         let groups = self.groups_linear(OP, a.heads * a.m)?;
         self.plan(
-            PipelineKey {
-                kernel: Kernel::AttentionSegments,
-                format: None,
-                aligned: false,
-            },
+            PipelineKey { kernel: Kernel::AttentionSegments, format: None, aligned: false },
             &p,
             &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf, &table.buf.buf],
             groups,
@@ -860,20 +595,15 @@ impl GpuContext {
         const OP: &str = "kv_append";
         let row = kv_heads * head_dim;
         if m == 0 || start + m > cap || src_stride < row {
-            return Err(GpuError::shape(OP, "rows", format!("0 < start + m <= cap {cap}, src_stride >= {row}"), format!("start {start} m {m} src_stride {src_stride}")));
+            return Err(GpuError::shape(
+                OP,
+                "rows",
+                format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
+                format!("start {start} m {m} src_stride {src_stride}"),
+            ));
         }
-        need(
-            OP,
-            "src (keys)",
-            src.len,
-            k_off + (m - 1) * src_stride + row,
-        )?;
-        need(
-            OP,
-            "src (values)",
-            src.len,
-            v_off + (m - 1) * src_stride + row,
-        )?;
+        need(OP, "src (keys)", src.len, k_off + (m - 1) * src_stride + row)?;
+        need(OP, "src (values)", src.len, v_off + (m - 1) * src_stride + row)?;
         need(OP, "k_cache", k_cache.len, kv_heads * cap * head_dim)?;
         need(OP, "v_cache", v_cache.len, kv_heads * cap * head_dim)?;
         distinct(OP, k_cache, v_cache, "k_cache and v_cache")?;
@@ -882,18 +612,11 @@ impl GpuContext {
         let groups = self.groups_linear(OP, (m * row).div_ceil(256))?;
         let p = [m, kv_heads, head_dim, cap, start, src_stride, k_off, v_off].map(|v| v as u32);
         self.plan(
-            PipelineKey {
-                kernel: Kernel::KvAppend,
-                format: None,
-                aligned: false,
-            },
+            PipelineKey { kernel: Kernel::KvAppend, format: None, aligned: false },
             &p,
             &[&src.buf, &k_cache.buf, &v_cache.buf],
             groups,
-            Some(StartSlot {
-                word: 4,
-                max_start: cap - m,
-            }),
+            Some(StartSlot { word: 4, max_start: cap - m }),
         )
     }
 
@@ -922,18 +645,11 @@ impl GpuContext {
         let groups = self.groups_linear(OP, (count * row).div_ceil(256))?;
         let p = [count, kv_heads, head_dim, cap, pos0, 0, out_off, 0].map(|v| v as u32);
         self.plan(
-            PipelineKey {
-                kernel: Kernel::KvExtract,
-                format: None,
-                aligned: false,
-            },
+            PipelineKey { kernel: Kernel::KvExtract, format: None, aligned: false },
             &p,
             &[&cache.buf, &out.buf],
             groups,
-            Some(StartSlot {
-                word: 4,
-                max_start: cap - count,
-            }),
+            Some(StartSlot { word: 4, max_start: cap - count }),
         )
     }
 
@@ -957,7 +673,12 @@ impl GpuContext {
         const OP: &str = "kv_append_split";
         let row = kv_heads * head_dim;
         if m == 0 || start + m > cap || src_stride < row {
-            return Err(GpuError::shape(OP, "rows", format!("0 < start + m <= cap {cap}, src_stride >= {row}"), format!("start {start} m {m} src_stride {src_stride}")));
+            return Err(GpuError::shape(
+                OP,
+                "rows",
+                format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
+                format!("start {start} m {m} src_stride {src_stride}"),
+            ));
         }
         need(OP, "k_src", k_src.len, k_off + (m - 1) * src_stride + row)?;
         need(OP, "v_src", v_src.len, v_off + (m - 1) * src_stride + row)?;
@@ -971,18 +692,11 @@ impl GpuContext {
         let groups = self.groups_linear(OP, (m * row).div_ceil(256))?;
         let p = [m, kv_heads, head_dim, cap, start, src_stride, k_off, v_off].map(|v| v as u32);
         self.plan(
-            PipelineKey {
-                kernel: Kernel::KvAppendSplit,
-                format: None,
-                aligned: false,
-            },
+            PipelineKey { kernel: Kernel::KvAppendSplit, format: None, aligned: false },
             &p,
             &[&k_src.buf, &k_cache.buf, &v_cache.buf, &v_src.buf],
             groups,
-            Some(StartSlot {
-                word: 4,
-                max_start: cap - m,
-            }),
+            Some(StartSlot { word: 4, max_start: cap - m }),
         )
     }
 
@@ -990,14 +704,7 @@ impl GpuContext {
     /// (f32 [len]) and the dpmsolver++ history `hist` (f32 [len]: the last x0 prediction; read
     /// and written by the dpmsolver++ kinds only), with the coefficients of one planned step
     /// (`sampler.wgsl`).
-    pub fn sampler_step_op(
-        &self,
-        x: &GpuBuffer,
-        out: &GpuBuffer,
-        hist: &GpuBuffer,
-        len: usize,
-        step: SamplerStep,
-    ) -> Result<Op, GpuError> {
+    pub fn sampler_step_op(&self, x: &GpuBuffer, out: &GpuBuffer, hist: &GpuBuffer, len: usize, step: SamplerStep) -> Result<Op, GpuError> {
         const OP: &str = "sampler_step";
         need(OP, "x", x.len, len)?;
         need(OP, "out", out.len, len)?;
@@ -1038,40 +745,18 @@ impl GpuContext {
 
     /// dst[dst_off .. dst_off + len] = src[src_off .. src_off + len] (f32, src and dst
     /// distinct). [`Op::set_start`] changes src_off per step (up to src.len − len).
-    pub fn copy_op(
-        &self,
-        src: &GpuBuffer,
-        src_off: usize,
-        dst: &GpuBuffer,
-        dst_off: usize,
-        len: usize,
-    ) -> Result<Op, GpuError> {
+    pub fn copy_op(&self, src: &GpuBuffer, src_off: usize, dst: &GpuBuffer, dst_off: usize, len: usize) -> Result<Op, GpuError> {
         self.copy(src, src_off, dst, dst_off, len, false)
     }
 
     /// [`GpuContext::copy_op`] whose [`Op::set_start`] changes dst_off instead (up to
     /// dst.len − len): rows copied to a position known only per step (image tokens into the
     /// prompt).
-    pub fn copy_to_op(
-        &self,
-        src: &GpuBuffer,
-        src_off: usize,
-        dst: &GpuBuffer,
-        dst_off: usize,
-        len: usize,
-    ) -> Result<Op, GpuError> {
+    pub fn copy_to_op(&self, src: &GpuBuffer, src_off: usize, dst: &GpuBuffer, dst_off: usize, len: usize) -> Result<Op, GpuError> {
         self.copy(src, src_off, dst, dst_off, len, true)
     }
 
-    fn copy(
-        &self,
-        src: &GpuBuffer,
-        src_off: usize,
-        dst: &GpuBuffer,
-        dst_off: usize,
-        len: usize,
-        settable_dst: bool,
-    ) -> Result<Op, GpuError> {
+    fn copy(&self, src: &GpuBuffer, src_off: usize, dst: &GpuBuffer, dst_off: usize, len: usize, settable_dst: bool) -> Result<Op, GpuError> {
         const OP: &str = "copy";
         if len == 0 {
             return Err(GpuError::shape(OP, "len", "> 0", "0"));
@@ -1082,25 +767,11 @@ impl GpuContext {
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
         let p = [len, 0, 0, 0, src_off, 0, dst_off, 0].map(|v| v as u32);
         self.plan(
-            PipelineKey {
-                kernel: Kernel::Copy,
-                format: None,
-                aligned: false,
-            },
+            PipelineKey { kernel: Kernel::Copy, format: None, aligned: false },
             &p,
             &[&src.buf, &dst.buf],
             groups,
-            Some(if settable_dst {
-                StartSlot {
-                    word: 6,
-                    max_start: dst.len - len,
-                }
-            } else {
-                StartSlot {
-                    word: 4,
-                    max_start: src.len - len,
-                }
-            }),
+            Some(if settable_dst { StartSlot { word: 6, max_start: dst.len - len } } else { StartSlot { word: 4, max_start: src.len - len } }),
         )
     }
 
@@ -1112,32 +783,16 @@ impl GpuContext {
         }
         let words = idx
             .iter()
-            .map(|&i| {
-                if i > i32::MAX as usize {
-                    Err(GpuError::shape(OP, "index", format!("<= {}", i32::MAX), i))
-                } else {
-                    Ok(i as i32)
-                }
-            })
+            .map(|&i| if i > i32::MAX as usize { Err(GpuError::shape(OP, "index", format!("<= {}", i32::MAX), i)) } else { Ok(i as i32) })
             .collect::<Result<Vec<i32>, GpuError>>()?;
         let buf = self.tensor("index table", idx.len())?;
         self.write_i32(&buf, &words)?;
-        Ok(IndexTable {
-            buf,
-            rows: idx.len(),
-            src_rows: idx.iter().max().map_or(0, |&m| m + 1),
-        })
+        Ok(IndexTable { buf, rows: idx.len(), src_rows: idx.iter().max().map_or(0, |&m| m + 1) })
     }
 
     /// dst[i, :] = src[idx[i], :] for the `table.rows` rows of the table, rows of `width` f32
     /// (src [≥ table.src_rows, width], dst [≥ table.rows, width], distinct).
-    pub fn gather_rows_op(
-        &self,
-        src: &GpuBuffer,
-        table: &IndexTable,
-        width: usize,
-        dst: &GpuBuffer,
-    ) -> Result<Op, GpuError> {
+    pub fn gather_rows_op(&self, src: &GpuBuffer, table: &IndexTable, width: usize, dst: &GpuBuffer) -> Result<Op, GpuError> {
         const OP: &str = "gather_rows";
         if width == 0 {
             return Err(GpuError::shape(OP, "width", "> 0", "0"));
@@ -1149,17 +804,8 @@ impl GpuContext {
         let len = table.rows * width;
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
         self.plan(
-            PipelineKey {
-                kernel: Kernel::GatherRows,
-                format: None,
-                aligned: false,
-            },
-            &[
-                fits_u32(OP, "rows", table.rows)?,
-                fits_u32(OP, "width", width)?,
-                fits_u32(OP, "rows * width", len)?,
-                0,
-            ],
+            PipelineKey { kernel: Kernel::GatherRows, format: None, aligned: false },
+            &[fits_u32(OP, "rows", table.rows)?, fits_u32(OP, "width", width)?, fits_u32(OP, "rows * width", len)?, 0],
             &[&src.buf, &table.buf.buf, &dst.buf],
             groups,
             None,

@@ -87,40 +87,19 @@ pub(crate) enum Bind {
 pub(crate) fn signature(k: Kernel) -> &'static [(u32, Bind)] {
     use Bind::*;
     match k {
-        Kernel::Matmul
-        | Kernel::MatvecWorkgroup
-        | Kernel::MatvecSubgroup
-        | Kernel::RmsNorm
-        | Kernel::VarNorm => &[(0, Uniform), (1, Read), (2, Read), (3, ReadWrite)],
+        Kernel::Matmul | Kernel::MatvecWorkgroup | Kernel::MatvecSubgroup | Kernel::RmsNorm | Kernel::VarNorm => {
+            &[(0, Uniform), (1, Read), (2, Read), (3, ReadWrite)]
+        }
         Kernel::AddBias => &[(0, Uniform), (1, Read), (2, ReadWrite)],
         Kernel::Act(_) | Kernel::Softmax => &[(0, Uniform), (2, ReadWrite)],
         Kernel::SiluMul | Kernel::Add => &[(0, Uniform), (2, ReadWrite), (3, Read)],
         Kernel::Mrope => &[(0, Uniform), (2, ReadWrite), (3, Read), (4, Read)],
-        Kernel::Attention => &[
-            (0, Uniform),
-            (2, Read),
-            (3, Read),
-            (4, Read),
-            (5, ReadWrite),
-        ],
-        Kernel::AttentionSegments => &[
-            (0, Uniform),
-            (2, Read),
-            (3, Read),
-            (4, Read),
-            (5, ReadWrite),
-            (6, Read),
-        ],
+        Kernel::Attention => &[(0, Uniform), (2, Read), (3, Read), (4, Read), (5, ReadWrite)],
+        Kernel::AttentionSegments => &[(0, Uniform), (2, Read), (3, Read), (4, Read), (5, ReadWrite), (6, Read)],
         Kernel::GatherRows => &[(0, Uniform), (2, Read), (3, Read), (4, ReadWrite)],
         Kernel::SamplerStep | Kernel::AdaptorIn => &[(0, Uniform), (2, ReadWrite), (3, Read), (4, ReadWrite)],
         Kernel::KvAppend => &[(0, Uniform), (2, Read), (3, ReadWrite), (4, ReadWrite)],
-        Kernel::KvAppendSplit => &[
-            (0, Uniform),
-            (2, Read),
-            (3, ReadWrite),
-            (4, ReadWrite),
-            (7, Read),
-        ],
+        Kernel::KvAppendSplit => &[(0, Uniform), (2, Read), (3, ReadWrite), (4, ReadWrite), (7, Read)],
         Kernel::KvExtract | Kernel::Copy => &[(0, Uniform), (5, Read), (6, ReadWrite)],
     }
 }
@@ -201,9 +180,7 @@ fn module_id(key: &PipelineKey) -> ModuleId {
         Kernel::Softmax => ModuleId::Softmax,
         Kernel::Mrope => ModuleId::Rope,
         Kernel::Attention | Kernel::AttentionSegments => ModuleId::Attention,
-        Kernel::KvAppend | Kernel::KvAppendSplit | Kernel::KvExtract | Kernel::Copy => {
-            ModuleId::Kv
-        }
+        Kernel::KvAppend | Kernel::KvAppendSplit | Kernel::KvExtract | Kernel::Copy => ModuleId::Kv,
         Kernel::GatherRows => ModuleId::Gather,
         Kernel::SamplerStep | Kernel::AdaptorIn => ModuleId::Sampler,
     }
@@ -230,11 +207,7 @@ fn module_source(id: ModuleId) -> String {
 /// kernels, the subgroup matvec only with SUBGROUP.
 pub(crate) fn all_keys(subgroup: bool) -> Vec<PipelineKey> {
     let mut keys = Vec::new();
-    let key = |kernel, format, aligned| PipelineKey {
-        kernel,
-        format,
-        aligned,
-    };
+    let key = |kernel, format, aligned| PipelineKey { kernel, format, aligned };
     for f in WFormat::ALL {
         for aligned in [false, true] {
             keys.push(key(Kernel::Matmul, Some(f), aligned));
@@ -287,12 +260,7 @@ impl PipelineCache {
         let mut modules: HashMap<ModuleId, wgpu::ShaderModule> = HashMap::new();
         let mut map = HashMap::new();
         for key in all_keys(subgroup) {
-            let name = format!(
-                "{:?}/{}/{}",
-                key.kernel,
-                key.format.map_or("-", |f| f.name()),
-                if key.aligned { "aligned" } else { "any" }
-            );
+            let name = format!("{:?}/{}/{}", key.kernel, key.format.map_or("-", |f| f.name()), if key.aligned { "aligned" } else { "any" });
             let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
             let id = module_id(&key);
             let module = modules
@@ -313,9 +281,7 @@ impl PipelineCache {
                         ty: match kind {
                             Bind::Uniform => wgpu::BufferBindingType::Uniform,
                             Bind::Read => wgpu::BufferBindingType::Storage { read_only: true },
-                            Bind::ReadWrite => {
-                                wgpu::BufferBindingType::Storage { read_only: false }
-                            }
+                            Bind::ReadWrite => wgpu::BufferBindingType::Storage { read_only: false },
                         },
                         has_dynamic_offset: false,
                         min_binding_size: None,
@@ -323,19 +289,10 @@ impl PipelineCache {
                     count: None,
                 })
                 .collect();
-            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(&name),
-                entries: &entries,
-            });
-            let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some(&name),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-            let uses_aligned = matches!(
-                key.kernel,
-                Kernel::Matmul | Kernel::MatvecWorkgroup | Kernel::MatvecSubgroup
-            );
+            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(&name), entries: &entries });
+            let pl =
+                device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some(&name), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
+            let uses_aligned = matches!(key.kernel, Kernel::Matmul | Kernel::MatvecWorkgroup | Kernel::MatvecSubgroup);
             let constants: &[(&str, f64)] = if !uses_aligned {
                 &[]
             } else if key.aligned {
@@ -348,17 +305,11 @@ impl PipelineCache {
                 layout: Some(&pl),
                 module: &module,
                 entry_point: Some(entry(key.kernel)),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants,
-                    zero_initialize_workgroup_memory: false,
-                },
+                compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: false },
                 cache: None,
             });
             if let Some(e) = block_on(scope.pop()) {
-                return Err(GpuError::Shader {
-                    pipeline: name,
-                    message: e.to_string(),
-                });
+                return Err(GpuError::Shader { pipeline: name, message: e.to_string() });
             }
             map.insert(key, CachedPipeline { pipeline, layout });
         }
@@ -367,15 +318,8 @@ impl PipelineCache {
 
     pub(crate) fn get(&self, key: &PipelineKey) -> Result<&CachedPipeline, GpuError> {
         self.map.get(key).ok_or_else(|| GpuError::Unsupported {
-            what: format!(
-                "pipeline {:?} ({:?}, aligned {})",
-                key.kernel, key.format, key.aligned
-            ),
-            needs: if key.kernel == Kernel::MatvecSubgroup {
-                "SUBGROUP"
-            } else {
-                "a pipeline of this format/shape class"
-            },
+            what: format!("pipeline {:?} ({:?}, aligned {})", key.kernel, key.format, key.aligned),
+            needs: if key.kernel == Kernel::MatvecSubgroup { "SUBGROUP" } else { "a pipeline of this format/shape class" },
         })
     }
 

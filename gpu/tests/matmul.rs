@@ -48,26 +48,11 @@ fn run_format(f: WFormat) {
             for &m in &MS {
                 let x = common::rand_vec((m * 31 + k) as u64, m * k);
                 let mut want = vec![0.0f32; m * n];
-                cpu.matmul(
-                    &pool,
-                    &x,
-                    m,
-                    WMat {
-                        bytes: &bytes,
-                        wtype: wt,
-                        rows: n,
-                        cols: k,
-                    },
-                    &mut want,
-                );
+                cpu.matmul(&pool, &x, m, WMat { bytes: &bytes, wtype: wt, rows: n, cols: k }, &mut want);
                 let scale: Vec<f32> = (0..m * n)
                     .map(|i| {
                         let (r, c) = (i / n, i % n);
-                        x[r * k..(r + 1) * k]
-                            .iter()
-                            .zip(&wd[c * k..(c + 1) * k])
-                            .map(|(a, b)| (a * b).abs())
-                            .sum()
+                        x[r * k..(r + 1) * k].iter().zip(&wd[c * k..(c + 1) * k]).map(|(a, b)| (a * b).abs()).sum()
                     })
                     .collect();
                 let xb = ctx.tensor_from("x", &x).unwrap();
@@ -78,13 +63,7 @@ fn run_format(f: WFormat) {
                     ctx.write(&yb, &vec![f32::NAN; m * n]).unwrap();
                     let mut got = vec![0.0f32; m * n];
                     ctx.run_and_read(&[&op], &mut [(&rbk, &mut got)]).unwrap();
-                    common::check(
-                        &format!("{f} {kern:?} m={m} k={k} n={n}"),
-                        &got,
-                        &want,
-                        &scale,
-                        1e-5,
-                    );
+                    common::check(&format!("{f} {kern:?} m={m} k={k} n={n}"), &got, &want, &scale, 1e-5);
                     ran += 1;
                 }
             }
@@ -136,34 +115,11 @@ fn plan_once_run_many() {
     for step in 0..3 {
         let xs = common::rand_vec(100 + step, m * k);
         ctx.write(&x, &xs).unwrap();
-        ctx.run_and_read(&[&op1, &op2], &mut [(&rb, &mut got)])
-            .unwrap();
+        ctx.run_and_read(&[&op1, &op2], &mut [(&rb, &mut got)]).unwrap();
         let mut tv = vec![0.0f32; m * h];
         let mut want = vec![0.0f32; m * n];
-        cpu.matmul(
-            &pool,
-            &xs,
-            m,
-            WMat {
-                bytes: &b1,
-                wtype: WType::BF16,
-                rows: h,
-                cols: k,
-            },
-            &mut tv,
-        );
-        cpu.matmul(
-            &pool,
-            &tv,
-            m,
-            WMat {
-                bytes: &b2,
-                wtype: WType::F16,
-                rows: n,
-                cols: h,
-            },
-            &mut want,
-        );
+        cpu.matmul(&pool, &xs, m, WMat { bytes: &b1, wtype: WType::BF16, rows: h, cols: k }, &mut tv);
+        cpu.matmul(&pool, &tv, m, WMat { bytes: &b2, wtype: WType::F16, rows: n, cols: h }, &mut want);
         let scale: Vec<f32> = want.iter().map(|v| v.abs() + 1e-2).collect();
         common::check(&format!("step {step}"), &got, &want, &scale, 1e-4);
     }

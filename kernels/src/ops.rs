@@ -323,9 +323,8 @@ pub fn attention_full(
         let (h, r) = (t / m, t % m);
         // SAFETY: scratch row `thread` is used by one task at a time; out[r, h, :] belongs to
         // exactly one task; bounds checked above.
-        let (s, o) = unsafe {
-            (std::slice::from_raw_parts_mut(sp.get().add(thread * n), n), std::slice::from_raw_parts_mut(op.get().add(r * width + h * hd), hd))
-        };
+        let (s, o) =
+            unsafe { (std::slice::from_raw_parts_mut(sp.get().add(thread * n), n), std::slice::from_raw_parts_mut(op.get().add(r * width + h * hd), hd)) };
         let qr = &q[r * q_stride + h * hd..][..hd];
         for (p, sv) in s.iter_mut().enumerate() {
             *sv = dot(qr, &k[p * kv_stride + h * hd..][..hd]) * scale;

@@ -99,11 +99,7 @@ pub struct ThreadPool {
 impl ThreadPool {
     /// `n_threads == 0` => `std::thread::available_parallelism()`.
     pub fn new(n_threads: usize) -> ThreadPool {
-        let n_threads = if n_threads == 0 {
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
-        } else {
-            n_threads
-        };
+        let n_threads = if n_threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { n_threads };
         let shared = Arc::new(Shared {
             gen: AtomicU64::new(0),
             shutdown: AtomicBool::new(false),
@@ -120,9 +116,7 @@ impl ThreadPool {
         let mut workers = Vec::with_capacity(n_threads.saturating_sub(1));
         for id in 1..n_threads {
             let sh = Arc::clone(&shared);
-            let spawned = std::thread::Builder::new()
-                .name(format!("ftact-pool-{id}"))
-                .spawn(move || worker(&sh, id));
+            let spawned = std::thread::Builder::new().name(format!("ftact-pool-{id}")).spawn(move || worker(&sh, id));
             match spawned {
                 Ok(h) => workers.push(h),
                 // Could not spawn (resource limits): run with the threads we have; thread
@@ -157,9 +151,7 @@ impl ThreadPool {
         // SAFETY: the lifetime is erased only for the duration of this call: we do not return
         // (nor unwind: panics are caught) before `pending` is back to 0, after which no worker
         // touches the pointer again.
-        let job: Job = unsafe {
-            std::mem::transmute::<&(dyn Fn(usize, usize) + Sync), &'static (dyn Fn(usize, usize) + Sync)>(f)
-        };
+        let job: Job = unsafe { std::mem::transmute::<&(dyn Fn(usize, usize) + Sync), &'static (dyn Fn(usize, usize) + Sync)>(f) };
         // SAFETY: no worker is inside a job (previous run waited for pending == 0).
         unsafe {
             *sh.slot.get() = Slot { f: Some(job), n_tasks };

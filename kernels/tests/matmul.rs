@@ -108,7 +108,8 @@ fn check_int_variant(v: &Variant, x: &[f32], m: usize, k: usize, wb: &[u8], n: u
             assert!(
                 got.is_finite() && d <= tol(k, a),
                 "{} int8 path: y[{i},{j}] = {got}, int reference {want} (diff {d:e}, tol {:e}) m={m} k={k} n={n}",
-                v.name, tol(k, a)
+                v.name,
+                tol(k, a)
             );
             let (exact, ea) = r[i * n + j];
             let de = (got as f64 - exact).abs();
@@ -160,7 +161,9 @@ fn check_variant(v: &Variant, x: &[f32], m: usize, k: usize, wb: &[u8], n: usize
             assert!(
                 got.is_finite() && d <= tol(k, a),
                 "{} {}: y[{i},{j}] = {got}, want {want} (diff {d:e}, tol {:e}) m={m} k={k} n={n} ldy={ldy}",
-                v.name, v.wtype, tol(k, a)
+                v.name,
+                v.wtype,
+                tol(k, a)
             );
         }
     }
@@ -325,7 +328,17 @@ fn q8_0_variants_long_rows_and_padding() {
     let mut rng = Rng(0x51_0A_D5);
     let wt = WType::Q8_0;
     let vs = variants(wt);
-    for &(m, k, n) in &[(1usize, 11008usize, 301usize), (3, 11008, 33), (1, 3420, 67), (7, 3420, 9), (13, 1176, 33), (1, 2048, 1025), (9, 2080, 5), (1, 16448, 17), (2, 4128, 9)] {
+    for &(m, k, n) in &[
+        (1usize, 11008usize, 301usize),
+        (3, 11008, 33),
+        (1, 3420, 67),
+        (7, 3420, 9),
+        (13, 1176, 33),
+        (1, 2048, 1025),
+        (9, 2080, 5),
+        (1, 16448, 17),
+        (2, 4128, 9),
+    ] {
         let x = rng.vec(m * k);
         let wv = rng.vec(n * k);
         let off = 1 + (m + n) % 3;
@@ -382,7 +395,8 @@ fn q8_0_int8_variants_bit_exact_on_the_grid() {
     };
     let ivs: Vec<Variant> = with_int_reference(wt, variants(wt)).into_iter().filter(|v| v.int8_max_m > 0).collect();
     let exact = variants(wt)[0];
-    for &(m, k, n) in &[(1usize, 32usize, 7usize), (1, 1024, 33), (2, 96, 9), (3, 320, 5), (4, 1024, 17), (1, 4160, 3), (1, 16416, 9), (1, 96, 8), (1, 352, 23)] {
+    for &(m, k, n) in &[(1usize, 32usize, 7usize), (1, 1024, 33), (2, 96, 9), (3, 320, 5), (4, 1024, 17), (1, 4160, 3), (1, 16416, 9), (1, 96, 8), (1, 352, 23)]
+    {
         let x = ints(m * k, 0.03125, &mut rng); // 2^-5
         let wv = ints(n * k, 0.0078125, &mut rng); // 2^-7
         let buf = encode_at(wt, &wv, k, 1);

@@ -191,9 +191,7 @@ fn attention_ref(q: &[f32], m: usize, nh: usize, kvh: usize, hd: usize, kc: &[f3
             let kv = h / g;
             let len = start + r + 1;
             let qr = &q[(r * nh + h) * hd..][..hd];
-            let s: Vec<f64> = (0..len)
-                .map(|p| (0..hd).map(|d| qr[d] as f64 * kc[(kv * cap + p) * hd + d] as f64).sum::<f64>() / (hd as f64).sqrt())
-                .collect();
+            let s: Vec<f64> = (0..len).map(|p| (0..hd).map(|d| qr[d] as f64 * kc[(kv * cap + p) * hd + d] as f64).sum::<f64>() / (hd as f64).sqrt()).collect();
             let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let e: Vec<f64> = s.iter().map(|v| (v - mx).exp()).collect();
             let z: f64 = e.iter().sum();
@@ -222,11 +220,7 @@ fn attention_matches_naive_gqa() {
                     let mut out = vec![f32::NAN; m * nh * hd];
                     ops::attention(&pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scores, &mut out);
                     for i in 0..out.len() {
-                        assert!(
-                            close(out[i], want[i], 1e-5, 1e-6),
-                            "nh={nh} kvh={kvh} hd={hd} m={m} start={start} t={t} [{i}] {} vs {}",
-                            out[i], want[i]
-                        );
+                        assert!(close(out[i], want[i], 1e-5, 1e-6), "nh={nh} kvh={kvh} hd={hd} m={m} start={start} t={t} [{i}] {} vs {}", out[i], want[i]);
                     }
                 }
             }

@@ -25,10 +25,10 @@ pub struct Embedder<'a> {
 }
 
 pub struct SelfAttn<'a> {
-    pub qkv: Linear<'a>,   // [3D, D] + bias, rows [q | k | v]
-    pub proj: Linear<'a>,  // [D, D] + bias
-    pub q_norm: WVec<'a>,  // [D/heads]
-    pub k_norm: WVec<'a>,  // [D/heads]
+    pub qkv: Linear<'a>,  // [3D, D] + bias, rows [q | k | v]
+    pub proj: Linear<'a>, // [D, D] + bias
+    pub q_norm: WVec<'a>, // [D/heads]
+    pub k_norm: WVec<'a>, // [D/heads]
 }
 
 pub struct CrossAttn<'a> {
@@ -240,9 +240,32 @@ impl ActionState {
 
     pub fn bytes(&self) -> usize {
         let f = [
-            &self.x, &self.nrm, &self.qkv, &self.q, &self.k, &self.v, &self.att, &self.tmp, &self.ff, &self.ad_in, &self.ad1, &self.ad2,
-            &self.s_in, &self.s, &self.freq_tok, &self.sin, &self.emb1, &self.state_kv, &self.kvtmp, &self.mem_k, &self.mem_v, &self.out,
-            &self.sample, &self.sampler_x, &self.actions, &self.scores,
+            &self.x,
+            &self.nrm,
+            &self.qkv,
+            &self.q,
+            &self.k,
+            &self.v,
+            &self.att,
+            &self.tmp,
+            &self.ff,
+            &self.ad_in,
+            &self.ad1,
+            &self.ad2,
+            &self.s_in,
+            &self.s,
+            &self.freq_tok,
+            &self.sin,
+            &self.emb1,
+            &self.state_kv,
+            &self.kvtmp,
+            &self.mem_k,
+            &self.mem_v,
+            &self.out,
+            &self.sample,
+            &self.sampler_x,
+            &self.actions,
+            &self.scores,
         ];
         4 * f.iter().map(|v| v.len()).sum::<usize>() + self.sampler.bytes()
     }
@@ -279,7 +302,18 @@ impl ActionModel<'_> {
     /// the robot state (f32 [A]) and mask (f32 [A]); results in `st.actions`, every
     /// intermediate sample in `st.sampler_x`.
     #[allow(clippy::too_many_arguments)]
-    pub fn act(&self, ctx: &Ctx, a: &ActionConfig, k: usize, st: &mut ActionState, mem: &PlanMemory, state: &[f32], mask: &[f32], noise: &[f32], ctrl_freq: f32) {
+    pub fn act(
+        &self,
+        ctx: &Ctx,
+        a: &ActionConfig,
+        k: usize,
+        st: &mut ActionState,
+        mem: &PlanMemory,
+        state: &[f32],
+        mask: &[f32],
+        noise: &[f32],
+        ctrl_freq: f32,
+    ) {
         let (d, h, ad, heads) = (a.hidden, a.horizon, a.action_dim, a.heads);
         let hd = d / heads;
         let seq = st.seq;
@@ -374,4 +408,3 @@ impl ActionModel<'_> {
         }
     }
 }
-

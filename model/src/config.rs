@@ -371,11 +371,9 @@ fn text_key<'a>(cfg: &'a Map<String, Value>, key: &str) -> Result<Option<&'a Val
     let nested = cfg.get("text_config").and_then(Value::as_object).and_then(|t| t.get(key));
     let top = cfg.get(key);
     match (nested, top) {
-        (Some(a), Some(b)) if !json_eq(a, b) => Err(ModelError::config(
-            CFG,
-            key,
-            format!("given twice with different values: text_config.{key} = {a}, top-level {key} = {b}"),
-        )),
+        (Some(a), Some(b)) if !json_eq(a, b) => {
+            Err(ModelError::config(CFG, key, format!("given twice with different values: text_config.{key} = {a}, top-level {key} = {b}")))
+        }
         (Some(a), _) => Ok(Some(a)),
         (None, b) => Ok(b),
     }
@@ -411,7 +409,11 @@ fn narrow_f32(file: &'static str, field: &str, x: f64, max: f64) -> Result<f32> 
     }
     let y = x as f32;
     if !y.is_normal() {
-        return Err(ModelError::config(file, field, format!("{x:?} is not representable as a normal f32 (it becomes {y:?}); the smallest accepted is {:e}", f32::MIN_POSITIVE)));
+        return Err(ModelError::config(
+            file,
+            field,
+            format!("{x:?} is not representable as a normal f32 (it becomes {y:?}); the smallest accepted is {:e}", f32::MIN_POSITIVE),
+        ));
     }
     Ok(y)
 }
@@ -450,7 +452,11 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
     }
     let head_dim = hidden / heads;
     if head_dim > bounds::HEAD_DIM {
-        return Err(ModelError::config(CFG, "num_attention_heads", format!("head_dim = hidden_size / num_attention_heads = {head_dim}, more than the bound {}", bounds::HEAD_DIM)));
+        return Err(ModelError::config(
+            CFG,
+            "num_attention_heads",
+            format!("head_dim = hidden_size / num_attention_heads = {head_dim}, more than the bound {}", bounds::HEAD_DIM),
+        ));
     }
     if let Some(hd) = text_key(cfg, "head_dim")? {
         if !hd.is_null() && hd.as_u64() != Some(head_dim as u64) {
@@ -492,10 +498,7 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
         return Err(ModelError::config(CFG, "rope_theta", format!("{rope_theta:?} is out of range: expected a number in [1, {:e}]", bounds::ROPE_THETA)));
     }
     let sec_field = format!("{rope_field}.mrope_section");
-    let sec = rope
-        .get("mrope_section")
-        .and_then(Value::as_array)
-        .ok_or_else(|| ModelError::config(CFG, sec_field.clone(), "missing or not a list"))?;
+    let sec = rope.get("mrope_section").and_then(Value::as_array).ok_or_else(|| ModelError::config(CFG, sec_field.clone(), "missing or not a list"))?;
     // each entry at most head_dim/2 (so the sum cannot wrap), summing to exactly head_dim/2
     let half = head_dim / 2;
     let parsed: Option<Vec<usize>> = sec.iter().map(|v| v.as_u64().and_then(|x| usize::try_from(x).ok()).filter(|&x| x <= half)).collect();
@@ -504,7 +507,11 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
         Some(p) if p.len() == 3 && sum == Some(half) => p,
         _ => {
             let found: Vec<String> = sec.iter().map(|v| v.to_string()).collect();
-            return Err(ModelError::config(CFG, sec_field, format!("expected 3 integers in [0, {half}] summing to head_dim/2 = {half}, found [{}]", found.join(", "))));
+            return Err(ModelError::config(
+                CFG,
+                sec_field,
+                format!("expected 3 integers in [0, {half}] summing to head_dim/2 = {half}, found [{}]", found.join(", ")),
+            ));
         }
     };
     let tok = |k: &str| -> Result<i64> {
@@ -527,28 +534,11 @@ fn parse_text(cfg: &Map<String, Value>) -> Result<(TextConfig, SpecialTokens)> {
             return Err(ModelError::config(CFG, k, format!("token id {id} is not in [0, vocab_size {vocab})")));
         }
     }
-    Ok((
-        TextConfig {
-            hidden,
-            layers,
-            heads,
-            kv_heads,
-            head_dim,
-            ffn,
-            vocab,
-            rms_eps,
-            rope_theta,
-            mrope_section: [sec[0], sec[1], sec[2]],
-        },
-        tokens,
-    ))
+    Ok((TextConfig { hidden, layers, heads, kv_heads, head_dim, ffn, vocab, rms_eps, rope_theta, mrope_section: [sec[0], sec[1], sec[2]] }, tokens))
 }
 
 fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
-    let v = cfg
-        .get("vision_config")
-        .and_then(Value::as_object)
-        .ok_or_else(|| ModelError::config(CFG, "vision_config", "missing or not an object"))?;
+    let v = cfg.get("vision_config").and_then(Value::as_object).ok_or_else(|| ModelError::config(CFG, "vision_config", "missing or not an object"))?;
     let f = |k: &str| format!("vision_config.{k}");
     let u = |k: &str, max: usize| -> Result<usize> { want_pos(CFG, &f(k), v.get(k), max) };
     let in_chans = match (v.get("in_chans"), v.get("in_channels")) {
@@ -565,10 +555,8 @@ fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
         }
     }
     let depth = u("depth", bounds::LAYERS)?;
-    let full = v
-        .get("fullatt_block_indexes")
-        .and_then(Value::as_array)
-        .ok_or_else(|| ModelError::config(CFG, f("fullatt_block_indexes"), "missing or not a list"))?;
+    let full =
+        v.get("fullatt_block_indexes").and_then(Value::as_array).ok_or_else(|| ModelError::config(CFG, f("fullatt_block_indexes"), "missing or not a list"))?;
     let mut fullatt_blocks = Vec::with_capacity(full.len());
     for (i, b) in full.iter().enumerate() {
         let b = b.as_u64().and_then(|x| usize::try_from(x).ok()).filter(|&x| x < depth).ok_or_else(|| {
@@ -609,7 +597,11 @@ fn parse_vision(cfg: &Map<String, Value>) -> Result<VisionConfig> {
             Some(t) => {
                 let t = want_f64(CFG, "vision_config.tokens_per_second", Some(t))?;
                 if !(0.0..=bounds::CTRL_FREQ).contains(&t) {
-                    return Err(ModelError::config(CFG, "vision_config.tokens_per_second", format!("{t:?} is out of range: expected a number in [0, {:e}]", bounds::CTRL_FREQ)));
+                    return Err(ModelError::config(
+                        CFG,
+                        "vision_config.tokens_per_second",
+                        format!("{t:?} is out of range: expected a number in [0, {:e}]", bounds::CTRL_FREQ),
+                    ));
                 }
                 t
             }
@@ -732,14 +724,26 @@ fn parse_ftact(v: &Value, tokenizer: Option<&crate::tokenizer::Tokenizer>) -> Re
         (None, Some(t)) => {
             let text = t.as_str().ok_or_else(|| ModelError::config(FT, "prompt.template_text", format!("expected a string, found {t}")))?;
             if text.len() > bounds::TEMPLATE_TEXT_BYTES {
-                return Err(ModelError::config(FT, "prompt.template_text", format!("{} bytes, more than the bound {}", text.len(), bounds::TEMPLATE_TEXT_BYTES)));
+                return Err(ModelError::config(
+                    FT,
+                    "prompt.template_text",
+                    format!("{} bytes, more than the bound {}", text.len(), bounds::TEMPLATE_TEXT_BYTES),
+                ));
             }
             let tok = tokenizer.ok_or_else(|| {
-                ModelError::config(FT, "prompt.template_text", "a template written as text needs the model directory's tokenizer.json, which is missing; add it or give `prompt.template` as ids")
+                ModelError::config(
+                    FT,
+                    "prompt.template_text",
+                    "a template written as text needs the model directory's tokenizer.json, which is missing; add it or give `prompt.template` as ids",
+                )
             })?;
             let ids = tok.encode_template(text)?;
             if ids.len() > bounds::TEMPLATE {
-                return Err(ModelError::config(FT, "prompt.template_text", format!("tokenizes to {} entries, more than the bound {}", ids.len(), bounds::TEMPLATE)));
+                return Err(ModelError::config(
+                    FT,
+                    "prompt.template_text",
+                    format!("tokenizes to {} entries, more than the bound {}", ids.len(), bounds::TEMPLATE),
+                ));
             }
             (ids, Some(text.to_string()))
         }
@@ -846,7 +850,8 @@ fn parse_action(v: &Value) -> Result<ActionConfig> {
     )?;
     let prediction = s.choice("prediction", &[("sample", Prediction::Sample), ("epsilon", Prediction::Epsilon), ("velocity", Prediction::Velocity)])?;
     let clip_v = s.req("clip_sample")?;
-    let clip_sample = clip_v.as_bool().ok_or_else(|| ModelError::config(FT, "action.sampler.clip_sample", format!("expected true or false, found {clip_v}")))?;
+    let clip_sample =
+        clip_v.as_bool().ok_or_else(|| ModelError::config(FT, "action.sampler.clip_sample", format!("expected true or false, found {clip_v}")))?;
     s.finish()?;
     a.finish()?;
     let ok_pred = match kind {

@@ -169,9 +169,9 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
             }
             None => {
                 // copied as it is: any whole-byte dtype of the format
-                let (dtype, bits) = store::known_dtype(&info.dtype_name)
-                    .filter(|(_, bits)| bits % 8 == 0)
-                    .ok_or_else(|| ModelError::Unsupported { what: format!("tensor `{}` is {}: the converter copies only whole-byte dtypes", p.name, info.dtype_name) })?;
+                let (dtype, bits) = store::known_dtype(&info.dtype_name).filter(|(_, bits)| bits % 8 == 0).ok_or_else(|| ModelError::Unsupported {
+                    what: format!("tensor `{}` is {}: the converter copies only whole-byte dtypes", p.name, info.dtype_name),
+                })?;
                 decls.push(Decl { name: p.name.clone(), dtype, shape: p.shape.clone(), elem: usize::try_from(bits / 8).unwrap_or(1) });
             }
         }
@@ -227,7 +227,8 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
     }
     w.finish()?;
     files::write_atomic(&tmp.join("config.json"), cfg_text.as_bytes())?;
-    let mut ft: Value = crate::json::parse_str(&ft_text).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+    let mut ft: Value =
+        crate::json::parse_str(&ft_text).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
     let q = QuantConfig { format: t.name().into(), source_dtype: source_dtype.clone(), tensors };
     if let Some(o) = ft.as_object_mut() {
         let mut qj = serde_json::Map::new();
@@ -371,7 +372,8 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
         progress(done, total);
     }
     w.finish()?;
-    let mut ft: Value = crate::json::parse_str(ft_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+    let mut ft: Value =
+        crate::json::parse_str(ft_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
     if let Some(o) = ft.as_object_mut() {
         let mut qj = serde_json::Map::new();
         qj.insert("format".into(), Value::from(t.name()));

@@ -177,7 +177,10 @@ enum Planner {
 enum Actor {
     Cpu(ActionState),
     /// the action model on its own device context; `seq`: the plan whose memory it holds (0: none)
-    Wgpu { act: GpuAct, seq: u64 },
+    Wgpu {
+        act: GpuAct,
+        seq: u64,
+    },
 }
 
 struct PlanSide {
@@ -191,7 +194,7 @@ struct PlanSide {
     instruction_ids: Vec<i64>, // i64 [max_instruction_tokens] what the last successful set_instruction tokenized
     pending_ids: Vec<i64>,     // i64 [max_instruction_tokens] what set_instruction is tokenizing
     text: Option<Scratch>,     // the tokenizer's buffers, with a tokenizer.json
-    back: usize, // the slot the planner owns
+    back: usize,               // the slot the planner owns
     next_seq: u64,
 }
 
@@ -244,8 +247,7 @@ fn lock<'a, T>(m: &'a Mutex<T>, what: &'static str) -> Result<MutexGuard<'a, T>>
 /// The longest instruction text the engine's tokenizer buffers hold (see
 /// [`Tokenizer::text_capacity`]).
 fn instruction_text_capacity(t: &Tokenizer, c: &Config) -> Result<usize> {
-    t.text_capacity(c.ftact.max_instruction_tokens)
-        .ok_or_else(|| ModelError::Unsupported { what: "the instruction text buffers overflow a byte count".into() })
+    t.text_capacity(c.ftact.max_instruction_tokens).ok_or_else(|| ModelError::Unsupported { what: "the instruction text buffers overflow a byte count".into() })
 }
 
 fn finite(what: &str, v: &[f32]) -> Result<()> {
@@ -385,7 +387,13 @@ impl Engine {
             .map(|a| match &a.run {
                 Some(Actor::Wgpu { act: g, .. }) => {
                     let r = g.context().report();
-                    format!("wgpu {} ({}, {}); preprocessing and the embedding gather on the CPU: {}", r.name, r.backend, r.device_type, a.ctx.kernels.describe())
+                    format!(
+                        "wgpu {} ({}, {}); preprocessing and the embedding gather on the CPU: {}",
+                        r.name,
+                        r.backend,
+                        r.device_type,
+                        a.ctx.kernels.describe()
+                    )
                 }
                 _ => a.ctx.kernels.describe(),
             })

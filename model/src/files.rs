@@ -48,11 +48,7 @@ pub fn kind_name(t: std::fs::FileType) -> &'static str {
 /// Opens `path` for reading if (after following symlinks) it is a regular file. Never blocks:
 /// FIFOs and devices are refused without being waited on.
 pub fn open_regular(path: &Path) -> Result<File> {
-    let f = OpenOptions::new()
-        .read(true)
-        .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
-        .open(path)
-        .map_err(|e| io(path, e.to_string()))?;
+    let f = OpenOptions::new().read(true).custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY).open(path).map_err(|e| io(path, e.to_string()))?;
     let meta = f.metadata().map_err(|e| io(path, e.to_string()))?;
     if !meta.file_type().is_file() {
         return Err(io(path, format!("is {}; only regular files (or symlinks to them) are read", kind_name(meta.file_type()))));
@@ -203,7 +199,8 @@ impl PartialDir {
             Err(e) => return Err(io(&self.dest, e.to_string())),
             Ok(m) if m.file_type().is_dir() => {
                 // remove_dir fails unless it is empty: nothing of anyone's is deleted
-                std::fs::remove_dir(&self.dest).map_err(|e| io(&self.dest, format!("exists and cannot be replaced ({e}); the output directory must be new or empty")))?;
+                std::fs::remove_dir(&self.dest)
+                    .map_err(|e| io(&self.dest, format!("exists and cannot be replaced ({e}); the output directory must be new or empty")))?;
             }
             Ok(m) => return Err(io(&self.dest, format!("exists and is {}; the output must be a new or empty directory", kind_name(m.file_type())))),
         }

@@ -141,15 +141,7 @@ fn kernel_geometry(inp: usize, out: usize) -> (f64, f64, f64, usize) {
 impl Axis {
     fn new(max_in: usize, out: usize) -> Axis {
         let (_, _, _, ksize_cap) = kernel_geometry(max_in.max(1), out.max(1));
-        Axis {
-            out,
-            cached_in: 0,
-            ksize: 0,
-            ksize_cap,
-            bounds: vec![(0, 0); out],
-            kk: vec![0; out * ksize_cap],
-            w: vec![0.0; ksize_cap],
-        }
+        Axis { out, cached_in: 0, ksize: 0, ksize_cap, bounds: vec![(0, 0); out], kk: vec![0; out * ksize_cap], w: vec![0.0; ksize_cap] }
     }
 
     fn bytes(&self) -> usize {
@@ -370,14 +362,10 @@ impl Preprocessor {
         let cs = f.format.channels();
         let fmt = f.format.name();
         if w == 0 || h == 0 {
-            return Err(ModelError::input(format!(
-                "frame {idx}: {w}x{h} is empty (width and height must be at least {MIN_SIDE} pixels)"
-            )));
+            return Err(ModelError::input(format!("frame {idx}: {w}x{h} is empty (width and height must be at least {MIN_SIDE} pixels)")));
         }
         if w < MIN_SIDE || h < MIN_SIDE {
-            return Err(ModelError::input(format!(
-                "frame {idx}: {w}x{h} is too small (width and height must be at least {MIN_SIDE} pixels)"
-            )));
+            return Err(ModelError::input(format!("frame {idx}: {w}x{h} is too small (width and height must be at least {MIN_SIDE} pixels)")));
         }
         // the size bound first: after it, products of w and h cannot wrap
         if w > self.max_w || h > self.max_h {
@@ -397,9 +385,7 @@ impl Preprocessor {
         let row = w * cs;
         let stride = if f.stride == 0 { row } else { f.stride };
         if stride < row {
-            return Err(ModelError::input(format!(
-                "frame {idx}: stride {stride} bytes is smaller than a row of {w} {fmt} pixels ({row} bytes)"
-            )));
+            return Err(ModelError::input(format!("frame {idx}: stride {stride} bytes is smaller than a row of {w} {fmt} pixels ({row} bytes)")));
         }
         let need = stride.checked_mul(h - 1).and_then(|s| s.checked_add(row));
         match need {

@@ -332,7 +332,8 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
     let ftact_json = files::read_regular_string(&ft_path, files::MAX_JSON_BYTES)?;
     // Parse first so a broken directory is reported as such, not as an import problem.
     Config::parse(&config_json, &ftact_json)?;
-    let mut ft: Value = crate::json::parse_str(&ftact_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+    let mut ft: Value =
+        crate::json::parse_str(&ftact_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
     let out_path = into.join(OUT_FILE);
     if std::fs::symlink_metadata(&out_path).is_ok() {
         return Err(io(&out_path, "already exists; the model directory already has imported action weights (remove it to re-import)"));
@@ -375,7 +376,13 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
         }
         Some(a) => {
             created = false;
-            for (field, got) in [("hidden_size", shape.hidden), ("depth", shape.depth), ("num_heads", shape.heads), ("horizon", shape.horizon), ("action_dim", shape.action_dim)] {
+            for (field, got) in [
+                ("hidden_size", shape.hidden),
+                ("depth", shape.depth),
+                ("num_heads", shape.heads),
+                ("horizon", shape.horizon),
+                ("action_dim", shape.action_dim),
+            ] {
                 let have = a.get(field).and_then(Value::as_u64);
                 if have != Some(got as u64) {
                     return Err(ModelError::Config {
@@ -399,8 +406,7 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
     let cfg = Config::parse(&config_json, &new_ftact)?;
 
     // ---- match the checkpoint against what the config needs
-    let required: Vec<(String, Vec<usize>)> =
-        synth::manifest(&cfg).into_iter().filter(|e| e.name.starts_with("action.")).map(|e| (e.name, e.shape)).collect();
+    let required: Vec<(String, Vec<usize>)> = synth::manifest(&cfg).into_iter().filter(|e| e.name.starts_with("action.")).map(|e| (e.name, e.shape)).collect();
     let req_names: HashMap<&str, &Vec<usize>> = required.iter().map(|(n, s)| (n.as_str(), s)).collect();
     let mut unused = Vec::new();
     for s in &src {
@@ -434,9 +440,8 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
         }
         plan.push((name.as_str(), s));
     }
-    let missing_plan_kv_proj = ["plan.kv_proj.k.weight", "plan.kv_proj.k.bias", "plan.kv_proj.v.weight", "plan.kv_proj.v.bias"]
-        .iter()
-        .any(|n| !existing.contains_key(*n));
+    let missing_plan_kv_proj =
+        ["plan.kv_proj.k.weight", "plan.kv_proj.k.bias", "plan.kv_proj.v.weight", "plan.kv_proj.v.bias"].iter().any(|n| !existing.contains_key(*n));
 
     // ---- write everything under temporary names (exclusive, unique; removed on any error)
     let decls: Vec<Decl> = plan

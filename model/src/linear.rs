@@ -23,8 +23,8 @@ impl Ctx {
 /// y = x·Wᵀ (+ b), PyTorch `nn.Linear` semantics.
 #[derive(Clone, Copy, Debug)]
 pub struct Linear<'a> {
-    pub weight: WMat<'a>,        // [out, in]
-    pub bias: Option<WVec<'a>>,  // [out]
+    pub weight: WMat<'a>,       // [out, in]
+    pub bias: Option<WVec<'a>>, // [out]
 }
 
 impl<'a> Linear<'a> {

@@ -36,10 +36,7 @@ impl<'a> PlanWeights<'a> {
         let (d, p) = (c.text.hidden, &c.ftact.plan);
         let kv = c.text.kv_heads * c.text.head_dim;
         let kv_proj = match &c.ftact.action {
-            Some(a) => Some(KvProj {
-                k: Linear::load(st, "plan.kv_proj.k", a.hidden, kv, true)?,
-                v: Linear::load(st, "plan.kv_proj.v", a.hidden, kv, true)?,
-            }),
+            Some(a) => Some(KvProj { k: Linear::load(st, "plan.kv_proj.k", a.hidden, kv, true)?, v: Linear::load(st, "plan.kv_proj.v", a.hidden, kv, true)? }),
             None => None,
         };
         Ok(PlanWeights {

@@ -71,10 +71,7 @@ pub fn check_grids(cfg: &Config, grids: &[Grid]) -> Result<()> {
 pub fn check_instruction(cfg: &Config, ids: &[i64]) -> Result<()> {
     let max = cfg.ftact.max_instruction_tokens;
     if ids.len() > max {
-        return Err(ModelError::input(format!(
-            "instruction has {} tokens, more than prompt.max_instruction_tokens = {max}",
-            ids.len()
-        )));
+        return Err(ModelError::input(format!("instruction has {} tokens, more than prompt.max_instruction_tokens = {max}", ids.len())));
     }
     for (i, &id) in ids.iter().enumerate() {
         check_text_id(cfg, id).map_err(|why| ModelError::input(format!("instruction_ids[{i}] = {id}: {why}")))?;
@@ -156,12 +153,7 @@ pub fn check_input_ids(cfg: &Config, ids: &[i64], grids: &[Grid], cap: usize) ->
         if run > 0 {
             let want = grids.get(img).map(|g| g.tokens(merge));
             match want {
-                None => {
-                    return Err(ModelError::input(format!(
-                        "input_ids has more <|image_pad|> runs than the {} images given",
-                        grids.len()
-                    )))
-                }
+                None => return Err(ModelError::input(format!("input_ids has more <|image_pad|> runs than the {} images given", grids.len()))),
                 Some(w) if w != run => {
                     return Err(ModelError::input(format!(
                         "image {img}: input_ids has {run} <|image_pad|> tokens but its grid {:?} gives {w} image tokens",

@@ -56,9 +56,10 @@ pub fn header(decls: &[Decl]) -> Result<Vec<u8>> {
     let mut map = serde_json::Map::new();
     let mut off = 0usize;
     for d in decls {
-        let end = d.checked_bytes().and_then(|n| off.checked_add(n)).ok_or_else(|| ModelError::Input {
-            what: format!("tensor `{}` {:?} x {} bytes: its size or end offset overflows", d.name, d.shape, d.elem),
-        })?;
+        let end = d
+            .checked_bytes()
+            .and_then(|n| off.checked_add(n))
+            .ok_or_else(|| ModelError::Input { what: format!("tensor `{}` {:?} x {} bytes: its size or end offset overflows", d.name, d.shape, d.elem) })?;
         if map.insert(d.name.clone(), serde_json::json!({"dtype": d.dtype, "shape": d.shape, "data_offsets": [off, end]})).is_some() {
             return Err(ModelError::Input { what: format!("tensor `{}` is declared twice", d.name) });
         }

@@ -275,7 +275,11 @@ pub fn parse_header(path: &Path, file: &[u8]) -> Result<Header> {
             continue;
         }
         if name.len() > MAX_NAME_BYTES {
-            return Err(st(format!("a tensor name of {} bytes (starting `{}`) is longer than the {MAX_NAME_BYTES}-byte limit", name.len(), name.chars().take(64).collect::<String>())));
+            return Err(st(format!(
+                "a tensor name of {} bytes (starting `{}`) is longer than the {MAX_NAME_BYTES}-byte limit",
+                name.len(),
+                name.chars().take(64).collect::<String>()
+            )));
         }
         tensors.push(tensor_entry(path, name, entry, data_start, data_len)?);
     }
@@ -310,7 +314,8 @@ pub fn parse_header(path: &Path, file: &[u8]) -> Result<Header> {
             None => "the header lists no tensor".to_string(),
         };
         let spaces = file[data_start..].iter().take(k).filter(|&&b| b == b' ').count();
-        let stale = if spaces == k { format!(" — the data section begins with {k} spaces: is the header length {hlen} {k} bytes too small?") } else { String::new() };
+        let stale =
+            if spaces == k { format!(" — the data section begins with {k} spaces: is the header length {hlen} {k} bytes too small?") } else { String::new() };
         return Err(st(format!(
             "{k} trailing bytes: {last} but the data section is {data_len} bytes (file offsets {data_start}..{len}); the tensors must end exactly at the end of the file{stale}"
         )));
@@ -360,9 +365,20 @@ fn tensor_entry(path: &Path, name: &str, entry: &Value, data_start: usize, data_
         Some(wb) if wb % 8 == 0 && u64::try_from(have).is_ok_and(|h| h == wb / 8) => {}
         Some(wb) if wb % 8 != 0 => return Err(bad(format!("shape {shape:?} x {dtype_name} is {wb} bits, not a whole number of bytes"))),
         Some(wb) => return Err(bad(format!("data_offsets [{b}, {e}] hold {have} bytes but shape {shape:?} x {dtype_name} needs {}", wb / 8))),
-        None => return Err(bad(format!("data_offsets [{b}, {e}] hold {have} bytes but shape {shape:?} x {dtype_name} needs more than fits in memory (the size overflows 64 bits)"))),
+        None => {
+            return Err(bad(format!(
+                "data_offsets [{b}, {e}] hold {have} bytes but shape {shape:?} x {dtype_name} needs more than fits in memory (the size overflows 64 bits)"
+            )))
+        }
     }
-    Ok(HeaderTensor { name: name.to_string(), dtype: StDType::parse(dtype_static), dtype_name: dtype_static.to_string(), shape, start: data_start + bu, end: data_start + eu })
+    Ok(HeaderTensor {
+        name: name.to_string(),
+        dtype: StDType::parse(dtype_static),
+        dtype_name: dtype_static.to_string(),
+        shape,
+        start: data_start + bu,
+        end: data_start + eu,
+    })
 }
 
 /// Parses a `model.safetensors.index.json` (`path` is for messages): its `weight_map` as
@@ -427,10 +443,7 @@ pub fn open_dir(dir: &Path) -> Result<Store> {
             match store.tensors.get(&canonical(name)) {
                 Some(t) if store.files[t.file].path.file_name().and_then(|s| s.to_str()) == Some(f.as_str()) => {}
                 Some(t) => {
-                    return Err(ModelError::st(
-                        &index,
-                        format!("tensor `{name}` is listed in `{f}` but found in {}", store.files[t.file].path.display()),
-                    ))
+                    return Err(ModelError::st(&index, format!("tensor `{name}` is listed in `{f}` but found in {}", store.files[t.file].path.display())))
                 }
                 None => return Err(ModelError::st(&index, format!("tensor `{name}` is listed in `{f}` but that file does not contain it"))),
             }
@@ -443,12 +456,7 @@ pub fn open_dir(dir: &Path) -> Result<Store> {
             .collect();
         found.sort();
         match found.len() {
-            0 => {
-                return Err(ModelError::Io {
-                    path: dir.to_path_buf(),
-                    what: "no *.safetensors file and no model.safetensors.index.json".into(),
-                })
-            }
+            0 => return Err(ModelError::Io { path: dir.to_path_buf(), what: "no *.safetensors file and no model.safetensors.index.json".into() }),
             1 => store.add_file(&found[0])?,
             _ => {
                 return Err(ModelError::Io {
@@ -522,11 +530,23 @@ impl Store {
             let canon = canonical(&t.name);
             if let Some(prev) = self.tensors.get(&canon) {
                 let other = self.files.get(prev.file).map_or_else(|| "this file".to_string(), |f| f.path.display().to_string());
-                return Err(ModelError::st(path, format!("tensor `{}`: the same tensor as `{}` (canonical name `{canon}`) in {other}", t.name, prev.file_name)));
+                return Err(ModelError::st(
+                    path,
+                    format!("tensor `{}`: the same tensor as `{}` (canonical name `{canon}`) in {other}", t.name, prev.file_name),
+                ));
             }
             self.tensors.insert(
                 canon,
-                TensorInfo { dtype: t.dtype, dtype_name: t.dtype_name, stored_shape: t.shape.clone(), shape: t.shape, file_name: t.name, file: file_idx, start: t.start, end: t.end },
+                TensorInfo {
+                    dtype: t.dtype,
+                    dtype_name: t.dtype_name,
+                    stored_shape: t.shape.clone(),
+                    shape: t.shape,
+                    file_name: t.name,
+                    file: file_idx,
+                    start: t.start,
+                    end: t.end,
+                },
             );
         }
         self.files.push(MappedFile { path: path.to_path_buf(), map });

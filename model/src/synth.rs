@@ -44,7 +44,11 @@ pub fn manifest(c: &Config) -> Vec<Entry> {
     };
     let vc = &c.vision;
     let h = vc.hidden;
-    put("visual.patch_embed.proj.weight".into(), vec![h, vc.in_chans, vc.temporal_patch, vc.patch, vc.patch], Init::Fan(vc.in_chans * vc.temporal_patch * vc.patch * vc.patch));
+    put(
+        "visual.patch_embed.proj.weight".into(),
+        vec![h, vc.in_chans, vc.temporal_patch, vc.patch, vc.patch],
+        Init::Fan(vc.in_chans * vc.temporal_patch * vc.patch * vc.patch),
+    );
     for b in 0..vc.depth {
         let p = format!("visual.blocks.{b}");
         put(format!("{p}.norm1.weight"), vec![h], Init::Norm);
@@ -132,10 +136,7 @@ pub fn write_weights(c: &Config, dir: &Path, seed: u64, wtype: WType, progress: 
 /// only the part they time, e.g. `visual.*`).
 pub fn write_filtered(c: &Config, path: &Path, seed: u64, wtype: WType, keep: impl Fn(&str) -> bool, mut progress: impl FnMut(usize, usize)) -> Result<()> {
     let entries: Vec<Entry> = manifest(c).into_iter().filter(|e| keep(&e.name)).collect();
-    let decls: Vec<Decl> = entries
-        .iter()
-        .map(|e| Decl { name: e.name.clone(), dtype: wtype.name(), shape: e.shape.clone(), elem: wtype.size() })
-        .collect();
+    let decls: Vec<Decl> = entries.iter().map(|e| Decl { name: e.name.clone(), dtype: wtype.name(), shape: e.shape.clone(), elem: wtype.size() }).collect();
     let total = decls.iter().fold(0usize, |a, d| a.saturating_add(d.bytes()));
     let mut w = Writer::create(path, decls)?;
     let mut rng = Xoshiro256::seeded(seed);

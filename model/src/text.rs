@@ -115,8 +115,18 @@ impl TextState {
 
     /// Bytes of scratch this state holds (reported by the engine).
     pub fn bytes(&self) -> usize {
-        4 * (self.k_cache.len() + self.v_cache.len() + self.x.len() + self.out.len() + self.h.len() + self.q.len()
-            + self.k.len() + self.v.len() + self.att.len() + self.gate.len() + self.up.len() + self.scores.len())
+        4 * (self.k_cache.len()
+            + self.v_cache.len()
+            + self.x.len()
+            + self.out.len()
+            + self.h.len()
+            + self.q.len()
+            + self.k.len()
+            + self.v.len()
+            + self.att.len()
+            + self.gate.len()
+            + self.up.len()
+            + self.scores.len())
             + 8 * self.inv_freq.len()
     }
 
@@ -177,4 +187,3 @@ impl TextModel<'_> {
         ops::rmsnorm(&st.x[..m * d], self.norm, c.rms_eps, &mut st.out[..m * d]);
     }
 }
-

@@ -164,9 +164,10 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
             return Err(bad("ZIP64 fields but no ZIP64 end-of-central-directory locator".into()));
         }
         let rec64 = u64_at(b, loc + 8).ok_or_else(|| bad("bad ZIP64 locator".into()))?;
-        let rec = usize::try_from(rec64).ok().filter(|&r| r < loc).ok_or_else(|| {
-            bad(format!("the ZIP64 locator points at offset {rec64}, not before the locator at {loc} in the {flen}-byte file"))
-        })?;
+        let rec = usize::try_from(rec64)
+            .ok()
+            .filter(|&r| r < loc)
+            .ok_or_else(|| bad(format!("the ZIP64 locator points at offset {rec64}, not before the locator at {loc} in the {flen}-byte file")))?;
         if u32_at(b, rec) != Some(EOCD64_SIG) {
             return Err(bad(format!("no ZIP64 end-of-central-directory record at offset {rec}")));
         }
@@ -181,9 +182,7 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
     // each entry takes at least 46 bytes of the directory
     let fits = u64::try_from((cd_end - cd_start) / CDIR_FIXED).unwrap_or(u64::MAX);
     if n_entries > fits || n_entries > MAX_ZIP_ENTRIES {
-        return Err(bad(format!(
-            "the directory claims {n_entries} entries; its {cd_size} bytes hold at most {fits}, and the limit is {MAX_ZIP_ENTRIES}"
-        )));
+        return Err(bad(format!("the directory claims {n_entries} entries; its {cd_size} bytes hold at most {fits}, and the limit is {MAX_ZIP_ENTRIES}")));
     }
     let mut p = cd_start;
     let mut out = HashMap::new();
@@ -210,7 +209,8 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
         let mut x = 0;
         while let (Some(id), Some(sz)) = (u16_at(extra, x), u16_at(extra, x + 2)) {
             let sz = usize::from(sz);
-            let body = slice_at(extra, x + 4, sz).ok_or_else(|| bad(format!("entry `{name}`: extra field 0x{id:04x} of {sz} bytes runs past the extra data")))?;
+            let body =
+                slice_at(extra, x + 4, sz).ok_or_else(|| bad(format!("entry `{name}`: extra field 0x{id:04x} of {sz} bytes runs past the extra data")))?;
             if id == 0x0001 {
                 let mut q = 0;
                 for v in [&mut usize_, &mut csize, &mut local] {
@@ -239,14 +239,20 @@ fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, Entry>> {
             return Err(bad(format!("STORED entry `{name}` has compressed size {csize} != size {usize_}")));
         }
         // The data follows the local header, whose name/extra lengths are its own.
-        let lh = usize::try_from(local).ok().filter(|&l| l < flen).ok_or_else(|| bad(format!("entry `{name}`: local header offset {local} is outside the {flen}-byte file")))?;
-        let lfixed = slice_at(b, lh, LOCAL_FIXED).filter(|l| u32_at(l, 0) == Some(LOCAL_SIG)).ok_or_else(|| bad(format!("entry `{name}`: no local header at offset {lh}")))?;
+        let lh = usize::try_from(local)
+            .ok()
+            .filter(|&l| l < flen)
+            .ok_or_else(|| bad(format!("entry `{name}`: local header offset {local} is outside the {flen}-byte file")))?;
+        let lfixed = slice_at(b, lh, LOCAL_FIXED)
+            .filter(|l| u32_at(l, 0) == Some(LOCAL_SIG))
+            .ok_or_else(|| bad(format!("entry `{name}`: no local header at offset {lh}")))?;
         let lnlen = usize::from(u16_at(lfixed, 26).unwrap_or(0));
         let lxlen = usize::from(u16_at(lfixed, 28).unwrap_or(0));
         let start = lh + LOCAL_FIXED + lnlen + lxlen; // lh < flen, the rest < 2^17: no overflow
-        let len = usize::try_from(usize_).ok().filter(|&n| slice_at(b, start, n).is_some()).ok_or_else(|| {
-            bad(format!("entry `{name}`: data [{start}, +{usize_}) lies outside the {flen}-byte file"))
-        })?;
+        let len = usize::try_from(usize_)
+            .ok()
+            .filter(|&n| slice_at(b, start, n).is_some())
+            .ok_or_else(|| bad(format!("entry `{name}`: data [{start}, +{usize_}) lies outside the {flen}-byte file")))?;
         if out.insert(name.clone(), Entry { start, len }).is_some() {
             return Err(bad(format!("entry `{name}` appears twice")));
         }
@@ -409,7 +415,11 @@ impl<'a> Vm<'a> {
         Ok(())
     }
     fn take(&mut self, n: usize) -> std::result::Result<&'a [u8], String> {
-        let s = self.pc.checked_add(n).and_then(|end| self.code.get(self.pc..end)).ok_or_else(|| format!("truncated at byte {} (needs {n} more bytes)", self.pc))?;
+        let s = self
+            .pc
+            .checked_add(n)
+            .and_then(|end| self.code.get(self.pc..end))
+            .ok_or_else(|| format!("truncated at byte {} (needs {n} more bytes)", self.pc))?;
         self.pc += n;
         Ok(s)
     }
@@ -436,7 +446,13 @@ impl<'a> Vm<'a> {
     /// The list on top of the stack, unshared (a copy if the memo holds it too, charged per item).
     fn top_list(&mut self, op: &str) -> std::result::Result<&mut Seq, String> {
         let n = match self.stack.last() {
-            Some(Val::List(l)) => if Rc::strong_count(l) > 1 { l.items.len() } else { 0 },
+            Some(Val::List(l)) => {
+                if Rc::strong_count(l) > 1 {
+                    l.items.len()
+                } else {
+                    0
+                }
+            }
             Some(other) => return Err(format!("{op} on a {}", other.kind())),
             None => return Err("stack underflow".into()),
         };
@@ -449,7 +465,13 @@ impl<'a> Vm<'a> {
     /// The dict on top of the stack, unshared.
     fn top_dict(&mut self, op: &str) -> std::result::Result<&mut Pairs, String> {
         let n = match self.stack.last() {
-            Some(Val::Dict(d)) => if Rc::strong_count(d) > 1 { d.items.len() } else { 0 },
+            Some(Val::Dict(d)) => {
+                if Rc::strong_count(d) > 1 {
+                    d.items.len()
+                } else {
+                    0
+                }
+            }
             Some(other) => return Err(format!("{op} on a {}", other.kind())),
             None => return Err("stack underflow".into()),
         };
@@ -717,8 +739,12 @@ fn rebuild_tensor(args: &[Val]) -> std::result::Result<Val, String> {
         }
         want = want.saturating_mul(n);
     }
-    let shape: Vec<usize> = size.iter().map(|&n| usize::try_from(n)).collect::<std::result::Result<_, _>>().map_err(|_| format!("size {size:?} does not fit in memory"))?;
-    let numel: u64 = size.iter().try_fold(1u64, |a, &n| u64::try_from(n).ok().and_then(|n| a.checked_mul(n))).ok_or_else(|| format!("tensor of size {size:?} has more elements than fit in 64 bits"))?;
+    let shape: Vec<usize> =
+        size.iter().map(|&n| usize::try_from(n)).collect::<std::result::Result<_, _>>().map_err(|_| format!("size {size:?} does not fit in memory"))?;
+    let numel: u64 = size
+        .iter()
+        .try_fold(1u64, |a, &n| u64::try_from(n).ok().and_then(|n| a.checked_mul(n)))
+        .ok_or_else(|| format!("tensor of size {size:?} has more elements than fit in 64 bits"))?;
     let off_u = u64::try_from(off).map_err(|_| format!("storage offset {off}"))?;
     if off_u.checked_add(numel).is_none_or(|e| e > st.numel) {
         return Err(format!("view [offset {off}, {numel} elements] exceeds its storage of {} elements", st.numel));

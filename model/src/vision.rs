@@ -80,10 +80,7 @@ impl<'a> VisionModel<'a> {
         let m = 4 * h;
         let merger = PatchMerger {
             ln_q: st.vec("visual.merger.ln_q.weight", h)?,
-            mlp: MergerMlp {
-                l0: Linear::load(st, "visual.merger.mlp.0", m, m, true)?,
-                l2: Linear::load(st, "visual.merger.mlp.2", c.out_hidden, m, true)?,
-            },
+            mlp: MergerMlp { l0: Linear::load(st, "visual.merger.mlp.0", m, m, true)?, l2: Linear::load(st, "visual.merger.mlp.2", c.out_hidden, m, true)? },
         };
         Ok(VisionModel { patch_embed: PatchEmbed { proj }, blocks, merger })
     }
@@ -173,25 +170,25 @@ impl WindowPlan {
 /// resolution × the template's image count), with the window permutation precomputed.
 pub struct VisionState {
     pub grids: Vec<Grid>,
-    pub n: usize,             // patches over all images
-    cell_perm: Vec<usize>,    // [n/4] merged cell (original order) at each window-order slot
-    windows: Vec<Segment>,    // window segments, in window order
-    images: Vec<Segment>,     // one segment per image (full-attention blocks)
-    pos: Vec<i64>,            // i64 [3, n] rotary positions (row, col, 0) in window order
-    inv_freq: Vec<f64>,       // f64 [hd/2] = cat(f, f), f = 1/θ^(2j/(hd/2)), j < hd/4
-    x: Vec<f32>,              // f32 [n, c] residual stream (window order)
-    h: Vec<f32>,              // f32 [n, c]
-    qkv: Vec<f32>,            // f32 [n, 3c]
-    q: Vec<f32>,              // f32 [n, heads, hd]
-    k: Vec<f32>,              // f32 [n, heads, hd]
-    v: Vec<f32>,              // f32 [n, heads, hd]
-    att: Vec<f32>,            // f32 [n, c]
-    gate: Vec<f32>,           // f32 [n, ffn]
-    up: Vec<f32>,             // f32 [n, ffn]
-    m1: Vec<f32>,             // f32 [n/4, 4c]
-    m2: Vec<f32>,             // f32 [n/4, 4c]
-    merged: Vec<f32>,         // f32 [n/4, out] (window order)
-    scores: Vec<f32>,         // f32 [threads, longest segment]
+    pub n: usize,          // patches over all images
+    cell_perm: Vec<usize>, // [n/4] merged cell (original order) at each window-order slot
+    windows: Vec<Segment>, // window segments, in window order
+    images: Vec<Segment>,  // one segment per image (full-attention blocks)
+    pos: Vec<i64>,         // i64 [3, n] rotary positions (row, col, 0) in window order
+    inv_freq: Vec<f64>,    // f64 [hd/2] = cat(f, f), f = 1/θ^(2j/(hd/2)), j < hd/4
+    x: Vec<f32>,           // f32 [n, c] residual stream (window order)
+    h: Vec<f32>,           // f32 [n, c]
+    qkv: Vec<f32>,         // f32 [n, 3c]
+    q: Vec<f32>,           // f32 [n, heads, hd]
+    k: Vec<f32>,           // f32 [n, heads, hd]
+    v: Vec<f32>,           // f32 [n, heads, hd]
+    att: Vec<f32>,         // f32 [n, c]
+    gate: Vec<f32>,        // f32 [n, ffn]
+    up: Vec<f32>,          // f32 [n, ffn]
+    m1: Vec<f32>,          // f32 [n/4, 4c]
+    m2: Vec<f32>,          // f32 [n/4, 4c]
+    merged: Vec<f32>,      // f32 [n/4, out] (window order)
+    scores: Vec<f32>,      // f32 [threads, longest segment]
 }
 
 impl VisionState {
@@ -233,8 +230,19 @@ impl VisionState {
 
     pub fn bytes(&self) -> usize {
         8 * (self.cell_perm.len() + self.pos.len() + self.inv_freq.len())
-            + 4 * (self.x.len() + self.h.len() + self.qkv.len() + self.q.len() + self.k.len() + self.v.len() + self.att.len()
-                + self.gate.len() + self.up.len() + self.m1.len() + self.m2.len() + self.merged.len() + self.scores.len())
+            + 4 * (self.x.len()
+                + self.h.len()
+                + self.qkv.len()
+                + self.q.len()
+                + self.k.len()
+                + self.v.len()
+                + self.att.len()
+                + self.gate.len()
+                + self.up.len()
+                + self.m1.len()
+                + self.m2.len()
+                + self.merged.len()
+                + self.scores.len())
     }
 }
 
@@ -246,10 +254,7 @@ impl VisionModel<'_> {
         let ch = c.hidden;
         let pdim = c.in_chans * c.temporal_patch * c.patch * c.patch;
         if pixel_values.len() != n * pdim {
-            return Err(ModelError::input(format!(
-                "pixel_values: the image grids need {n} patches of {pdim} values, found {} values",
-                pixel_values.len()
-            )));
+            return Err(ModelError::input(format!("pixel_values: the image grids need {n} patches of {pdim} values, found {} values", pixel_values.len())));
         }
         let unit = c.merge * c.merge;
         let cells = n / unit;
@@ -278,7 +283,20 @@ impl VisionModel<'_> {
             let segs = if c.fullatt_blocks.contains(&b) { &st.images } else { &st.windows };
             for sg in segs {
                 let r = sg.start * ch..(sg.start + sg.len) * ch;
-                ops::attention_full(&ctx.pool, &st.q[r.clone()], ch, sg.len, &st.k[r.clone()], &st.v[r.clone()], ch, sg.len, heads, hd, &mut st.scores, &mut st.att[r]);
+                ops::attention_full(
+                    &ctx.pool,
+                    &st.q[r.clone()],
+                    ch,
+                    sg.len,
+                    &st.k[r.clone()],
+                    &st.v[r.clone()],
+                    ch,
+                    sg.len,
+                    heads,
+                    hd,
+                    &mut st.scores,
+                    &mut st.att[r],
+                );
             }
             blk.attn.proj.forward(ctx, &st.att, n, &mut st.h);
             ops::add_into(&mut st.x, &st.h);
@@ -301,4 +319,3 @@ impl VisionModel<'_> {
         Ok(())
     }
 }
-

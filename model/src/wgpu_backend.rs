@@ -120,11 +120,13 @@ impl Builder<'_> {
     }
     pub(crate) fn norm(&self, ops: &mut Vec<Op>, kind: NormKind, x: &GpuBuffer, w: usize, eps: f32, out: &GpuBuffer, m: usize) -> Result<()> {
         let w = &self.weights[w];
-        ops.push(match kind {
-            NormKind::Rms => self.ctx.rmsnorm_op(x, w, eps, out, m),
-            NormKind::TimmVar => self.ctx.varnorm_op(x, w, eps, out, m),
-        }
-        .g()?);
+        ops.push(
+            match kind {
+                NormKind::Rms => self.ctx.rmsnorm_op(x, w, eps, out, m),
+                NormKind::TimmVar => self.ctx.varnorm_op(x, w, eps, out, m),
+            }
+            .g()?,
+        );
         Ok(())
     }
 }
@@ -144,18 +146,18 @@ struct GLayer {
 
 /// The decoder's device buffers, shared by the prefill, latent and spatial forwards.
 struct TextBufs {
-    x: GpuBuffer,         // f32 [rows, d]  input embeddings, then the residual stream
-    out: GpuBuffer,       // f32 [rows, d]  post-norm hidden states of the last forward
-    h: GpuBuffer,         // f32 [rows, d]  normed input of a sub-block / o_proj, down_proj output
-    q: GpuBuffer,         // f32 [rows, heads*hd]
-    k: GpuBuffer,         // f32 [rows, kv_heads*hd]
-    v: GpuBuffer,         // f32 [rows, kv_heads*hd]
-    att: GpuBuffer,       // f32 [rows, heads*hd]
-    gate: GpuBuffer,      // f32 [rows, ffn]
-    up: GpuBuffer,        // f32 [rows, ffn]
-    kc: Vec<GpuBuffer>,   // per layer f32 [kv_heads, cap, hd] (post-RoPE keys)
-    vc: Vec<GpuBuffer>,   // per layer f32 [kv_heads, cap, hd]
-    table: RopeTable,     // f32 [npos, hd/2, 2]
+    x: GpuBuffer,       // f32 [rows, d]  input embeddings, then the residual stream
+    out: GpuBuffer,     // f32 [rows, d]  post-norm hidden states of the last forward
+    h: GpuBuffer,       // f32 [rows, d]  normed input of a sub-block / o_proj, down_proj output
+    q: GpuBuffer,       // f32 [rows, heads*hd]
+    k: GpuBuffer,       // f32 [rows, kv_heads*hd]
+    v: GpuBuffer,       // f32 [rows, kv_heads*hd]
+    att: GpuBuffer,     // f32 [rows, heads*hd]
+    gate: GpuBuffer,    // f32 [rows, ffn]
+    up: GpuBuffer,      // f32 [rows, ffn]
+    kc: Vec<GpuBuffer>, // per layer f32 [kv_heads, cap, hd] (post-RoPE keys)
+    vc: Vec<GpuBuffer>, // per layer f32 [kv_heads, cap, hd]
+    table: RopeTable,   // f32 [npos, hd/2, 2]
 }
 
 /// A planned op whose start is `a·L + b` for a prompt of L tokens.
@@ -192,7 +194,19 @@ impl Stage {
 /// Plans one causal forward of `m` tokens (inputs in `b.x[..m*d]`, positions in `pos` i32
 /// [3, m]) at cache start `start0` (planning value), `start` = a·L + b per step when `rule`.
 #[allow(clippy::too_many_arguments)]
-fn text_forward(bld: &Builder, cfg: &Config, layers: &[GLayer], norm: usize, b: &TextBufs, cap: usize, st: &mut Stage, m: usize, pos: &GpuBuffer, start0: usize, rule: Option<(i64, i64)>) -> Result<()> {
+fn text_forward(
+    bld: &Builder,
+    cfg: &Config,
+    layers: &[GLayer],
+    norm: usize,
+    b: &TextBufs,
+    cap: usize,
+    st: &mut Stage,
+    m: usize,
+    pos: &GpuBuffer,
+    start0: usize,
+    rule: Option<(i64, i64)>,
+) -> Result<()> {
     let c = &cfg.text;
     let (d, hd) = (c.hidden, c.head_dim);
     let nkv = c.kv_heads * hd;
@@ -270,34 +284,33 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
     let (nk, eps) = (a.norm, a.norm_eps);
     let ctx = bld.ctx;
     let t = |l: &str, n: usize| ctx.tensor(l, n.max(1)).g();
-    let x = t("act x", seq * da)?;            // f32 [H+3, D] token stream
-    let nrm = t("act nrm", seq * da)?;        // f32 [H+3, D]
-    let qt = t("act q (raw)", seq * da)?;     // f32 [H+3, D]
-    let kt = t("act k (raw)", seq * da)?;     // f32 [H+3, D]
-    let q = t("act q", seq * da)?;            // f32 [H+3, D] (q-normed)
-    let kk = t("act k", seq * da)?;           // f32 [H+3, D] (k-normed)
-    let v = t("act v", seq * da)?;            // f32 [H+3, D]
-    let att = t("act att", seq * da)?;        // f32 [H+3, D]
-    let tmp = t("act tmp", seq * da)?;        // f32 [H+3, D]
-    let ff = t("act ff", seq * da)?;          // f32 [H+3, D]
-    let xh = t("act x (last H)", h * da)?;    // f32 [H, D]
-    let a1 = t("adaptor h1", h * da)?;        // f32 [H, D]
-    let a2 = t("adaptor h2", h * da)?;        // f32 [H, D]
-    let adout = t("adaptor out", h * da)?;    // f32 [H, D]
-    let s = t("state token", da)?;            // f32 [D]
-    let e1 = t("embedder hidden", da)?;       // f32 [D]
-    let tbuf = t("t token", da)?;             // f32 [D]
-    let freq_tok = t("freq token", da)?;      // f32 [D]
-    let kvtmp = t("state kv", 2 * da)?;       // f32 [2D]
-    let skn = t("state key (normed)", da)?;   // f32 [D]
-    let outb = t("act out", h * ad)?;         // f32 [H, A]
+    let x = t("act x", seq * da)?; // f32 [H+3, D] token stream
+    let nrm = t("act nrm", seq * da)?; // f32 [H+3, D]
+    let qt = t("act q (raw)", seq * da)?; // f32 [H+3, D]
+    let kt = t("act k (raw)", seq * da)?; // f32 [H+3, D]
+    let q = t("act q", seq * da)?; // f32 [H+3, D] (q-normed)
+    let kk = t("act k", seq * da)?; // f32 [H+3, D] (k-normed)
+    let v = t("act v", seq * da)?; // f32 [H+3, D]
+    let att = t("act att", seq * da)?; // f32 [H+3, D]
+    let tmp = t("act tmp", seq * da)?; // f32 [H+3, D]
+    let ff = t("act ff", seq * da)?; // f32 [H+3, D]
+    let xh = t("act x (last H)", h * da)?; // f32 [H, D]
+    let a1 = t("adaptor h1", h * da)?; // f32 [H, D]
+    let a2 = t("adaptor h2", h * da)?; // f32 [H, D]
+    let adout = t("adaptor out", h * da)?; // f32 [H, D]
+    let s = t("state token", da)?; // f32 [D]
+    let e1 = t("embedder hidden", da)?; // f32 [D]
+    let tbuf = t("t token", da)?; // f32 [D]
+    let freq_tok = t("freq token", da)?; // f32 [D]
+    let kvtmp = t("state kv", 2 * da)?; // f32 [2D]
+    let skn = t("state key (normed)", da)?; // f32 [D]
+    let outb = t("act out", h * ad)?; // f32 [H, A]
     let sin_f = t("sin ctrl_freq", 256)?;
     let sin_t = t("sin t", 256)?;
     let s_in = t("state in", 2 * ad)?;
     let ad_in = t("adaptor in", h * 2 * ad)?;
     let m = &am.model;
-    let sa: Vec<(usize, Option<usize>)> =
-        (0..3).map(|i| bld.lin(&format!("action.state_adaptor.{}", 2 * i), &am.state_adaptor[i])).collect::<Result<_>>()?;
+    let sa: Vec<(usize, Option<usize>)> = (0..3).map(|i| bld.lin(&format!("action.state_adaptor.{}", 2 * i), &am.state_adaptor[i])).collect::<Result<_>>()?;
     let mut prelude = Vec::new();
     let mut step = Vec::new();
     // the state token
@@ -363,20 +376,7 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
         bld.norm(&mut step, nk, &qt, aqn, eps, &q, seq * heads)?;
         bld.norm(&mut step, nk, &kt, akn, eps, &kk, seq * heads)?;
         fn full<'b>(q: &'b GpuBuffer, kb: &'b GpuBuffer, vb: &'b GpuBuffer, seq: usize, da: usize, n: usize, heads: usize, hda: usize) -> AttentionFull<'b> {
-            AttentionFull {
-            q,
-            q_off: 0,
-            q_stride: da,
-            m: seq,
-            k: kb,
-            k_off: 0,
-            v: vb,
-            v_off: 0,
-            kv_stride: da,
-            n,
-            heads,
-            head_dim: hda,
-        }
+            AttentionFull { q, q_off: 0, q_stride: da, m: seq, k: kb, k_off: 0, v: vb, v_off: 0, kv_stride: da, n, heads, head_dim: hda }
         }
         step.push(ctx.attention_full_op(full(&q, &kk, &v, seq, da, seq, heads, hda), &att).g()?);
         bld.linear(&mut step, proj, &att, &tmp, seq)?;
@@ -448,20 +448,20 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
 
 /// The action model's device side (present with an `action` section).
 struct ActGpu {
-    sampler: Sampler,       // timesteps and step count (the update itself runs on the device)
-    sin_f: GpuBuffer,       // f32 [256]  sinusoid(ctrl_freq)
-    s_in: GpuBuffer,        // f32 [2A]   cat(state, mask)
-    xs: GpuBuffer,          // f32 [H, A] the sample: the noise in, the actions (unmasked) out
-    prelude: Vec<Op>,       // state token, its per-block key/value, freq token
-    pre: Vec<Vec<Op>>,      // per step: sin_t ← its row, sampler_x[i] ← x, adaptor input
-    step: Vec<Op>,          // one model evaluation: [H+3] tokens → out [H, A]
-    post: Vec<Op>,          // per step: the scheduler update of x (and the x0 history)
-    fin: Vec<Op>,           // sampler_x[S] ← x
-    rb_traj: Readback,      // sampler_x f32 [S+1, H, A]
+    sampler: Sampler,  // timesteps and step count (the update itself runs on the device)
+    sin_f: GpuBuffer,  // f32 [256]  sinusoid(ctrl_freq)
+    s_in: GpuBuffer,   // f32 [2A]   cat(state, mask)
+    xs: GpuBuffer,     // f32 [H, A] the sample: the noise in, the actions (unmasked) out
+    prelude: Vec<Op>,  // state token, its per-block key/value, freq token
+    pre: Vec<Vec<Op>>, // per step: sin_t ← its row, sampler_x[i] ← x, adaptor input
+    step: Vec<Op>,     // one model evaluation: [H+3] tokens → out [H, A]
+    post: Vec<Op>,     // per step: the scheduler update of x (and the x0 history)
+    fin: Vec<Op>,      // sampler_x[S] ← x
+    rb_traj: Readback, // sampler_x f32 [S+1, H, A]
     // host side
-    sin_host: Vec<f32>,     // f32 [256]
-    s_in_host: Vec<f32>,    // f32 [2A]
-    chunk: usize,           // H·A
+    sin_host: Vec<f32>,  // f32 [256]
+    s_in_host: Vec<f32>, // f32 [2A]
+    chunk: usize,        // H·A
 }
 
 /// Everything of the step on the GPU, built once by [`GpuStep::new`].
@@ -502,13 +502,13 @@ pub struct GpuStep {
     tail_pos_host: Vec<i32>, // i32 [3, nb + K]
     /// f32 [L, d] post-norm prefill hidden states (read back only when recording)
     pub prefill_hidden: Vec<f32>,
-    pub latents_out: Vec<f32>,   // f32 [M, d]
-    pub spatial_out: Vec<f32>,   // f32 [K, d]
-    pub waypoints: Vec<f32>,     // f32 [K, 6]
+    pub latents_out: Vec<f32>, // f32 [M, d]
+    pub spatial_out: Vec<f32>, // f32 [K, d]
+    pub waypoints: Vec<f32>,   // f32 [K, 6]
     /// f32 [N, 2, kv_heads, K, hd] (the trace's layout)
     pub plan_kv: Vec<f32>,
-    flat_host: Vec<f32>,         // f32 [N, 2, K, kv_heads*hd] the plan KV as cached
-    mem_host: Vec<f32>,          // f32 [N, 2, K, D] the plan memory (keys, values per block)
+    flat_host: Vec<f32>, // f32 [N, 2, K, kv_heads*hd] the plan KV as cached
+    mem_host: Vec<f32>,  // f32 [N, 2, K, D] the plan memory (keys, values per block)
     /// f32 [S+1, H, A]
     pub sampler_x: Vec<f32>,
     /// f32 [H, A]
@@ -679,7 +679,12 @@ impl GpuStep {
         };
         let (sx_len, act_len) = act.as_ref().map_or((0, 0), |a| ((a.sampler.steps() + 1) * a.chunk, a.chunk));
         let rb_mem = match (&mem, &cfg.ftact.action) {
-            (Some(mb), Some(a)) => mb.k.iter().zip(&mb.v).map(|(kb, vb)| Ok([ctx.readback(kb, k * a.hidden).g()?, ctx.readback(vb, k * a.hidden).g()?])).collect::<Result<Vec<_>>>()?,
+            (Some(mb), Some(a)) => {
+                mb.k.iter()
+                    .zip(&mb.v)
+                    .map(|(kb, vb)| Ok([ctx.readback(kb, k * a.hidden).g()?, ctx.readback(vb, k * a.hidden).g()?]))
+                    .collect::<Result<Vec<_>>>()?
+            }
             _ => Vec::new(),
         };
         let rb_mem_len = 2 * rb_mem.len() * k * cfg.ftact.action.as_ref().map_or(0, |a| a.hidden);
@@ -775,7 +780,10 @@ impl GpuStep {
         let n_img: usize = grids.iter().map(|g| g.tokens(cfg.vision.merge)).sum();
         if let Some(e) = image_embeds {
             if e.len() != n_img * d {
-                return Err(ModelError::input(format!("the prompt's <|image_pad|> tokens need {n_img} image token rows of width {d}, found {} values", e.len())));
+                return Err(ModelError::input(format!(
+                    "the prompt's <|image_pad|> tokens need {n_img} image token rows of width {d}, found {} values",
+                    e.len()
+                )));
             }
         }
         let mut times = PlanTimes::default();
@@ -901,7 +909,12 @@ impl GpuStep {
     pub fn read_memory(&self, mem: &mut PlanMemory) -> Result<()> {
         let n = self.rb_mem.len();
         if n == 0 || mem.k.len() * 2 != self.mem_host.len() || mem.k.len() != mem.v.len() {
-            return Err(ModelError::input(format!("wgpu read_memory: {n} planned blocks ({} values), memory of {} / {} values", self.mem_host.len(), mem.k.len(), mem.v.len())));
+            return Err(ModelError::input(format!(
+                "wgpu read_memory: {n} planned blocks ({} values), memory of {} / {} values",
+                self.mem_host.len(),
+                mem.k.len(),
+                mem.v.len()
+            )));
         }
         let per = mem.k.len() / n;
         for b in 0..n {
@@ -981,12 +994,28 @@ impl GpuAct {
 /// The act's host loop: the prelude, then per sampler step the t sinusoid and adaptor input
 /// up, one submission, the model output [H, A] back, and the CPU sampler update.
 #[allow(clippy::too_many_arguments)]
-fn run_act(ctx: &GpuContext, a: &mut ActGpu, state: &[f32], mask: &[f32], noise: &[f32], ctrl_freq: f32, sampler_x: &mut [f32], actions: &mut [f32]) -> Result<f32> {
+fn run_act(
+    ctx: &GpuContext,
+    a: &mut ActGpu,
+    state: &[f32],
+    mask: &[f32],
+    noise: &[f32],
+    ctrl_freq: f32,
+    sampler_x: &mut [f32],
+    actions: &mut [f32],
+) -> Result<f32> {
     let t0 = Instant::now();
     let ad = state.len();
     let chunk = a.chunk;
     if mask.len() != ad || noise.len() != chunk || a.s_in_host.len() != 2 * ad {
-        return Err(ModelError::input(format!("wgpu act: state/mask of {} / {} values, noise of {}; expected {} / {} / {chunk}", ad, mask.len(), noise.len(), a.s_in_host.len() / 2, a.s_in_host.len() / 2)));
+        return Err(ModelError::input(format!(
+            "wgpu act: state/mask of {} / {} values, noise of {}; expected {} / {} / {chunk}",
+            ad,
+            mask.len(),
+            noise.len(),
+            a.s_in_host.len() / 2,
+            a.s_in_host.len() / 2
+        )));
     }
     a.s_in_host[..ad].copy_from_slice(state);
     a.s_in_host[ad..].copy_from_slice(mask);

@@ -26,11 +26,11 @@ use ftact_gpu::{AttentionFull, GpuBuffer, GpuContext, GpuError, GpuWeight, Index
 use ftact_kernels::{WMat, WVec};
 
 use crate::config::{NormKind, VisionConfig};
-use crate::wgpu_backend::{Builder, G};
 use crate::error::{ModelError, Result};
 use crate::linear::Linear;
 use crate::prompt::Grid;
 use crate::vision::{Segment, VisionModel, WindowPlan};
+use crate::wgpu_backend::{Builder, G};
 
 const EPS: f32 = 1e-6; // RMSNorm eps of the blocks and of ln_q (DESIGN §1.1)
 
@@ -78,25 +78,25 @@ pub struct GpuVision {
     pdim: usize,       // 3·T·p·p values per patch (1176)
     out_hidden: usize, // width of an image token (the text decoder's hidden size)
     _weights: Vec<GpuWeight>,
-    pix: GpuBuffer,    // f32 [n, pdim]  pixel_values (processor order), written per frame
-    out: GpuBuffer,    // f32 [tokens, out_hidden]  image tokens, images in order
+    pix: GpuBuffer, // f32 [n, pdim]  pixel_values (processor order), written per frame
+    out: GpuBuffer, // f32 [tokens, out_hidden]  image tokens, images in order
     // Bound by the planned ops (the bind groups hold them too); kept beside them.
-    _h: GpuBuffer,         // f32 [n, c]  patch embed output (processor order), normed inputs, proj / down outputs; ln_q output read as [tokens, 4c]
-    _x: GpuBuffer,         // f32 [n, c]  residual stream (window order)
-    _qkv: GpuBuffer,       // f32 [n, 3c] rows [q | k | v], q and k rotated in place
-    _att: GpuBuffer,       // f32 [n, c]  attention output
-    _gate: GpuBuffer,      // f32 [n, ffn]
-    _up: GpuBuffer,        // f32 [n, ffn]
-    _m2: GpuBuffer,        // f32 [tokens, 4c]  merger hidden
-    _merged: GpuBuffer,    // f32 [tokens, out_hidden]  merger output (window order)
-    _pos: GpuBuffer,       // i32 [3, n]  rotary positions (row, col, 0), window order
-    _rope: RopeTable,      // f32 [npos, hd/2, 2]  cos/sin of p · cat(f, f)
+    _h: GpuBuffer,      // f32 [n, c]  patch embed output (processor order), normed inputs, proj / down outputs; ln_q output read as [tokens, 4c]
+    _x: GpuBuffer,      // f32 [n, c]  residual stream (window order)
+    _qkv: GpuBuffer,    // f32 [n, 3c] rows [q | k | v], q and k rotated in place
+    _att: GpuBuffer,    // f32 [n, c]  attention output
+    _gate: GpuBuffer,   // f32 [n, ffn]
+    _up: GpuBuffer,     // f32 [n, ffn]
+    _m2: GpuBuffer,     // f32 [tokens, 4c]  merger hidden
+    _merged: GpuBuffer, // f32 [tokens, out_hidden]  merger output (window order)
+    _pos: GpuBuffer,    // i32 [3, n]  rotary positions (row, col, 0), window order
+    _rope: RopeTable,   // f32 [npos, hd/2, 2]  cos/sin of p · cat(f, f)
     _windows: SegmentTable, // u32 [n, 2]  (start, len) of each row's window
-    _images: SegmentTable,  // u32 [n, 2]  (start, len) of each row's image
-    _perm: IndexTable,      // u32 [tokens]  merged cell (image order) of each window-order slot
-    _inv: IndexTable,       // u32 [tokens]  window-order slot of each merged cell
+    _images: SegmentTable, // u32 [n, 2]  (start, len) of each row's image
+    _perm: IndexTable,  // u32 [tokens]  merged cell (image order) of each window-order slot
+    _inv: IndexTable,   // u32 [tokens]  window-order slot of each merged cell
     ops: Vec<Op>,
-    rb_out: Readback,   // out f32 [tokens, out_hidden]
+    rb_out: Readback, // out f32 [tokens, out_hidden]
 }
 
 impl GpuVision {
@@ -124,10 +124,7 @@ impl GpuVision {
         let m_in = model.merger.mlp.l0.weight.cols;
         if m_in != unit * ch {
             return Err(ModelError::Unsupported {
-                what: format!(
-                    "wgpu vision: `visual.merger.mlp.0.weight` input width: expected merge² · hidden = {unit} · {ch} = {}, found {m_in}",
-                    unit * ch
-                ),
+                what: format!("wgpu vision: `visual.merger.mlp.0.weight` input width: expected merge² · hidden = {unit} · {ch} = {}, found {m_in}", unit * ch),
             });
         }
         let d = model.merger.mlp.l2.out_features();
@@ -181,7 +178,20 @@ impl GpuVision {
             pl.push(ctx.mrope_strided_op(&qkv, 0, 3 * ch, n, heads, hd, &pos, sections, &rope))?;
             pl.push(ctx.mrope_strided_op(&qkv, ch, 3 * ch, n, heads, hd, &pos, sections, &rope))?;
             let segs = if c.fullatt_blocks.contains(&b) { &images } else { &windows };
-            let a = AttentionFull { q: &qkv, q_off: 0, q_stride: 3 * ch, m: n, k: &qkv, k_off: ch, v: &qkv, v_off: 2 * ch, kv_stride: 3 * ch, n, heads, head_dim: hd };
+            let a = AttentionFull {
+                q: &qkv,
+                q_off: 0,
+                q_stride: 3 * ch,
+                m: n,
+                k: &qkv,
+                k_off: ch,
+                v: &qkv,
+                v_off: 2 * ch,
+                kv_stride: 3 * ch,
+                n,
+                heads,
+                head_dim: hd,
+            };
             pl.push(ctx.attention_segments_op(a, segs, &att))?;
             pl.linear(&format!("{p}.attn.proj"), &blk.attn.proj, &att, &h, n)?;
             pl.push(ctx.add_op(&x, &h, n * ch))?;

@@ -323,7 +323,11 @@ mod tests {
             let b = &bytes[1..];
             for (i, &v) in vals.iter().enumerate() {
                 let d = w.get(b, i);
-                let tol = match w { WType::F32 => 0.0, WType::F16 => v.abs() * 1e-3, _ => v.abs() * 8e-3 };
+                let tol = match w {
+                    WType::F32 => 0.0,
+                    WType::F16 => v.abs() * 1e-3,
+                    _ => v.abs() * 8e-3,
+                };
                 assert!((d - v).abs() <= tol, "{w}: {v} decoded as {d}");
             }
         }

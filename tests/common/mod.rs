@@ -135,7 +135,8 @@ pub fn read_f64(path: &Path) -> std::collections::BTreeMap<String, Vec<f64>> {
 pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&Path, &Path, &Path)) -> (Vec<String>, Vec<String>) {
     use ftact_model::convert::{self, Target};
     let mut failures = Vec::new();
-    let mut table = vec![format!("{:<40} {:<5} {:<6} {:<15} {:>10} {:>10} {:>10} {:>7}", "fixture", "fmt", "input", "tensor", "inherent", label, "vs q-ref", "ratio")];
+    let mut table =
+        vec![format!("{:<40} {:<5} {:<6} {:<15} {:>10} {:>10} {:>10} {:>7}", "fixture", "fmt", "input", "tensor", "inherent", label, "vs q-ref", "ratio")];
     for fx in model_fixtures() {
         let name = fx.file_name().unwrap().to_string_lossy().to_string();
         let exp = read_f64(&fx.join("expected.safetensors"));

@@ -32,8 +32,7 @@ pub const FIXTURES: &[&str] = &[
 
 /// A fresh scratch directory under the target dir.
 pub fn scratch(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("ffi-{name}-{}", std::process::id()));
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("ffi-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -46,16 +45,9 @@ pub fn build_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     let dir = exe.parent().unwrap().to_path_buf();
     for f in ["libftact.so", "libftact.a"] {
-        assert!(
-            dir.join(f).is_file(),
-            "{} not found beside the test binary",
-            dir.join(f).display()
-        );
+        assert!(dir.join(f).is_file(), "{} not found beside the test binary", dir.join(f).display());
     }
-    let syms = Command::new("nm")
-        .args(["-D", "--defined-only"])
-        .arg(dir.join("libftact.so"))
-        .output();
+    let syms = Command::new("nm").args(["-D", "--defined-only"]).arg(dir.join("libftact.so")).output();
     if let Ok(o) = syms {
         assert!(
             String::from_utf8_lossy(&o.stdout).contains("ftact_test_park_plan"),
@@ -68,20 +60,10 @@ pub fn build_dir() -> PathBuf {
 
 pub fn run(cmd: &mut Command) -> String {
     let shown = format!("{cmd:?}");
-    let out = cmd
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {shown}: {e}"));
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {shown}: {e}"));
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     eprintln!("$ {shown}\n{text}");
-    assert!(
-        out.status.success(),
-        "{shown} failed ({}):\n{text}",
-        out.status
-    );
+    assert!(out.status.success(), "{shown} failed ({}):\n{text}", out.status);
     text
 }
 
@@ -90,20 +72,13 @@ pub fn prefix() -> &'static Path {
     static P: OnceLock<PathBuf> = OnceLock::new();
     P.get_or_init(|| {
         let p = scratch("prefix");
-        run(Command::new("sh")
-            .arg(crate_dir().join("install.sh"))
-            .arg(&p)
-            .arg(build_dir()));
+        run(Command::new("sh").arg(crate_dir().join("install.sh")).arg(&p).arg(build_dir()));
         p
     })
 }
 
 fn have(tool: &str) -> bool {
-    Command::new(tool)
-        .arg("--version")
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false)
+    Command::new(tool).arg("--version").output().map(|o| o.status.success()).unwrap_or(false)
 }
 
 pub fn have_valgrind() -> bool {
@@ -140,17 +115,9 @@ pub fn pkg_flags(static_link: bool) -> Vec<String> {
         let mut f = vec![format!("-I{}", p.join("include").display())];
         if static_link {
             f.push(lib.join("libftact.a").display().to_string());
-            f.extend(
-                "-lgcc_s -lutil -lrt -lpthread -lm -ldl -lc"
-                    .split(' ')
-                    .map(str::to_string),
-            );
+            f.extend("-lgcc_s -lutil -lrt -lpthread -lm -ldl -lc".split(' ').map(str::to_string));
         } else {
-            f.extend([
-                format!("-L{}", lib.display()),
-                "-lftact".into(),
-                format!("-Wl,-rpath,{}", lib.display()),
-            ]);
+            f.extend([format!("-L{}", lib.display()), "-lftact".into(), format!("-Wl,-rpath,{}", lib.display())]);
         }
         f
     }
@@ -158,9 +125,7 @@ pub fn pkg_flags(static_link: bool) -> Vec<String> {
 
 /// Compiles C (`.c`) or C++ sources into `out` against the installed library.
 pub fn compile(srcs: &[PathBuf], out: &Path, static_link: bool, extra: &[&str]) -> PathBuf {
-    let cxx = srcs
-        .iter()
-        .any(|s| s.extension().is_some_and(|e| e == "cpp"));
+    let cxx = srcs.iter().any(|s| s.extension().is_some_and(|e| e == "cpp"));
     let mut c = Command::new(if cxx { "g++" } else { "gcc" });
     c.arg(if cxx { "-std=c++17" } else { "-std=c11" });
     c.args(["-O1", "-g", "-Wall", "-Wextra", "-Werror", "-D_GNU_SOURCE"]);
@@ -176,9 +141,7 @@ pub fn compile(srcs: &[PathBuf], out: &Path, static_link: bool, extra: &[&str]) 
 // ---- fixtures as raw files -----------------------------------------------------------------
 
 /// name → (dtype, shape, raw little-endian bytes) of a safetensors file.
-pub fn safetensors(
-    path: &Path,
-) -> std::collections::BTreeMap<String, (String, Vec<usize>, Vec<u8>)> {
+pub fn safetensors(path: &Path) -> std::collections::BTreeMap<String, (String, Vec<usize>, Vec<u8>)> {
     let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
     let h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
@@ -189,17 +152,9 @@ pub fn safetensors(
             continue;
         }
         let dt = v["dtype"].as_str().unwrap().to_string();
-        let shape = v["shape"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_u64().unwrap() as usize)
-            .collect();
+        let shape = v["shape"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
         let o = v["data_offsets"].as_array().unwrap();
-        let (a, z) = (
-            o[0].as_u64().unwrap() as usize,
-            o[1].as_u64().unwrap() as usize,
-        );
+        let (a, z) = (o[0].as_u64().unwrap() as usize, o[1].as_u64().unwrap() as usize);
         m.insert(k.clone(), (dt, shape, data[a..z].to_vec()));
     }
     m
@@ -208,10 +163,7 @@ pub fn safetensors(
 fn f64_bytes(dt: &str, raw: &[u8]) -> Vec<u8> {
     match dt {
         "F64" => raw.to_vec(),
-        "F32" => raw
-            .chunks(4)
-            .flat_map(|c| (f32::from_le_bytes(c.try_into().unwrap()) as f64).to_le_bytes())
-            .collect(),
+        "F32" => raw.chunks(4).flat_map(|c| (f32::from_le_bytes(c.try_into().unwrap()) as f64).to_le_bytes()).collect(),
         d => panic!("reference dtype {d}"),
     }
 }
@@ -223,11 +175,7 @@ pub fn export_fixture(name: &str, dir: &Path) {
     let exp = safetensors(&fx.join("expected.safetensors"));
     std::fs::create_dir_all(dir).unwrap();
     let (_, shape, px) = &inp["image"];
-    let (n, h, w) = if shape.len() == 3 {
-        (1, shape[0], shape[1])
-    } else {
-        (shape[0], shape[1], shape[2])
-    };
+    let (n, h, w) = if shape.len() == 3 { (1, shape[0], shape[1]) } else { (shape[0], shape[1], shape[2]) };
     std::fs::write(dir.join("frames.u8"), px).unwrap();
     std::fs::write(dir.join("ids.i64"), &inp["instruction_ids"].2).unwrap();
     std::fs::write(dir.join("state.f32"), &inp["state"].2).unwrap();
@@ -237,11 +185,7 @@ pub fn export_fixture(name: &str, dir: &Path) {
     }
     let seed = i64::from_le_bytes(inp["seed"].2[..8].try_into().unwrap()) as u64;
     // does the seed draw exactly the fixture's noise? (then the C test also checks seeded noise)
-    let noise: Vec<f32> = inp["noise"]
-        .2
-        .chunks(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect();
+    let noise: Vec<f32> = inp["noise"].2.chunks(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
     let mut drawn = vec![0f32; noise.len()];
     ftact_model::rng::Xoshiro256::seeded(seed).normals(&mut drawn);
     let noise_is_seed = (drawn == noise) as i32;
@@ -249,11 +193,7 @@ pub fn export_fixture(name: &str, dir: &Path) {
         let (dt, _, raw) = exp.get(&format!("{t}.f64")).unwrap_or(&exp[t]);
         std::fs::write(dir.join(format!("{t}.f64")), f64_bytes(dt, raw)).unwrap();
     }
-    std::fs::write(
-        dir.join("meta.txt"),
-        format!("{n} {h} {w} {seed} {noise_is_seed}\n"),
-    )
-    .unwrap();
+    std::fs::write(dir.join("meta.txt"), format!("{n} {h} {w} {seed} {noise_is_seed}\n")).unwrap();
 }
 
 /// A model directory whose weights file is garbage (configs intact).

@@ -13,11 +13,7 @@ pub fn ctx() -> Option<&'static GpuContext> {
         let t = std::time::Instant::now();
         let c = GpuContext::new();
         if let Ok(c) = &c {
-            eprintln!(
-                "GPU adapter: {} (context + pipelines in {:.2} s)",
-                c.report(),
-                t.elapsed().as_secs_f64()
-            );
+            eprintln!("GPU adapter: {} (context + pipelines in {:.2} s)", c.report(), t.elapsed().as_secs_f64());
         }
         c
     });
@@ -64,17 +60,8 @@ pub fn check(what: &str, got: &[f32], want: &[f32], scale: &[f32], rel: f32) {
         }
     }
     if !bad.is_empty() {
-        let show: Vec<String> = bad
-            .iter()
-            .take(5)
-            .map(|&i| format!("[{i}] got {} want {} (scale {})", got[i], want[i], scale[i]))
-            .collect();
-        panic!(
-            "{what}: {} of {} outputs outside rel {rel}: {}",
-            bad.len(),
-            want.len(),
-            show.join("; ")
-        );
+        let show: Vec<String> = bad.iter().take(5).map(|&i| format!("[{i}] got {} want {} (scale {})", got[i], want[i], scale[i])).collect();
+        panic!("{what}: {} of {} outputs outside rel {rel}: {}", bad.len(), want.len(), show.join("; "));
     }
     let _ = worst;
 }

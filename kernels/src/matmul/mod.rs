@@ -21,11 +21,11 @@
 
 use crate::WType;
 
+#[cfg(target_arch = "aarch64")]
+mod neon;
 mod scalar;
 #[cfg(target_arch = "x86_64")]
 mod x86;
-#[cfg(target_arch = "aarch64")]
-mod neon;
 
 /// Leaf signature shared by every variant: `y[i*ldy + j] = sum_p x[i*k + p] * W[j, p]` for
 /// i < m, j < n. x: f32 [m, k] (row stride k); w: W bytes [n, k] of the variant's weight type,
@@ -174,7 +174,15 @@ macro_rules! simd_matmul {
         /// Register tile: y[i, j] (+)= sum_{p<kc} x[i*ldx + p] * W[j*ldw + p], i < R, j < C.
         #[target_feature(enable = $feat)]
         unsafe fn tile<const R: usize, const C: usize, const WT: u8>(
-            x: *const f32, ldx: usize, w: *const u8, ldw: usize, kc: usize, y: *mut f32, ys: usize, ldy: usize, accumulate: bool,
+            x: *const f32,
+            ldx: usize,
+            w: *const u8,
+            ldw: usize,
+            kc: usize,
+            y: *mut f32,
+            ys: usize,
+            ldy: usize,
+            accumulate: bool,
         ) {
             let ws = $crate::matmul::wsize(WT);
             let mut acc = [[zero(); C]; R];
@@ -225,8 +233,17 @@ macro_rules! simd_matmul {
         /// R rows of x against W rows [j0, j1): full C-wide tiles, then single-row tiles.
         #[target_feature(enable = $feat)]
         unsafe fn row_strip<const R: usize, const C: usize, const WT: u8>(
-            x: *const f32, ldx: usize, k: usize, w: *const u8, j0: usize, j1: usize, kb: usize, kc: usize,
-            y: *mut f32, ldy: usize, accumulate: bool,
+            x: *const f32,
+            ldx: usize,
+            k: usize,
+            w: *const u8,
+            j0: usize,
+            j1: usize,
+            kb: usize,
+            kc: usize,
+            y: *mut f32,
+            ldy: usize,
+            accumulate: bool,
         ) {
             let ws = $crate::matmul::wsize(WT);
             let mut j = j0;
@@ -355,7 +372,14 @@ macro_rules! simd_matmul_q8 {
         /// at the end of k (the partial last block is finished in scalar).
         #[target_feature(enable = $feat)]
         unsafe fn tile_q8<const R: usize, const C: usize>(
-            x: *const f32, ldx: usize, w: *const u8, ldw: usize, kc: usize, y: *mut f32, ldy: usize, accumulate: bool,
+            x: *const f32,
+            ldx: usize,
+            w: *const u8,
+            ldw: usize,
+            kc: usize,
+            y: *mut f32,
+            ldy: usize,
+            accumulate: bool,
         ) {
             use $crate::matmul::{QB, QK};
             let nfull = kc / QK;
@@ -408,8 +432,17 @@ macro_rules! simd_matmul_q8 {
         /// R rows of x against W rows [j0, j1) at k block `kb` (a multiple of 32).
         #[target_feature(enable = $feat)]
         unsafe fn row_strip_q8<const R: usize, const C: usize>(
-            x: *const f32, ldx: usize, w: *const u8, ldw: usize, j0: usize, j1: usize, kb: usize, kc: usize,
-            y: *mut f32, ldy: usize, accumulate: bool,
+            x: *const f32,
+            ldx: usize,
+            w: *const u8,
+            ldw: usize,
+            j0: usize,
+            j1: usize,
+            kb: usize,
+            kc: usize,
+            y: *mut f32,
+            ldy: usize,
+            accumulate: bool,
         ) {
             let off = (kb / $crate::matmul::QK) * $crate::matmul::QB;
             let mut j = j0;
@@ -496,7 +529,14 @@ macro_rules! simd_q8_int {
         /// W row j (`w` at the chunk's first block of W row 0, rows `ldw` bytes apart).
         #[target_feature(enable = $feat)]
         unsafe fn tile_i8<const R: usize, const C: usize>(
-            xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, pf: usize, y: *mut f32, ys: usize, ldy: usize,
+            xq: &$crate::matmul::XQuant,
+            nb: usize,
+            w: *const u8,
+            ldw: usize,
+            pf: usize,
+            y: *mut f32,
+            ys: usize,
+            ldy: usize,
             accumulate: bool,
         ) {
             use $crate::matmul::{QB, QXB};
@@ -538,7 +578,14 @@ macro_rules! simd_q8_int {
         /// R x rows against the n W rows: tiles of C adjacent rows, then single rows.
         #[target_feature(enable = $feat)]
         unsafe fn row_strip_i8<const R: usize, const C: usize>(
-            xq: &$crate::matmul::XQuant, nb: usize, w: *const u8, ldw: usize, n: usize, y: *mut f32, ldy: usize, accumulate: bool,
+            xq: &$crate::matmul::XQuant,
+            nb: usize,
+            w: *const u8,
+            ldw: usize,
+            n: usize,
+            y: *mut f32,
+            ldy: usize,
+            accumulate: bool,
         ) {
             let mut j = 0;
             while j + C <= n {

@@ -8,7 +8,7 @@ use crate::WType;
 /// [`super::MatmulFn`] contract.
 unsafe fn matmul_any(wt: WType, x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
     let rb = wt.row_bytes(k); // bytes per W row (q8_0: whole blocks)
-    // SAFETY: the caller guarantees these extents.
+                              // SAFETY: the caller guarantees these extents.
     let (x, w) = unsafe { (std::slice::from_raw_parts(x, m * k), std::slice::from_raw_parts(w, n * rb)) };
     for i in 0..m {
         let xr = &x[i * k..(i + 1) * k];

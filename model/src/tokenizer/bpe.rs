@@ -48,7 +48,7 @@ pub struct Sym {
 
 /// The per-piece buffers (allocated at open through [`super::Scratch`]).
 pub struct BpeScratch {
-    pub sym: Vec<Sym>,                 // [n] one piece's symbols
+    pub sym: Vec<Sym>,                  // [n] one piece's symbols
     pub heap: BinaryHeap<Reverse<u64>>, // [≤ 3n] rank << 32 | position
 }
 

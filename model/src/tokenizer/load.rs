@@ -45,10 +45,9 @@ fn kind(v: &Value) -> &'static str {
 
 fn only_keys(m: &Map<String, Value>, field: &str, allowed: &[&str]) -> Result<()> {
     match m.keys().find(|k| !allowed.contains(&k.as_str())) {
-        Some(k) => Err(err(
-            if field.is_empty() { k.clone() } else { format!("{field}.{k}") },
-            format!("unknown field (this tokenizer reads {})", allowed.join(", ")),
-        )),
+        Some(k) => {
+            Err(err(if field.is_empty() { k.clone() } else { format!("{field}.{k}") }, format!("unknown field (this tokenizer reads {})", allowed.join(", "))))
+        }
         None => Ok(()),
     }
 }
@@ -282,7 +281,10 @@ pub(super) fn parse(text: &str) -> Result<Tokenizer> {
         let start = pieces.len();
         if piece_bytes(p, &inv, &mut pieces).is_none() {
             let c = p.chars().find(|c| !inv.contains_key(c)).unwrap_or('\0');
-            return Err(err(format!("model.vocab[{p:?}]"), format!("U+{:04X} is outside the byte-level alphabet (ByteLevel maps bytes to 256 characters)", c as u32)));
+            return Err(err(
+                format!("model.vocab[{p:?}]"),
+                format!("U+{:04X} is outside the byte-level alphabet (ByteLevel maps bytes to 256 characters)", c as u32),
+            ));
         }
         let n = pieces.len() - start;
         if n > MAX_TOKEN_BYTES {
@@ -310,9 +312,9 @@ pub(super) fn parse(text: &str) -> Result<Tokenizer> {
     let mut byte_id = [0u32; 256];
     for b in 0..=255u8 {
         let c = byte_char(b).to_string();
-        byte_id[b as usize] = *ids.get(c.as_str()).ok_or_else(|| {
-            err("model.vocab", format!("byte 0x{b:02X} (piece {c:?}) is missing; a byte-level BPE vocabulary holds all 256 bytes"))
-        })?;
+        byte_id[b as usize] = *ids
+            .get(c.as_str())
+            .ok_or_else(|| err("model.vocab", format!("byte 0x{b:02X} (piece {c:?}) is missing; a byte-level BPE vocabulary holds all 256 bytes")))?;
     }
 
     // merges
@@ -343,7 +345,10 @@ pub(super) fn parse(text: &str) -> Result<Tokenizer> {
         joined.clear();
         joined.push_str(a);
         joined.push_str(b);
-        let im = ids.get(joined.as_str()).copied().ok_or_else(|| err(format!("model.merges[{rank}]"), format!("the merged piece {joined:?} is not in model.vocab")))?;
+        let im = ids
+            .get(joined.as_str())
+            .copied()
+            .ok_or_else(|| err(format!("model.merges[{rank}]"), format!("the merged piece {joined:?} is not in model.vocab")))?;
         if merges.insert(key(ia, ib), ((rank as u64) << 32) | im as u64).is_some() {
             return Err(err(format!("model.merges[{rank}]"), format!("({a:?}, {b:?}) is listed twice")));
         }

@@ -59,9 +59,9 @@ pub struct Tokenizer {
 /// The buffers of one encode, for texts of up to `max_bytes` bytes.
 pub struct Scratch {
     max_bytes: usize,
-    chars: Vec<char>,    // char [2 * max_bytes] canonical decomposition of one segment
-    tmp: Vec<char>,      // char [2 * max_bytes] sort buffer for long runs of combining marks
-    text: String,        // u8 [3 * max_bytes] NFC of one segment
+    chars: Vec<char>,     // char [2 * max_bytes] canonical decomposition of one segment
+    tmp: Vec<char>,       // char [2 * max_bytes] sort buffer for long runs of combining marks
+    text: String,         // u8 [3 * max_bytes] NFC of one segment
     bpe: bpe::BpeScratch, // [3 * max_bytes] symbols and heap of one piece
 }
 
@@ -70,13 +70,7 @@ impl Scratch {
     pub fn new(max_bytes: usize) -> Scratch {
         let c = max_bytes.saturating_mul(nfc::DECOMPOSED_CHARS_PER_BYTE);
         let t = max_bytes.saturating_mul(nfc::NFC_BYTES_PER_BYTE);
-        Scratch {
-            max_bytes,
-            chars: Vec::with_capacity(c),
-            tmp: Vec::with_capacity(c),
-            text: String::with_capacity(t),
-            bpe: bpe::BpeScratch::with_capacity(t),
-        }
+        Scratch { max_bytes, chars: Vec::with_capacity(c), tmp: Vec::with_capacity(c), text: String::with_capacity(t), bpe: bpe::BpeScratch::with_capacity(t) }
     }
 
     /// The bytes [`Scratch::new`] allocates for `max_bytes`, or None on overflow.
@@ -164,9 +158,9 @@ impl Tokenizer {
     /// The first added token in `text` at or after byte `from`: (byte offset, token).
     pub fn find_added(&self, text: &str, from: usize) -> Option<(usize, &AddedToken)> {
         let b = text.as_bytes();
-        (from..b.len()).filter(|&i| self.first_bytes[b[i] as usize]).find_map(|i| {
-            self.added.iter().find(|t| b[i..].starts_with(t.content.as_bytes())).map(|t| (i, t))
-        })
+        (from..b.len())
+            .filter(|&i| self.first_bytes[b[i] as usize])
+            .find_map(|i| self.added.iter().find(|t| b[i..].starts_with(t.content.as_bytes())).map(|t| (i, t)))
     }
 
     /// Encodes `text`, calling `emit` with each id in order; returns the number of ids.

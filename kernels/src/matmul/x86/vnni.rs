@@ -21,7 +21,7 @@
 // fully so the arrays stay in registers (iterator chains would obscure that).
 #![allow(clippy::needless_range_loop)]
 
-use super::super::{QB, QK, QXB, QXR, Q8_INT8_MAX_M, STREAM_PREFETCH as PD};
+use super::super::{Q8_INT8_MAX_M, QB, QK, QXB, QXR, STREAM_PREFETCH as PD};
 use core::arch::x86_64::*;
 
 /// m = 1: concurrent row streams per register tile.
@@ -36,10 +36,10 @@ const CAP: usize = QXR * QXB;
 /// and the per-tile scale products of m = 2..4.
 #[repr(C, align(64))]
 struct Scratch {
-    qs: [[i8; 32]; CAP + 1],   // i8 [rows, blocks, 32] quantized activations
-    d: [f32; CAP + 8],         // f32 [rows, blocks] activation scales (NaN: non-finite block)
-    nc: [[i32; 8]; CAP + 1],   // i32 [rows, blocks, 8] -16 · Σq in each lane: cancels the weight offset
-    sc: [f32; 16 * QXB],       // f32 [R, C, QXB] d_w · d_x of the current m = 2..4 tile (R·C <= 16)
+    qs: [[i8; 32]; CAP + 1], // i8 [rows, blocks, 32] quantized activations
+    d: [f32; CAP + 8],       // f32 [rows, blocks] activation scales (NaN: non-finite block)
+    nc: [[i32; 8]; CAP + 1], // i32 [rows, blocks, 8] -16 · Σq in each lane: cancels the weight offset
+    sc: [f32; 16 * QXB],     // f32 [R, C, QXB] d_w · d_x of the current m = 2..4 tile (R·C <= 16)
 }
 
 /// The integer-dot q8_0 driver (the [`MatmulFn`](super::super::MatmulFn) contract); the exact
