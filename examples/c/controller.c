@@ -130,8 +130,17 @@ int main(int argc, char **argv) {
     printf("model %ux%u, %u image(s), %u spatial tokens, horizon %u x action_dim %u; act %.1f Hz, plan %.1f Hz\n",
            info.image_width, info.image_height, info.n_images, info.spatial_tokens, info.horizon, info.action_dim,
            act_hz, plan_hz);
-    const int64_t instruction[3] = {20, 21, 22}; /* token ids of the task instruction */
-    st = ftact_set_instruction_ids(engine, instruction, 3);
+    /* the task instruction as text (tokenized by the model directory's tokenizer.json); a model
+     * without tokenizer.json takes token ids instead */
+    const char *text = "pick up the red block";
+    st = ftact_set_instruction(engine, text, strlen(text));
+    if (st == FTACT_OK) {
+        printf("instruction: \"%s\"\n", text);
+    } else if (st == FTACT_E_UNSUPPORTED) {
+        const int64_t instruction[3] = {20, 21, 22};
+        st = ftact_set_instruction_ids(engine, instruction, 3);
+        printf("instruction: token ids 20 21 22 (the model has no tokenizer.json)\n");
+    }
     if (st != FTACT_OK) {
         fprintf(stderr, "instruction: %s\n", ftact_last_error(engine));
         ftact_close(engine);
