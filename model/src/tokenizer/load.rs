@@ -134,12 +134,32 @@ fn pre_tokenizer(v: Option<&Value>) -> Result<()> {
 }
 
 /// A vocabulary piece: byte-level characters back to bytes.
-fn piece_bytes(piece: &str, inv: &HashMap<char, u8>, out: &mut Vec<u8>) -> Option<()> {
+fn piece_bytes(piece: &str, inv: &Inverse, out: &mut Vec<u8>) -> Option<()> {
     for c in piece.chars() {
-        out.push(*inv.get(&c)?);
+        out.push(inv.byte(c)?);
     }
     Some(())
 }
+
+/// The byte-level alphabet backwards: its 256 characters are all below U+0144.
+struct Inverse([Option<u8>; 0x144]);
+
+impl Inverse {
+    fn new() -> Inverse {
+        let mut t = [None; 0x144];
+        for b in 0..=255u8 {
+            t[byte_char(b) as usize] = Some(b);
+        }
+        Inverse(t)
+    }
+    fn byte(&self, c: char) -> Option<u8> {
+        self.0.get(c as usize).copied().flatten()
+    }
+}
+
+/// Piece text → id, with the pair map's multiplicative hash (a local file at open; SipHash cost
+/// a fifth of the load).
+type Ids<'a> = HashMap<&'a str, u32, std::hash::BuildHasherDefault<super::bpe::PairHasher>>;
 
 pub(super) fn parse(text: &str) -> Result<Tokenizer> {
     let v = crate::json::parse_str(text).map_err(|e| err("(file)", format!("not valid JSON: {e}")))?;
@@ -198,8 +218,8 @@ pub(super) fn parse(text: &str) -> Result<Tokenizer> {
         return Err(err("model.vocab", format!("{} entries, more than the bound {}", vocab.len(), bounds::VOCAB)));
     }
 
-    let inv: HashMap<char, u8> = (0..=255u8).map(|b| (byte_char(b), b)).collect();
-    let mut ids: HashMap<&str, u32> = HashMap::with_capacity(vocab.len());
+    let inv = Inverse::new();
+    let mut ids: Ids = HashMap::with_capacity_and_hasher(vocab.len(), Default::default());
     let mut by_id: Vec<(u32, &str)> = Vec::with_capacity(vocab.len());
     for (piece, idv) in vocab {
         let id = idv
@@ -280,7 +300,7 @@ pub(super) fn parse(text: &str) -> Result<Tokenizer> {
     for &(id, p) in &by_id {
         let start = pieces.len();
         if piece_bytes(p, &inv, &mut pieces).is_none() {
-            let c = p.chars().find(|c| !inv.contains_key(c)).unwrap_or('\0');
+            let c = p.chars().find(|&c| inv.byte(c).is_none()).unwrap_or('\0');
             return Err(err(
                 format!("model.vocab[{p:?}]"),
                 format!("U+{:04X} is outside the byte-level alphabet (ByteLevel maps bytes to 256 characters)", c as u32),
