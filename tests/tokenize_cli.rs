@@ -85,6 +85,16 @@ fn synth_writes_each_presets_tokenizer() {
     let o = ftact(&["tokenize", s(&small), "pick up the red block"]);
     assert_eq!((o.code, o.stdout.lines().last()), (0, Some("5 tokens: 29245,705,279,2518,2504")), "{}", o.stderr);
     assert!(std::fs::read_dir(&small).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".partial")));
+    // inspect names the tokenizer, or its absence
+    let o = ftact(&["inspect", s(&small)]);
+    assert!(
+        o.stdout.contains("tokenizer.json: 151643 vocabulary pieces, 22 added tokens, ids 0..151665 (vocab_size 151936), longest token 128 bytes"),
+        "{}",
+        o.stdout
+    );
+    std::fs::remove_file(tiny.join("tokenizer.json")).unwrap();
+    let o = ftact(&["inspect", s(&tiny)]);
+    assert!(o.stdout.contains("no tokenizer.json: instructions are given as token ids"), "{}", o.stdout);
     std::fs::remove_dir_all(&d).unwrap();
 }
 

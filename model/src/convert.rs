@@ -428,6 +428,17 @@ pub fn inspect(dir: &Path) -> Result<String> {
         tb += cb;
     }
     s += &format!("all        {:<6} {:>8} {tp:>13} {tb:>16}  ({:.3} GB, {:.2} bytes/param)\n", "", names.len(), tb as f64 / 1e9, tb as f64 / tp.max(1) as f64);
+    s += &match &md.tokenizer {
+        Some(t) => format!(
+            "\n{TOKENIZER_JSON}: {} vocabulary pieces, {} added tokens, ids 0..{} (vocab_size {}), longest token {} bytes\n",
+            t.vocab_len(),
+            t.added().len(),
+            t.n_ids(),
+            md.config.text.vocab,
+            t.longest_token()
+        ),
+        None => format!("\nno {TOKENIZER_JSON}: instructions are given as token ids\n"),
+    };
     Ok(s)
 }
 
