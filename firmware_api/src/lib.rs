@@ -377,6 +377,14 @@ fn aligned<T>(what: &str, p: *const T) -> R<()> {
     Ok(())
 }
 
+/// The struct at `p` (non-NULL, aligned, starting with its u32 struct_size) is at least
+/// version 1's `need` bytes. Only struct_size is read, through the raw pointer: a reference to
+/// the whole struct is made only after this, so a shorter struct is never claimed whole.
+unsafe fn sized<T>(what: &str, p: *const T, need: usize) -> R<()> {
+    // SAFETY: the caller passes at least the leading struct_size field, aligned (checked).
+    check_size(what, unsafe { p.cast::<u32>().read() }, need)
+}
+
 fn check_size(what: &str, found: u32, need: usize) -> R<()> {
     if usize::try_from(found).unwrap_or(usize::MAX) < need {
         return Err(invalid(format!("{what}.struct_size is {found}, smaller than version 1's {need} (set it to sizeof({what}))")));
@@ -435,9 +443,8 @@ unsafe fn obs_ref<'a>(o: *const ftact_observation) -> R<&'a ftact_observation> {
         return Err(invalid("obs is NULL"));
     }
     aligned("obs", o)?;
-    let o = unsafe { &*o };
-    check_size("ftact_observation", o.struct_size, std::mem::size_of::<ftact_observation>())?;
-    Ok(o)
+    unsafe { sized("ftact_observation", o, std::mem::size_of::<ftact_observation>())? };
+    Ok(unsafe { &*o })
 }
 
 /// The act inputs of an observation. Their counts are checked against the model's sizes before
@@ -571,9 +578,8 @@ unsafe fn out_ref<'a>(out: *mut ftact_step_output) -> R<&'a mut ftact_step_outpu
         return Err(invalid("out is NULL"));
     }
     aligned("out", out)?;
-    let o = unsafe { &mut *out };
-    check_size("ftact_step_output", o.struct_size, std::mem::size_of::<ftact_step_output>())?;
-    Ok(o)
+    unsafe { sized("ftact_step_output", out, std::mem::size_of::<ftact_step_output>())? };
+    Ok(unsafe { &mut *out })
 }
 
 fn input_spans(a: &ActIn) -> [(usize, usize); 3] {
@@ -709,8 +715,8 @@ pub unsafe extern "C" fn ftact_info(engine: *const ftact_engine, out: *mut ftact
             return Err(invalid("out is NULL"));
         }
         aligned("out", out)?;
+        unsafe { sized("ftact_model_info", out, std::mem::size_of::<ftact_model_info>())? };
         let o = unsafe { &mut *out };
-        check_size("ftact_model_info", o.struct_size, std::mem::size_of::<ftact_model_info>())?;
         *o = ftact_model_info { struct_size: o.struct_size, ..e.info };
         Ok(())
     })
