@@ -358,6 +358,27 @@ unsafe fn engine_options(options: *const ftact_options) -> R<Options> {
     Ok(o)
 }
 
+/// Version 1's size of a growable struct: the end of its last version-1 field, rounded up to
+/// version 1's alignment (what `sizeof` gave a v1 caller). Frozen: a field appended later does
+/// not raise the floor, so callers built against a 1.0 header keep working.
+const fn v1_size(end_of_last_v1_field: usize, v1_align: usize) -> usize {
+    end_of_last_v1_field.div_ceil(v1_align) * v1_align
+}
+/// pointers, size_t and u64 fields: the largest of their alignments
+const WORD: usize = if std::mem::align_of::<u64>() > std::mem::align_of::<usize>() { std::mem::align_of::<u64>() } else { std::mem::align_of::<usize>() };
+const OBSERVATION_V1_SIZE: usize = v1_size(std::mem::offset_of!(ftact_observation, ctrl_freq) + 4, WORD);
+const STEP_OUTPUT_V1_SIZE: usize = v1_size(std::mem::offset_of!(ftact_step_output, act_ms) + 4, WORD);
+const MODEL_INFO_V1_SIZE: usize = v1_size(std::mem::offset_of!(ftact_model_info, max_instruction_tokens) + 4, 4);
+// Today every struct is exactly version 1, which is what lets `obs_ref`, `out_ref` and
+// `ftact_info` make a reference to the whole struct once struct_size >= version 1's. Whoever
+// appends a field makes these fail: read only the caller's struct_size bytes into a defaulted
+// copy then (as `read_options` does) and write a new output field only when it lies within
+// struct_size.
+const _: () = assert!(OBSERVATION_V1_SIZE == std::mem::size_of::<ftact_observation>());
+const _: () = assert!(STEP_OUTPUT_V1_SIZE == std::mem::size_of::<ftact_step_output>());
+const _: () = assert!(MODEL_INFO_V1_SIZE == std::mem::size_of::<ftact_model_info>());
+const _: () = assert!(FTACT_OPTIONS_V1_SIZE == std::mem::size_of::<ftact_options>());
+
 fn size_of_u32<T>() -> u32 {
     u32::try_from(std::mem::size_of::<T>()).unwrap_or(u32::MAX)
 }
@@ -443,7 +464,7 @@ unsafe fn obs_ref<'a>(o: *const ftact_observation) -> R<&'a ftact_observation> {
         return Err(invalid("obs is NULL"));
     }
     aligned("obs", o)?;
-    unsafe { sized("ftact_observation", o, std::mem::size_of::<ftact_observation>())? };
+    unsafe { sized("ftact_observation", o, OBSERVATION_V1_SIZE)? };
     Ok(unsafe { &*o })
 }
 
@@ -578,7 +599,7 @@ unsafe fn out_ref<'a>(out: *mut ftact_step_output) -> R<&'a mut ftact_step_outpu
         return Err(invalid("out is NULL"));
     }
     aligned("out", out)?;
-    unsafe { sized("ftact_step_output", out, std::mem::size_of::<ftact_step_output>())? };
+    unsafe { sized("ftact_step_output", out, STEP_OUTPUT_V1_SIZE)? };
     Ok(unsafe { &mut *out })
 }
 
@@ -715,7 +736,7 @@ pub unsafe extern "C" fn ftact_info(engine: *const ftact_engine, out: *mut ftact
             return Err(invalid("out is NULL"));
         }
         aligned("out", out)?;
-        unsafe { sized("ftact_model_info", out, std::mem::size_of::<ftact_model_info>())? };
+        unsafe { sized("ftact_model_info", out, MODEL_INFO_V1_SIZE)? };
         let o = unsafe { &mut *out };
         *o = ftact_model_info { struct_size: o.struct_size, ..e.info };
         Ok(())
