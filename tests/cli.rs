@@ -308,7 +308,8 @@ fn trace_tokenizes_the_instruction_input() {
     let _ = std::fs::remove_file(&out);
     let u8s = |b: &[u8]| vec![("instruction", vec![b.len()], Data::U8(b.to_vec()))];
     let long = "zq".repeat(40);
-    let cases: Vec<(Vec<(&str, Vec<usize>, Data)>, &str)> = vec![
+    type Inputs<'a> = Vec<(&'a str, Vec<usize>, Data)>;
+    let cases: Vec<(Inputs, &str)> = vec![
         (u8s(b""), "the instruction is empty"),
         (u8s(b"pick \xff up"), "not UTF-8 (invalid byte at offset 5)"),
         (u8s(b"a <|im_start|>"), "<|im_start|>"),

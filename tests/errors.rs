@@ -10,6 +10,9 @@ use ftact_model::prompt::{self, Grid};
 use ftact_model::{Config, ModelDir};
 use ftact_quant::WType;
 
+/// An edit of a JSON file, for tables of refused cases.
+type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+
 /// Opens and loads every weight view; the error message or "ok".
 fn open_msg(d: &Path) -> String {
     match ModelDir::open(d) {
@@ -197,7 +200,7 @@ fn with_ftact(name: &str, edit: impl Fn(&mut serde_json::Value)) -> std::path::P
 #[test]
 fn ftact_json_fields_are_checked() {
     use serde_json::json;
-    let cases: Vec<(Box<dyn Fn(&mut serde_json::Value)>, Vec<&str>)> = vec![
+    let cases: Vec<(Edit, Vec<&str>)> = vec![
         (Box::new(|v| v["format"] = json!("ftact/2")), vec!["ftact.json", "`format`", "ftact/2"]),
         (Box::new(|v| v["colour"] = json!(1)), vec!["`colour`", "unknown field"]),
         (Box::new(|v| v["plan"]["waypoint_head"]["depth"] = json!(2)), vec!["`plan.waypoint_head.depth`", "unknown field"]),
@@ -279,7 +282,7 @@ fn config_json_rules() {
         o.insert("text_config".into(), serde_json::Value::Object(t));
     });
     assert_eq!(open_msg(&d), "ok");
-    let cases: Vec<(Box<dyn Fn(&mut serde_json::Value)>, Vec<&str>)> = vec![
+    let cases: Vec<(Edit, Vec<&str>)> = vec![
         (Box::new(|v| v["text_config"] = json!({"hidden_size": 128})), vec!["config.json", "`hidden_size`", "given twice with different values"]),
         (Box::new(|v| v["text_config"] = json!({"hidden_size": 64, "rope_theta": 1000000})), vec!["ok"]),
         (

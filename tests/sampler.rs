@@ -232,12 +232,12 @@ fn device_sampler_matches_diffusers_step_for_step() {
             ctx.write(&out, &m).unwrap();
             ctx.run_and_read(&[op], &mut [(&rb, &mut xh[..])]).unwrap();
             let e = rel_l2(&xh, &k.x[(i + 1) * len..(i + 2) * len]);
-            if !(e <= worst.0) {
+            if e.is_nan() || e > worst.0 {
                 worst = (e, i + 1);
             }
         }
         println!("{:38} device: worst rel L2 {:.2e} (sample {} of {})", k.name, worst.0, worst.1, cfg.steps);
-        if !(worst.0 <= TOL) {
+        if worst.0.is_nan() || worst.0 > TOL {
             failed.push(format!("{}: device sample {} off by rel L2 {:.3e} > {TOL}", k.name, worst.1, worst.0));
         }
         worst_all = worst_all.max(worst.0);

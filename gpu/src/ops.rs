@@ -370,6 +370,8 @@ impl GpuContext {
 
     /// M-RoPE in place on x [m, heads, head_dim]; pos: i32 [3, m] (written per step);
     /// sections sum to head_dim / 2 (1-D RoPE: [head_dim / 2, 0, 0]).
+    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
+    #[allow(clippy::too_many_arguments)]
     pub fn mrope_op(
         &self,
         x: &GpuBuffer,
@@ -403,7 +405,7 @@ impl GpuContext {
     ) -> Result<Op, GpuError> {
         const OP: &str = "mrope";
         let half = head_dim / 2;
-        if sections.iter().sum::<usize>() != half || head_dim % 2 != 0 || table.half != half {
+        if sections.iter().sum::<usize>() != half || !head_dim.is_multiple_of(2) || table.half != half {
             return Err(GpuError::shape(
                 OP,
                 "sections / table",
@@ -578,6 +580,8 @@ impl GpuContext {
     /// Appends m rows of new keys / values to the caches at positions start.. (per step via
     /// [`Op::set_start`]): key row r, head g is src[k_off + r * src_stride + g * hd ..][..hd]
     /// (values at v_off), so the fused qkv output can be the source.
+    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
+    #[allow(clippy::too_many_arguments)]
     pub fn kv_append_op(
         &self,
         src: &GpuBuffer,
@@ -623,6 +627,8 @@ impl GpuContext {
     /// Plan-KV extraction: cache positions pos0 .. pos0 + count of one cache
     /// [kv_heads, cap, hd], each flattened head-major, to out[out_off + i * kv_heads * hd ..].
     /// [`Op::set_start`] changes pos0 per step (up to cap − count).
+    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
+    #[allow(clippy::too_many_arguments)]
     pub fn kv_extract_op(
         &self,
         cache: &GpuBuffer,
@@ -655,6 +661,8 @@ impl GpuContext {
 
     /// [`GpuContext::kv_append_op`] with keys from `k_src` and values from `v_src` (same
     /// row stride; keys at k_off, values at v_off), for separately projected k and v.
+    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
+    #[allow(clippy::too_many_arguments)]
     pub fn kv_append_split_op(
         &self,
         k_src: &GpuBuffer,

@@ -273,6 +273,7 @@ impl ActionState {
 
 impl ActionModel<'_> {
     /// Projects a plan's KV (f32 [N, 2, kv_heads, K, hd]) into every block's memory.
+    #[allow(clippy::too_many_arguments)] // the weights, both configs, K, the input and the output
     pub fn plan_memory(&self, ctx: &Ctx, kv_proj: &KvProj, a: &ActionConfig, t: &TextConfig, k: usize, plan_kv: &[f32], mem: &mut PlanMemory) {
         let (d, hd_a) = (a.hidden, a.hidden / a.heads);
         let (kvh, hd) = (t.kv_heads, t.head_dim);
@@ -401,9 +402,9 @@ impl ActionModel<'_> {
             st.sampler.step(i, &st.out, &mut st.sample);
         }
         st.sampler_x[steps * chunk..].copy_from_slice(&st.sample);
-        for r in 0..h {
-            for c in 0..ad {
-                st.actions[r * ad + c] = st.sample[r * ad + c] * mask[c];
+        for (row, x) in st.actions[..h * ad].chunks_exact_mut(ad).zip(st.sample.chunks_exact(ad)) {
+            for ((y, &v), &m) in row.iter_mut().zip(x).zip(mask) {
+                *y = v * m;
             }
         }
     }

@@ -126,6 +126,7 @@ fn ms(t: std::time::Instant) -> f32 {
 
 /// Runs the plan on a prompt already in `st.ids` (checked against `grids`) and the image tokens
 /// `image_embeds` (f32 [n_img_tokens, d], in prompt order).
+#[allow(clippy::too_many_arguments)] // weights, config, context, scratch, grids, tokens, recorder
 pub fn run(
     text: &TextModel,
     plan: &PlanWeights,
@@ -241,7 +242,7 @@ pub fn run(
         }
     }
     times.spatial_ms = ms(t0);
-    if let Some(r) = rec.as_deref_mut() {
+    if let Some(r) = &mut rec {
         r.stage("spatial");
     }
     Ok(times)

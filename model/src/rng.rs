@@ -4,6 +4,8 @@
 
 pub struct SplitMix64(pub u64);
 
+// `next` is the generators' own name for a draw (DESIGN §1.4); they are not iterators.
+#[allow(clippy::should_implement_trait)]
 impl SplitMix64 {
     pub fn next(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -18,6 +20,7 @@ pub struct Xoshiro256 {
     s: [u64; 4],
 }
 
+#[allow(clippy::should_implement_trait)]
 impl Xoshiro256 {
     pub fn seeded(seed: u64) -> Xoshiro256 {
         let mut sm = SplitMix64(seed);

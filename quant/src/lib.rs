@@ -361,8 +361,8 @@ mod tests {
         assert_eq!(b[2] as i8, 127);
         assert_eq!(b[3] as i8, -3);
         assert_eq!(b[4] as i8, 3);
-        for i in 3..32 {
-            assert_eq!(WType::Q8_0.get(b, i), v[i]);
+        for (i, &x) in v.iter().enumerate().take(32).skip(3) {
+            assert_eq!(WType::Q8_0.get(b, i), x);
         }
         // an all-zero block: d = 0, q = 0
         let mut z = Vec::new();

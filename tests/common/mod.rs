@@ -161,7 +161,7 @@ pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&
                     let path = if tag.is_empty() { "embeds" } else { "image" };
                     let ratio = if inherent > 0.0 { format!("{:.2}", err / inherent) } else { "exact".into() };
                     table.push(format!("{name:<40} {:<5} {path:<6} {n:<15} {inherent:>10.2e} {err:>10.2e} {vs_q:>10.2e} {ratio:>7}", t.name()));
-                    if !(err <= bound) {
+                    if err.is_nan() || err > bound {
                         failures.push(format!("{name} {} {path} {n}: {label} {err:.3e} > bound {bound:.3e} (inherent {inherent:.3e})", t.name()));
                     }
                 }

@@ -52,7 +52,7 @@ pub fn check(what: &str, got: &[f32], want: &[f32], scale: &[f32], rel: f32) {
     for i in 0..want.len() {
         let tol = rel * scale[i] + 1e-30;
         let err = (got[i] - want[i]).abs();
-        if !(err <= tol) {
+        if err.is_nan() || err > tol {
             bad.push(i);
         }
         if scale[i] > 0.0 {
