@@ -24,7 +24,9 @@ use crate::prompt::{self, Grid};
 use crate::rng::Xoshiro256;
 use crate::tokenizer::{Scratch, Tokenizer};
 use crate::vision::VisionState;
+#[cfg(feature = "wgpu")]
 use crate::wgpu_backend::{self, GpuAct, GpuStep};
+#[cfg(feature = "wgpu")]
 use crate::wgpu_vision::GpuVision;
 use crate::{Config, Model, ModelDir};
 
@@ -35,8 +37,17 @@ pub enum Backend {
     #[default]
     Cpu,
     /// wgpu (Vulkan / Metal / DX12): the planner and the actor each get their own device
-    /// context, so an act is never queued behind a running plan's GPU work
+    /// context, so an act is never queued behind a running plan's GPU work. Present in every
+    /// build; one without the `wgpu` feature refuses it at [`Engine::open`] ([`no_wgpu`]).
     Wgpu,
+}
+
+/// Whether this build has the wgpu backend (the `wgpu` feature).
+pub const HAS_WGPU: bool = cfg!(feature = "wgpu");
+
+/// The error of [`Backend::Wgpu`] in a build without the `wgpu` feature.
+pub fn no_wgpu() -> ModelError {
+    ModelError::Backend { what: "FTACT_BACKEND_WGPU: this build of ftact has no wgpu backend (built without the `wgpu` feature); use the CPU backend".into() }
 }
 
 /// Open options (the C ABI's `ftact_options`).
@@ -162,6 +173,7 @@ struct Slot {
 
 /// What runs a plan: the CPU model's scratch, or the wgpu step (only what the backend uses is
 /// allocated).
+#[allow(clippy::large_enum_variant)] // one per engine, built once at open: a Box would save nothing
 enum Planner {
     Cpu {
         vision: VisionState,
@@ -170,13 +182,16 @@ enum Planner {
     },
     /// vision tower, text decoder, plan and plan memory on one device context; the image tokens
     /// stay on the device
+    #[cfg(feature = "wgpu")]
     Wgpu { step: GpuStep, vision: GpuVision },
 }
 
 /// What runs an act (absent without an action model).
+#[allow(clippy::large_enum_variant)] // one per engine, built once at open: a Box would save nothing
 enum Actor {
     Cpu(ActionState),
     /// the action model on its own device context; `seq`: the plan whose memory it holds (0: none)
+    #[cfg(feature = "wgpu")]
     Wgpu {
         act: GpuAct,
         seq: u64,
@@ -270,6 +285,9 @@ impl Recorder for HookRec<'_> {
 impl Engine {
     pub fn open(dir: &Path, opts: &Options) -> Result<Engine> {
         opts.check()?;
+        if opts.backend == Backend::Wgpu && !HAS_WGPU {
+            return Err(no_wgpu());
+        }
         // Nothing sized by the configuration is allocated (or even mapped) before this check.
         let (config, tokenizer) = ModelDir::read_config(dir)?;
         let (pt, at) = crate::budget::resolve_threads(opts.plan_threads, opts.act_threads);
@@ -295,6 +313,7 @@ impl Engine {
         let grids = vec![Grid { t: 1, h: f.image_height / vc.patch, w: f.image_width / vc.patch }; n_img];
         let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
         let pixel_values = vec![0f32; n_img * pre.patches() * pre.row_len()];
+        #[cfg(feature = "wgpu")]
         let no_dev = |e: wgpu_backend::GpuError| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU: {e}") };
         let run = match opts.backend {
             Backend::Cpu => {
@@ -302,6 +321,9 @@ impl Engine {
                 let embeds = vec![0f32; vision.tokens() * c.text.hidden];
                 Planner::Cpu { plan: PlanState::new(c, plan_ctx.pool.n_threads()), vision, embeds }
             }
+            #[cfg(not(feature = "wgpu"))]
+            Backend::Wgpu => return Err(no_wgpu()),
+            #[cfg(feature = "wgpu")]
             Backend::Wgpu => {
                 let ctx = wgpu_backend::context().map_err(no_dev)?;
                 let vision = GpuVision::new(&ctx, &model.vision, vc, &grids)?;
@@ -313,6 +335,9 @@ impl Engine {
             Some(a) => {
                 let actor = match opts.backend {
                     Backend::Cpu => Actor::Cpu(ActionState::new(a, &a.sampler, k, act_ctx.pool.n_threads())?),
+                    #[cfg(not(feature = "wgpu"))]
+                    Backend::Wgpu => return Err(no_wgpu()),
+                    #[cfg(feature = "wgpu")]
                     Backend::Wgpu => Actor::Wgpu { act: GpuAct::new(wgpu_backend::context().map_err(no_dev)?, &model)?, seq: 0 },
                 };
                 let mems = [PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k)];
@@ -329,6 +354,7 @@ impl Engine {
         let scratch = pre.bytes()
             + match &run {
                 Planner::Cpu { vision, plan, embeds } => vision.bytes() + plan.bytes() + 4 * embeds.len(),
+                #[cfg(feature = "wgpu")]
                 Planner::Wgpu { .. } => 0,
             }
             + 4 * (pixel_values.len() + noise.len())
@@ -385,6 +411,7 @@ impl Engine {
         self.actor
             .try_lock()
             .map(|a| match &a.run {
+                #[cfg(feature = "wgpu")]
                 Some(Actor::Wgpu { act: g, .. }) => {
                     let r = g.context().report();
                     format!(
@@ -519,6 +546,7 @@ impl Engine {
         }
         match &mut p.run {
             // one submit; waited for only so that the stage times stay apart
+            #[cfg(feature = "wgpu")]
             Planner::Wgpu { step, vision } => {
                 vision.run(step.context(), &p.pixel_values)?;
                 step.context().wait().map_err(|e| ModelError::Backend { what: format!("wgpu vision: {e}") })?;
@@ -533,6 +561,7 @@ impl Engine {
         // SAFETY: slot `back` belongs to the planner, whose lock the caller holds.
         let slot = unsafe { &mut *self.slots[p.back].get() };
         let (pt, waypoints): (_, &[f32]) = match &mut p.run {
+            #[cfg(feature = "wgpu")]
             Planner::Wgpu { step, .. } => {
                 // The recorder makes the GPU plan read the prefill states back: only with a hook.
                 let r: Option<&mut dyn Recorder> = if self.hook.is_some() { Some(&mut rec) } else { None };
@@ -628,6 +657,7 @@ impl Engine {
                 _ => cfg.ctrl_freq,
             };
             let out: &[f32] = match run {
+                #[cfg(feature = "wgpu")]
                 Actor::Wgpu { act, seq } => {
                     if *seq != slot.seq {
                         *seq = 0;

@@ -28,7 +28,9 @@ pub mod text;
 pub mod tokenizer;
 pub mod torch_zip;
 pub mod vision;
+#[cfg(feature = "wgpu")]
 pub mod wgpu_backend;
+#[cfg(feature = "wgpu")]
 pub mod wgpu_vision;
 
 use std::path::{Path, PathBuf};

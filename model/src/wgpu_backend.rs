@@ -118,6 +118,7 @@ impl Builder<'_> {
         }
         Ok(())
     }
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn norm(&self, ops: &mut Vec<Op>, kind: NormKind, x: &GpuBuffer, w: usize, eps: f32, out: &GpuBuffer, m: usize) -> Result<()> {
         let w = &self.weights[w];
         ops.push(
@@ -375,6 +376,7 @@ fn build_act(bld: &mut Builder, model: &Model, a: &ActionConfig, k: usize, mem: 
         bld.linear(&mut step, wv, &nrm, &v, seq)?;
         bld.norm(&mut step, nk, &qt, aqn, eps, &q, seq * heads)?;
         bld.norm(&mut step, nk, &kt, akn, eps, &kk, seq * heads)?;
+        #[allow(clippy::too_many_arguments)]
         fn full<'b>(q: &'b GpuBuffer, kb: &'b GpuBuffer, vb: &'b GpuBuffer, seq: usize, da: usize, n: usize, heads: usize, hda: usize) -> AttentionFull<'b> {
             AttentionFull { q, q_off: 0, q_stride: da, m: seq, k: kb, k_off: 0, v: vb, v_off: 0, kv_stride: da, n, heads, head_dim: hda }
         }
@@ -897,7 +899,7 @@ impl GpuStep {
             }
         }
         times.spatial_ms = ms(t0);
-        if let Some(r) = rec.as_deref_mut() {
+        if let Some(r) = rec {
             r.stage("spatial");
         }
         Ok(times)
