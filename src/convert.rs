@@ -1,11 +1,11 @@
 //! `ftact convert --model IN --out OUT --weights f16|q8_0`: the CLI face of
-//! `ftact_model::convert::convert` (format rules and layout: quant/README.md). Adds a progress
+//! `ftact_offline::convert::convert` (format rules and layout: quant/README.md). Adds a progress
 //! bar on stderr when stderr is a terminal; prints nothing else itself.
 
 use std::io::IsTerminal;
 use std::path::Path;
 
-use ftact_model::convert::{self, Target};
+use ftact_offline::convert::{self, Target};
 
 /// Converts `model` into the new directory `out`; returns the summary to print.
 pub fn convert(model: &Path, out: &Path, weights: &str) -> Result<String, String> {

@@ -559,7 +559,7 @@ fn cmd_import_rdt(args: Vec<OsString>) -> Result<(), Fail> {
     let into = f.need_path("into")?;
     check_input_dir("--rdt", &rdt)?;
     check_input_dir("--into", &into)?;
-    let report = ftact_model::import_rdt::import_rdt(&rdt, &into)?;
+    let report = ftact_offline::import_rdt::import_rdt(&rdt, &into)?;
     stdout::print(&report.to_string())
 }
 
@@ -608,11 +608,11 @@ fn cmd_synth(args: Vec<OsString>) -> Result<(), Fail> {
         t @ ("q8_0" | "f16") => {
             let p = presets::find(preset).ok_or_else(|| usage_err("synth", format!("unknown preset `{preset}`")))?;
             let cfg = Config::parse(p.config_json, p.ftact_json).map_err(|e| format!("preset `{preset}`: {e}"))?;
-            let target = ftact_model::convert::Target::parse(t).ok_or_else(|| usage_err("synth", format!("--dtype `{t}`")))?;
+            let target = ftact_offline::convert::Target::parse(t).ok_or_else(|| usage_err("synth", format!("--dtype `{t}`")))?;
             std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
             // the tokenizer first: the directory is a model once ftact.json, written last, is there
             p.write_tokenizer(&out)?;
-            ftact_model::convert::synth_converted(&cfg, p.config_json, p.ftact_json, &out, seed, target, |_, _| {})?;
+            ftact_offline::convert::synth_converted(&cfg, p.config_json, p.ftact_json, &out, seed, target, |_, _| {})?;
             Ok(())
         }
         _ => synth(preset, &out, seed, WType::F32).map_err(Fail::Run),
@@ -644,7 +644,7 @@ pub(crate) fn synth(preset: &str, out: &Path, seed: u64, wtype: WType) -> Result
     p.write_tokenizer(out).map_err(|e| e.to_string())?;
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut last = 0usize;
-    ftact_model::synth::write_weights(&cfg, out, seed, wtype, |done, total| {
+    ftact_offline::synth::write_weights(&cfg, out, seed, wtype, |done, total| {
         let pct = done * 100 / total.max(1);
         if tty && pct != last {
             last = pct;

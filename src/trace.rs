@@ -21,10 +21,10 @@ use ftact_model::image::{Frame, PixelFormat, Preprocessor};
 use ftact_model::linear::Ctx;
 use ftact_model::plan::{self, PlanState, Recorder};
 use ftact_model::prompt::{self, Grid};
-use ftact_model::st_write::{self, Data};
 use ftact_model::tokenizer::{Scratch, TOKENIZER_JSON};
 use ftact_model::vision::VisionState;
 use ftact_model::{store, wgpu_backend, Config, ModelDir, ModelError, Result};
+use ftact_offline::st_write::{self, Data};
 
 struct Rec(Vec<(String, Vec<usize>, Data)>);
 

@@ -37,7 +37,7 @@ fn tiny_with_qwen2_vocabulary() -> std::path::PathBuf {
     ft["prompt"]["max_instruction_tokens"] = 32.into();
     let ft = ft.to_string();
     let parsed = ftact_model::Config::parse(&cfg, &ft).unwrap();
-    ftact_model::synth::write_weights(&parsed, &d, 7, ftact_quant::WType::F16, |_, _| {}).unwrap();
+    ftact_offline::synth::write_weights(&parsed, &d, 7, ftact_quant::WType::F16, |_, _| {}).unwrap();
     std::fs::write(d.join("config.json"), cfg).unwrap();
     std::fs::write(d.join("ftact.json"), ft).unwrap();
     let mut json = String::new();

@@ -267,7 +267,7 @@ fn run_and_demo_take_instruction_text() {
 
 #[test]
 fn trace_tokenizes_the_instruction_input() {
-    use ftact_model::st_write::{self, Data};
+    use ftact_offline::st_write::{self, Data};
     let (model, bare) = tiny_with_and_without_tokenizer("instr-trace-model");
     let dir = scratch("instr-trace");
     let (inp, out) = (dir.join("in.safetensors"), dir.join("out.safetensors"));

@@ -108,7 +108,7 @@ fn malformed_headers() {
 /// Rewrites the model's weights from the manifest, with `edit` applied to the entries.
 fn rewrite(d: &Path, edit: impl Fn(&mut Vec<(String, String, Vec<usize>)>)) {
     let cfg = Config::parse(&std::fs::read_to_string(d.join("config.json")).unwrap(), &std::fs::read_to_string(d.join("ftact.json")).unwrap()).unwrap();
-    let mut e: Vec<(String, String, Vec<usize>)> = ftact_model::synth::manifest(&cfg).into_iter().map(|e| (e.name, "F32".to_string(), e.shape)).collect();
+    let mut e: Vec<(String, String, Vec<usize>)> = ftact_offline::synth::manifest(&cfg).into_iter().map(|e| (e.name, "F32".to_string(), e.shape)).collect();
     edit(&mut e);
     let mut entries = Vec::new();
     let mut off = 0;

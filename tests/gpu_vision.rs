@@ -127,7 +127,7 @@ fn gpu_vision_matches_the_cpu_forward_on_every_fixture() {
 
 #[test]
 fn gpu_vision_matches_the_cpu_forward_on_converted_models() {
-    use ftact_model::convert::{self, Target};
+    use ftact_offline::convert::{self, Target};
     let Some(gpu) = gpu_context() else { return };
     let mut all = Vec::new();
     for fx in model_fixtures() {
@@ -158,7 +158,7 @@ fn synth_model(name: &str, hidden: usize, heads: usize, wtype: WType) -> ModelDi
     v.insert("fullatt_block_indexes".into(), serde_json::json!([1]));
     let text = serde_json::to_string_pretty(&cfg).unwrap();
     let c = Config::parse(&text, TINY_FTACT).unwrap_or_else(|e| panic!("{e}"));
-    ftact_model::synth::write_weights(&c, &d, 11, wtype, |_, _| {}).unwrap();
+    ftact_offline::synth::write_weights(&c, &d, 11, wtype, |_, _| {}).unwrap();
     std::fs::write(d.join("config.json"), &text).unwrap();
     std::fs::write(d.join("ftact.json"), TINY_FTACT).unwrap();
     ModelDir::open(&d).unwrap()

@@ -14,7 +14,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use common::*;
-use ftact_model::st_write::{self, Data};
+use ftact_offline::st_write::{self, Data};
 
 /// Longest any child may take; a blocked open would otherwise hang the suite.
 const DEADLINE: Duration = Duration::from_secs(120);
@@ -551,7 +551,8 @@ fn rdt_target() -> PathBuf {
     });
     let ft = serde_json::to_string(&ft).unwrap();
     let cfg = ftact_model::Config::parse(TINY_CONFIG, &ft).unwrap();
-    ftact_model::synth::write_filtered(&cfg, &d.join("model.safetensors"), 7, ftact_quant::WType::F32, |n: &str| !n.starts_with("action."), |_, _| {}).unwrap();
+    ftact_offline::synth::write_filtered(&cfg, &d.join("model.safetensors"), 7, ftact_quant::WType::F32, |n: &str| !n.starts_with("action."), |_, _| {})
+        .unwrap();
     std::fs::write(d.join("config.json"), TINY_CONFIG).unwrap();
     std::fs::write(d.join("ftact.json"), ft).unwrap();
     d

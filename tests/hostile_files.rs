@@ -12,10 +12,10 @@ use std::sync::mpsc::{self, RecvTimeoutError};
 use std::time::Duration;
 
 use common::*;
-use ftact_model::convert::{self, Target};
-use ftact_model::st_write::{self, Data};
 use ftact_model::store::{self, MAX_HEADER_VALUES, MAX_NAME_BYTES, MAX_RANK, MAX_TENSORS};
-use ftact_model::torch_zip::{self, TorchCheckpoint, MAX_PICKLE_DEPTH, MAX_PICKLE_MEMO, MAX_PICKLE_OBJECTS, MAX_PICKLE_STACK};
+use ftact_offline::convert::{self, Target};
+use ftact_offline::st_write::{self, Data};
+use ftact_offline::torch_zip::{self, TorchCheckpoint, MAX_PICKLE_DEPTH, MAX_PICKLE_MEMO, MAX_PICKLE_OBJECTS, MAX_PICKLE_STACK};
 use ftact_quant::WType;
 
 // ---------------------------------------------------------------------------------------------
@@ -841,7 +841,7 @@ fn writers_never_replace_links_or_special_files() {
         let cfg = ftact_model::Config::parse(TINY_CONFIG, TINY_FTACT).unwrap();
         let pp = p.clone();
         let r = within(&format!("synth to {name}"), move || {
-            ftact_model::synth::write_filtered(&cfg, &pp, 1, WType::F32, |n| n.starts_with("plan."), |_, _| {}).is_err()
+            ftact_offline::synth::write_filtered(&cfg, &pp, 1, WType::F32, |n| n.starts_with("plan."), |_, _| {}).is_err()
         });
         assert!(r, "{name}");
         assert_eq!(listing(&d), before, "{name}");

@@ -10,8 +10,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use common::*;
-use ftact_model::import_rdt::{import_rdt, ActionShape};
-use ftact_model::{store, synth, Config, ModelDir};
+use ftact_model::{store, Config, ModelDir};
+use ftact_offline::import_rdt::{import_rdt, ActionShape};
+use ftact_offline::synth;
 use serde_json::{json, Value};
 
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/rdt");
@@ -315,14 +316,14 @@ fn cli_import_then_trace_gives_actions() {
     let mut rng = ftact_model::rng::Xoshiro256::seeded(3);
     let mut v = vec![0f32; 4 * 64];
     rng.normals(&mut v);
-    ftact_model::st_write::write_all(
+    ftact_offline::st_write::write_all(
         &io.join("in.safetensors"),
         &[
-            ("vision_embeds".into(), vec![4, 64], ftact_model::st_write::Data::F32(v)),
-            ("image_grid_thw".into(), vec![1, 3], ftact_model::st_write::Data::I64(vec![1, 4, 4])),
-            ("instruction_ids".into(), vec![3], ftact_model::st_write::Data::I64(vec![20, 21, 22])),
-            ("state".into(), vec![5], ftact_model::st_write::Data::F32(vec![0.1, -0.2, 0.3, 0.0, 0.5])),
-            ("seed".into(), vec![1], ftact_model::st_write::Data::I64(vec![7])),
+            ("vision_embeds".into(), vec![4, 64], ftact_offline::st_write::Data::F32(v)),
+            ("image_grid_thw".into(), vec![1, 3], ftact_offline::st_write::Data::I64(vec![1, 4, 4])),
+            ("instruction_ids".into(), vec![3], ftact_offline::st_write::Data::I64(vec![20, 21, 22])),
+            ("state".into(), vec![5], ftact_offline::st_write::Data::F32(vec![0.1, -0.2, 0.3, 0.0, 0.5])),
+            ("seed".into(), vec![1], ftact_offline::st_write::Data::I64(vec![7])),
         ],
     )
     .unwrap();
@@ -354,7 +355,7 @@ fn reads_a_real_checkpoint() {
     let Ok(p) = std::env::var("FTACT_RDT_CKPT") else { return };
     let p = PathBuf::from(p);
     if p.extension().and_then(|e| e.to_str()) != Some("safetensors") && p.is_file() {
-        let c = ftact_model::torch_zip::TorchCheckpoint::open(&p).unwrap_or_else(|e| panic!("{e}"));
+        let c = ftact_offline::torch_zip::TorchCheckpoint::open(&p).unwrap_or_else(|e| panic!("{e}"));
         let total: usize = c.tensors.iter().map(|t| t.end - t.start).sum();
         eprintln!("{}: {} tensors, {total} bytes", p.display(), c.tensors.len());
         for t in c.tensors.iter().take(5) {
@@ -434,7 +435,7 @@ fn special_files_as_checkpoints_never_block_and_change_nothing() {
 
 #[test]
 fn deeply_nested_pickles_are_refused_and_change_nothing() {
-    let bound = format!("deeper than {} levels", ftact_model::torch_zip::MAX_PICKLE_DEPTH);
+    let bound = format!("deeper than {} levels", ftact_offline::torch_zip::MAX_PICKLE_DEPTH);
     for (kind, depth) in [("list", 200_000usize), ("list", 101), ("tuple", 200_000), ("dict", 5_000)] {
         let mut p = b"\x80\x02".to_vec();
         match kind {

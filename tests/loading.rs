@@ -6,8 +6,8 @@ mod common;
 use std::path::Path;
 
 use common::*;
-use ftact_model::st_write::{self, Data};
 use ftact_model::store;
+use ftact_offline::st_write::{self, Data};
 
 fn trace(model: &Path, inputs: &Path, out: &Path) {
     let o = std::process::Command::new(ftact_bin())
@@ -120,7 +120,7 @@ fn every_preset_parses_and_sizes_its_cache() {
             let a = c.ftact.action.as_ref().unwrap();
             assert_eq!((a.hidden, a.depth, a.heads, a.horizon, a.action_dim), (2048, 28, 32, 64, 128));
             // parameter count of the 3b preset: ~4.95 B (Qwen2.5-VL-3B without LM head + RDT-1B)
-            let params: usize = ftact_model::synth::manifest(&c).iter().map(|e| e.shape.iter().product::<usize>()).sum();
+            let params: usize = ftact_offline::synth::manifest(&c).iter().map(|e| e.shape.iter().product::<usize>()).sum();
             assert!((4.5e9..5.2e9).contains(&(params as f64)), "{params}");
         }
     }

@@ -9,8 +9,8 @@ mod common;
 use std::path::Path;
 
 use common::*;
-use ftact_model::st_write::{self, Data};
 use ftact_model::store;
+use ftact_offline::st_write::{self, Data};
 
 const TOL: f64 = 1e-4;
 const COMPARED: &[&str] = &["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "sampler_x", "actions"];

@@ -7,8 +7,8 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::*;
-use ftact_model::convert::{self, Target};
 use ftact_model::{store, Config, ModelDir};
+use ftact_offline::convert::{self, Target};
 use ftact_quant::{encode_mat, WType};
 
 #[test]

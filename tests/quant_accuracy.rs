@@ -1,5 +1,5 @@
 //! Accuracy of converted models against what the format itself costs. Every fixture model is
-//! converted to q8_0 and to f16 (`ftact_model::convert::convert`, what `ftact convert` runs) and
+//! converted to q8_0 and to f16 (`ftact_offline::convert::convert`, what `ftact convert` runs) and
 //! traced through the `ftact` binary from `trace_embeds.safetensors` (image tokens given) and
 //! from `trace_image.safetensors` (raw frames: the converted vision tower runs too).
 //!

@@ -51,7 +51,7 @@ fn main() {
         if !dir.join("ftact.json").exists() {
             eprintln!("writing random {name} weights (bf16) to {} ...", dir.display());
             std::fs::create_dir_all(&dir).expect("dir");
-            ftact_model::synth::write_weights(&cfg, &dir, 1, WType::BF16, |_, _| {}).expect("synth");
+            ftact_offline::synth::write_weights(&cfg, &dir, 1, WType::BF16, |_, _| {}).expect("synth");
             std::fs::write(dir.join("config.json"), cj).expect("write");
             std::fs::write(dir.join("ftact.json"), fj).expect("write");
         }

@@ -64,7 +64,7 @@ fn model_dir(tok_json: &str) -> PathBuf {
     ft["prompt"]["max_instruction_tokens"] = 64.into();
     let (cfg, ft) = (cfg.to_string(), ft.to_string());
     let parsed = ftact_model::Config::parse(&cfg, &ft).expect("config");
-    ftact_model::synth::write_weights(&parsed, &d, 1, ftact_quant::WType::F16, |_, _| {}).expect("synth");
+    ftact_offline::synth::write_weights(&parsed, &d, 1, ftact_quant::WType::F16, |_, _| {}).expect("synth");
     std::fs::write(d.join("config.json"), cfg).expect("write");
     std::fs::write(d.join("ftact.json"), ft).expect("write");
     std::fs::write(d.join("tokenizer.json"), tok_json).expect("write");

@@ -28,7 +28,7 @@ fn main() {
     let path = dir.join("3b-visual-bf16.safetensors");
     if !path.exists() {
         eprintln!("writing random 3b vision weights to {} ...", path.display());
-        ftact_model::synth::write_filtered(&cfg, &path, 1, WType::BF16, |n| n.starts_with("visual."), |_, _| {}).expect("synth");
+        ftact_offline::synth::write_filtered(&cfg, &path, 1, WType::BF16, |n| n.starts_with("visual."), |_, _| {}).expect("synth");
     }
     let st = store::open_file(&path).expect("open");
     let vis = VisionModel::load(&st, &cfg.vision).expect("load");

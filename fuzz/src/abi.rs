@@ -37,7 +37,7 @@ fn model_dir() -> &'static CString {
         let ft_s = include_str!("../../presets/tiny/ftact.json");
         let cfg = ftact_model::Config::parse(cfg_s, ft_s).expect("the tiny preset parses");
         std::fs::create_dir_all(&d).expect("scratch model directory");
-        ftact_model::synth::write_weights(&cfg, &d, 7, ftact_quant::WType::F32, |_, _| {}).expect("synthesize the tiny preset");
+        ftact_offline::synth::write_weights(&cfg, &d, 7, ftact_quant::WType::F32, |_, _| {}).expect("synthesize the tiny preset");
         super::put(&d.join("config.json"), cfg_s.as_bytes());
         super::put(&d.join("ftact.json"), ft_s.as_bytes());
         super::put(&d.join("tokenizer.json"), TOKENIZER_JSON.as_bytes());

@@ -15,6 +15,6 @@ pub fn run(data: &[u8]) -> Outcome {
     let (cfg, ft) = (String::from_utf8_lossy(cfg), String::from_utf8_lossy(ft));
     let c = Config::parse(&cfg, &ft).map_err(|e| e.to_string())?;
     let _ = (c.tokens_per_image(), c.n_images(), c.max_prompt_len(), c.plan_tokens(), c.max_seq());
-    let _ = ftact_model::synth::manifest(&c).len();
+    let _ = ftact_offline::synth::manifest(&c).len();
     Ok(())
 }

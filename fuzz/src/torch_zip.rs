@@ -1,11 +1,11 @@
 //! Target `torch_zip`: a `pytorch_model.bin` (torch.save's zip archive with a pickled
-//! state_dict) read by `ftact_model::torch_zip::TorchCheckpoint::open`, as `ftact import-rdt`
+//! state_dict) read by `ftact_offline::torch_zip::TorchCheckpoint::open`, as `ftact import-rdt`
 //! reads RDT checkpoints; every tensor it returns is then borrowed from the map.
 
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-use ftact_model::torch_zip::TorchCheckpoint;
+use ftact_offline::torch_zip::TorchCheckpoint;
 
 use super::Outcome;
 

@@ -36,13 +36,16 @@ pub enum ModelError {
 }
 
 impl ModelError {
-    pub(crate) fn config(file: &'static str, field: impl Into<String>, what: impl Into<String>) -> Self {
+    /// A [`ModelError::Config`]: `file`'s `field` (empty: the file as a whole) is wrong because `what`.
+    pub fn config(file: &'static str, field: impl Into<String>, what: impl Into<String>) -> Self {
         ModelError::Config { file, field: field.into(), what: what.into() }
     }
-    pub(crate) fn input(what: impl Into<String>) -> Self {
+    /// A [`ModelError::Input`]: a caller's input is refused because `what`.
+    pub fn input(what: impl Into<String>) -> Self {
         ModelError::Input { what: what.into() }
     }
-    pub(crate) fn st(path: &std::path::Path, what: impl Into<String>) -> Self {
+    /// A [`ModelError::SafeTensors`]: the weight file `path` is refused because `what`.
+    pub fn st(path: &std::path::Path, what: impl Into<String>) -> Self {
         ModelError::SafeTensors { path: path.to_path_buf(), what: what.into() }
     }
 }

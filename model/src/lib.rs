@@ -5,28 +5,27 @@
 //! Lifetimes: a [`ModelDir`] owns the parsed [`Config`] and the memory-mapped [`store::Store`];
 //! a [`Model`] borrows views into it (nothing is copied); `*State` structs own all scratch and
 //! are allocated once.
+//!
+//! What a controller does not need lives outside this crate, so that libftact (firmware_api)
+//! does not link it: the tools that write or rewrite a model directory (convert, import-rdt,
+//! synth, the torch unpickler, the safetensors writer) are the `ftact-offline` crate (`offline/`).
 
 pub mod action;
 pub mod budget;
 pub mod config;
-pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod files;
 pub mod image;
-pub mod import_rdt;
 pub mod json;
 pub mod linear;
 pub mod plan;
 pub mod prompt;
 pub mod rng;
 pub mod sampler;
-pub mod st_write;
 pub mod store;
-pub mod synth;
 pub mod text;
 pub mod tokenizer;
-pub mod torch_zip;
 pub mod vision;
 pub mod wgpu_backend;
 pub mod wgpu_vision;

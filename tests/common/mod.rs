@@ -25,7 +25,7 @@ pub fn scratch(name: &str) -> PathBuf {
 pub fn tiny_model(name: &str, wtype: WType) -> PathBuf {
     let d = scratch(name);
     let cfg = Config::parse(TINY_CONFIG, TINY_FTACT).expect("tiny preset parses");
-    ftact_model::synth::write_weights(&cfg, &d, 7, wtype, |_, _| {}).expect("synth");
+    ftact_offline::synth::write_weights(&cfg, &d, 7, wtype, |_, _| {}).expect("synth");
     std::fs::write(d.join("config.json"), TINY_CONFIG).unwrap();
     std::fs::write(d.join("ftact.json"), TINY_FTACT).unwrap();
     d
@@ -133,7 +133,7 @@ pub fn read_f64(path: &Path) -> std::collections::BTreeMap<String, Vec<f64>> {
 /// with the weights quantized and dequantized, `expected_quant.safetensors`). Returns a table of
 /// the figures and the failures.
 pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&Path, &Path, &Path)) -> (Vec<String>, Vec<String>) {
-    use ftact_model::convert::{self, Target};
+    use ftact_offline::convert::{self, Target};
     let mut failures = Vec::new();
     let mut table =
         vec![format!("{:<40} {:<5} {:<6} {:<15} {:>10} {:>10} {:>10} {:>7}", "fixture", "fmt", "input", "tensor", "inherent", label, "vs q-ref", "ratio")];

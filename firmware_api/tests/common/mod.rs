@@ -215,7 +215,7 @@ pub fn tiny_model(dir: &Path) -> PathBuf {
     let ft_s = std::fs::read_to_string(repo_dir().join("presets/tiny/ftact.json")).unwrap();
     let cfg = ftact_model::Config::parse(&cfg_s, &ft_s).unwrap();
     std::fs::create_dir_all(dir).unwrap();
-    ftact_model::synth::write_weights(&cfg, dir, 7, ftact_quant::WType::F32, |_, _| {}).unwrap();
+    ftact_offline::synth::write_weights(&cfg, dir, 7, ftact_quant::WType::F32, |_, _| {}).unwrap();
     std::fs::write(dir.join("config.json"), cfg_s).unwrap();
     std::fs::write(dir.join("ftact.json"), ft_s).unwrap();
     dir.to_path_buf()

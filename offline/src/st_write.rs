@@ -1,20 +1,20 @@
 //! A streaming safetensors writer: the header is written from the declared shapes first, then
 //! each tensor's bytes in order, so a multi-gigabyte model (`ftact synth --preset 3b`) never has
-//! to exist in memory. The file layout is the one [`crate::store`] reads (the reference
+//! to exist in memory. The file layout is the one [`ftact_model::store`] reads (the reference
 //! implementation's): tensors back to back from data offset 0, the JSON header padded with
 //! spaces to a multiple of 8 bytes, nothing after the last tensor.
 //!
-//! Output goes through [`crate::files::PartialFile`]: a temporary created exclusively beside the
-//! destination (a unique name, never someone else's `.partial`), renamed over it only when every
-//! declared byte has been written; a destination that is a symlink, a directory or a device node
-//! is refused, and a failed or abandoned write removes its temporary.
+//! Output goes through [`ftact_model::files::PartialFile`]: a temporary created exclusively beside
+//! the destination (a unique name, never someone else's `.partial`), renamed over it only when
+//! every declared byte has been written; a destination that is a symlink, a directory or a device
+//! node is refused, and a failed or abandoned write removes its temporary.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use crate::error::{ModelError, Result};
-use crate::files::PartialFile;
+use ftact_model::error::{ModelError, Result};
+use ftact_model::files::PartialFile;
 
 pub struct Decl {
     pub name: String,

@@ -9,9 +9,10 @@ use std::path::Path;
 
 use ftact_quant::{encode_all, WType};
 
-use crate::config::Config;
-use crate::error::Result;
-use crate::rng::Xoshiro256;
+use ftact_model::config::Config;
+use ftact_model::error::Result;
+use ftact_model::rng::Xoshiro256;
+
 use crate::st_write::{Decl, Writer};
 
 #[derive(Clone, Copy, Debug)]

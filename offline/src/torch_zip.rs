@@ -19,14 +19,14 @@
 //! bytes stay in the memory map.
 //!
 //! Hostile input: the checkpoint is opened only if it is a regular file
-//! ([`crate::files::open_regular`]: a FIFO or device never blocks the open). Every ZIP size and
-//! offset is checked arithmetic, bounded by the file length before it is used, and the entry
+//! ([`ftact_model::files::open_regular`]: a FIFO or device never blocks the open). Every ZIP size
+//! and offset is checked arithmetic, bounded by the file length before it is used, and the entry
 //! count by [`MAX_ZIP_ENTRIES`] and by what the central directory can hold. The pickle VM bounds
 //! its stack and marks ([`MAX_PICKLE_STACK`]), its memo ([`MAX_PICKLE_MEMO`]), the objects it
 //! creates or copies ([`MAX_PICKLE_OBJECTS`]) and the nesting depth of any value
-//! ([`MAX_PICKLE_DEPTH`]); a container's depth is recorded when it is built, so a value deeper
-//! than the bound is refused before it exists, and dropping any value recurses at most that deep
-//! (a pickle nesting 200,000 lists is an error, not a stack overflow).
+//! ([`MAX_PICKLE_DEPTH`]); a container's depth is recorded when it is built, so a value deeper than
+//! the bound is refused before it exists, and dropping any value recurses at most that deep (a
+//! pickle nesting 200,000 lists is an error, not a stack overflow).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -34,7 +34,7 @@ use std::rc::Rc;
 
 use memmap2::Mmap;
 
-use crate::error::{ModelError, Result};
+use ftact_model::error::{ModelError, Result};
 
 /// One tensor of a checkpoint: a contiguous byte range of the mapped archive.
 #[derive(Clone, Debug, PartialEq)]
@@ -58,7 +58,7 @@ pub struct TorchCheckpoint {
 impl TorchCheckpoint {
     /// Maps `path`, reads the archive directory and unpickles `data.pkl`.
     pub fn open(path: &Path) -> Result<TorchCheckpoint> {
-        let file = crate::files::open_regular(path)?;
+        let file = ftact_model::files::open_regular(path)?;
         // SAFETY: mapped read-only; as for model files we rely on the checkpoint not being
         // truncated while it is read.
         let map = unsafe { Mmap::map(&file) }.map_err(|e| io(path, e.to_string()))?;
@@ -716,7 +716,7 @@ fn ints(v: &Val, what: &str) -> std::result::Result<Vec<i64>, String> {
 }
 
 /// Dimensions of a tensor: the safetensors reader's bound (what import-rdt writes must load).
-const MAX_TENSOR_RANK: usize = crate::store::MAX_RANK;
+const MAX_TENSOR_RANK: usize = ftact_model::store::MAX_RANK;
 
 /// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, backward_hooks[, metadata])`
 fn rebuild_tensor(args: &[Val]) -> std::result::Result<Val, String> {

@@ -10,11 +10,12 @@
 //! the same rule (`tools/reference/gen_fixtures.py`, `quant_rule`).
 //!
 //! Output safety: the output directory is built as an exclusive, uniquely named temporary beside
-//! `OUT` ([`crate::files::PartialDir`]) and renamed to `OUT` only once the result opens; an
+//! `OUT` ([`ftact_model::files::PartialDir`]) and renamed to `OUT` only once the result opens; an
 //! existing `OUT.partial` (or anything else) of someone else's is never touched. `OUT` must be
-//! absent or an empty directory, and may be neither the source, inside it, nor contain it. On
-//! any error the temporary is removed and nothing is left behind. The source's JSON files are
-//! read with the strict, bounded readers ([`crate::json`], [`crate::files::read_regular_string`]).
+//! absent or an empty directory, and may be neither the source, inside it, nor contain it. On any
+//! error the temporary is removed and nothing is left behind. The source's JSON files are read with
+//! the strict, bounded readers ([`ftact_model::json`],
+//! [`ftact_model::files::read_regular_string`]).
 //!
 //! The tokenizer files (DESIGN §2: `tokenizer.json`, `tokenizer_config.json`) are copied byte for
 //! byte when the source has them, through the same temporary directory; tokenizer.json must load
@@ -27,12 +28,13 @@ use std::path::Path;
 use ftact_quant::{WType, BLOCK_Q8_0_BYTES, QK8_0};
 use serde_json::Value;
 
-use crate::config::{Config, QuantConfig};
-use crate::error::{ModelError, Result};
-use crate::files::{self, PartialDir};
+use ftact_model::config::{Config, QuantConfig};
+use ftact_model::error::{ModelError, Result};
+use ftact_model::files::{self, PartialDir};
+use ftact_model::store::{self, StDType};
+use ftact_model::tokenizer::{Tokenizer, TOKENIZER_CONFIG_JSON, TOKENIZER_JSON};
+
 use crate::st_write::{Decl, Writer};
-use crate::store::{self, StDType};
-use crate::tokenizer::{Tokenizer, TOKENIZER_CONFIG_JSON, TOKENIZER_JSON};
 
 /// A target format of `ftact convert --weights`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -228,7 +230,7 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
     w.finish()?;
     files::write_atomic(&tmp.join("config.json"), cfg_text.as_bytes())?;
     let mut ft: Value =
-        crate::json::parse_str(&ft_text).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+        ftact_model::json::parse_str(&ft_text).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
     let q = QuantConfig { format: t.name().into(), source_dtype: source_dtype.clone(), tensors };
     if let Some(o) = ft.as_object_mut() {
         let mut qj = serde_json::Map::new();
@@ -248,7 +250,7 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
     }
     // The result must open (its tokenizer too) and bind every weight before it gets the final name.
     let out_bytes = {
-        let md = crate::ModelDir::open(&tmp)?;
+        let md = ftact_model::ModelDir::open(&tmp)?;
         md.model()?;
         md.store.mapped_bytes()
     };
@@ -344,7 +346,7 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
     let total = decls.iter().fold(0usize, |a, d| a.saturating_add(d.bytes()));
     std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
     let mut w = Writer::create(&dir.join("model.safetensors"), decls)?;
-    let mut rng = crate::rng::Xoshiro256::seeded(seed);
+    let mut rng = ftact_model::rng::Xoshiro256::seeded(seed);
     let (mut row, mut enc) = (Vec::new(), Vec::new());
     let mut done = 0usize;
     for e in &entries {
@@ -373,7 +375,7 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
     }
     w.finish()?;
     let mut ft: Value =
-        crate::json::parse_str(ft_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+        ftact_model::json::parse_str(ft_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
     if let Some(o) = ft.as_object_mut() {
         let mut qj = serde_json::Map::new();
         qj.insert("format".into(), Value::from(t.name()));
@@ -391,7 +393,7 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
 /// (vision `visual.*`, text `model.*`, plan `plan.*`, action `action.*`), the parameters and
 /// bytes by format.
 pub fn inspect(dir: &Path) -> Result<String> {
-    let md = crate::ModelDir::open(dir)?;
+    let md = ftact_model::ModelDir::open(dir)?;
     let st = &md.store;
     let mut s = String::new();
     let q = md.config.ftact.quant.as_ref();

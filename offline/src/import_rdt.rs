@@ -9,15 +9,15 @@
 //! of an unknown RDT variant would give a model that runs and acts wrongly.
 //!
 //! Atomicity: every output is written to an exclusive, uniquely named temporary beside it
-//! ([`crate::files::PartialFile`]) and renamed only once everything has been checked and written,
-//! so a refused or failed import leaves the model directory as it was; nothing it did not create
-//! is ever removed (an unrelated `.partial` or `.import` file is never touched), and an output
-//! name held by a symlink or a special file is refused rather than replaced.
+//! ([`ftact_model::files::PartialFile`]) and renamed only once everything has been checked and
+//! written, so a refused or failed import leaves the model directory as it was; nothing it did not
+//! create is ever removed (an unrelated `.partial` or `.import` file is never touched), and an
+//! output name held by a symlink or a special file is refused rather than replaced.
 //!
 //! Inputs: the checkpoint, the shards, the index and the JSON files are opened only if they are
 //! regular files (a FIFO never blocks), the JSON files are read bounded
-//! ([`crate::files::MAX_JSON_BYTES`]) and parsed strictly ([`crate::json`]: duplicate keys are
-//! refused).
+//! ([`ftact_model::files::MAX_JSON_BYTES`]) and parsed strictly ([`ftact_model::json`]: duplicate
+//! keys are refused).
 //!
 //! Sources (as RDT ships them): `pytorch_model.bin` (a torch zip, read by [`crate::torch_zip`]),
 //! `model.safetensors`, or sharded safetensors with an index. Checkpoints saved from a wrapped
@@ -29,11 +29,12 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
 
-use crate::config::Config;
-use crate::error::{ModelError, Result};
-use crate::files::{self, PartialFile};
+use ftact_model::config::Config;
+use ftact_model::error::{ModelError, Result};
+use ftact_model::files::{self, PartialFile};
+use ftact_model::store::{self, Store};
+
 use crate::st_write::{Decl, Writer};
-use crate::store::{self, Store};
 use crate::synth;
 use crate::torch_zip::TorchCheckpoint;
 
@@ -282,7 +283,7 @@ fn existing_weights(into: &Path) -> Result<(BTreeMap<String, String>, Option<Val
         let bytes = files::read_regular(&index, files::MAX_JSON_BYTES)?;
         // the store's rules for an index (strict JSON, plain shard names, no aliases twice)
         let names: BTreeMap<String, String> = store::parse_index(&index, &bytes)?.into_iter().collect();
-        let v = crate::json::parse_slice(&bytes).map_err(|e| ModelError::st(&index, format!("not JSON: {e}")))?;
+        let v = ftact_model::json::parse_slice(&bytes).map_err(|e| ModelError::st(&index, format!("not JSON: {e}")))?;
         return Ok((names, Some(v), 0));
     }
     let found: Vec<PathBuf> = std::fs::read_dir(into)
@@ -332,8 +333,11 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
     let ftact_json = files::read_regular_string(&ft_path, files::MAX_JSON_BYTES)?;
     // Parse first so a broken directory is reported as such, not as an import problem.
     Config::parse(&config_json, &ftact_json)?;
-    let mut ft: Value =
-        crate::json::parse_str(&ftact_json).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
+    let mut ft: Value = ftact_model::json::parse_str(&ftact_json).map_err(|e| ModelError::Config {
+        file: "ftact.json",
+        field: String::new(),
+        what: format!("not JSON: {e}"),
+    })?;
     let out_path = into.join(OUT_FILE);
     if std::fs::symlink_metadata(&out_path).is_ok() {
         return Err(io(&out_path, "already exists; the model directory already has imported action weights (remove it to re-import)"));
