@@ -985,7 +985,7 @@ QUANT_NAMES = ("prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan
 
 
 def quant_rule(name, shape):
-    """The converter's rule (model/src/convert.rs `target_of`): `.weight` tensors of rank >= 2."""
+    """The converter's rule (offline/src/convert.rs `target_of`): `.weight` tensors of rank >= 2."""
     return name.endswith(".weight") and len(shape) >= 2
 
 
