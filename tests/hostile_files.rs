@@ -539,80 +539,27 @@ fn a_valid_checkpoint_reads() {
     assert_eq!(c.bytes(&c.tensors[0]), &[0, 0, 128, 63, 0, 0, 0, 64]);
 }
 
-/// Nested values: `depth` lists, tuples, dicts or a mix of them, as a pickle.
-fn nested(kind: &str, depth: usize) -> Vec<u8> {
-    let mut p = b"\x80\x02".to_vec();
-    match kind {
-        "list" => {
-            p.extend(std::iter::repeat_n(b']', depth));
-            p.extend(std::iter::repeat_n(b'a', depth - 1));
-        }
-        "tuple" => {
-            p.push(b')');
-            p.extend(std::iter::repeat_n(0x85u8, depth - 1)); // TUPLE1 around the one below
-        }
-        "marktuple" => {
-            p.extend(std::iter::repeat_n(b'(', depth));
-            p.extend(std::iter::repeat_n(b't', depth));
-        }
-        "dict" => {
-            for _ in 0..depth {
-                p.extend_from_slice(b"}K\x01");
-            }
-            p.push(b'N');
-            p.extend(std::iter::repeat_n(b's', depth));
-        }
-        "mixed" => {
-            // list > dict > tuple > list > ...: each level is one opening and one closing op
-            let mut close = Vec::new();
-            for i in 0..depth {
-                match i % 3 {
-                    0 => {
-                        p.push(b']');
-                        close.push(&b"a"[..]);
-                    }
-                    1 => {
-                        p.extend_from_slice(b"}K\x07");
-                        close.push(&b"s"[..]);
-                    }
-                    _ => {
-                        p.push(b'(');
-                        close.push(&b"t"[..]);
-                    }
-                }
-            }
-            p.push(b'N');
-            for c in close.iter().rev() {
-                p.extend_from_slice(c);
-            }
-        }
-        _ => unreachable!(),
-    }
-    p.push(b'.');
-    p
-}
-
 #[test]
 fn deep_pickle_nesting_is_an_error_not_a_stack_overflow() {
     let bound = format!("deeper than {MAX_PICKLE_DEPTH} levels");
     for kind in ["list", "tuple", "marktuple", "dict", "mixed"] {
         // at the bound: a value (not a state_dict, which the archive reader then says)
         for depth in [MAX_PICKLE_DEPTH - 1, MAX_PICKLE_DEPTH - 1 + usize::from(kind == "mixed" || kind == "dict")] {
-            let r = torch_zip::check_pickle(&nested(kind, depth));
+            let r = torch_zip::check_pickle(&nested_pickle(kind, depth));
             assert!(r.is_ok(), "{kind} {depth}: {r:?}");
         }
         for depth in [MAX_PICKLE_DEPTH + 2, MAX_PICKLE_DEPTH + 10, 5_000, 200_000] {
-            let e = torch_zip::check_pickle(&nested(kind, depth)).unwrap_err();
+            let e = torch_zip::check_pickle(&nested_pickle(kind, depth)).unwrap_err();
             has(&e, &[&bound, "opcode", "at byte"]);
             // and through a whole checkpoint file (the value is dropped after the error)
-            let e = torch_err(&checkpoint(&nested(kind, depth)));
+            let e = torch_err(&checkpoint(&nested_pickle(kind, depth)));
             has(&e, &["ckpt.bin", "archive/data.pkl", &bound]);
         }
     }
     // 200,000 nested lists in a pytorch_model.bin, through import-rdt's reader
     let d = scratch("hf-deep");
     let p = d.join("pytorch_model.bin");
-    std::fs::write(&p, checkpoint(&nested("list", 200_000))).unwrap();
+    std::fs::write(&p, checkpoint(&nested_pickle("list", 200_000))).unwrap();
     has(&TorchCheckpoint::open(&p).err().unwrap().to_string(), &[&p.display().to_string(), &bound]);
 }
 

@@ -437,25 +437,7 @@ fn special_files_as_checkpoints_never_block_and_change_nothing() {
 fn deeply_nested_pickles_are_refused_and_change_nothing() {
     let bound = format!("deeper than {} levels", ftact_offline::torch_zip::MAX_PICKLE_DEPTH);
     for (kind, depth) in [("list", 200_000usize), ("list", 101), ("tuple", 200_000), ("dict", 5_000)] {
-        let mut p = b"\x80\x02".to_vec();
-        match kind {
-            "list" => {
-                p.extend(std::iter::repeat_n(b']', depth));
-                p.extend(std::iter::repeat_n(b'a', depth - 1));
-            }
-            "tuple" => {
-                p.push(b')');
-                p.extend(std::iter::repeat_n(0x85u8, depth - 1));
-            }
-            _ => {
-                for _ in 0..depth {
-                    p.extend_from_slice(b"}K\x01");
-                }
-                p.push(b'N');
-                p.extend(std::iter::repeat_n(b's', depth));
-            }
-        }
-        p.push(b'.');
+        let p = nested_pickle(kind, depth);
         let rdt = scratch("rdt-deep");
         std::fs::write(rdt.join("pytorch_model.bin"), stored_zip(&[("archive/data.pkl", &p), ("archive/byteorder", b"little")])).unwrap();
         let d = model_dir("rdt-deep-into", None, Layout::Single, true);

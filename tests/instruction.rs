@@ -76,7 +76,7 @@ fn refusals_keep_the_previous_instruction() {
         assert_eq!(eng.instruction_ids().unwrap(), ids);
         assert_eq!(waypoints(&eng), before, "after refusing {want:?}");
     }
-    // the count is exact: 40 × "red " is 40 tokens... reported as such
+    // the count in the refusal is the tokenizer's exact count, not the cap
     let e = eng.set_instruction(&long).unwrap_err().to_string();
     let n = tiny_tokenizer().encode_to_vec(&long, Specials::Ordinary).unwrap().len();
     assert!(e.contains(&format!("is {n} tokens")), "{e}");

@@ -75,7 +75,10 @@ fn refuse_mode_names_the_added_token() {
     assert!(e.contains("<|im_start|>") && e.contains("byte 8") && e.contains("151644"), "{e}");
     let e = t.encode_to_vec("say <tool_call>", Specials::Refuse).unwrap_err().to_string();
     assert!(e.contains("<tool_call>") && e.contains("added token 151657"), "{e}");
-    assert_eq!(t.encode_to_vec("<|im_start|>", Specials::Ordinary).unwrap(), t.encode_to_vec("<|im_start|>", Specials::Ordinary).unwrap());
+    // ordinary: the token's text as text (pieces of `<`, `|`, `im`, ...), never the token itself
+    let ordinary = t.encode_to_vec("<|im_start|>", Specials::Ordinary).unwrap();
+    assert!(ordinary.len() > 1 && !ordinary.contains(&151644), "{ordinary:?}");
+    assert_eq!(t.decode(&ordinary).unwrap(), "<|im_start|>");
     assert_eq!(t.encode_to_vec("<|im_start|>user", Specials::Parse).unwrap(), [151644, 872]);
 }
 
@@ -135,6 +138,8 @@ fn malformed_files_are_refused_with_the_field_named() {
     has(&refused(|v| v["model"]["vocab"]["!"] = (1u64 << 40).into()), &["model.vocab[\"!\"]", "not an id"]);
     has(&refused(|v| drop(v["model"]["vocab"].as_object_mut().unwrap().remove("!"))), &["byte 0x21", "missing"]);
     has(&refused(|v| v["model"]["vocab"]["☃"] = 510.into()), &["U+2603", "byte-level alphabet"]);
+    has(&refused(|v| v["model"]["vocab"][""] = 510.into()), &["model.vocab", "an empty piece"]);
+    has(&refused(|v| v["model"]["vocab"]["Ġ".repeat(1025)] = 510.into()), &["1025 bytes, more than the bound 1024"]);
     has(&refused(|v| v["added_tokens"][1]["id"] = 500.into()), &["added_tokens", "id 500 is given to both"]);
     has(&refused(|v| v["added_tokens"][1]["id"] = 7.into()), &["added_tokens", "id 7", "model.vocab"]);
     has(&refused(|v| v["added_tokens"][1]["content"] = v["added_tokens"][0]["content"].clone()), &["listed twice"]);

@@ -74,19 +74,7 @@ impl Inputs {
         b
     }
     fn obs(&self) -> ftact_observation {
-        ftact_observation {
-            struct_size: std::mem::size_of::<ftact_observation>() as u32,
-            images: &self.img,
-            n_images: 1,
-            state: self.state.as_ptr(),
-            n_state: self.state.len(),
-            action_mask: ptr::null(),
-            n_action_mask: 0,
-            noise: ptr::null(),
-            n_noise: 0,
-            seed: 11,
-            ctrl_freq: 0.0,
-        }
+        observation(std::slice::from_ref(&self.img), &self.state, 11)
     }
 }
 

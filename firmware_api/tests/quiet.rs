@@ -70,19 +70,7 @@ fn quiet_child() {
         let img = ftact_image { data: px.as_ptr(), width: w, height: h, stride_bytes: 0, format: FTACT_PIXEL_RGB8 };
         let imgs = vec![img; info.n_images as usize];
         let state = vec![0.1f32; info.action_dim as usize];
-        let obs = ftact_observation {
-            struct_size: std::mem::size_of::<ftact_observation>() as u32,
-            images: imgs.as_ptr(),
-            n_images: imgs.len(),
-            state: state.as_ptr(),
-            n_state: state.len(),
-            action_mask: std::ptr::null(),
-            n_action_mask: 0,
-            noise: std::ptr::null(),
-            n_noise: 0,
-            seed: 3,
-            ctrl_freq: 0.0,
-        };
+        let obs = observation(&imgs, &state, 3);
         let mut wp = vec![0f32; info.spatial_tokens as usize * 6];
         let mut ac = vec![0f32; (info.horizon * info.action_dim) as usize];
         let mut out = step_output(&mut wp, &mut ac);

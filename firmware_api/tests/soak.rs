@@ -102,19 +102,7 @@ fn soak_plan_beside_act_at_500_hz() {
     let imgs_a = vec![img(&px_a); n_img];
     let imgs_b = vec![img(&px_b); n_img];
     let state: Vec<f32> = (0..info.action_dim).map(|i| 0.05 * i as f32).collect();
-    let obs = |imgs: &[ftact_image], seed: u64| ftact_observation {
-        struct_size: std::mem::size_of::<ftact_observation>() as u32,
-        images: imgs.as_ptr(),
-        n_images: imgs.len(),
-        state: state.as_ptr(),
-        n_state: state.len(),
-        action_mask: std::ptr::null(),
-        n_action_mask: 0,
-        noise: std::ptr::null(),
-        n_noise: 0,
-        seed,
-        ctrl_freq: 0.0,
-    };
+    let obs = |imgs: &[ftact_image], seed: u64| observation(imgs, &state, seed);
     let ids = [20i64, 21, 22];
     assert_eq!(unsafe { ftact_set_instruction_ids(e, ids.as_ptr(), ids.len()) }, FTACT_OK);
     let mut wp = vec![0f32; k6];

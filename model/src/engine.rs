@@ -365,10 +365,8 @@ impl Engine {
             + slots.iter().map(|s| unsafe { &*s.get() }.mem.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
         let mut prompt = Vec::with_capacity(c.max_prompt_len());
         prompt.clear();
-        let text = match &md.tokenizer {
-            Some(t) => Some(Scratch::new(instruction_text_capacity(t, c)?)),
-            None => None,
-        };
+        // sized for the capacity the budget above counted
+        let text = md.tokenizer.as_ref().map(|_| Scratch::new(text_bytes));
         let scratch = scratch + text.as_ref().map_or(0, |s| Scratch::bytes_for(s.max_bytes()).unwrap_or(0)) + 16 * f.max_instruction_tokens;
         Ok(Engine {
             model,

@@ -329,7 +329,7 @@ fn check_out(src: &Path, out: &Path) -> Result<()> {
 /// 19.8 GB in f32): the same tensors as `synth::write_weights` with the same distributions,
 /// matrices encoded as `convert` would, plus the JSON files. For benchmarks and size tests.
 pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, seed: u64, t: Target, mut progress: impl FnMut(usize, usize)) -> Result<()> {
-    use crate::synth::{manifest, Init};
+    use crate::synth::manifest;
     let entries = manifest(c);
     let mut tensors = BTreeMap::new();
     let decls: Vec<Decl> = entries
@@ -354,12 +354,7 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
         let rows = e.shape.first().copied().unwrap_or(1);
         let cols: usize = if e.shape.len() >= 2 { e.shape[1..].iter().product() } else { 1 };
         let (rows, cols) = if e.shape.len() >= 2 { (rows, cols) } else { (1, e.shape.iter().product()) };
-        let (base, std) = match e.init {
-            Init::Norm => (1.0, 0.1),
-            Init::Small => (0.0, 0.02),
-            Init::Fan(f) => (0.0, 1.0 / (f as f64).sqrt()),
-            Init::Unit => (0.0, 1.0),
-        };
+        let (base, std) = e.init.mean_std();
         let a = 3f64.sqrt() * std;
         row.resize(cols, 0.0f32);
         enc.resize(wt.row_bytes(cols), 0u8);

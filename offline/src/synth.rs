@@ -27,6 +27,19 @@ pub enum Init {
     Unit,
 }
 
+impl Init {
+    /// (mean, standard deviation) of the values; they are drawn uniform with that variance,
+    /// base + sqrt(3)·std·(2u − 1).
+    pub fn mean_std(self) -> (f64, f64) {
+        match self {
+            Init::Norm => (1.0, 0.1),
+            Init::Small => (0.0, 0.02),
+            Init::Fan(f) => (0.0, 1.0 / (f as f64).sqrt()),
+            Init::Unit => (0.0, 1.0),
+        }
+    }
+}
+
 pub struct Entry {
     pub name: String,
     pub shape: Vec<usize>,
@@ -147,12 +160,7 @@ pub fn write_filtered(c: &Config, path: &Path, seed: u64, wtype: WType, keep: im
     let mut done = 0usize;
     for (e, d) in entries.iter().zip(&decls_elems(&entries)) {
         let n = *d; // elements, checked by `Writer::create` (which refuses sizes that overflow)
-        let (base, std) = match e.init {
-            Init::Norm => (1.0, 0.1),
-            Init::Small => (0.0, 0.02),
-            Init::Fan(f) => (0.0, 1.0 / (f as f64).sqrt()),
-            Init::Unit => (0.0, 1.0),
-        };
+        let (base, std) = e.init.mean_std();
         // uniform with the same variance: sqrt(3)·std·(2u − 1)
         let a = 3f64.sqrt() * std;
         let mut left = n;

@@ -226,3 +226,56 @@ pub fn stored_zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
     z.extend_from_slice(&0u16.to_le_bytes());
     z
 }
+
+/// Nested values: `depth` lists, tuples, dicts or a mix of them, as a pickle.
+pub fn nested_pickle(kind: &str, depth: usize) -> Vec<u8> {
+    let mut p = b"\x80\x02".to_vec();
+    match kind {
+        "list" => {
+            p.extend(std::iter::repeat_n(b']', depth));
+            p.extend(std::iter::repeat_n(b'a', depth - 1));
+        }
+        "tuple" => {
+            p.push(b')');
+            p.extend(std::iter::repeat_n(0x85u8, depth - 1)); // TUPLE1 around the one below
+        }
+        "marktuple" => {
+            p.extend(std::iter::repeat_n(b'(', depth));
+            p.extend(std::iter::repeat_n(b't', depth));
+        }
+        "dict" => {
+            for _ in 0..depth {
+                p.extend_from_slice(b"}K\x01");
+            }
+            p.push(b'N');
+            p.extend(std::iter::repeat_n(b's', depth));
+        }
+        "mixed" => {
+            // list > dict > tuple > list > ...: each level is one opening and one closing op
+            let mut close = Vec::new();
+            for i in 0..depth {
+                match i % 3 {
+                    0 => {
+                        p.push(b']');
+                        close.push(&b"a"[..]);
+                    }
+                    1 => {
+                        p.extend_from_slice(b"}K\x07");
+                        close.push(&b"s"[..]);
+                    }
+                    _ => {
+                        p.push(b'(');
+                        close.push(&b"t"[..]);
+                    }
+                }
+            }
+            p.push(b'N');
+            for c in close.iter().rev() {
+                p.extend_from_slice(c);
+            }
+        }
+        _ => unreachable!(),
+    }
+    p.push(b'.');
+    p
+}

@@ -273,6 +273,24 @@ pub fn gpu_available() -> bool {
     }
 }
 
+/// A version-1 observation of `imgs` and `state` (no mask, noise drawn from `seed`, the model's
+/// default control frequency).
+pub fn observation(imgs: &[ftact::ftact_image], state: &[f32], seed: u64) -> ftact::ftact_observation {
+    ftact::ftact_observation {
+        struct_size: std::mem::size_of::<ftact::ftact_observation>() as u32,
+        images: imgs.as_ptr(),
+        n_images: imgs.len(),
+        state: state.as_ptr(),
+        n_state: state.len(),
+        action_mask: std::ptr::null(),
+        n_action_mask: 0,
+        noise: std::ptr::null(),
+        n_noise: 0,
+        seed,
+        ctrl_freq: 0.0,
+    }
+}
+
 /// A version-1 step output writing into `wp` (waypoints) and `ac` (actions), capacities their
 /// lengths, every reported field zero.
 pub fn step_output(wp: &mut [f32], ac: &mut [f32]) -> ftact::ftact_step_output {

@@ -226,8 +226,8 @@ pub(super) fn parse(text: &str) -> Result<Tokenizer> {
             .as_u64()
             .filter(|&i| (i as usize) < bounds::VOCAB)
             .ok_or_else(|| err(format!("model.vocab[{piece:?}]"), format!("{idv} is not an id in [0, {})", bounds::VOCAB)))? as u32;
-        if piece.is_empty() || piece.len() > 4 * MAX_TOKEN_BYTES {
-            return Err(err(format!("model.vocab[{piece:?}]"), format!("a piece must have 1 to {MAX_TOKEN_BYTES} bytes")));
+        if piece.is_empty() {
+            return Err(err("model.vocab", "an empty piece (every token has at least one byte)"));
         }
         ids.insert(piece.as_str(), id);
         by_id.push((id, piece.as_str()));
@@ -283,7 +283,8 @@ pub(super) fn parse(text: &str) -> Result<Tokenizer> {
             if !texts.insert(&t.content) {
                 return Err(err("added_tokens", format!("`{}` is listed twice", t.content)));
             }
-            if let Some(&(_, p)) = by_id.binary_search_by_key(&t.id, |x| x.0).ok().map(|i| &by_id[i]) {
+            if let Ok(i) = by_id.binary_search_by_key(&t.id, |x| x.0) {
+                let p = by_id[i].1;
                 if p != t.content {
                     return Err(err("added_tokens", format!("id {} is `{}` here but {p:?} in model.vocab", t.id, t.content)));
                 }
