@@ -5,9 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
-use ftact_model::engine::{Backend, Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::tokenizer::TOKENIZER_JSON;
+use ftact_runtime::engine::{Backend, Engine, Observation, Options};
 
 use crate::outln;
 use crate::png_io::{self, FrameLimit, Rgb};

@@ -20,10 +20,10 @@ use std::ffi::{OsStr, OsString};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use ftact_model::engine::{Backend, MAX_THREADS};
 use ftact_model::tokenizer::Specials;
 use ftact_model::Config;
 use ftact_quant::WType;
+use ftact_runtime::engine::{Backend, MAX_THREADS};
 
 use stdout::{Fail, EXIT_FAILURE, EXIT_PIPE, EXIT_USAGE};
 

@@ -8,7 +8,7 @@ mod common;
 
 use std::sync::atomic::Ordering;
 
-use ftact_model::engine::{Engine, Options};
+use ftact_runtime::engine::{Engine, Options};
 
 #[path = "common/counting.rs"]
 mod counting;

@@ -5,8 +5,8 @@
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
+use ftact_runtime::engine::{Engine, Observation, Options};
 
 #[path = "common/counting.rs"]
 mod counting;

@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 
-use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::error::ModelError;
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::store;
+use ftact_runtime::engine::{Engine, Observation, Options};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)

@@ -11,10 +11,10 @@ use std::path::Path;
 use common::*;
 use ftact_model::budget;
 use ftact_model::config::bounds;
-use ftact_model::engine::{Engine, Options};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::{Config, ModelDir};
 use ftact_quant::WType;
+use ftact_runtime::engine::{Engine, Options};
 use serde_json::{json, Value};
 
 fn base() -> (Value, Value) {
@@ -307,7 +307,7 @@ fn the_budget_refuses_what_the_machine_cannot_hold_before_allocating() {
     let c = parse(&cfg, &ft).unwrap();
     let b = budget::engine_scratch(&c, 256, 256, 16384, 16384, 0).unwrap();
     assert!(b.total > 1 << 40, "{b:?}");
-    let e = b.check(ftact_model::engine::default_memory_limit()).unwrap_err().to_string();
+    let e = b.check(ftact_runtime::engine::default_memory_limit()).unwrap_err().to_string();
     assert!(e.contains("memory limit") && e.contains("text KV cache") && e.contains(&b.total.to_string()), "{e}");
 
     // the same through Engine::open on a directory with no weights at all: the budget check

@@ -8,10 +8,10 @@ mod common;
 
 use std::path::Path;
 
-use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::tokenizer::{Specials, Tokenizer};
 use ftact_model::ModelError;
+use ftact_runtime::engine::{Engine, Observation, Options};
 use serde_json::Value;
 
 const TINY_TOKENIZER: &str = include_str!("../presets/tiny/tokenizer.json");

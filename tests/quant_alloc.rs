@@ -4,9 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 
-use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_offline::convert::{self, Target};
+use ftact_runtime::engine::{Engine, Observation, Options};
 
 #[path = "common/counting.rs"]
 mod counting;

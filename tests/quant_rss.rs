@@ -7,10 +7,10 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::Config;
 use ftact_offline::convert::{self, Target};
+use ftact_runtime::engine::{Engine, Observation, Options};
 
 /// Slack for thread stacks, allocator arenas and the small Vecs of the model views.
 const SLACK: usize = 16 << 20;

@@ -15,10 +15,10 @@ use std::time::Instant;
 
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{Kernels, WMat, WType};
-use ftact_model::engine::{Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::Config;
 use ftact_offline::convert::{self, Target};
+use ftact_runtime::engine::{Engine, Observation, Options};
 
 /// Buffers far beyond any cache (the VM reports a 480 MiB L3): 3 × 512 MB for the triad,
 /// ≥ 1 GB of weight copies cycled through for the matrix-vector products.

@@ -12,10 +12,10 @@ use ftact_benches::{median, triad};
 use std::path::PathBuf;
 use std::time::Instant;
 
-use ftact_model::engine::{Backend, Engine, Observation, Options};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::Config;
 use ftact_quant::WType;
+use ftact_runtime::engine::{Backend, Engine, Observation, Options};
 
 fn faer_gflops(threads: usize) -> f64 {
     let (m, k, n) = (256, 2048, 2048);

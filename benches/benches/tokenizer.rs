@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use ftact_benches::median;
-use ftact_model::engine::{Engine, Options};
 use ftact_model::tokenizer::{Scratch, Specials, Tokenizer};
+use ftact_runtime::engine::{Engine, Options};
 
 const INSTRUCTION: &str = "pick up the red block on the left side of the table and place it into the blue bowl gently";
 

@@ -35,9 +35,9 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 use std::sync::{Mutex, MutexGuard, Once, TryLockError};
 
-use ftact_model::engine::{Backend, Engine, Observation, Options, MAX_FRAME_SIDE, MAX_THREADS};
 use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::ModelError;
+use ftact_runtime::engine::{Backend, Engine, Observation, Options, MAX_FRAME_SIDE, MAX_THREADS};
 
 #[cfg(feature = "test-hooks")]
 pub mod test_hooks;
@@ -829,7 +829,7 @@ pub unsafe extern "C" fn ftact_plan(engine: *mut ftact_engine, obs: *const ftact
     })
 }
 
-fn write_info(out: &mut ftact_step_output, i: &ftact_model::engine::ActInfo) {
+fn write_info(out: &mut ftact_step_output, i: &ftact_runtime::engine::ActInfo) {
     out.plan_seq = i.plan_seq;
     out.plan_age_ms = i.plan_age_ms;
     out.plan_ms = i.plan_ms;

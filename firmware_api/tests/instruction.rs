@@ -109,7 +109,7 @@ fn text_sets_the_tokenizers_ids_and_plans_use_them() {
     let (m, e, inp) = setup("instruction-ok", true);
     let tok = tiny_tokenizer();
     let twin = open(&m); // the same ids through ftact_set_instruction_ids
-    let eng = ftact_model::engine::Engine::open(&m, &ftact_model::engine::Options { plan_threads: 1, ..Default::default() }).unwrap();
+    let eng = ftact_runtime::engine::Engine::open(&m, &ftact_runtime::engine::Options { plan_threads: 1, ..Default::default() }).unwrap();
     for text in GOOD {
         let want: Vec<i64> = tok.encode_to_vec(text, Specials::Refuse).unwrap().into_iter().map(i64::from).collect();
         assert!(!want.is_empty() && want.len() <= 16, "{text:?}: {} tokens", want.len());

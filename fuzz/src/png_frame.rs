@@ -24,7 +24,7 @@ pub const WAYPOINTS: [f32; 18] = [0.5, 0.5, 0.0, 0.0, 1.0, 1.0, -3.0, 7.0, -0.5,
 pub fn run(data: &[u8]) -> Outcome {
     let path = file();
     super::put(path, data);
-    let o = ftact_model::engine::Options::default();
+    let o = ftact_runtime::engine::Options::default();
     let mut img = png_io::read_rgb(path, png_io::FrameLimit { width: o.max_frame_width, height: o.max_frame_height })?;
     let want = img.width.checked_mul(img.height).and_then(|n| n.checked_mul(3));
     assert_eq!(want, Some(img.data.len()), "{}x{} frame decoded into {} bytes", img.width, img.height, img.data.len());

@@ -70,18 +70,37 @@ pub fn mrope(
     sections: [usize; 3],
     inv_freq: &[f64], /* f64 [head_dim/2] */
 ) {
+    mrope_strided(x, n_heads * head_dim, m, n_heads, head_dim, pos, m, sections, inv_freq);
+}
+
+/// [`mrope`] over rows `stride` floats apart (the q or k column block of a fused qkv buffer:
+/// row r starts at x[r·stride]) with positions i64 [3, pos_stride] (row r of axis s at
+/// pos[s·pos_stride + r]; pos_stride >= m).
+#[allow(clippy::too_many_arguments)]
+pub fn mrope_strided(
+    x: &mut [f32], /* f32 [m, stride], heads in the first n_heads*head_dim of each row */
+    stride: usize,
+    m: usize,
+    n_heads: usize,
+    head_dim: usize,
+    pos: &[i64], /* i64 [3, pos_stride] */
+    pos_stride: usize,
+    sections: [usize; 3],
+    inv_freq: &[f64], /* f64 [head_dim/2] */
+) {
     let half = head_dim / 2;
     debug_assert!(sections.iter().sum::<usize>() == half, "mrope sections {sections:?} must sum to head_dim/2 = {half}");
-    debug_assert!(x.len() >= m * n_heads * head_dim && inv_freq.len() >= half);
+    debug_assert!(m == 0 || (x.len() >= (m - 1) * stride + n_heads * head_dim && pos.len() >= 2 * pos_stride + m && pos_stride >= m));
+    debug_assert!(inv_freq.len() >= half);
     for r in 0..m {
         let mut i = 0;
         for (s, &len) in sections.iter().enumerate() {
-            let p = if len > 0 { pos[s * m + r] as f64 } else { 0.0 };
+            let p = if len > 0 { pos[s * pos_stride + r] as f64 } else { 0.0 };
             for fi in i..(i + len).min(half) {
                 let a = p * inv_freq[fi];
                 let (sin, cos) = (a.sin() as f32, a.cos() as f32);
                 for h in 0..n_heads {
-                    let base = (r * n_heads + h) * head_dim;
+                    let base = r * stride + h * head_dim;
                     let (x1, x2) = (x[base + fi], x[base + fi + half]);
                     x[base + fi] = x1 * cos - x2 * sin;
                     x[base + fi + half] = x2 * cos + x1 * sin;

@@ -183,6 +183,32 @@ fn mrope_matches_hf_formula() {
     }
 }
 
+/// The strided form (a column block of a fused buffer, positions with a row capacity beyond m)
+/// rotates exactly what the contiguous form rotates and leaves the other columns alone.
+#[test]
+fn mrope_strided_matches_contiguous() {
+    let mut rng = Rng(12);
+    let (m, nh, hd, sec) = (5usize, 2usize, 16usize, [4usize, 4, 0]);
+    let (stride, off, pos_stride) = (3 * nh * hd + 3, nh * hd + 1, m + 4);
+    let mut inv = vec![0.0f64; hd / 2];
+    ops::rope_inv_freq(hd, 10000.0, &mut inv);
+    let pos_packed: Vec<i64> = (0..3 * m).map(|i| ((i * 29) % 97) as i64).collect();
+    let mut pos = vec![-7i64; 3 * pos_stride];
+    for a in 0..3 {
+        pos[a * pos_stride..a * pos_stride + m].copy_from_slice(&pos_packed[a * m..(a + 1) * m]);
+    }
+    let fused = rng.vec(off + (m - 1) * stride + nh * hd + 5);
+    let mut block: Vec<f32> = (0..m).flat_map(|r| fused[off + r * stride..off + r * stride + nh * hd].to_vec()).collect();
+    ops::mrope(&mut block, m, nh, hd, &pos_packed, sec, &inv);
+    let mut got = fused.clone();
+    ops::mrope_strided(&mut got[off..], stride, m, nh, hd, &pos, pos_stride, sec, &inv);
+    for i in 0..got.len() {
+        let in_block = i >= off && (i - off) % stride < nh * hd && (i - off) / stride < m;
+        let want = if in_block { block[(i - off) / stride * nh * hd + (i - off) % stride] } else { fused[i] };
+        assert_eq!(got[i].to_bits(), want.to_bits(), "[{i}] (in block: {in_block})");
+    }
+}
+
 fn attention_ref(q: &[f32], m: usize, nh: usize, kvh: usize, hd: usize, kc: &[f32], vc: &[f32], cap: usize, start: usize) -> Vec<f64> {
     let g = nh / kvh;
     let mut out = vec![0.0; m * nh * hd];

@@ -1,36 +1,34 @@
 //! ftact's model: the parsed configuration, zero-copy weights and the forward passes of the
-//! Fast-ThinkAct pipeline (DESIGN.md): the Qwen2.5-VL vision tower and text decoder, the plan
-//! (latent reasoning, spatial tokens, waypoints, plan KV) and the RDT-style action model.
+//! Fast-ThinkAct pipeline (DESIGN.md) written once as graphs (`graph`, `arch/`): the
+//! Qwen2.5-VL vision tower and text decoder, the plan (latent reasoning, spatial tokens,
+//! waypoints, plan memory) and the RDT-style action model with its samplers; preprocessing
+//! (`image`), prompts (`prompt`) and the tokenizer. What runs the graphs (the CPU and wgpu
+//! executors) and the engine are ftact-runtime's.
 //!
 //! Lifetimes: a [`ModelDir`] owns the parsed [`Config`] and the memory-mapped [`store::Store`];
-//! a [`Model`] borrows views into it (nothing is copied); `*State` structs own all scratch and
-//! are allocated once.
+//! a [`Model`] borrows views into it (nothing is copied); a graph borrows the same views, and
+//! the executor that compiles it owns all scratch, allocated once.
 //!
 //! What a controller does not need lives outside this crate, so that libftact (firmware_api)
 //! does not link it: the tools that write or rewrite a model directory (convert, import-rdt,
 //! synth, the torch unpickler, the safetensors writer) are the `ftact-offline` crate (`offline/`).
 
-pub mod action;
+pub mod arch;
 pub mod budget;
 pub mod config;
-pub mod engine;
 pub mod error;
 pub mod files;
+pub mod graph;
 pub mod image;
 pub mod json;
 pub mod linear;
-pub mod plan;
 pub mod prompt;
 pub mod rng;
 pub mod sampler;
 pub mod store;
-pub mod text;
 pub mod tokenizer;
-pub mod vision;
-#[cfg(feature = "wgpu")]
-pub mod wgpu_backend;
-#[cfg(feature = "wgpu")]
-pub mod wgpu_vision;
+
+pub use arch::{action, plan, text, vision};
 
 use std::path::{Path, PathBuf};
 

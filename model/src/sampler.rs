@@ -306,6 +306,15 @@ impl Sampler {
         Ok(Sampler { prediction: cfg.prediction, clip: cfg.clip_sample, len, timesteps, plan, hist: vec![0.0; hist_len], last: None })
     }
 
+    /// Elements of a sample (H·A).
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
     pub fn steps(&self) -> usize {
         self.timesteps.len()
     }

@@ -3,32 +3,33 @@
 //! (plan, then act on it). Semantics are DESIGN §4's, which the C ABI exposes unchanged.
 //!
 //! Dual rate: one `plan` and one `act` may run at the same time (a planner thread and a control
-//! thread). Plans are handed to `act` through a wait-free triple buffer: the planner fills the
-//! slot it owns and swaps it into the middle; `act` swaps the middle into its own slot only when
-//! a fresh one is there. Neither side ever waits for the other, `act` never sees a half-written
-//! plan, and each side's scratch sits behind a `try_lock` that reports overlap as `Busy`.
-//! Everything a step touches is allocated by [`Engine::open`].
+//! thread). Plans are handed to `act` through a wait-free triple buffer (handoff.rs): neither
+//! side ever waits for the other, `act` never sees a half-written plan, and each side's scratch
+//! sits behind a `try_lock` that reports overlap as `Busy`.
+//!
+//! The planner's graph (vision, prefill, latents, spatial: ftact_model::plan) and the actor's
+//! (the sampler over the action model: ftact_model::action) each run on their own executor
+//! (exec/: the CPU one or the wgpu one, chosen by [`Options::backend`]); the engine only writes
+//! inputs, runs stages and reads results, the same way on either. Everything a step touches is
+//! allocated by [`Engine::open`].
 
-use std::cell::UnsafeCell;
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard, TryLockError};
 use std::time::Instant;
 
-use crate::action::{ActionState, PlanMemory};
-use crate::error::{ModelError, Result};
-use crate::image::{Frame, Preprocessor};
-use crate::linear::Ctx;
-use crate::plan::{self, PlanState, Recorder};
-use crate::prompt::{self, Grid};
-use crate::rng::Xoshiro256;
-use crate::tokenizer::{Scratch, Tokenizer};
-use crate::vision::VisionState;
-#[cfg(feature = "wgpu")]
-use crate::wgpu_backend::{self, GpuAct, GpuStep};
-#[cfg(feature = "wgpu")]
-use crate::wgpu_vision::GpuVision;
-use crate::{Config, Model, ModelDir};
+use ftact_model::action::{ActGraph, PlanMemory};
+use ftact_model::graph::{BufId, Graph};
+use ftact_model::image::{Frame, Preprocessor};
+use ftact_model::plan::PlanGraph;
+use ftact_model::prompt::{self, Grid};
+use ftact_model::rng::Xoshiro256;
+use ftact_model::tokenizer::{Scratch, Tokenizer};
+use ftact_model::{Config, Model, ModelDir, ModelError, Result};
+
+use crate::exec::cpu::CpuExec;
+use crate::exec::Executor;
+use crate::handoff::{Reader, TripleBuffer, Writer};
 
 /// Where a step runs (the C ABI's `FTACT_BACKEND_*`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -171,69 +172,60 @@ struct Slot {
     times: StageTimes,
 }
 
-/// What runs a plan: the CPU model's scratch, or the wgpu step (only what the backend uses is
-/// allocated).
-#[allow(clippy::large_enum_variant)] // one per engine, built once at open: a Box would save nothing
-enum Planner {
-    Cpu {
-        vision: VisionState,
-        plan: PlanState,
-        embeds: Vec<f32>, // f32 [n_img_tokens, d]
-    },
-    /// vision tower, text decoder, plan and plan memory on one device context; the image tokens
-    /// stay on the device
-    #[cfg(feature = "wgpu")]
-    Wgpu { step: GpuStep, vision: GpuVision },
-}
+/// A graph compiled for the chosen backend.
+pub type Exec = Box<dyn Executor>;
 
-/// What runs an act (absent without an action model).
-#[allow(clippy::large_enum_variant)] // one per engine, built once at open: a Box would save nothing
-enum Actor {
-    Cpu(ActionState),
-    /// the action model on its own device context; `seq`: the plan whose memory it holds (0: none)
-    #[cfg(feature = "wgpu")]
-    Wgpu {
-        act: GpuAct,
-        seq: u64,
-    },
+/// Compiles `g` on `backend`: the CPU executor with `threads` workers, or the wgpu one on a
+/// device context of its own.
+pub fn compile<'a>(g: Graph<'a>, backend: Backend, threads: usize) -> Result<Box<dyn Executor + 'a>> {
+    match backend {
+        Backend::Cpu => Ok(Box::new(CpuExec::new(g, threads)?)),
+        #[cfg(feature = "wgpu")]
+        Backend::Wgpu => Ok(Box::new(crate::exec::wgpu::WgpuExec::new(g)?)),
+        #[cfg(not(feature = "wgpu"))]
+        Backend::Wgpu => Err(no_wgpu()),
+    }
 }
 
 struct PlanSide {
-    ctx: Ctx,
+    exec: Exec,
+    graph: PlanGraph,
+    reads: Vec<BufId>, // what the spatial stage reads back: the waypoints and the plan memory
     pre: Preprocessor,
-    run: Planner,
-    pixel_values: Vec<f32>, // f32 [n_images * patches, 1176]
-    grids: Vec<Grid>,       // the model resolution, once per image block
-    prompt: Vec<i64>,       // i64 [L] built by set_instruction_ids
+    grids: Vec<Grid>, // the model resolution, once per image block
+    prompt: Vec<i64>, // i64 [L] built by set_instruction_ids
     has_instruction: bool,
     instruction_ids: Vec<i64>, // i64 [max_instruction_tokens] what the last successful set_instruction tokenized
     pending_ids: Vec<i64>,     // i64 [max_instruction_tokens] what set_instruction is tokenizing
     text: Option<Scratch>,     // the tokenizer's buffers, with a tokenizer.json
-    back: usize,               // the slot the planner owns
+    writer: Writer,
     next_seq: u64,
 }
 
-struct ActSide {
-    ctx: Ctx,
-    run: Option<Actor>,
-    noise: Vec<f32>, // f32 [H, A] drawn from the seed
-    ones: Vec<f32>,  // f32 [A]
-    front: usize,    // the slot the actor owns
+/// The actor's executor and graph (absent without an action model).
+struct Actor {
+    exec: Exec,
+    graph: ActGraph,
+    mem_seq: u64, // the plan whose memory the executor holds (0: none)
 }
 
-const FRESH: usize = 4;
+struct ActSide {
+    run: Option<Actor>,
+    noise: Vec<f32>,   // f32 [H, A] drawn from the seed
+    ones: Vec<f32>,    // f32 [A]
+    actions: Vec<f32>, // f32 [H, A] the act's result before it is checked and handed out
+    reader: Reader,
+}
 
 type Hook = Box<dyn Fn(&'static str) + Send + Sync>;
 
 /// An open model with everything a step needs.
 pub struct Engine {
-    // Field order is drop order: `model` borrows `md` and goes first.
-    model: Model<'static>,
+    // Field order is drop order: the executors' graphs and `model` borrow `md` and go first.
     planner: Mutex<PlanSide>,
     actor: Mutex<ActSide>,
-    slots: [UnsafeCell<Slot>; 3],
-    /// the middle slot's index, | FRESH when the planner put a plan there the actor has not taken
-    middle: AtomicUsize,
+    model: Model<'static>,
+    plans: TripleBuffer<Slot>,
     /// bumped by every set_instruction_ids; a plan is current only for the generation it used
     instruction: AtomicU64,
     hook: Option<Hook>,
@@ -241,13 +233,6 @@ pub struct Engine {
     backend: Backend,
     md: Box<ModelDir>,
 }
-
-// SAFETY: `slots` are shared by the triple-buffer protocol: slot `back` is touched only under
-// the planner lock, slot `front` only under the actor lock, the middle slot by nobody; indices
-// change hands through the `middle` atomic with acquire/release ordering. Everything else is
-// Sync on its own (Mutex, atomics, immutable model views into a map that outlives them).
-unsafe impl Sync for Engine {}
-unsafe impl Send for Engine {}
 
 fn lock<'a, T>(m: &'a Mutex<T>, what: &'static str) -> Result<MutexGuard<'a, T>> {
     match m.try_lock() {
@@ -272,14 +257,8 @@ fn finite(what: &str, v: &[f32]) -> Result<()> {
     }
 }
 
-struct HookRec<'a>(&'a Option<Hook>);
-
-impl Recorder for HookRec<'_> {
-    fn stage(&mut self, name: &'static str) {
-        if let Some(h) = self.0 {
-            h(name);
-        }
-    }
+fn ms(t: Instant) -> f32 {
+    t.elapsed().as_secs_f32() * 1e3
 }
 
 impl Engine {
@@ -290,103 +269,70 @@ impl Engine {
         }
         // Nothing sized by the configuration is allocated (or even mapped) before this check.
         let (config, tokenizer) = ModelDir::read_config(dir)?;
-        let (pt, at) = crate::budget::resolve_threads(opts.plan_threads, opts.act_threads);
+        let (pt, at) = ftact_model::budget::resolve_threads(opts.plan_threads, opts.act_threads);
         let text_bytes = match &tokenizer {
             Some(t) => instruction_text_capacity(t, &config)?,
             None => 0,
         };
-        crate::budget::engine_scratch(&config, pt, at, opts.max_frame_width, opts.max_frame_height, text_bytes)?.check(opts.memory_limit())?;
+        ftact_model::budget::engine_scratch(&config, pt, at, opts.max_frame_width, opts.max_frame_height, text_bytes)?.check(opts.memory_limit())?;
         let md = Box::new(ModelDir::with_config(dir, config, tokenizer)?);
         if opts.mlock {
             md.store.mlock()?;
         }
         let model: Model<'_> = md.model()?;
         // SAFETY: the views borrow the maps inside `*md`, which is boxed (never moves), lives in
-        // the same Engine and is dropped after `model` (field order); no view escapes `self`.
+        // the same Engine and is dropped after `model` and the executors' graphs (field order);
+        // no view escapes `self`.
         let model: Model<'static> = unsafe { std::mem::transmute::<Model<'_>, Model<'static>>(model) };
         let c: &Config = &md.config;
         let f = &c.ftact;
         let (k, vc) = (f.plan.spatial_tokens, &c.vision);
-        let plan_ctx = Ctx::new(opts.plan_threads);
-        let act_ctx = Ctx::new(opts.act_threads.max(1));
         let n_img = c.n_images();
         let grids = vec![Grid { t: 1, h: f.image_height / vc.patch, w: f.image_width / vc.patch }; n_img];
         let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
-        let pixel_values = vec![0f32; n_img * pre.patches() * pre.row_len()];
-        #[cfg(feature = "wgpu")]
-        let no_dev = |e: wgpu_backend::GpuError| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU: {e}") };
-        let run = match opts.backend {
-            Backend::Cpu => {
-                let vision = VisionState::new(vc, &grids, plan_ctx.pool.n_threads())?;
-                let embeds = vec![0f32; vision.tokens() * c.text.hidden];
-                Planner::Cpu { plan: PlanState::new(c, plan_ctx.pool.n_threads()), vision, embeds }
+        let (pg_graph, graph) = PlanGraph::build(&model, &grids, c.max_prompt_len(), true)?;
+        let plan_exec = compile(pg_graph, opts.backend, opts.plan_threads)?;
+        let mut reads = vec![graph.waypoints];
+        reads.extend(graph.mem_k.iter().chain(&graph.mem_v));
+        let (run, noise, ones, mems) = match (&f.action, &model.action) {
+            (Some(a), Some(am)) => {
+                let (ag, agraph) = am.build(a, k)?;
+                let exec = compile(ag, opts.backend, opts.act_threads.max(1))?;
+                let mems = [PlanMemory::new(a, k), PlanMemory::new(a, k), PlanMemory::new(a, k)];
+                (Some(Actor { exec, graph: agraph, mem_seq: 0 }), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))
             }
-            #[cfg(not(feature = "wgpu"))]
-            Backend::Wgpu => return Err(no_wgpu()),
-            #[cfg(feature = "wgpu")]
-            Backend::Wgpu => {
-                let ctx = wgpu_backend::context().map_err(no_dev)?;
-                let vision = GpuVision::new(&ctx, &model.vision, vc, &grids)?;
-                let tokens: Vec<usize> = grids.iter().map(|g| g.tokens(vc.merge)).collect();
-                Planner::Wgpu { step: GpuStep::new_plan_with_vision(ctx, &model, c.max_prompt_len(), vision.output(), &tokens)?, vision }
-            }
+            _ => (None, Vec::new(), Vec::new(), None),
         };
-        let (actor, noise, ones, mems) = match &f.action {
-            Some(a) => {
-                let actor = match opts.backend {
-                    Backend::Cpu => Actor::Cpu(ActionState::new(a, &a.sampler, k, act_ctx.pool.n_threads())?),
-                    #[cfg(not(feature = "wgpu"))]
-                    Backend::Wgpu => return Err(no_wgpu()),
-                    #[cfg(feature = "wgpu")]
-                    Backend::Wgpu => Actor::Wgpu { act: GpuAct::new(wgpu_backend::context().map_err(no_dev)?, &model)?, seq: 0 },
-                };
-                let mems = [PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k), PlanMemory::new(a, &c.text, k)];
-                (Some(actor), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))
-            }
-            None => (None, Vec::new(), Vec::new(), None),
-        };
-        let mut mems = mems.map(|m| m.map(Some)).unwrap_or([None, None, None]);
-        let mk = |mem: Option<PlanMemory>| {
-            UnsafeCell::new(Slot { seq: 0, instruction: 0, waypoints: vec![0.0; k * 6], mem, done: None, plan_ms: 0.0, times: StageTimes::default() })
-        };
-        let slots = [mk(mems[0].take()), mk(mems[1].take()), mk(mems[2].take())];
+        let [m0, m1, m2] = mems.map(|m| m.map(Some)).unwrap_or([None, None, None]);
+        let mk = |mem: Option<PlanMemory>| Slot { seq: 0, instruction: 0, waypoints: vec![0.0; k * 6], mem, done: None, plan_ms: 0.0, times: StageTimes::default() };
+        let slot_bytes = [&m0, &m1, &m2].iter().map(|m| m.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
+        let (plans, writer, reader) = TripleBuffer::new([mk(m0), mk(m1), mk(m2)]);
         // Host scratch only (the wgpu backend's device buffers are not counted).
-        let scratch = pre.bytes()
-            + match &run {
-                Planner::Cpu { vision, plan, embeds } => vision.bytes() + plan.bytes() + 4 * embeds.len(),
-                #[cfg(feature = "wgpu")]
-                Planner::Wgpu { .. } => 0,
-            }
-            + 4 * (pixel_values.len() + noise.len())
-            + match &actor {
-                Some(Actor::Cpu(st)) => st.bytes(),
-                _ => 0,
-            }
-            + slots.iter().map(|s| unsafe { &*s.get() }.mem.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
+        let scratch = pre.bytes() + plan_exec.host_bytes() + run.as_ref().map_or(0, |r| r.exec.host_bytes()) + 8 * noise.len() + slot_bytes;
         let mut prompt = Vec::with_capacity(c.max_prompt_len());
         prompt.clear();
         // sized for the capacity the budget above counted
         let text = md.tokenizer.as_ref().map(|_| Scratch::new(text_bytes));
         let scratch = scratch + text.as_ref().map_or(0, |s| Scratch::bytes_for(s.max_bytes()).unwrap_or(0)) + 16 * f.max_instruction_tokens;
+        let actions = vec![0f32; noise.len()];
         Ok(Engine {
-            model,
             planner: Mutex::new(PlanSide {
-                ctx: plan_ctx,
+                exec: plan_exec,
+                graph,
+                reads,
                 pre,
-                run,
-                pixel_values,
                 grids,
                 prompt,
                 has_instruction: false,
                 instruction_ids: Vec::with_capacity(f.max_instruction_tokens),
                 pending_ids: Vec::with_capacity(f.max_instruction_tokens),
                 text,
-                back: 0,
+                writer,
                 next_seq: 1,
             }),
-            actor: Mutex::new(ActSide { ctx: act_ctx, run: actor, noise, ones, front: 2 }),
-            slots,
-            middle: AtomicUsize::new(1),
+            actor: Mutex::new(ActSide { run, noise, ones, actions, reader }),
+            model,
+            plans,
             instruction: AtomicU64::new(0),
             hook: None,
             scratch,
@@ -404,25 +350,9 @@ impl Engine {
         self.scratch
     }
 
-    /// The kernel variants in use.
+    /// What runs the step: the kernel variants, or the GPU adapter.
     pub fn describe(&self) -> String {
-        self.actor
-            .try_lock()
-            .map(|a| match &a.run {
-                #[cfg(feature = "wgpu")]
-                Some(Actor::Wgpu { act: g, .. }) => {
-                    let r = g.context().report();
-                    format!(
-                        "wgpu {} ({}, {}); preprocessing and the embedding gather on the CPU: {}",
-                        r.name,
-                        r.backend,
-                        r.device_type,
-                        a.ctx.kernels.describe()
-                    )
-                }
-                _ => a.ctx.kernels.describe(),
-            })
-            .unwrap_or_default()
+        self.planner.try_lock().map(|p| p.exec.describe()).unwrap_or_default()
     }
 
     /// The backend the engine was opened with.
@@ -532,73 +462,62 @@ impl Engine {
         Ok(())
     }
 
+    fn hook(&self, stage: &'static str) {
+        if let Some(h) = &self.hook {
+            h(stage);
+        }
+    }
+
     /// Runs vision + VLM + plan into the planner's slot, without publishing it.
     fn plan_into_back(&self, p: &mut PlanSide, obs: &Observation) -> Result<()> {
         let t_start = Instant::now();
-        let c = &self.md.config;
-        let m = &self.model;
-        let per = p.pre.patches() * p.pre.row_len();
+        let PlanSide { exec, graph, reads, pre, grids, prompt, writer, next_seq, .. } = p;
+        let vision = graph.vision.as_ref().ok_or_else(|| ModelError::Unsupported { what: "the planner was built without its vision stage".into() })?;
         let t0 = Instant::now();
+        let per = pre.patches() * pre.row_len();
+        let pix = exec.f32_mut(vision.pixel_values);
         for (i, f) in obs.images.iter().enumerate() {
-            p.pre.pixel_values(i, f, &mut p.pixel_values[i * per..(i + 1) * per])?;
+            pre.pixel_values(i, f, &mut pix[i * per..(i + 1) * per])?;
         }
-        match &mut p.run {
-            // one submit; waited for only so that the stage times stay apart
-            #[cfg(feature = "wgpu")]
-            Planner::Wgpu { step, vision } => {
-                vision.run(step.context(), &p.pixel_values)?;
-                step.context().wait().map_err(|e| ModelError::Backend { what: format!("wgpu vision: {e}") })?;
-            }
-            Planner::Cpu { vision, embeds, .. } => m.vision.forward(&p.ctx, &c.vision, vision, &p.pixel_values, embeds)?,
-        }
-        let vision_ms = t0.elapsed().as_secs_f32() * 1e3;
-        if let Some(h) = &self.hook {
-            h("vision");
-        }
-        let mut rec = HookRec(&self.hook);
-        // SAFETY: slot `back` belongs to the planner, whose lock the caller holds.
-        let slot = unsafe { &mut *self.slots[p.back].get() };
-        let (pt, waypoints): (_, &[f32]) = match &mut p.run {
-            #[cfg(feature = "wgpu")]
-            Planner::Wgpu { step, .. } => {
-                // The recorder makes the GPU plan read the prefill states back: only with a hook.
-                let r: Option<&mut dyn Recorder> = if self.hook.is_some() { Some(&mut rec) } else { None };
-                let pt = step.plan_device_vision(m, &p.prompt, &p.grids, r)?;
-                if let Some(mem) = slot.mem.as_mut() {
-                    step.read_memory(mem)?;
-                }
-                (pt, &step.waypoints)
-            }
-            Planner::Cpu { plan: st, embeds, .. } => {
-                st.ids.clear();
-                st.ids.extend_from_slice(&p.prompt);
-                let pt = plan::run(&m.text, &m.plan, c, &p.ctx, st, &p.grids, embeds, Some(&mut rec))?;
-                if let (Some(am), Some(kv), Some(a), Some(mem)) = (&m.action, &m.plan.kv_proj, &c.ftact.action, slot.mem.as_mut()) {
-                    am.plan_memory(&p.ctx, kv, a, &c.text, c.ftact.plan.spatial_tokens, &st.plan_kv, mem);
-                }
-                (pt, &st.waypoints)
-            }
-        };
+        exec.run(vision.stage, &graph.params, &[])?;
+        let vision_ms = ms(t0);
+        self.hook("vision");
+        let t0 = Instant::now();
+        graph.inputs(&self.model, prompt, grids, exec.as_mut())?;
+        exec.run(graph.prefill, &graph.params, &[])?;
+        let prefill_ms = ms(t0);
+        self.hook("prefill");
+        let t0 = Instant::now();
+        exec.run(graph.latents_stage, &graph.params, &[])?;
+        let latents_ms = ms(t0);
+        self.hook("latents");
+        let t0 = Instant::now();
+        exec.run(graph.spatial_stage, &graph.params, reads)?;
+        let spatial_ms = ms(t0);
+        self.hook("spatial");
+        let slot = self.plans.back(writer);
+        let k6 = slot.waypoints.len();
+        let waypoints = &exec.f32(graph.waypoints)[..k6];
         if let Some(i) = waypoints.iter().position(|x| !x.is_finite()) {
             return Err(ModelError::Numeric { what: format!("waypoint value {i} is {}", waypoints[i]) });
         }
-        if let Some(mem) = &slot.mem {
+        if let Some(mem) = slot.mem.as_mut() {
+            graph.read_memory(exec.as_ref(), mem);
             if mem.k.iter().chain(&mem.v).any(|x| !x.is_finite()) {
                 return Err(ModelError::Numeric { what: "plan memory (projected plan KV) is not finite".into() });
             }
         }
         slot.waypoints.copy_from_slice(waypoints);
-        slot.seq = p.next_seq;
+        slot.seq = *next_seq;
         slot.instruction = self.instruction.load(Ordering::Acquire);
-        slot.times = StageTimes { vision_ms, prefill_ms: pt.prefill_ms, latents_ms: pt.latents_ms, spatial_ms: pt.spatial_ms, action_ms: 0.0 };
-        slot.plan_ms = t_start.elapsed().as_secs_f32() * 1e3;
+        slot.times = StageTimes { vision_ms, prefill_ms, latents_ms, spatial_ms, action_ms: 0.0 };
+        slot.plan_ms = ms(t_start);
         slot.done = Some(Instant::now());
         Ok(())
     }
 
     fn publish(&self, p: &mut PlanSide) {
-        let prev = self.middle.swap(p.back | FRESH, Ordering::AcqRel);
-        p.back = prev & 3;
+        self.plans.publish(&mut p.writer);
         p.next_seq += 1;
     }
 
@@ -621,70 +540,63 @@ impl Engine {
         let mut g = lock(&self.actor, "another act or step is running on this engine")?;
         let a = &mut *g;
         self.check_act(obs, waypoints, actions)?;
-        if self.middle.load(Ordering::Acquire) & FRESH != 0 {
-            let prev = self.middle.swap(a.front, Ordering::AcqRel);
-            a.front = prev & 3;
-        }
-        // SAFETY: slot `front` belongs to the actor, whose lock we hold.
-        let slot = unsafe { &*self.slots[a.front].get() };
-        self.act_on(a, slot, obs, waypoints, actions)
+        let slot = self.plans.front(&mut a.reader);
+        Self::act_on(&self.md.config, &self.instruction, a.run.as_mut(), &mut a.noise, &a.ones, &mut a.actions, slot, obs, waypoints, actions)
     }
 
-    fn act_on(&self, a: &mut ActSide, slot: &Slot, obs: &Observation, waypoints: &mut [f32], actions: &mut [f32]) -> Result<ActInfo> {
+    #[allow(clippy::too_many_arguments)]
+    fn act_on(
+        c: &Config,
+        instruction: &AtomicU64,
+        run: Option<&mut Actor>,
+        noise_buf: &mut [f32],
+        ones: &[f32],
+        out: &mut [f32],
+        slot: &Slot,
+        obs: &Observation,
+        waypoints: &mut [f32],
+        actions: &mut [f32],
+    ) -> Result<ActInfo> {
         let t0 = Instant::now();
         if slot.seq == 0 {
             return Err(ModelError::NotReady { what: "no plan has completed yet".into() });
         }
-        if slot.instruction != self.instruction.load(Ordering::Acquire) {
+        if slot.instruction != instruction.load(Ordering::Acquire) {
             return Err(ModelError::NotReady { what: "no plan has completed for the current instruction".into() });
         }
-        let c = &self.md.config;
         let k = c.ftact.plan.spatial_tokens;
         let mut times = slot.times;
-        if let (Some(am), Some(cfg), Some(run), Some(mem)) = (&self.model.action, &c.ftact.action, a.run.as_mut(), slot.mem.as_ref()) {
+        if let (Some(cfg), Some(r), Some(mem)) = (&c.ftact.action, run, slot.mem.as_ref()) {
             let noise: &[f32] = match obs.noise {
                 Some(n) => n,
                 None => {
-                    Xoshiro256::seeded(obs.seed).normals(&mut a.noise);
-                    &a.noise
+                    Xoshiro256::seeded(obs.seed).normals(noise_buf);
+                    noise_buf
                 }
             };
-            let mask = obs.action_mask.unwrap_or(&a.ones);
+            let mask = obs.action_mask.unwrap_or(ones);
             let freq = match obs.ctrl_freq {
                 Some(f) if f > 0.0 => f,
                 _ => cfg.ctrl_freq,
             };
-            let out: &[f32] = match run {
-                #[cfg(feature = "wgpu")]
-                Actor::Wgpu { act, seq } => {
-                    if *seq != slot.seq {
-                        *seq = 0;
-                        act.load_memory(mem)?;
-                        *seq = slot.seq;
-                    }
-                    act.act(obs.state, mask, noise, freq)?;
-                    &act.actions
-                }
-                Actor::Cpu(st) => {
-                    am.act(&a.ctx, cfg, k, st, mem, obs.state, mask, noise, freq);
-                    &st.actions
-                }
-            };
+            if r.mem_seq != slot.seq {
+                r.mem_seq = 0;
+                r.graph.load_memory(r.exec.as_mut(), mem);
+                r.mem_seq = slot.seq;
+            }
+            r.graph.inputs(r.exec.as_mut(), obs.state, mask, noise, freq);
+            let reads = [r.graph.traj];
+            r.exec.run(r.graph.stage, &[], &reads)?;
+            r.graph.actions(r.exec.as_ref(), mask, out);
             if let Some(i) = out.iter().position(|x| !x.is_finite()) {
                 return Err(ModelError::Numeric { what: format!("action value {i} is {}", out[i]) });
             }
             actions[..out.len()].copy_from_slice(out);
         }
         waypoints[..k * 6].copy_from_slice(&slot.waypoints);
-        let act_ms = t0.elapsed().as_secs_f32() * 1e3;
+        let act_ms = ms(t0);
         times.action_ms = act_ms;
-        Ok(ActInfo {
-            plan_seq: slot.seq,
-            plan_age_ms: slot.done.map_or(0.0, |d| d.elapsed().as_secs_f32() * 1e3),
-            plan_ms: slot.plan_ms,
-            act_ms,
-            stages: times,
-        })
+        Ok(ActInfo { plan_seq: slot.seq, plan_age_ms: slot.done.map_or(0.0, |d| d.elapsed().as_secs_f32() * 1e3), plan_ms: slot.plan_ms, act_ms, stages: times })
     }
 
     /// Plan, then act on that plan. Every argument is checked before anything runs; when the
@@ -699,10 +611,14 @@ impl Engine {
         self.check_frames(p, obs)?;
         self.check_act(obs, waypoints, actions)?;
         self.plan_into_back(p, obs)?;
-        // SAFETY: slot `back` belongs to the planner, whose lock we hold; it is published only
-        // after the act on it succeeded.
-        let slot = unsafe { &*self.slots[p.back].get() };
-        let info = self.act_on(a, slot, obs, waypoints, actions)?;
+        // The planner's slot is published only after the act on it succeeded; a failed step
+        // leaves it to be planned again under the same sequence number, so the actor reloads
+        // its memory rather than trusting the number.
+        if let Some(r) = a.run.as_mut() {
+            r.mem_seq = 0;
+        }
+        let slot = self.plans.back(&mut p.writer);
+        let info = Self::act_on(&self.md.config, &self.instruction, a.run.as_mut(), &mut a.noise, &a.ones, &mut a.actions, slot, obs, waypoints, actions)?;
         self.publish(p);
         Ok(info)
     }

@@ -1,0 +1,286 @@
+//! The CPU executor: runs a graph's ops with ftact-kernels (run-time dispatched SIMD matmuls,
+//! the scalar reference ops) on a persistent thread pool. Compiling a graph allocates one
+//! arena for all its buffers (f32 and i64), the attention score rows of the widest attention
+//! for every pool thread and the samplers' state; a run allocates nothing.
+//!
+//! Aliasing: ops are handed slices of the arena. `Graph::validate` (run at compile) guarantees
+//! that an op never reads and writes the same buffer except through one `&mut` (in-place ops),
+//! and buffers are disjoint ranges of the arena, so the slices one op receives never overlap;
+//! [`Arena::r`] / [`Arena::w`] are the only `unsafe` here.
+
+use ftact_kernels::pool::ThreadPool;
+use ftact_kernels::{ops, Kernels};
+use ftact_model::config::NormKind;
+use ftact_model::graph::{Act, BufId, DType, Graph, HostIo, Init, Op, StageId, Strided, Weight, WeightId};
+use ftact_model::sampler::Sampler;
+use ftact_model::{ModelError, Result};
+
+use super::Executor;
+
+/// Compute resources: the resolved kernel table and the worker pool.
+pub struct Ctx {
+    pub kernels: Kernels,
+    pub pool: ThreadPool,
+}
+
+impl Ctx {
+    /// `threads` workers (0: one per core).
+    pub fn new(threads: usize) -> Ctx {
+        Ctx { kernels: Kernels::detect(), pool: ThreadPool::new(threads) }
+    }
+}
+
+/// Every buffer of a graph in two allocations.
+struct Arena {
+    f: Vec<f32>,                // f32 buffers back to back
+    i: Vec<i64>,                // i64 buffers back to back
+    at: Vec<(DType, usize, usize)>, // per buffer: element type, offset, length
+}
+
+impl Arena {
+    /// Buffer `b` to read.
+    #[inline]
+    fn r(&self, b: BufId) -> &[f32] {
+        let (_, o, n) = self.at[b.0 as usize];
+        &self.f[o..o + n]
+    }
+    /// Buffer `b` to write while other buffers of the same op are read.
+    #[inline]
+    #[allow(clippy::mut_from_ref)]
+    fn w(&self, b: BufId) -> &mut [f32] {
+        let (_, o, n) = self.at[b.0 as usize];
+        assert!(o + n <= self.f.len());
+        // SAFETY: in range (checked above); see the module header: within one op a written
+        // buffer is never read or written through another slice (Graph::validate, run at
+        // compile), buffers are disjoint ranges, and no slice outlives the op that asked for it.
+        unsafe { std::slice::from_raw_parts_mut(self.f.as_ptr().add(o) as *mut f32, n) }
+    }
+    fn ri(&self, b: BufId) -> &[i64] {
+        let (_, o, n) = self.at[b.0 as usize];
+        &self.i[o..o + n]
+    }
+    fn strided(&self, s: &Strided) -> &[f32] {
+        &self.r(s.buf)[s.off..]
+    }
+}
+
+/// A graph compiled for the CPU.
+pub struct CpuExec<'a> {
+    g: Graph<'a>,
+    ctx: Ctx,
+    arena: Arena,
+    scores: Vec<f32>, // f32 [threads, widest attention]
+    samplers: Vec<Sampler>,
+}
+
+impl<'a> CpuExec<'a> {
+    /// Validates `g` and allocates everything its stages use, on `threads` workers.
+    pub fn new(mut g: Graph<'a>, threads: usize) -> Result<CpuExec<'a>> {
+        g.validate()?;
+        let ctx = Ctx::new(threads);
+        let (nf, ni) = g.elements();
+        let mut f = Vec::new();
+        let mut i = Vec::new();
+        f.try_reserve_exact(nf).map_err(|_| ModelError::Unsupported { what: format!("cpu executor: {nf} f32 activations do not fit in memory") })?;
+        i.try_reserve_exact(ni).map_err(|_| ModelError::Unsupported { what: format!("cpu executor: {ni} positions do not fit in memory") })?;
+        let mut at = Vec::with_capacity(g.bufs.len());
+        for b in &g.bufs {
+            match (b.dtype, &b.init) {
+                (DType::F32, init) => {
+                    at.push((DType::F32, f.len(), b.len));
+                    match init {
+                        Init::F32(v) => f.extend_from_slice(v),
+                        _ => f.resize(f.len() + b.len, 0.0),
+                    }
+                }
+                (DType::I64, init) => {
+                    at.push((DType::I64, i.len(), b.len));
+                    match init {
+                        Init::I64(v) => i.extend_from_slice(v),
+                        _ => i.resize(i.len() + b.len, 0),
+                    }
+                }
+            }
+        }
+        let mut widest = 0usize;
+        for st in &g.stages {
+            for op in &st.ops {
+                widest = widest.max(match op {
+                    Op::Attention { cap, .. } => *cap,
+                    Op::AttentionFull { n, .. } => *n,
+                    Op::AttentionSegments { segs, .. } => g.segs[segs.0 as usize].iter().map(|s| s.len).max().unwrap_or(0),
+                    _ => 0,
+                });
+            }
+        }
+        let scores = vec![0f32; ctx.pool.n_threads().max(1) * widest];
+        let samplers = std::mem::take(&mut g.samplers);
+        Ok(CpuExec { g, ctx, arena: Arena { f, i, at }, scores, samplers })
+    }
+
+    pub fn ctx(&self) -> &Ctx {
+        &self.ctx
+    }
+
+}
+
+/// One op (the graph was validated at compile: weights have the kinds and buffers the extents
+/// the op needs).
+fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sampler], op: &Op, params: &[usize]) {
+    {
+        let mat = |w: WeightId| match g.weights[w.0 as usize] {
+            Weight::Mat(m) => m,
+            Weight::Vec(_) => unreachable!("validated: a matrix"),
+        };
+        let vec = |w: WeightId| match g.weights[w.0 as usize] {
+            Weight::Vec(v) => v,
+            Weight::Mat(_) => unreachable!("validated: a vector"),
+        };
+        match op {
+            Op::Linear { w, b, x, y, rows } => {
+                let (wm, m) = (mat(*w), rows.eval(params));
+                let y = &mut a.w(*y)[..m * wm.rows];
+                ctx.kernels.matmul(&ctx.pool, &a.r(*x)[..m * wm.cols], m, wm, y);
+                if let Some(b) = b {
+                    ops::add_bias(y, vec(*b));
+                }
+            }
+            Op::Norm { kind, w, eps, x, out, rows } => {
+                let (wv, m) = (vec(*w), rows.eval(params));
+                let n = m * wv.len;
+                match kind {
+                    NormKind::Rms => ops::rmsnorm(&a.r(*x)[..n], wv, *eps, &mut a.w(*out)[..n]),
+                    NormKind::TimmVar => ops::varnorm(&a.r(*x)[..n], wv, *eps, &mut a.w(*out)[..n]),
+                }
+            }
+            Op::Rope { x, rows, heads, head_dim, pos, pos_stride, sections, rope } => {
+                let m = rows.eval(params);
+                let inv = &g.ropes[rope.0 as usize].inv_freq;
+                let xs = &mut a.w(x.buf)[x.off..];
+                ops::mrope_strided(xs, x.stride, m, *heads, *head_dim, a.ri(*pos), *pos_stride, *sections, inv);
+            }
+            Op::KvAppend { k, v, kc, vc, rows, kv_heads, head_dim, cap, start } => {
+                let (m, s0, hd) = (rows.eval(params), start.eval(params), *head_dim);
+                let (kr, vr, kcw, vcw) = (a.r(*k), a.r(*v), a.w(*kc), a.w(*vc));
+                // k, v: [m, kv_heads, hd] → cache [kv_heads, cap, hd]
+                for r in 0..m {
+                    for h in 0..*kv_heads {
+                        let src = (r * kv_heads + h) * hd;
+                        let dst = (h * cap + s0 + r) * hd;
+                        kcw[dst..dst + hd].copy_from_slice(&kr[src..src + hd]);
+                        vcw[dst..dst + hd].copy_from_slice(&vr[src..src + hd]);
+                    }
+                }
+            }
+            Op::Attention { q, kc, vc, out, rows, heads, kv_heads, head_dim, cap, start } => {
+                let (m, s0) = (rows.eval(params), start.eval(params));
+                let w = heads * head_dim;
+                                ops::attention(&ctx.pool, &a.r(*q)[..m * w], m, *heads, *kv_heads, *head_dim, a.r(*kc), a.r(*vc), *cap, s0, scores, &mut a.w(*out)[..m * w]);
+            }
+            Op::AttentionFull { q, k, v, out, m, n, heads, head_dim } => {
+                                ops::attention_full(&ctx.pool, a.strided(q), q.stride, *m, a.strided(k), a.strided(v), k.stride, *n, *heads, *head_dim, scores, a.w(*out));
+            }
+            Op::AttentionSegments { q, k, v, out, heads, head_dim, segs, .. } => {
+                let w = heads * head_dim;
+                let (qs, ks, vs, o) = (a.strided(q), a.strided(k), a.strided(v), a.w(*out));
+                for sg in &g.segs[segs.0 as usize] {
+                    let (s0, n) = (sg.start, sg.len);
+                    ops::attention_full(
+                        &ctx.pool,
+                        &qs[s0 * q.stride..],
+                        q.stride,
+                        n,
+                        &ks[s0 * k.stride..],
+                        &vs[s0 * v.stride..],
+                        k.stride,
+                        n,
+                        *heads,
+                        *head_dim,
+                        scores,
+                        &mut o[s0 * w..(s0 + n) * w],
+                    );
+                }
+            }
+            Op::Add { y, x, len } => {
+                let n = len.eval(params);
+                ops::add_into(&mut a.w(*y)[..n], &a.r(*x)[..n]);
+            }
+            Op::AddWeight { y, w } => {
+                let wv = vec(*w);
+                for (i, yv) in a.w(*y)[..wv.len].iter_mut().enumerate() {
+                    *yv += wv.get(i);
+                }
+            }
+            Op::Act { act, x, len } => {
+                let x = &mut a.w(*x)[..len.eval(params)];
+                match act {
+                    Act::Silu => ops::silu(x),
+                    Act::Sigmoid => ops::sigmoid(x),
+                    Act::Relu => ops::relu(x),
+                    Act::GeluErf => ops::gelu_erf(x),
+                    Act::GeluTanh => ops::gelu_tanh(x),
+                }
+            }
+            Op::SiluMul { gate, up, len } => {
+                let n = len.eval(params);
+                ops::silu_mul(&mut a.w(*gate)[..n], &a.r(*up)[..n]);
+            }
+            Op::Copy { src, src_off, dst, dst_off, len } => {
+                let (so, d0) = (src_off.eval(params), dst_off.eval(params));
+                a.w(*dst)[d0..d0 + len].copy_from_slice(&a.r(*src)[so..so + len]);
+            }
+            Op::GatherRows { src, dst, idx, width } => {
+                let (s, d) = (a.r(*src), a.w(*dst));
+                for (i, &j) in g.indices[idx.0 as usize].iter().enumerate() {
+                    d[i * width..(i + 1) * width].copy_from_slice(&s[j * width..(j + 1) * width]);
+                }
+            }
+            Op::AdaptorIn { x, mask, mask_off, dst, rows, width } => {
+                let (xs, ms, d) = (a.r(*x), &a.r(*mask)[*mask_off..mask_off + width], a.w(*dst));
+                for r in 0..*rows {
+                    d[r * 2 * width..r * 2 * width + width].copy_from_slice(&xs[r * width..(r + 1) * width]);
+                    d[r * 2 * width + width..(r + 1) * 2 * width].copy_from_slice(ms);
+                }
+            }
+            Op::SamplerStep { sampler, step, x, out, .. } => {
+                let s = &mut samplers[sampler.0 as usize];
+                if *step == 0 {
+                    s.reset();
+                }
+                let n = s.len();
+                s.step(*step, &a.r(*out)[..n], &mut a.w(*x)[..n]);
+            }
+        }
+    }
+}
+
+impl HostIo for CpuExec<'_> {
+    fn f32_mut(&mut self, b: BufId) -> &mut [f32] {
+        let (_, o, n) = self.arena.at[b.0 as usize];
+        &mut self.arena.f[o..o + n]
+    }
+    fn i64_mut(&mut self, b: BufId) -> &mut [i64] {
+        let (_, o, n) = self.arena.at[b.0 as usize];
+        &mut self.arena.i[o..o + n]
+    }
+    fn f32(&self, b: BufId) -> &[f32] {
+        self.arena.r(b)
+    }
+}
+
+impl Executor for CpuExec<'_> {
+    fn run(&mut self, s: StageId, params: &[usize], _reads: &[BufId]) -> Result<()> {
+        self.g.check_params(params)?;
+        let st = self.g.stages.get(s.0 as usize).ok_or_else(|| ModelError::input(format!("no stage {}", s.0)))?;
+        for op in &st.ops {
+            exec(&self.g, &self.ctx, &self.arena, &mut self.scores, &mut self.samplers, op, params);
+        }
+        Ok(())
+    }
+    fn describe(&self) -> String {
+        self.ctx.kernels.describe()
+    }
+    fn host_bytes(&self) -> usize {
+        4 * self.arena.f.len() + 8 * self.arena.i.len() + 4 * self.scores.len() + self.samplers.iter().map(|s| s.bytes()).sum::<usize>()
+    }
+}
