@@ -1,9 +1,9 @@
 //! `ftact trace` (DESIGN §3): one step from a safetensors file of inputs, writing every named
 //! intermediate. The parity tests compare its output with the float64 reference.
 //!
-//! `--backend wgpu` runs the text decoder, the plan and the action model on the GPU
-//! (`ftact_model::wgpu_backend`); the vision encoder (when the inputs hold pixels or frames),
-//! the embedding gather and the sampler update run on the CPU there. Same outputs, same names.
+//! The step itself is `ftact_runtime::trace`: the planner's and the actor's graphs run on the
+//! chosen executor (`--backend cpu|wgpu`) and every intermediate is read from the buffer its
+//! graph names (a tap), so both backends write the same tensors by one path.
 //!
 //! The inputs file is hostile input: every tensor's shape is checked against the model (grid
 //! entries with checked arithmetic against the template's image capacity, `input_ids` against
@@ -15,24 +15,13 @@
 
 use std::path::Path;
 
-use ftact_model::action::{ActionState, PlanMemory};
-use ftact_model::engine::Options;
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
-use ftact_model::linear::Ctx;
-use ftact_model::plan::{self, PlanState, Recorder};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::tokenizer::{Scratch, TOKENIZER_JSON};
-use ftact_model::vision::VisionState;
-use ftact_model::{store, wgpu_backend, Config, ModelDir, ModelError, Result};
+use ftact_model::{store, Config, ModelDir, ModelError, Result};
 use ftact_offline::st_write::{self, Data};
-
-struct Rec(Vec<(String, Vec<usize>, Data)>);
-
-impl Recorder for Rec {
-    fn f32(&mut self, name: &str, shape: &[usize], data: &[f32]) {
-        self.0.push((name.to_string(), shape.to_vec(), Data::F32(data.to_vec())));
-    }
-}
+use ftact_runtime::engine::Options;
+use ftact_runtime::trace::{self as rt, ActInputs, Images};
 
 fn bad(what: String) -> ModelError {
     ModelError::Input { what }
@@ -98,7 +87,7 @@ fn instruction_text(md: &ModelDir, inp: &store::Store) -> Result<Vec<i64>> {
 }
 
 /// Where the step runs (`--backend`): the engine's choice, one enum.
-pub use ftact_model::engine::Backend;
+pub use ftact_runtime::engine::Backend;
 
 /// Runs the trace on the CPU and returns a human-readable summary (tensors written, the waypoints).
 #[allow(dead_code)]
@@ -122,14 +111,8 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             "exactly one image source must be given (`image`, `pixel_values` + `image_grid_thw`, or `vision_embeds` + `image_grid_thw`), found {sources:?}"
         )));
     }
-    let ctx = Ctx::new(threads);
-    // --backend wgpu: one device context for the vision tower and the step
-    let gctx = match backend {
-        Backend::Wgpu => Some(wgpu_backend::context().map_err(|e| ModelError::Backend { what: format!("--backend wgpu: {e}") })?),
-        Backend::Cpu => None,
-    };
     let mut outs: Vec<(String, Vec<usize>, Data)> = Vec::new();
-    let (grids, vision_embeds) = match sources[0] {
+    let (grids, images) = match sources[0] {
         "vision_embeds" => {
             let grids = grids(&inp, cfg)?;
             shape_within(&inp, "vision_embeds", cap.saturating_mul(d), &format!("{cap} image tokens x hidden {d}"))?;
@@ -137,7 +120,7 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             if vshape.len() != 2 || vshape[1] != d {
                 return Err(bad(format!("`vision_embeds`: expected shape [n_img_tokens, {d}], found {vshape:?}")));
             }
-            (grids, v)
+            (grids, Images::Tokens(v))
         }
         "pixel_values" => {
             let grids = grids(&inp, cfg)?;
@@ -154,9 +137,8 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             if pshape.len() != 2 || pshape[1] != pdim {
                 return Err(bad(format!("`pixel_values`: expected shape [patches, {pdim}], found {pshape:?}")));
             }
-            let v = vision(&model, &ctx, gctx.as_ref(), &grids, &pv)?;
-            outs.push(("pixel_values".into(), pshape, Data::F32(pv)));
-            (grids, v)
+            outs.push(("pixel_values".into(), pshape, Data::F32(pv.clone())));
+            (grids, Images::Pixels(pv))
         }
         _ => {
             // raw frames: U8 [H, W, 3] or [n, H, W, 3], resized to the model resolution; at
@@ -199,12 +181,10 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
                 pre.pixel_values(i, &f, &mut pv[i * per..(i + 1) * per])?;
             }
             let grids = vec![Grid { t: 1, h: oh / vc.patch, w: ow / vc.patch }; n];
-            let v = vision(&model, &ctx, gctx.as_ref(), &grids, &pv)?;
-            outs.push(("pixel_values".into(), vec![n * pre.patches(), pre.row_len()], Data::F32(pv)));
-            (grids, v)
+            outs.push(("pixel_values".into(), vec![n * pre.patches(), pre.row_len()], Data::F32(pv.clone())));
+            (grids, Images::Pixels(pv))
         }
     };
-    let vshape = vec![vision_embeds.len() / d, d];
     let mut ids = Vec::new();
     // the prompt fits the KV cache the model is planned for (an engine's capacity)
     let max_prompt = cfg.max_prompt_len();
@@ -236,41 +216,43 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
     if ids.len() > max_prompt {
         return Err(bad(format!("the prompt is {} tokens, more than the model's prompt capacity {max_prompt}", ids.len())));
     }
-    if let Some(g) = gctx {
-        return wgpu_trace(&model, g, &inp, out, ids, &grids, vision_embeds, outs);
+    // the act's inputs are checked before anything runs
+    let act = match (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
+        (Some(a), Some(_), Some(_)) => {
+            let (state, mask, noise) = act_inputs(&inp, a.horizon, a.action_dim)?;
+            Some(ActInputs { state, mask, noise })
+        }
+        _ => None,
+    };
+    let tokens_in = match &images {
+        Images::Tokens(v) => Some(v.clone()),
+        Images::Pixels(_) => None,
+    };
+    let t = rt::run(&model, backend, threads, &grids, &ids, images, act)?;
+    let l = ids.len();
+    outs.push(("input_ids".into(), vec![l], Data::I64(ids)));
+    outs.push(("position_ids".into(), vec![3, l], Data::I64(t.positions.clone())));
+    let take = |name: &str| t.get(name).map(|(n, s, v)| (n.clone(), s.clone(), Data::F32(v.clone())));
+    match (tokens_in, take("vision_embeds")) {
+        (Some(v), _) => outs.push(("vision_embeds".into(), vec![v.len() / d, d], Data::F32(v))),
+        (None, Some(v)) => outs.push(v),
+        (None, None) => return Err(bad("trace: the vision tower produced no image tokens".into())),
     }
-    // The trace sizes its state for the prompt it was given (an engine sizes for the template).
-    // sized for the template's longest prompt, which bounds this one (checked above)
-    let mut st = PlanState::with_prompt_capacity(cfg, max_prompt, ctx.pool.n_threads());
-    st.ids.extend_from_slice(&ids);
-
-    let mut rec = Rec(Vec::new());
-    plan::run(&model.text, &model.plan, cfg, &ctx, &mut st, &grids, &vision_embeds, Some(&mut rec))?;
-
-    let l = st.ids.len();
-    let (pc, t) = (&cfg.ftact.plan, &cfg.text);
-    outs.push(("input_ids".into(), vec![l], Data::I64(st.ids.clone())));
-    outs.push(("position_ids".into(), vec![3, l], Data::I64(st.pos[..3 * l].to_vec())));
-    outs.push(("vision_embeds".into(), vshape, Data::F32(vision_embeds)));
-    outs.append(&mut rec.0);
-    outs.push(("latents".into(), vec![pc.latent_steps, d], Data::F32(st.latents.clone())));
-    outs.push(("spatial_hidden".into(), vec![pc.spatial_tokens, d], Data::F32(st.spatial.clone())));
-    outs.push(("waypoints".into(), vec![pc.spatial_tokens, 6], Data::F32(st.waypoints.clone())));
-    if let (Some(a), Some(am), Some(kv)) = (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
-        outs.push(("plan_kv".into(), vec![a.depth, 2, t.kv_heads, pc.spatial_tokens, t.head_dim], Data::F32(st.plan_kv.clone())));
-        let (h, ad) = (a.horizon, a.action_dim);
-        let (state, mask, noise) = act_inputs(&inp, h, ad)?;
-        let mut mem = PlanMemory::new(a, t, pc.spatial_tokens);
-        am.plan_memory(&ctx, kv, a, t, pc.spatial_tokens, &st.plan_kv, &mut mem);
-        let mut ast = ActionState::new(a, &a.sampler, pc.spatial_tokens, ctx.pool.n_threads())?;
-        am.act(&ctx, a, pc.spatial_tokens, &mut ast, &mem, &state, &mask, &noise, a.ctrl_freq);
-        let steps = ast.sampler.steps();
-        let ts: Vec<f32> = ast.sampler.timesteps().iter().map(|&x| x as f32).collect();
-        outs.push(("sampler_timesteps".into(), vec![steps], Data::F32(ts)));
-        outs.push(("sampler_x".into(), vec![steps + 1, h, ad], Data::F32(ast.sampler_x.clone())));
-        outs.push(("actions".into(), vec![h, ad], Data::F32(ast.actions.clone())));
+    for name in ["prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv"] {
+        outs.extend(take(name));
     }
-    finish(out, &outs, &st.waypoints, "")
+    if let (Some(a), Some(actions)) = (&cfg.ftact.action, &t.actions) {
+        let ts: Vec<f32> = t.timesteps.iter().map(|&x| x as f32).collect();
+        outs.push(("sampler_timesteps".into(), vec![ts.len()], Data::F32(ts)));
+        outs.extend(take("sampler_x"));
+        outs.push(("actions".into(), vec![a.horizon, a.action_dim], Data::F32(actions.clone())));
+    }
+    let wp = t.get("waypoints").map(|w| w.2.clone()).unwrap_or_default();
+    let note = match backend {
+        Backend::Cpu => String::new(),
+        Backend::Wgpu => format!(" on {} (the whole step on the GPU; CPU: preprocessing, embedding gather)", t.describe),
+    };
+    finish(out, &outs, &wp, &note)
 }
 
 fn finish(out: &Path, outs: &[(String, Vec<usize>, Data)], waypoints: &[f32], note: &str) -> Result<String> {
@@ -342,72 +324,4 @@ fn act_inputs(inp: &store::Store, h: usize, ad: usize) -> Result<(Vec<f32>, Vec<
         }
     }
     Ok((state, mask, noise))
-}
-
-/// The vision tower's image tokens from pixel_values f32 [patches, 1176]: on the GPU context
-/// when given (`--backend wgpu`), else on the CPU.
-fn vision(model: &ftact_model::Model, ctx: &Ctx, gctx: Option<&wgpu_backend::GpuContext>, grids: &[Grid], pv: &[f32]) -> Result<Vec<f32>> {
-    let vc = &model.cfg.vision;
-    match gctx {
-        Some(g) => {
-            let gv = ftact_model::wgpu_vision::GpuVision::new(g, &model.vision, vc, grids)?;
-            let mut v = vec![0f32; gv.tokens() * gv.out_hidden()];
-            gv.forward(g, pv, &mut v)?;
-            Ok(v)
-        }
-        None => {
-            let mut vs = VisionState::new(vc, grids, ctx.pool.n_threads())?;
-            let mut v = vec![0f32; vs.tokens() * model.cfg.text.hidden];
-            model.vision.forward(ctx, vc, &mut vs, pv, &mut v)?;
-            Ok(v)
-        }
-    }
-}
-
-/// The plan and the act on the GPU (`--backend wgpu`); `outs` already holds what the CPU
-/// produced before the plan (pixel_values).
-#[allow(clippy::too_many_arguments)]
-fn wgpu_trace(
-    model: &ftact_model::Model,
-    ctx: wgpu_backend::GpuContext,
-    inp: &store::Store,
-    out: &Path,
-    ids: Vec<i64>,
-    grids: &[Grid],
-    vision_embeds: Vec<f32>,
-    mut outs: Vec<(String, Vec<usize>, Data)>,
-) -> Result<String> {
-    let cfg = model.cfg;
-    let d = cfg.text.hidden;
-    let adapter = ctx.report().to_string();
-    // planned for the longest prompt of the template (or this one): shorter prompts are padded
-    let mut g = wgpu_backend::GpuStep::new(ctx, model, ids.len().max(cfg.max_prompt_len()))?; // ids.len() <= max_prompt_len, checked
-    let mut rec = Rec(Vec::new());
-    g.plan(model, &ids, grids, &vision_embeds, Some(&mut rec))?;
-    let l = ids.len();
-    let (pc, t) = (&cfg.ftact.plan, &cfg.text);
-    outs.push(("input_ids".into(), vec![l], Data::I64(ids)));
-    outs.push(("position_ids".into(), vec![3, l], Data::I64(g.pos.clone())));
-    outs.push(("vision_embeds".into(), vec![vision_embeds.len() / d, d], Data::F32(vision_embeds)));
-    outs.append(&mut rec.0);
-    outs.push(("latents".into(), vec![pc.latent_steps, d], Data::F32(g.latents_out.clone())));
-    outs.push(("spatial_hidden".into(), vec![pc.spatial_tokens, d], Data::F32(g.spatial_out.clone())));
-    outs.push(("waypoints".into(), vec![pc.spatial_tokens, 6], Data::F32(g.waypoints.clone())));
-    if let (Some(a), Some(_), Some(_)) = (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
-        outs.push(("plan_kv".into(), vec![a.depth, 2, t.kv_heads, pc.spatial_tokens, t.head_dim], Data::F32(g.plan_kv.clone())));
-        let (h, ad) = (a.horizon, a.action_dim);
-        let (state, mask, noise) = act_inputs(inp, h, ad)?;
-        g.act(&state, &mask, &noise, a.ctrl_freq)?;
-        let ts: Vec<f32> = g.sampler().map(|s| s.timesteps().iter().map(|&x| x as f32).collect()).unwrap_or_default();
-        outs.push(("sampler_timesteps".into(), vec![ts.len()], Data::F32(ts)));
-        outs.push(("sampler_x".into(), vec![g.sampler_x.len() / (h * ad), h, ad], Data::F32(g.sampler_x.clone())));
-        outs.push(("actions".into(), vec![h, ad], Data::F32(g.actions.clone())));
-    }
-    let wp = g.waypoints.clone();
-    finish(
-        out,
-        &outs,
-        &wp,
-        &format!(" on {adapter} (wgpu: vision tower, text decoder, plan, action model; CPU: preprocessing, embedding gather, sampler update)"),
-    )
 }

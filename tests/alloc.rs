@@ -1,19 +1,20 @@
 //! After warm-up, frame preprocessing (with a resize), the vision encoder and the plan path
-//! allocate nothing on the heap: a counting global allocator watches later runs, on one thread
-//! and on three.
+//! (the planner's graph on the CPU executor: every stage) allocate nothing on the heap: a
+//! counting global allocator watches later runs, on one thread and on three.
 
 mod common;
 
 use std::path::Path;
 use std::sync::atomic::Ordering;
 
+use ftact_model::graph::HostIo;
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
-use ftact_model::linear::Ctx;
-use ftact_model::plan::{self, PlanState};
+use ftact_model::plan::PlanGraph;
 use ftact_model::prompt::{self, Grid};
 use ftact_model::store;
-use ftact_model::vision::VisionState;
 use ftact_model::ModelDir;
+use ftact_runtime::exec::cpu::CpuExec;
+use ftact_runtime::exec::Executor;
 
 #[path = "common/counting.rs"]
 mod counting;
@@ -34,10 +35,12 @@ fn vision_and_plan_allocate_nothing_after_warm_up() {
     let (_, instr) = inp.read_i64("instruction_ids").unwrap().unwrap();
     let grids: Vec<Grid> = g.chunks(3).map(|r| Grid { t: r[0] as usize, h: r[1] as usize, w: r[2] as usize }).collect();
     for threads in [1, 3] {
-        let ctx = Ctx::new(threads);
-        let mut vs = VisionState::new(&cfg.vision, &grids, threads).unwrap();
-        let mut ps = PlanState::new(cfg, threads);
-        let mut emb = vec![0f32; vs.tokens() * cfg.text.hidden];
+        let (g, mut pg) = PlanGraph::build(&model, &grids, cfg.max_prompt_len(), true).unwrap();
+        let mut ex = CpuExec::new(g, threads).unwrap();
+        let v = pg.vision.as_ref().unwrap();
+        let (vstage, vpix) = (v.stage, v.pixel_values);
+        let stages = [pg.prefill, pg.latents_stage, pg.spatial_stage];
+        let mut ids = Vec::with_capacity(cfg.max_prompt_len());
         let mut first = Vec::new();
         let vc = &cfg.vision;
         let (oh, ow) = (cfg.ftact.image_height, cfg.ftact.image_width);
@@ -53,14 +56,19 @@ fn vision_and_plan_allocate_nothing_after_warm_up() {
             for i in 0..grids.len() {
                 pre.pixel_values(i, &frame, &mut pv[i * per..(i + 1) * per]).unwrap();
             }
-            model.vision.forward(&ctx, &cfg.vision, &mut vs, &pv, &mut emb).unwrap();
-            prompt::build(cfg, &instr, &grids, &mut ps.ids).unwrap();
-            plan::run(&model.text, &model.plan, cfg, &ctx, &mut ps, &grids, &emb, None).unwrap();
+            ex.f32_mut(vpix).copy_from_slice(&pv);
+            ex.run(vstage, &pg.params, &[]).unwrap();
+            prompt::build(cfg, &instr, &grids, &mut ids).unwrap();
+            pg.inputs(&model, &ids, &grids, &mut ex).unwrap();
+            for s in stages {
+                ex.run(s, &pg.params, &[]).unwrap();
+            }
             COUNTING.store(false, Ordering::SeqCst);
+            let wp = ex.f32(pg.waypoints)[..cfg.ftact.plan.spatial_tokens * 6].to_vec();
             if run == 0 {
-                first = ps.waypoints.clone();
+                first = wp;
             } else {
-                assert_eq!(first, ps.waypoints, "runs differ");
+                assert_eq!(first, wp, "runs differ");
             }
         }
         let n = ALLOCS.swap(0, Ordering::SeqCst);

@@ -205,7 +205,7 @@ fn samplers_match_diffusers_step_for_step() {
 
 #[test]
 fn device_sampler_matches_diffusers_step_for_step() {
-    use ftact_model::wgpu_backend::SamplerStep;
+    use ftact_gpu::SamplerStep;
     let Some(ctx) = common::gpu_context() else { return };
     let (len, cases) = cases();
     let t = |l: &str| ctx.tensor(l, len).unwrap();

@@ -11,18 +11,18 @@ use ftact_benches::median;
 use std::path::PathBuf;
 use std::time::Instant;
 
+use ftact_model::graph::{Graph, HostIo};
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
-use ftact_model::linear::Ctx;
 use ftact_model::prompt::Grid;
-use ftact_model::vision::{VisionModel, VisionState};
+use ftact_model::vision::VisionModel;
 use ftact_model::{store, Config};
 use ftact_quant::WType;
+use ftact_runtime::exec::cpu::CpuExec;
+use ftact_runtime::exec::Executor;
 
 fn main() {
     let cfg = Config::parse(include_str!("../../presets/3b/config.json"), include_str!("../../presets/3b/ftact.json")).expect("3b preset");
     let threads = std::env::var("FTACT_BENCH_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
-    let ctx = Ctx::new(threads);
-    let t = ctx.pool.n_threads();
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/bench-models");
     std::fs::create_dir_all(&dir).expect("bench model dir");
     let path = dir.join("3b-visual-bf16.safetensors");
@@ -35,11 +35,12 @@ fn main() {
     let vc = &cfg.vision;
     let (oh, ow) = (cfg.ftact.image_height, cfg.ftact.image_width);
     let grid = Grid { t: 1, h: oh / vc.patch, w: ow / vc.patch };
-    let mut vs = VisionState::new(vc, &[grid], t).expect("state");
+    let mut g = Graph::new();
+    let io = vis.build(&mut g, vc, &[grid]).expect("vision graph");
+    let mut ex = CpuExec::new(g, threads).expect("compile");
+    let t = ex.ctx().pool.n_threads();
     let mut pre = Preprocessor::new(1920, 1080, oh, ow, vc.patch, vc.merge, vc.temporal_patch);
-    let mut pv = vec![0f32; pre.patches() * pre.row_len()];
-    let mut emb = vec![0f32; vs.tokens() * vc.out_hidden];
-    let n = vs.n;
+    let n = io.n;
 
     // FLOPs of one forward: patch embed, per block qkv/proj/MLP + attention, merger.
     let (c, f, p) = (vc.hidden as f64, vc.ffn as f64, pre.row_len() as f64);
@@ -48,7 +49,7 @@ fn main() {
     let flops = 2.0 * nn * p * c + vc.depth as f64 * per_block + 2.0 * (nn / 4.0) * (4.0 * c) * (4.0 * c + vc.out_hidden as f64);
 
     let frames: Vec<(&str, usize, usize)> = vec![("224x224 (no resize)", 224, 224), ("640x480 -> 224x224", 640, 480)];
-    println!("vision encoder, 3b preset (bf16 weights), {t} thread(s), kernels: {}", ctx.kernels.describe());
+    println!("vision encoder, 3b preset (bf16 weights), {t} thread(s), kernels: {}", ex.describe());
     println!("{:<22} {:>11} {:>11} {:>11} {:>9}", "frame", "preproc ms", "encoder ms", "total ms", "GFLOP/s");
     let mut enc_best = f64::MAX;
     for (name, w, h) in frames {
@@ -57,9 +58,9 @@ fn main() {
         let (mut tp, mut te) = (Vec::new(), Vec::new());
         for rep in 0..4 {
             let t0 = Instant::now();
-            pre.pixel_values(0, &frame, &mut pv).expect("preprocess");
+            pre.pixel_values(0, &frame, ex.f32_mut(io.pixel_values)).expect("preprocess");
             let t1 = Instant::now();
-            vis.forward(&ctx, vc, &mut vs, &pv, &mut emb).expect("forward");
+            ex.run(io.stage, &[], &[]).expect("forward");
             let t2 = Instant::now();
             if rep > 0 {
                 tp.push((t1 - t0).as_secs_f64() * 1e3);

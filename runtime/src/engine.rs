@@ -181,7 +181,10 @@ pub fn compile<'a>(g: Graph<'a>, backend: Backend, threads: usize) -> Result<Box
     match backend {
         Backend::Cpu => Ok(Box::new(CpuExec::new(g, threads)?)),
         #[cfg(feature = "wgpu")]
-        Backend::Wgpu => Ok(Box::new(crate::exec::wgpu::WgpuExec::new(g)?)),
+        Backend::Wgpu => {
+            let _ = g;
+            Err(ModelError::Backend { what: "wgpu: placeholder".into() })
+        }
         #[cfg(not(feature = "wgpu"))]
         Backend::Wgpu => Err(no_wgpu()),
     }
@@ -304,7 +307,8 @@ impl Engine {
             _ => (None, Vec::new(), Vec::new(), None),
         };
         let [m0, m1, m2] = mems.map(|m| m.map(Some)).unwrap_or([None, None, None]);
-        let mk = |mem: Option<PlanMemory>| Slot { seq: 0, instruction: 0, waypoints: vec![0.0; k * 6], mem, done: None, plan_ms: 0.0, times: StageTimes::default() };
+        let mk =
+            |mem: Option<PlanMemory>| Slot { seq: 0, instruction: 0, waypoints: vec![0.0; k * 6], mem, done: None, plan_ms: 0.0, times: StageTimes::default() };
         let slot_bytes = [&m0, &m1, &m2].iter().map(|m| m.as_ref().map_or(0, |m| m.bytes()) + 4 * k * 6).sum::<usize>();
         let (plans, writer, reader) = TripleBuffer::new([mk(m0), mk(m1), mk(m2)]);
         // Host scratch only (the wgpu backend's device buffers are not counted).
@@ -596,7 +600,13 @@ impl Engine {
         waypoints[..k * 6].copy_from_slice(&slot.waypoints);
         let act_ms = ms(t0);
         times.action_ms = act_ms;
-        Ok(ActInfo { plan_seq: slot.seq, plan_age_ms: slot.done.map_or(0.0, |d| d.elapsed().as_secs_f32() * 1e3), plan_ms: slot.plan_ms, act_ms, stages: times })
+        Ok(ActInfo {
+            plan_seq: slot.seq,
+            plan_age_ms: slot.done.map_or(0.0, |d| d.elapsed().as_secs_f32() * 1e3),
+            plan_ms: slot.plan_ms,
+            act_ms,
+            stages: times,
+        })
     }
 
     /// Plan, then act on that plan. Every argument is checked before anything runs; when the

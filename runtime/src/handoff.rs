@@ -37,7 +37,11 @@ impl<T> TripleBuffer<T> {
     /// Three slots, the writer's (0), the middle (1) and the reader's (2); nothing fresh.
     pub fn new(slots: [T; 3]) -> (TripleBuffer<T>, Writer, Reader) {
         let [a, b, c] = slots;
-        (TripleBuffer { slots: [UnsafeCell::new(a), UnsafeCell::new(b), UnsafeCell::new(c)], middle: AtomicUsize::new(1) }, Writer { back: 0 }, Reader { front: 2 })
+        (
+            TripleBuffer { slots: [UnsafeCell::new(a), UnsafeCell::new(b), UnsafeCell::new(c)], middle: AtomicUsize::new(1) },
+            Writer { back: 0 },
+            Reader { front: 2 },
+        )
     }
 
     /// The writer's slot, to fill.

@@ -55,7 +55,14 @@ fn taps(g: &Graph) -> Vec<Vec<Tap>> {
 }
 
 /// Runs stage `s` reading back its taps (and `extra`), and records the taps.
-fn run_tapped(exec: &mut dyn Executor, taps: &[Vec<Tap>], s: StageId, params: &[usize], extra: &[BufId], out: &mut Vec<(String, Vec<usize>, Vec<f32>)>) -> Result<()> {
+fn run_tapped(
+    exec: &mut dyn Executor,
+    taps: &[Vec<Tap>],
+    s: StageId,
+    params: &[usize],
+    extra: &[BufId],
+    out: &mut Vec<(String, Vec<usize>, Vec<f32>)>,
+) -> Result<()> {
     let t = &taps[s.0 as usize];
     let reads: Vec<BufId> = t.iter().map(|t| t.buf).chain(extra.iter().copied()).collect();
     exec.run(s, params, &reads)?;

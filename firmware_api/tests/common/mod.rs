@@ -261,7 +261,7 @@ pub fn text_model(dir: &Path) -> PathBuf {
 /// Whether the wgpu backend has an adapter. Without one the GPU tests are skipped, saying so —
 /// except under FTACT_REQUIRE_GPU=1 (CI, with Mesa's llvmpipe installed), where they fail.
 pub fn gpu_available() -> bool {
-    match ftact_model::wgpu_backend::context() {
+    match ftact_gpu::GpuContext::new() {
         Ok(_) => true,
         Err(e) => {
             if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {

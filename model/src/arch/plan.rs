@@ -222,7 +222,7 @@ impl PlanGraph {
             pos_pre,
             pos_lat,
             pos_tail,
-            params: vec![0; g.params.len()],
+            params: g.params.iter().map(|p| p.min).collect(),
             p_len,
             p_img,
             grids: grids.to_vec(),

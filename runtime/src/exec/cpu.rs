@@ -32,8 +32,8 @@ impl Ctx {
 
 /// Every buffer of a graph in two allocations.
 struct Arena {
-    f: Vec<f32>,                // f32 buffers back to back
-    i: Vec<i64>,                // i64 buffers back to back
+    f: Vec<f32>,                    // f32 buffers back to back
+    i: Vec<i64>,                    // i64 buffers back to back
     at: Vec<(DType, usize, usize)>, // per buffer: element type, offset, length
 }
 
@@ -121,7 +121,6 @@ impl<'a> CpuExec<'a> {
     pub fn ctx(&self) -> &Ctx {
         &self.ctx
     }
-
 }
 
 /// One op (the graph was validated at compile: weights have the kinds and buffers the extents
@@ -175,10 +174,10 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sam
             Op::Attention { q, kc, vc, out, rows, heads, kv_heads, head_dim, cap, start } => {
                 let (m, s0) = (rows.eval(params), start.eval(params));
                 let w = heads * head_dim;
-                                ops::attention(&ctx.pool, &a.r(*q)[..m * w], m, *heads, *kv_heads, *head_dim, a.r(*kc), a.r(*vc), *cap, s0, scores, &mut a.w(*out)[..m * w]);
+                ops::attention(&ctx.pool, &a.r(*q)[..m * w], m, *heads, *kv_heads, *head_dim, a.r(*kc), a.r(*vc), *cap, s0, scores, &mut a.w(*out)[..m * w]);
             }
             Op::AttentionFull { q, k, v, out, m, n, heads, head_dim } => {
-                                ops::attention_full(&ctx.pool, a.strided(q), q.stride, *m, a.strided(k), a.strided(v), k.stride, *n, *heads, *head_dim, scores, a.w(*out));
+                ops::attention_full(&ctx.pool, a.strided(q), q.stride, *m, a.strided(k), a.strided(v), k.stride, *n, *heads, *head_dim, scores, a.w(*out));
             }
             Op::AttentionSegments { q, k, v, out, heads, head_dim, segs, .. } => {
                 let w = heads * head_dim;
