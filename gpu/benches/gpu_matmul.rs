@@ -5,18 +5,9 @@
 
 use std::time::Instant;
 
-use ftact_gpu::{GpuContext, GpuError, MatmulKernel, WFormat};
+use ftact_gpu::{GpuContext, GpuError, MatmulKernel};
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{Kernels, WMat, WType};
-
-fn wt(f: WFormat) -> WType {
-    match f {
-        WFormat::F32 => WType::F32,
-        WFormat::F16 => WType::F16,
-        WFormat::BF16 => WType::BF16,
-        WFormat::Q8_0 => WType::Q8_0,
-    }
-}
 
 /// Seconds per call of `f`, repeated until ~0.4 s have passed (at least twice, after one warm-up).
 fn time(mut f: impl FnMut()) -> f64 {
@@ -50,11 +41,11 @@ fn main() {
         "format", "m", "n", "k", "gpu kernel", "gpu ms", "GFLOP/s", "GB/s", "cpu ms", "GFLOP/s", "GB/s"
     );
     let k = 2048;
-    for f in WFormat::ALL {
+    for f in [WType::F32, WType::F16, WType::BF16, WType::Q8_0] {
         for n in [2048usize, 11008] {
             let wf: Vec<f32> = (0..n * k).map(|i| ((i * 2654435761usize) % 1000) as f32 / 1000.0 - 0.5).collect();
             let mut bytes = Vec::new();
-            ftact_quant::encode_mat(wt(f), &wf, k, &mut bytes);
+            ftact_quant::encode_mat(f, &wf, k, &mut bytes);
             drop(wf);
             let w = ctx.upload_weight("w", &bytes, f, n, k).unwrap();
             for m in [1usize, 256] {
@@ -64,7 +55,7 @@ fn main() {
                 let flop = 2.0 * (m * n * k) as f64;
                 let bytes_moved = (bytes.len() + 4 * (m * k + m * n)) as f64;
                 let mut y = vec![0.0f32; m * n];
-                let tc = time(|| cpu.matmul(&pool, &x, m, WMat { bytes: &bytes, wtype: wt(f), rows: n, cols: k }, &mut y));
+                let tc = time(|| cpu.matmul(&pool, &x, m, WMat { bytes: &bytes, wtype: f, rows: n, cols: k }, &mut y));
                 let mut kernels = vec![MatmulKernel::Tiled];
                 if m <= 8 {
                     kernels = vec![MatmulKernel::MatvecWorkgroup];

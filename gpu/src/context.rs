@@ -1,4 +1,5 @@
-//! Device/context creation, buffers, readback and submission.
+//! Device/context creation, uploads, writes, readback and submission ([`GpuContext`]); the op
+//! constructors are added to it by `ops.rs`.
 //!
 //! # The GPU stack's stderr
 //! ftact is a library inside a robot controller and writes nothing to stdout or stderr (DESIGN
@@ -17,7 +18,7 @@
 //! So [`GpuContext::new`] captures file descriptor 2 while it creates the instance, the adapter
 //! and the device ([`StderrCapture`]): fd 2 is pointed at a pipe that a thread drains, then
 //! restored on every path (a guard restores it on drop, also when unwinding). What was captured
-//! goes into the error message when creation fails ([`GpuError::NoAdapter`],
+//! goes into the error when creation fails (`driver_output` of [`GpuError::NoAdapter`] and
 //! [`GpuError::RequestDevice`]) and into [`AdapterReport::driver_messages`] on success; it is
 //! never printed. The window is process-wide: for the few milliseconds of instance, adapter and
 //! device creation (not the pipeline compilation after it), whatever any thread of the host
@@ -27,11 +28,14 @@
 use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
 
+use ftact_quant::WType;
+
 use crate::block_on::block_on;
+use crate::buffers::{GpuBuffer, GpuWeight, Readback};
 use crate::error::GpuError;
-use crate::ops::Op;
+use crate::kernels::{MATRIX_WTYPES, VECTOR_WTYPES};
+use crate::op::Op;
 use crate::pipelines::PipelineCache;
-use crate::WFormat;
 
 /// Captures what the process writes to file descriptor 2 until [`StderrCapture::finish`] (or
 /// drop): see the module header. A thread drains the pipe, so however much a driver writes, its
@@ -153,15 +157,6 @@ impl Drop for StderrCapture {
     }
 }
 
-/// `detail` with the GPU stack's captured output appended (when there was any).
-fn with_driver_output(detail: String, captured: &str) -> String {
-    if captured.is_empty() {
-        detail
-    } else {
-        format!("{detail} (the GPU stack wrote: {captured})")
-    }
-}
-
 /// What the adapter is and offers (printed by the tests and the benchmark).
 #[derive(Clone, Debug)]
 pub struct AdapterReport {
@@ -178,7 +173,6 @@ pub struct AdapterReport {
     pub subgroup_max_size: u32,
     pub max_storage_buffer_binding_size: u64,
     pub max_buffer_size: u64,
-    pub max_compute_workgroup_storage_size: u32,
     /// Number of compute pipelines compiled at creation.
     pub pipelines: usize,
     /// What the GPU stack wrote to stderr while the context was created (captured, never
@@ -206,62 +200,6 @@ impl std::fmt::Display for AdapterReport {
     }
 }
 
-/// An f32 (or i32) device buffer of `len` 4-byte elements: activations, KV caches, positions.
-#[derive(Clone, Debug)]
-pub struct GpuBuffer {
-    pub(crate) buf: wgpu::Buffer,
-    pub(crate) len: usize,
-    /// [`GpuContext`] id of the context that created it.
-    pub(crate) ctx: u64,
-}
-
-impl GpuBuffer {
-    /// Length in 4-byte elements.
-    pub fn len(&self) -> usize {
-        self.len
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-}
-
-/// A weight matrix [rows, cols] (or vector: rows = 1) uploaded once, in its storage format.
-#[derive(Clone, Debug)]
-pub struct GpuWeight {
-    pub(crate) buf: wgpu::Buffer,
-    pub format: WFormat,
-    pub rows: usize,
-    pub cols: usize,
-}
-
-impl GpuWeight {
-    /// Bytes of device memory the weight occupies.
-    pub fn bytes(&self) -> u64 {
-        self.buf.size()
-    }
-}
-
-/// A staging buffer planned at setup for reading one device buffer back.
-#[derive(Debug)]
-pub struct Readback {
-    pub(crate) src: wgpu::Buffer,
-    pub(crate) staging: wgpu::Buffer,
-    pub(crate) len: usize,
-    /// 0 = pending, 1 = mapped, 2 = failed; written by the map callback.
-    pub(crate) state: Arc<AtomicU8>,
-    /// [`GpuContext`] id of the context that planned it.
-    pub(crate) ctx: u64,
-}
-
-impl Readback {
-    pub fn len(&self) -> usize {
-        self.len
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-}
-
 /// The wgpu instance/adapter/device/queue plus every compute pipeline.
 pub struct GpuContext {
     pub(crate) device: wgpu::Device,
@@ -270,7 +208,7 @@ pub struct GpuContext {
     pub(crate) limits: wgpu::Limits,
     report: AdapterReport,
     /// First error the device reported outside an error scope (checked after each run).
-    uncaptured: Arc<Mutex<Option<String>>>,
+    uncaptured: Arc<Mutex<Option<wgpu::Error>>>,
     /// Unique per context in the process; stamped into its buffers and ops, so that one of
     /// another context is refused (wgpu ids are per instance and would alias, or panic).
     pub(crate) id: u64,
@@ -287,19 +225,17 @@ impl GpuContext {
         let captured = capture.map(StderrCapture::finish).unwrap_or_default();
         let (adapter, device, queue, features, limits) = match created {
             Ok(c) => c,
-            Err(GpuError::NoAdapter { backends, detail }) => return Err(GpuError::NoAdapter { backends, detail: with_driver_output(detail, &captured) }),
-            Err(GpuError::RequestDevice { requested, detail }) => {
-                return Err(GpuError::RequestDevice { requested, detail: with_driver_output(detail, &captured) })
-            }
+            Err(GpuError::NoAdapter { backends, source, .. }) => return Err(GpuError::NoAdapter { backends, source, driver_output: captured }),
+            Err(GpuError::RequestDevice { requested, source, .. }) => return Err(GpuError::RequestDevice { requested, source, driver_output: captured }),
             Err(e) => return Err(e),
         };
         let info = adapter.get_info();
-        let uncaptured: Arc<Mutex<Option<String>>> = Arc::new(Mutex::new(None));
+        let uncaptured: Arc<Mutex<Option<wgpu::Error>>> = Arc::new(Mutex::new(None));
         let sink = uncaptured.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
             let mut g = sink.lock().unwrap_or_else(|p| p.into_inner());
             if g.is_none() {
-                *g = Some(e.to_string());
+                *g = Some(e);
             }
         }));
         let subgroup = features.contains(wgpu::Features::SUBGROUP);
@@ -315,7 +251,6 @@ impl GpuContext {
             subgroup_max_size: info.subgroup_max_size,
             max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
-            max_compute_workgroup_storage_size: limits.max_compute_workgroup_storage_size,
             pipelines: pipelines.len(),
             driver_messages: captured,
         };
@@ -334,7 +269,7 @@ impl GpuContext {
             compatible_surface: None,
             apply_limit_buckets: false,
         }))
-        .map_err(|e| GpuError::NoAdapter { backends, detail: e.to_string() })?;
+        .map_err(|e| GpuError::NoAdapter { backends, source: Arc::new(e), driver_output: String::new() })?;
         let af = adapter.features();
         let wanted = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let features = af & wanted;
@@ -347,7 +282,11 @@ impl GpuContext {
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
-        .map_err(|e| GpuError::RequestDevice { requested: format!("features {features:?}, the adapter's limits"), detail: e.to_string() })?;
+        .map_err(|e| GpuError::RequestDevice {
+            requested: format!("features {features:?}, the adapter's limits"),
+            source: Arc::new(e),
+            driver_output: String::new(),
+        })?;
         Ok((adapter, device, queue, features, limits))
     }
 
@@ -405,25 +344,41 @@ impl GpuContext {
     }
 
     /// Uploads weights once: `bytes` are the raw little-endian bytes of a row-major
-    /// [rows, cols] matrix in `format` (any alignment; padded to whole words on the device).
-    pub fn upload_weight(&self, label: &str, bytes: &[u8], format: WFormat, rows: usize, cols: usize) -> Result<GpuWeight, GpuError> {
-        let expected = format
-            .matrix_bytes(rows, cols)
-            .ok_or_else(|| GpuError::shape("upload_weight", format!("{label} size"), "< 2^64 bytes", format!("[{rows}, {cols}]")))?;
+    /// [rows, cols] matrix of `wtype` (any alignment; padded to whole words on the device).
+    /// [`GpuError::WeightType`] for a type no matmul kernel decodes.
+    pub fn upload_weight(&self, label: &str, bytes: &[u8], wtype: WType, rows: usize, cols: usize) -> Result<GpuWeight, GpuError> {
+        self.upload(label, "matrix", MATRIX_WTYPES, bytes, wtype, rows, cols)
+    }
+
+    /// Uploads a weight vector (norm weight, bias) of `len` elements; [`GpuError::WeightType`]
+    /// for a type the vector kernels do not decode (q8_0: vectors are element formats).
+    pub fn upload_vector(&self, label: &str, bytes: &[u8], wtype: WType, len: usize) -> Result<GpuWeight, GpuError> {
+        self.upload(label, "vector", VECTOR_WTYPES, bytes, wtype, 1, len)
+    }
+
+    // the two uploads' checks in one place: label, use, the types the use supports, the data
+    #[allow(clippy::too_many_arguments)]
+    fn upload(
+        &self,
+        label: &str,
+        what: &str,
+        supported: &'static [WType],
+        bytes: &[u8],
+        wtype: WType,
+        rows: usize,
+        cols: usize,
+    ) -> Result<GpuWeight, GpuError> {
+        const OP: &str = "upload_weight";
+        if !supported.contains(&wtype) {
+            return Err(GpuError::WeightType { what: format!("`{label}` ({what})"), found: wtype, supported });
+        }
+        let expected = wtype.mat_bytes(rows, cols).ok_or_else(|| GpuError::shape(OP, format!("{label} size"), "< 2^64 bytes", format!("[{rows}, {cols}]")))?;
         if bytes.len() != expected {
-            return Err(GpuError::shape("upload_weight", format!("{label} bytes ({format} [{rows}, {cols}])"), expected.to_string(), bytes.len()));
+            return Err(GpuError::shape(OP, format!("{label} bytes ({wtype} [{rows}, {cols}])"), expected.to_string(), bytes.len()));
         }
         let buf = self.storage(label, bytes.len() as u64)?;
         self.write_bytes(&buf, bytes);
-        Ok(GpuWeight { buf, format, rows, cols })
-    }
-
-    /// Uploads a weight vector (norm weight, bias) of `len` elements.
-    pub fn upload_vector(&self, label: &str, bytes: &[u8], format: WFormat, len: usize) -> Result<GpuWeight, GpuError> {
-        if format == WFormat::Q8_0 {
-            return Err(GpuError::shape("upload_vector", label, "F32, F16 or BF16", "Q8_0"));
-        }
-        self.upload_weight(label, bytes, format, 1, len)
+        Ok(GpuWeight { buf, wtype, rows, cols, ctx: self.id })
     }
 
     /// Writes the first `data.len()` elements of `t` (a step's inputs). Queued: takes effect
@@ -460,7 +415,7 @@ impl GpuContext {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        Ok(Readback { src: t.buf.clone(), staging, len, state: Arc::new(AtomicU8::new(0)), ctx: self.id })
+        Ok(Readback { src: t.buf.clone(), staging, len, state: Arc::new(AtomicU8::new(Readback::PENDING)), ctx: self.id })
     }
 
     /// Records `ops` in order into one compute pass and submits once (no wait).
@@ -494,7 +449,7 @@ impl GpuContext {
 
     /// True when `op` was planned on this context.
     pub fn owns(&self, op: &Op) -> bool {
-        op.ctx() == self.id
+        op.ctx == self.id
     }
 
     /// Err unless `t` was created by this context.
@@ -535,11 +490,13 @@ impl GpuContext {
             if out.is_empty() {
                 continue;
             }
-            rb.state.store(0, Ordering::Release);
+            rb.state.store(Readback::PENDING, Ordering::Release);
             let st = rb.state.clone();
-            rb.staging.map_async(wgpu::MapMode::Read, ..(out.len() as u64 * 4), move |r| st.store(if r.is_ok() { 1 } else { 2 }, Ordering::Release));
+            rb.staging.map_async(wgpu::MapMode::Read, ..(out.len() as u64 * 4), move |r| {
+                st.store(if r.is_ok() { Readback::MAPPED } else { Readback::FAILED }, Ordering::Release)
+            });
         }
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Device { during: "run_and_read (poll)", message: e.to_string() })?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Device { during: "run_and_read (poll)", source: Arc::new(e) })?;
         self.take_error("run_and_read")?;
         for (rb, out) in reads.iter_mut() {
             if out.is_empty() {
@@ -548,15 +505,22 @@ impl GpuContext {
             // When several threads share the device, another thread's poll may be the one
             // running our map callback; wait for it (bounded) instead of failing.
             let t0 = std::time::Instant::now();
-            while rb.state.load(Ordering::Acquire) == 0 && t0.elapsed() < std::time::Duration::from_secs(30) {
+            while rb.state.load(Ordering::Acquire) == Readback::PENDING && t0.elapsed() < std::time::Duration::from_secs(30) {
                 std::thread::yield_now();
                 let _ = self.device.poll(wgpu::PollType::Poll);
             }
-            if rb.state.load(Ordering::Acquire) != 1 {
-                return Err(GpuError::Map { message: "staging buffer was not mapped after the wait".into() });
+            match rb.state.load(Ordering::Acquire) {
+                Readback::MAPPED => {}
+                Readback::FAILED => {
+                    return Err(GpuError::Map { found: "a failed map (the map callback's error)".into(), source: Some(Arc::new(wgpu::BufferAsyncError)) })
+                }
+                _ => return Err(GpuError::Map { found: "it still pending 30 s after the wait".into(), source: None }),
             }
             {
-                let view = rb.staging.get_mapped_range(..(out.len() as u64 * 4)).map_err(|e| GpuError::Map { message: e.to_string() })?;
+                let view = rb
+                    .staging
+                    .get_mapped_range(..(out.len() as u64 * 4))
+                    .map_err(|e| GpuError::Map { found: "a mapped buffer whose range cannot be viewed".into(), source: Some(Arc::new(e)) })?;
                 out.copy_from_slice(bytemuck::cast_slice(&view[..out.len() * 4]));
             }
             rb.staging.unmap();
@@ -566,7 +530,7 @@ impl GpuContext {
 
     /// Waits until all submitted work has finished (benchmarks).
     pub fn wait(&self) -> Result<(), GpuError> {
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Device { during: "wait", message: e.to_string() })?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Device { during: "wait", source: Arc::new(e) })?;
         self.take_error("wait")
     }
 
@@ -581,7 +545,7 @@ impl GpuContext {
     fn take_error(&self, during: &'static str) -> Result<(), GpuError> {
         let mut g = self.uncaptured.lock().unwrap_or_else(|p| p.into_inner());
         match g.take() {
-            Some(message) => Err(GpuError::Device { during, message }),
+            Some(e) => Err(GpuError::Device { during, source: Arc::new(e) }),
             None => Ok(()),
         }
     }
@@ -591,7 +555,7 @@ impl GpuContext {
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let v = f();
         match block_on(scope.pop()) {
-            Some(e) => Err(GpuError::Device { during, message: e.to_string() }),
+            Some(e) => Err(GpuError::Device { during, source: Arc::new(e) }),
             None => Ok(v),
         }
     }
@@ -654,12 +618,5 @@ mod tests {
         assert_eq!(fd2_identity(), before);
         drop(StderrCapture::start().unwrap());
         assert_eq!(fd2_identity(), before);
-    }
-
-    #[test]
-    fn captured_output_goes_into_the_error() {
-        assert_eq!(with_driver_output("no adapter".into(), ""), "no adapter");
-        let e = GpuError::NoAdapter { backends: "VULKAN".into(), detail: with_driver_output("none found".into(), "error: XDG_RUNTIME_DIR") };
-        assert!(e.to_string().contains("none found (the GPU stack wrote: error: XDG_RUNTIME_DIR)"), "{e}");
     }
 }

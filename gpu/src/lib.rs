@@ -3,7 +3,9 @@
 //! created, and hand-written WGSL kernels for every op family of the step (matmul / matvec over
 //! f32, f16, bf16 and q8_0 weights, RMSNorm / var-norm, M-RoPE (also strided, in place on a fused
 //! qkv), activations, softmax, causal, non-causal and block-diagonal (segment-table) attention,
-//! KV-cache append, plan-KV extraction and the row gather of the ViT's window permutation).
+//! KV-cache append, plan-KV extraction, the row gather of the ViT's window permutation and the
+//! action sampler's update). Weight types are `ftact_quant`'s [`WType`] (re-exported here), the
+//! one enum the CPU kernels and the model use; a type without a GPU kernel is refused at upload.
 //!
 //! # Plan once, run many
 //! Everything a step needs is created at setup: buffers ([`GpuContext::tensor`],
@@ -18,60 +20,32 @@
 //!
 //! Dimension order is the CPU kernels' (kernels/README.md): row-major, last dim contiguous,
 //! linear weights `[n, k]`, `y = x · Wᵀ`, KV cache `[kv_heads, cap, head_dim]`.
+//!
+//! # Modules, in dependency order (each uses only those above it)
+//! - `error` ([`GpuError`]), `block_on`: leaves.
+//! - `params`: the `#[repr(C)]` uniform parameter structs, one per WGSL `struct Params` layout.
+//! - `kernels`: the kernel table — one `KernelInfo` per `Kernel` (shader file and section,
+//!   entry point, bindings, weight types, shape class, parameter layout) — and module
+//!   composition; the tests that hold WGSL and Rust in step.
+//! - `pipelines`: the pipeline cache built from the table.
+//! - `buffers` ([`GpuBuffer`], [`GpuWeight`], [`Readback`]) and `op` ([`Op`]: a planned
+//!   dispatch, [`Op::set_start`]).
+//! - `context` ([`GpuContext`]: device, uploads, writes, readbacks, submission).
+//! - `ops`: the `GpuContext::*_op` constructors and the RoPE / segment / index tables.
 
 mod block_on;
+mod buffers;
 mod context;
 mod error;
+mod kernels;
+mod op;
 mod ops;
+mod params;
 mod pipelines;
 
-pub use context::{AdapterReport, GpuBuffer, GpuContext, GpuWeight, Readback};
+pub use buffers::{GpuBuffer, GpuWeight, Readback};
+pub use context::{AdapterReport, GpuContext};
 pub use error::GpuError;
-pub use ops::{Act, AttentionFull, AttentionShape, IndexTable, MatmulKernel, Op, RopeTable, SamplerStep, SegmentTable};
-pub use pipelines::{Kernel, PipelineKey};
-
-/// Storage format of weights on the GPU: the raw little-endian bytes of the model file.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum WFormat {
-    F32,
-    F16,
-    BF16,
-    /// Per row, ceil(k / 32) blocks of 32 input weights: { f16 scale, 32 × i8 } = 34 bytes,
-    /// the last block zero-padded (`ftact_quant::Q8_0Format`); value = scale · q.
-    Q8_0,
-}
-
-impl WFormat {
-    pub const ALL: [WFormat; 4] = [WFormat::F32, WFormat::F16, WFormat::BF16, WFormat::Q8_0];
-
-    /// Name as in the model files / `ftact_quant::WType::name()` ("F32", "F16", "BF16", "Q8_0").
-    pub fn name(self) -> &'static str {
-        match self {
-            WFormat::F32 => "F32",
-            WFormat::F16 => "F16",
-            WFormat::BF16 => "BF16",
-            WFormat::Q8_0 => "Q8_0",
-        }
-    }
-
-    /// Inverse of [`WFormat::name`] (case-insensitive), so the engine maps its weight type by
-    /// name without this crate depending on the CPU crates.
-    pub fn from_name(s: &str) -> Option<WFormat> {
-        WFormat::ALL.into_iter().find(|f| f.name().eq_ignore_ascii_case(s))
-    }
-
-    /// Bytes of a row-major [rows, cols] matrix (None on overflow).
-    pub fn matrix_bytes(self, rows: usize, cols: usize) -> Option<usize> {
-        match self {
-            WFormat::F32 => rows.checked_mul(cols)?.checked_mul(4),
-            WFormat::F16 | WFormat::BF16 => rows.checked_mul(cols)?.checked_mul(2),
-            WFormat::Q8_0 => rows.checked_mul(cols.div_ceil(32))?.checked_mul(34),
-        }
-    }
-}
-
-impl std::fmt::Display for WFormat {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
+pub use ftact_quant::WType;
+pub use op::Op;
+pub use ops::{Act, AttentionFull, AttentionShape, IndexTable, MatmulKernel, RopeTable, SamplerStep, SegmentTable};

@@ -1,10 +1,20 @@
-//! Planned ops: each owns its pipeline, bind group and uniform parameter block, created once
-//! by a `GpuContext::*_op` constructor after checking every extent against the buffers.
+//! The op constructors (`GpuContext::*_op`) and the tables they read (RoPE, segment, index).
+//! Each checks every extent against the buffers, fills its kernel's parameter struct
+//! ([`crate::params`]) by field name, and plans one [`Op`] through the kernel's table entry:
+//! pipeline, bind group (buffers in the entry's binding order) and uniform block, created once.
 
-use crate::context::{GpuBuffer, GpuContext, GpuWeight};
+use std::mem::offset_of;
+
+use crate::buffers::{GpuBuffer, GpuWeight};
+use crate::context::GpuContext;
 use crate::error::GpuError;
-use crate::pipelines::{signature, Kernel, PipelineKey};
-use crate::WFormat;
+use crate::kernels::{Kernel, VECTOR_WTYPES};
+use crate::op::{Op, StartSlot};
+use crate::params::{
+    AdaptorParams, AttentionParams, CopyParams, ElementwiseParams, GatherParams, KvAppendParams, KvExtractParams, MatmulParams, NormParams, ParamBlock,
+    RopeParams, SamplerParams, SoftmaxParams,
+};
+use crate::pipelines::PipelineKey;
 
 /// The coefficients of one planned sampler step (`GpuContext::sampler_step_op`, formulas in
 /// `shaders/sampler.wgsl`): kind 0 dpmsolver++ first order, 1 second order, 2 DDIM (eta 0),
@@ -32,13 +42,14 @@ pub enum Act {
 
 impl Act {
     pub const ALL: [Act; 5] = [Act::Silu, Act::Sigmoid, Act::Relu, Act::GeluErf, Act::GeluTanh];
-    pub(crate) fn entry(self) -> &'static str {
+
+    fn kernel(self) -> Kernel {
         match self {
-            Act::Silu => "silu",
-            Act::Sigmoid => "sigmoid",
-            Act::Relu => "relu",
-            Act::GeluErf => "gelu_erf",
-            Act::GeluTanh => "gelu_tanh",
+            Act::Silu => Kernel::Silu,
+            Act::Sigmoid => Kernel::Sigmoid,
+            Act::Relu => Kernel::Relu,
+            Act::GeluErf => Kernel::GeluErf,
+            Act::GeluTanh => Kernel::GeluTanh,
         }
     }
 }
@@ -116,66 +127,6 @@ pub struct SegmentTable {
     pub longest: usize,
 }
 
-#[derive(Clone, Copy, Debug)]
-struct StartSlot {
-    word: u64,
-    max_start: usize,
-}
-
-/// One planned dispatch. Created only by `GpuContext::*_op` (setup); recorded by
-/// [`GpuContext::run`] without creating anything.
-#[derive(Debug)]
-pub struct Op {
-    kernel: Kernel,
-    pipeline: wgpu::ComputePipeline,
-    bind_group: wgpu::BindGroup,
-    params: wgpu::Buffer,
-    queue: wgpu::Queue,
-    groups: [u32; 3],
-    start: Option<StartSlot>,
-    ctx: u64,
-}
-
-impl Op {
-    pub fn kernel(&self) -> Kernel {
-        self.kernel
-    }
-
-    /// Workgroups dispatched.
-    pub fn groups(&self) -> [u32; 3] {
-        self.groups
-    }
-
-    /// Sets the sequence position of the first query row (attention over the KV cache), of
-    /// the first appended row (KV append) or extracted position (plan-KV extraction), or the
-    /// source offset of a copy, for the next run — the one parameter that changes from step
-    /// to step. Checked against the cache capacity (the source length for a copy).
-    pub fn set_start(&self, start: usize) -> Result<(), GpuError> {
-        let slot = self.start.ok_or(GpuError::shape(
-            "set_start",
-            format!("{:?}", self.kernel),
-            "an attention, KV-append, KV-extract or copy op",
-            "an op without a start position",
-        ))?;
-        if start > slot.max_start {
-            return Err(GpuError::shape("set_start", "start + rows", format!("start <= {}", slot.max_start), start));
-        }
-        self.queue.write_buffer(&self.params, slot.word * 4, &(start as u32).to_le_bytes());
-        Ok(())
-    }
-
-    /// Id of the context that planned it.
-    pub(crate) fn ctx(&self) -> u64 {
-        self.ctx
-    }
-
-    pub(crate) fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
-        pass.set_pipeline(&self.pipeline);
-        pass.set_bind_group(0, &self.bind_group, &[]);
-        pass.dispatch_workgroups(self.groups[0], self.groups[1], self.groups[2]);
-    }
-}
-
 fn need(op: &'static str, what: &str, have: usize, want: usize) -> Result<(), GpuError> {
     if have < want {
         return Err(GpuError::shape(op, what, format!(">= {want} elements"), have));
@@ -195,10 +146,35 @@ fn distinct(op: &'static str, a: &GpuBuffer, b: &GpuBuffer, what: &str) -> Resul
 }
 
 fn vector(op: &'static str, w: &GpuWeight) -> Result<usize, GpuError> {
-    if w.rows != 1 || w.format == WFormat::Q8_0 {
-        return Err(GpuError::shape(op, "weight vector", "an F32/F16/BF16 vector (rows = 1)", format!("{} [{}, {}]", w.format, w.rows, w.cols)));
+    if w.rows != 1 || !VECTOR_WTYPES.contains(&w.wtype) {
+        let types: Vec<&str> = VECTOR_WTYPES.iter().map(|t| t.name()).collect();
+        return Err(GpuError::shape(op, "weight vector", format!("a {} vector (rows = 1)", types.join("/")), format!("{} [{}, {}]", w.wtype, w.rows, w.cols)));
     }
     Ok(w.cols)
+}
+
+/// A buffer an op binds: the device buffer and the id of the context that made it.
+trait Bound {
+    fn buffer(&self) -> &wgpu::Buffer;
+    fn ctx(&self) -> u64;
+}
+
+impl Bound for GpuBuffer {
+    fn buffer(&self) -> &wgpu::Buffer {
+        &self.buf
+    }
+    fn ctx(&self) -> u64 {
+        self.ctx
+    }
+}
+
+impl Bound for GpuWeight {
+    fn buffer(&self) -> &wgpu::Buffer {
+        &self.buf
+    }
+    fn ctx(&self) -> u64 {
+        self.ctx
+    }
 }
 
 impl GpuContext {
@@ -212,25 +188,44 @@ impl GpuContext {
         Ok([x as u32, y as u32, 1])
     }
 
-    fn plan(&self, key: PipelineKey, params: &[u32], bindings: &[&wgpu::Buffer], groups: [u32; 3], start: Option<StartSlot>) -> Result<Op, GpuError> {
+    /// Plans `key`'s pipeline with the parameter block `params` (the struct the kernel's table
+    /// entry names), `bindings` in the entry's binding order after the block, and an optional
+    /// per-step field. Refuses buffers of another context.
+    fn plan<P: ParamBlock>(&self, key: PipelineKey, params: &P, bindings: &[&dyn Bound], groups: [u32; 3], start: Option<StartSlot>) -> Result<Op, GpuError> {
+        let info = key.kernel.info();
+        // the op constructors and the table agree (every constructor runs in the tests)
+        if P::LAYOUT.name != info.params.name || bindings.len() + 1 != info.binds.len() {
+            let names: Vec<&str> = info.binds[1..].iter().map(|b| b.name).collect();
+            return Err(GpuError::shape(
+                info.entry,
+                "parameter block / bindings",
+                format!("{} and the buffers {} (the kernel table)", info.params.name, names.join(", ")),
+                format!("{} and {} buffers", P::LAYOUT.name, bindings.len()),
+            ));
+        }
+        if let Some(s) = start {
+            if !P::LAYOUT.fields.iter().any(|f| f.offset == s.offset && f.size == 4) {
+                return Err(GpuError::shape(info.entry, "start field", format!("a u32 field of {}", P::LAYOUT.name), format!("byte offset {}", s.offset)));
+            }
+            fits_u32(info.entry, "largest start", s.max_start)?;
+        }
+        if bindings.iter().any(|b| b.ctx() != self.id) {
+            return Err(GpuError::shape(info.entry, "buffers", "buffers and weights of this context", "one of another context"));
+        }
         let cached = self.pipelines.get(&key)?;
-        let sig = signature(key.kernel);
-        debug_assert_eq!(sig.len(), bindings.len() + 1);
-        let mut words = params.to_vec();
-        words.resize(params.len().div_ceil(4).max(1) * 4, 0);
         let (pbuf, bg) = self.scoped("op planning", || {
             let pbuf = self.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("params"),
-                size: words.len() as u64 * 4,
+                label: Some(info.params.name),
+                size: std::mem::size_of::<P>() as u64,
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            self.queue.write_buffer(&pbuf, 0, bytemuck::cast_slice(&words));
+            self.queue.write_buffer(&pbuf, 0, bytemuck::bytes_of(params));
             let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: pbuf.as_entire_binding() }];
-            for (&(binding, _), b) in sig[1..].iter().zip(bindings) {
-                entries.push(wgpu::BindGroupEntry { binding, resource: b.as_entire_binding() });
+            for (bind, b) in info.binds[1..].iter().zip(bindings) {
+                entries.push(wgpu::BindGroupEntry { binding: bind.slot, resource: b.buffer().as_entire_binding() });
             }
-            let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &cached.layout, entries: &entries });
+            let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(info.entry), layout: &cached.layout, entries: &entries });
             (pbuf, bg)
         })?;
         Ok(Op { kernel: key.kernel, pipeline: cached.pipeline.clone(), bind_group: bg, params: pbuf, queue: self.queue.clone(), groups, start, ctx: self.id })
@@ -249,9 +244,9 @@ impl GpuContext {
         need(OP, "x [m, k]", x.len, m * k)?;
         need(OP, "y [m, n]", y.len, m * n)?;
         distinct(OP, x, y, "x and y")?;
-        let (m32, n32, k32) = (fits_u32(OP, "m", m)?, fits_u32(OP, "n", n)?, fits_u32(OP, "k", k)?);
         fits_u32(OP, "m * k", m * k)?;
         fits_u32(OP, "m * n", m * n)?;
+        let p = MatmulParams { m: fits_u32(OP, "m", m)?, n: fits_u32(OP, "n", n)?, k: fits_u32(OP, "k", k)?, pad: 0 };
         let kernel = match kernel {
             MatmulKernel::Auto if m <= 8 => {
                 if self.has_subgroup() {
@@ -276,8 +271,8 @@ impl GpuContext {
             g[2] = m.div_ceil(8).max(1) as u32;
             g
         };
-        let key = PipelineKey { kernel, format: Some(w.format), aligned: k % 4 == 0 };
-        self.plan(key, &[m32, n32, k32, 0], &[&w.buf, &x.buf, &y.buf], groups, None)
+        let key = PipelineKey { kernel, wtype: Some(w.wtype), aligned: k % 4 == 0 };
+        self.plan(key, &p, &[w, x, y], groups, None)
     }
 
     fn norm_op(&self, kernel: Kernel, x: &GpuBuffer, w: &GpuWeight, eps: f32, out: &GpuBuffer, m: usize) -> Result<Op, GpuError> {
@@ -286,9 +281,10 @@ impl GpuContext {
         need(OP, "x [m, d]", x.len, m * d)?;
         need(OP, "out [m, d]", out.len, m * d)?;
         distinct(OP, x, out, "x and out")?;
-        let key = PipelineKey { kernel, format: Some(w.format), aligned: false };
+        let key = PipelineKey { kernel, wtype: Some(w.wtype), aligned: false };
         let groups = self.groups_linear(OP, m)?;
-        self.plan(key, &[fits_u32(OP, "d", d)?, fits_u32(OP, "m", m)?, eps.to_bits(), 0], &[&w.buf, &x.buf, &out.buf], groups, None)
+        let p = NormParams { d: fits_u32(OP, "d", d)?, m: fits_u32(OP, "m", m)?, eps, pad: 0 };
+        self.plan(key, &p, &[w, x, out], groups, None)
     }
 
     /// out[m, d] = RMSNorm(x[m, d]) · w (d = w's length; x and out distinct).
@@ -301,9 +297,10 @@ impl GpuContext {
         self.norm_op(Kernel::VarNorm, x, w, eps, out, m)
     }
 
-    fn elementwise(&self, op: &'static str, key: PipelineKey, len: usize, n: u32, bufs: &[&wgpu::Buffer]) -> Result<Op, GpuError> {
+    /// An `act.wgsl` kernel over `len` elements (`n`: the bias length of add_bias).
+    fn elementwise(&self, op: &'static str, key: PipelineKey, len: usize, n: u32, bufs: &[&dyn Bound]) -> Result<Op, GpuError> {
         let groups = self.groups_linear(op, len.div_ceil(256))?;
-        self.plan(key, &[fits_u32(op, "len", len)?, n, 0, 0], bufs, groups, None)
+        self.plan(key, &ElementwiseParams { len: fits_u32(op, "len", len)?, n, pad0: 0, pad1: 0 }, bufs, groups, None)
     }
 
     /// y[m, n] += b (n = b's length).
@@ -311,14 +308,14 @@ impl GpuContext {
         const OP: &str = "add_bias";
         let n = vector(OP, b)?;
         need(OP, "y [m, n]", y.len, m * n)?;
-        let key = PipelineKey { kernel: Kernel::AddBias, format: Some(b.format), aligned: false };
-        self.elementwise(OP, key, m * n, fits_u32(OP, "n", n)?, &[&b.buf, &y.buf])
+        let key = PipelineKey { kernel: Kernel::AddBias, wtype: Some(b.wtype), aligned: false };
+        self.elementwise(OP, key, m * n, fits_u32(OP, "n", n)?, &[b, y])
     }
 
     /// x[..len] = act(x) in place.
     pub fn act_op(&self, act: Act, x: &GpuBuffer, len: usize) -> Result<Op, GpuError> {
         need("act", "x", x.len, len)?;
-        self.elementwise("act", PipelineKey { kernel: Kernel::Act(act), format: None, aligned: false }, len, 0, &[&x.buf])
+        self.elementwise("act", PipelineKey::plain(act.kernel()), len, 0, &[x])
     }
 
     /// gate[..len] = silu(gate) · up (SwiGLU).
@@ -327,7 +324,7 @@ impl GpuContext {
         need(OP, "gate", gate.len, len)?;
         need(OP, "up", up.len, len)?;
         distinct(OP, gate, up, "gate and up")?;
-        self.elementwise(OP, PipelineKey { kernel: Kernel::SiluMul, format: None, aligned: false }, len, 0, &[&gate.buf, &up.buf])
+        self.elementwise(OP, PipelineKey::plain(Kernel::SiluMul), len, 0, &[gate, up])
     }
 
     /// y[..len] += x (residual).
@@ -336,7 +333,7 @@ impl GpuContext {
         need(OP, "y", y.len, len)?;
         need(OP, "x", x.len, len)?;
         distinct(OP, y, x, "y and x")?;
-        self.elementwise(OP, PipelineKey { kernel: Kernel::Add, format: None, aligned: false }, len, 0, &[&y.buf, &x.buf])
+        self.elementwise(OP, PipelineKey::plain(Kernel::Add), len, 0, &[y, x])
     }
 
     /// Softmax of each row of x [rows, n] in place.
@@ -344,13 +341,8 @@ impl GpuContext {
         const OP: &str = "softmax";
         need(OP, "x [rows, n]", x.len, rows * n)?;
         let groups = self.groups_linear(OP, rows)?;
-        self.plan(
-            PipelineKey { kernel: Kernel::Softmax, format: None, aligned: false },
-            &[fits_u32(OP, "n", n)?, fits_u32(OP, "rows", rows)?],
-            &[&x.buf],
-            groups,
-            None,
-        )
+        let p = SoftmaxParams { n: fits_u32(OP, "n", n)?, rows: fits_u32(OP, "rows", rows)?, pad0: 0, pad1: 0 };
+        self.plan(PipelineKey::plain(Kernel::Softmax), &p, &[x], groups, None)
     }
 
     /// The RoPE cos/sin table for positions 0..npos (setup): angle = p · inv_freq[i] in f64,
@@ -370,7 +362,7 @@ impl GpuContext {
 
     /// M-RoPE in place on x [m, heads, head_dim]; pos: i32 [3, m] (written per step);
     /// sections sum to head_dim / 2 (1-D RoPE: [head_dim / 2, 0, 0]).
-    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
+    // one op launch: its buffers, offsets and sizes
     #[allow(clippy::too_many_arguments)]
     pub fn mrope_op(
         &self,
@@ -421,8 +413,17 @@ impl GpuContext {
         need(OP, "pos [3, m]", pos.len, 3 * m)?;
         fits_u32(OP, "x extent", off + (m - 1) * stride + width)?;
         let groups = self.groups_linear(OP, (m * heads * half).div_ceil(256))?;
-        let p = [m, heads, head_dim, table.npos, sections[0], sections[1], off, stride].map(|v| v as u32);
-        self.plan(PipelineKey { kernel: Kernel::Mrope, format: None, aligned: false }, &p, &[&x.buf, &pos.buf, &table.buf.buf], groups, None)
+        let p = RopeParams {
+            m: fits_u32(OP, "m", m)?,
+            heads: fits_u32(OP, "heads", heads)?,
+            hd: fits_u32(OP, "head_dim", head_dim)?,
+            npos: fits_u32(OP, "table positions", table.npos)?,
+            s0: fits_u32(OP, "sections[0]", sections[0])?,
+            s1: fits_u32(OP, "sections[1]", sections[1])?,
+            off: fits_u32(OP, "off", off)?,
+            stride: fits_u32(OP, "stride", stride)?,
+        };
+        self.plan(PipelineKey::plain(Kernel::Mrope), &p, &[x, pos, &table.buf], groups, None)
     }
 
     /// Causal GQA attention of `s.m` query rows over one layer's KV cache (`ops::attention`):
@@ -450,36 +451,32 @@ impl GpuContext {
             distinct(OP, b, out, "inputs and out")?;
         }
         let groups = self.groups_linear(OP, n_heads * m)?;
-        let p = [
-            m as u32,
-            n_heads as u32,
-            (n_heads / kv_heads) as u32,
-            hd as u32,
-            1,
-            start as u32,
-            0,
-            0,
-            (n_heads * hd) as u32,
-            0,
-            0,
-            fits_u32(OP, "cap * hd", cap * hd)?,
-            hd as u32,
-            (n_heads * hd) as u32,
-            (1.0 / (hd as f32).sqrt()).to_bits(),
-            0,
-        ];
-        self.plan(
-            PipelineKey { kernel: Kernel::Attention, format: None, aligned: false },
-            &p,
-            &[&q.buf, &k_cache.buf, &v_cache.buf, &out.buf],
-            groups,
-            Some(StartSlot { word: 5, max_start: cap - m }),
-        )
+        let width = fits_u32(OP, "n_heads * head_dim", n_heads * hd)?;
+        let p = AttentionParams {
+            m: fits_u32(OP, "m", m)?,
+            n_heads: fits_u32(OP, "n_heads", n_heads)?,
+            group: fits_u32(OP, "n_heads / kv_heads", n_heads / kv_heads)?,
+            hd: hd as u32, // <= 256
+            causal: 1,
+            start: fits_u32(OP, "start", start)?,
+            n_kv: 0,
+            q_off: 0,
+            q_stride: width,
+            k_off: 0,
+            v_off: 0,
+            kv_head_stride: fits_u32(OP, "cap * hd", cap * hd)?,
+            kv_row_stride: hd as u32,
+            out_stride: width,
+            scale: 1.0 / (hd as f32).sqrt(),
+            pad: 0,
+        };
+        let start = StartSlot { offset: offset_of!(AttentionParams, start), max_start: cap - m };
+        self.plan(PipelineKey::plain(Kernel::Attention), &p, &[q, k_cache, v_cache, out], groups, Some(start))
     }
 
     /// Checks a non-causal attention's operands (keys up to row `n_rows`) and builds its
-    /// parameter block (`attention.wgsl`'s Params).
-    fn attention_full_params(&self, op: &'static str, a: &AttentionFull<'_>, n_rows: usize, out: &GpuBuffer) -> Result<Vec<u32>, GpuError> {
+    /// parameter block (`attention.wgsl`'s Params, causal = 0).
+    fn attention_full_params(&self, op: &'static str, a: &AttentionFull<'_>, n_rows: usize, out: &GpuBuffer) -> Result<AttentionParams, GpuError> {
         let width = a.heads * a.head_dim;
         if a.m == 0 || a.n == 0 || a.heads == 0 || a.head_dim == 0 || a.head_dim > 256 || a.q_stride < width || a.kv_stride < width {
             return Err(GpuError::shape(
@@ -504,11 +501,26 @@ impl GpuContext {
         ] {
             fits_u32(op, what, v)?;
         }
-        let p = [a.m, a.heads, 1, a.head_dim, 0, 0, a.n, a.q_off, a.q_stride, a.k_off, a.v_off, a.head_dim, a.kv_stride, width].map(|v| v as u32);
-        let mut p = p.to_vec();
-        p.push((1.0 / (a.head_dim as f32).sqrt()).to_bits());
-        p.push(0);
-        Ok(p)
+        // every value below is bounded by one of the extents just checked
+        let hd = a.head_dim as u32;
+        Ok(AttentionParams {
+            m: a.m as u32,
+            n_heads: a.heads as u32,
+            group: 1,
+            hd,
+            causal: 0,
+            start: 0,
+            n_kv: fits_u32(op, "n", a.n)?,
+            q_off: a.q_off as u32,
+            q_stride: a.q_stride as u32,
+            k_off: a.k_off as u32,
+            v_off: a.v_off as u32,
+            kv_head_stride: hd,
+            kv_row_stride: a.kv_stride as u32,
+            out_stride: width as u32,
+            scale: 1.0 / (a.head_dim as f32).sqrt(),
+            pad: 0,
+        })
     }
 
     /// Non-causal attention (`ops::attention_full`): out [m, heads * hd].
@@ -516,7 +528,7 @@ impl GpuContext {
         const OP: &str = "attention_full";
         let p = self.attention_full_params(OP, &a, a.n.max(1), out)?;
         let groups = self.groups_linear(OP, a.heads * a.m)?;
-        self.plan(PipelineKey { kernel: Kernel::Attention, format: None, aligned: false }, &p, &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf], groups, None)
+        self.plan(PipelineKey::plain(Kernel::Attention), &p, &[a.q, a.k, a.v, out], groups, None)
     }
 
     /// The segment table of `segments` = [(start, len)], consecutive runs partitioning
@@ -568,19 +580,13 @@ impl GpuContext {
         }
         let p = self.attention_full_params(OP, &a, table.rows, out)?;
         let groups = self.groups_linear(OP, a.heads * a.m)?;
-        self.plan(
-            PipelineKey { kernel: Kernel::AttentionSegments, format: None, aligned: false },
-            &p,
-            &[&a.q.buf, &a.k.buf, &a.v.buf, &out.buf, &table.buf.buf],
-            groups,
-            None,
-        )
+        self.plan(PipelineKey::plain(Kernel::AttentionSegments), &p, &[a.q, a.k, a.v, out, &table.buf], groups, None)
     }
 
     /// Appends m rows of new keys / values to the caches at positions start.. (per step via
     /// [`Op::set_start`]): key row r, head g is src[k_off + r * src_stride + g * hd ..][..hd]
     /// (values at v_off), so the fused qkv output can be the source.
-    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
+    // one op launch: its buffers, offsets and sizes
     #[allow(clippy::too_many_arguments)]
     pub fn kv_append_op(
         &self,
@@ -597,37 +603,91 @@ impl GpuContext {
         start: usize,
     ) -> Result<Op, GpuError> {
         const OP: &str = "kv_append";
+        distinct(OP, src, k_cache, "src and k_cache")?;
+        distinct(OP, src, v_cache, "src and v_cache")?;
+        let (p, groups, slot) = self.kv_append_params(OP, (src, src), k_off, v_off, src_stride, m, (k_cache, v_cache), kv_heads, head_dim, cap, start)?;
+        self.plan(PipelineKey::plain(Kernel::KvAppend), &p, &[src, k_cache, v_cache], groups, Some(slot))
+    }
+
+    /// [`GpuContext::kv_append_op`] with keys from `k_src` and values from `v_src` (same
+    /// row stride; keys at k_off, values at v_off), for separately projected k and v.
+    // one op launch: its buffers, offsets and sizes
+    #[allow(clippy::too_many_arguments)]
+    pub fn kv_append_split_op(
+        &self,
+        k_src: &GpuBuffer,
+        v_src: &GpuBuffer,
+        k_off: usize,
+        v_off: usize,
+        src_stride: usize,
+        m: usize,
+        k_cache: &GpuBuffer,
+        v_cache: &GpuBuffer,
+        kv_heads: usize,
+        head_dim: usize,
+        cap: usize,
+        start: usize,
+    ) -> Result<Op, GpuError> {
+        const OP: &str = "kv_append_split";
+        for s in [k_src, v_src] {
+            distinct(OP, s, k_cache, "sources and k_cache")?;
+            distinct(OP, s, v_cache, "sources and v_cache")?;
+        }
+        let (p, groups, slot) = self.kv_append_params(OP, (k_src, v_src), k_off, v_off, src_stride, m, (k_cache, v_cache), kv_heads, head_dim, cap, start)?;
+        self.plan(PipelineKey::plain(Kernel::KvAppendSplit), &p, &[k_src, k_cache, v_cache, v_src], groups, Some(slot))
+    }
+
+    /// The checks and parameter block of both KV appends (sources: keys, values).
+    // the appends' own argument lists, sources and caches paired
+    #[allow(clippy::too_many_arguments)]
+    fn kv_append_params(
+        &self,
+        op: &'static str,
+        (k_src, v_src): (&GpuBuffer, &GpuBuffer),
+        k_off: usize,
+        v_off: usize,
+        src_stride: usize,
+        m: usize,
+        (k_cache, v_cache): (&GpuBuffer, &GpuBuffer),
+        kv_heads: usize,
+        head_dim: usize,
+        cap: usize,
+        start: usize,
+    ) -> Result<(KvAppendParams, [u32; 3], StartSlot), GpuError> {
         let row = kv_heads * head_dim;
         if m == 0 || start + m > cap || src_stride < row {
             return Err(GpuError::shape(
-                OP,
+                op,
                 "rows",
                 format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
                 format!("start {start} m {m} src_stride {src_stride}"),
             ));
         }
-        need(OP, "src (keys)", src.len, k_off + (m - 1) * src_stride + row)?;
-        need(OP, "src (values)", src.len, v_off + (m - 1) * src_stride + row)?;
-        need(OP, "k_cache", k_cache.len, kv_heads * cap * head_dim)?;
-        need(OP, "v_cache", v_cache.len, kv_heads * cap * head_dim)?;
-        distinct(OP, k_cache, v_cache, "k_cache and v_cache")?;
-        distinct(OP, src, k_cache, "src and k_cache")?;
-        distinct(OP, src, v_cache, "src and v_cache")?;
-        let groups = self.groups_linear(OP, (m * row).div_ceil(256))?;
-        let p = [m, kv_heads, head_dim, cap, start, src_stride, k_off, v_off].map(|v| v as u32);
-        self.plan(
-            PipelineKey { kernel: Kernel::KvAppend, format: None, aligned: false },
-            &p,
-            &[&src.buf, &k_cache.buf, &v_cache.buf],
-            groups,
-            Some(StartSlot { word: 4, max_start: cap - m }),
-        )
+        let (k_what, v_what) = if std::ptr::eq(k_src, v_src) { ("src (keys)", "src (values)") } else { ("k_src", "v_src") };
+        need(op, k_what, k_src.len, k_off + (m - 1) * src_stride + row)?;
+        need(op, v_what, v_src.len, v_off + (m - 1) * src_stride + row)?;
+        need(op, "k_cache", k_cache.len, kv_heads * cap * head_dim)?;
+        need(op, "v_cache", v_cache.len, kv_heads * cap * head_dim)?;
+        distinct(op, k_cache, v_cache, "k_cache and v_cache")?;
+        let groups = self.groups_linear(op, (m * row).div_ceil(256))?;
+        // the cache and source extents bound every value (buffers are < 2^32 bytes)
+        let p = KvAppendParams {
+            m: fits_u32(op, "m", m)?,
+            kvh: fits_u32(op, "kv_heads", kv_heads)?,
+            hd: fits_u32(op, "head_dim", head_dim)?,
+            cap: fits_u32(op, "cap", cap)?,
+            start: fits_u32(op, "start", start)?,
+            src_stride: fits_u32(op, "src_stride", src_stride)?,
+            k_off: fits_u32(op, "k_off", k_off)?,
+            v_off: fits_u32(op, "v_off", v_off)?,
+        };
+        Ok((p, groups, StartSlot { offset: offset_of!(KvAppendParams, start), max_start: cap - m }))
     }
 
     /// Plan-KV extraction: cache positions pos0 .. pos0 + count of one cache
     /// [kv_heads, cap, hd], each flattened head-major, to out[out_off + i * kv_heads * hd ..].
     /// [`Op::set_start`] changes pos0 per step (up to cap − count).
-    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
+    // one op launch: its buffers, offsets and sizes
     #[allow(clippy::too_many_arguments)]
     pub fn kv_extract_op(
         &self,
@@ -649,63 +709,18 @@ impl GpuContext {
         need(OP, "out", out.len, out_off + count * row)?;
         distinct(OP, cache, out, "cache and out")?;
         let groups = self.groups_linear(OP, (count * row).div_ceil(256))?;
-        let p = [count, kv_heads, head_dim, cap, pos0, 0, out_off, 0].map(|v| v as u32);
-        self.plan(
-            PipelineKey { kernel: Kernel::KvExtract, format: None, aligned: false },
-            &p,
-            &[&cache.buf, &out.buf],
-            groups,
-            Some(StartSlot { word: 4, max_start: cap - count }),
-        )
-    }
-
-    /// [`GpuContext::kv_append_op`] with keys from `k_src` and values from `v_src` (same
-    /// row stride; keys at k_off, values at v_off), for separately projected k and v.
-    // one op launch: its buffers, offsets and sizes (typed parameter structs come with issue 13's graph)
-    #[allow(clippy::too_many_arguments)]
-    pub fn kv_append_split_op(
-        &self,
-        k_src: &GpuBuffer,
-        v_src: &GpuBuffer,
-        k_off: usize,
-        v_off: usize,
-        src_stride: usize,
-        m: usize,
-        k_cache: &GpuBuffer,
-        v_cache: &GpuBuffer,
-        kv_heads: usize,
-        head_dim: usize,
-        cap: usize,
-        start: usize,
-    ) -> Result<Op, GpuError> {
-        const OP: &str = "kv_append_split";
-        let row = kv_heads * head_dim;
-        if m == 0 || start + m > cap || src_stride < row {
-            return Err(GpuError::shape(
-                OP,
-                "rows",
-                format!("0 < start + m <= cap {cap}, src_stride >= {row}"),
-                format!("start {start} m {m} src_stride {src_stride}"),
-            ));
-        }
-        need(OP, "k_src", k_src.len, k_off + (m - 1) * src_stride + row)?;
-        need(OP, "v_src", v_src.len, v_off + (m - 1) * src_stride + row)?;
-        need(OP, "k_cache", k_cache.len, kv_heads * cap * head_dim)?;
-        need(OP, "v_cache", v_cache.len, kv_heads * cap * head_dim)?;
-        distinct(OP, k_cache, v_cache, "k_cache and v_cache")?;
-        for s in [k_src, v_src] {
-            distinct(OP, s, k_cache, "sources and k_cache")?;
-            distinct(OP, s, v_cache, "sources and v_cache")?;
-        }
-        let groups = self.groups_linear(OP, (m * row).div_ceil(256))?;
-        let p = [m, kv_heads, head_dim, cap, start, src_stride, k_off, v_off].map(|v| v as u32);
-        self.plan(
-            PipelineKey { kernel: Kernel::KvAppendSplit, format: None, aligned: false },
-            &p,
-            &[&k_src.buf, &k_cache.buf, &v_cache.buf, &v_src.buf],
-            groups,
-            Some(StartSlot { word: 4, max_start: cap - m }),
-        )
+        let p = KvExtractParams {
+            count: fits_u32(OP, "count", count)?,
+            kvh: fits_u32(OP, "kv_heads", kv_heads)?,
+            hd: fits_u32(OP, "head_dim", head_dim)?,
+            cap: fits_u32(OP, "cap", cap)?,
+            pos0: fits_u32(OP, "pos0", pos0)?,
+            out_off: fits_u32(OP, "out_off", out_off)?,
+            pad0: 0,
+            pad1: 0,
+        };
+        let slot = StartSlot { offset: offset_of!(KvExtractParams, pos0), max_start: cap - count };
+        self.plan(PipelineKey::plain(Kernel::KvExtract), &p, &[cache, out], groups, Some(slot))
     }
 
     /// One action-sampler update in place on `x` (f32 [len]) from the model output `out`
@@ -724,11 +739,12 @@ impl GpuContext {
             return Err(GpuError::shape(OP, "step", "kind 0..=3 with finite coefficients", format!("kind {} coefficients {:?}", step.kind, step.c)));
         }
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
-        let mut p = vec![fits_u32(OP, "len", len)?, step.kind, step.eps as u32 | (step.clip as u32) << 1, 0];
-        p.extend(step.c.iter().map(|&c| (c as f32).to_bits()));
-        p.extend([0, 0]);
-        let key = PipelineKey { kernel: Kernel::SamplerStep, format: None, aligned: false };
-        self.plan(key, &p, &[&x.buf, &out.buf, &hist.buf], groups, None)
+        let mut c = [[0f32; 4]; 2];
+        for (i, &v) in step.c.iter().enumerate() {
+            c[i / 4][i % 4] = v as f32;
+        }
+        let p = SamplerParams { len: fits_u32(OP, "len", len)?, kind: step.kind, flags: step.eps as u32 | (step.clip as u32) << 1, pad: 0, c };
+        self.plan(PipelineKey::plain(Kernel::SamplerStep), &p, &[x, out, hist], groups, None)
     }
 
     /// dst[r, :] = cat(x[r, :], mask) for r < rows: x f32 [rows, a], the mask f32 [a] at
@@ -743,12 +759,8 @@ impl GpuContext {
         distinct(OP, x, mask, "x and mask")?;
         let len = rows * 2 * a;
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
-        let mut p = [0u32; 12];
-        p[0] = fits_u32(OP, "len", len)?;
-        p[1] = fits_u32(OP, "mask_off", mask_off)?;
-        p[3] = fits_u32(OP, "a", a)?;
-        let key = PipelineKey { kernel: Kernel::AdaptorIn, format: None, aligned: false };
-        self.plan(key, &p, &[&dst.buf, &x.buf, &mask.buf], groups, None)
+        let p = AdaptorParams { len: fits_u32(OP, "len", len)?, mask_off: fits_u32(OP, "mask_off", mask_off)?, a: fits_u32(OP, "a", a)?, pad: 0 };
+        self.plan(PipelineKey::plain(Kernel::AdaptorIn), &p, &[dst, x, mask], groups, None)
     }
 
     /// dst[dst_off .. dst_off + len] = src[src_off .. src_off + len] (f32, src and dst
@@ -773,14 +785,13 @@ impl GpuContext {
         need(OP, "dst", dst.len, dst_off + len)?;
         distinct(OP, src, dst, "src and dst")?;
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
-        let p = [len, 0, 0, 0, src_off, 0, dst_off, 0].map(|v| v as u32);
-        self.plan(
-            PipelineKey { kernel: Kernel::Copy, format: None, aligned: false },
-            &p,
-            &[&src.buf, &dst.buf],
-            groups,
-            Some(if settable_dst { StartSlot { word: 6, max_start: dst.len - len } } else { StartSlot { word: 4, max_start: src.len - len } }),
-        )
+        let p = CopyParams { len: fits_u32(OP, "len", len)?, src_off: fits_u32(OP, "src_off", src_off)?, dst_off: fits_u32(OP, "dst_off", dst_off)?, pad: 0 };
+        let slot = if settable_dst {
+            StartSlot { offset: offset_of!(CopyParams, dst_off), max_start: dst.len - len }
+        } else {
+            StartSlot { offset: offset_of!(CopyParams, src_off), max_start: src.len - len }
+        };
+        self.plan(PipelineKey::plain(Kernel::Copy), &p, &[src, dst], groups, Some(slot))
     }
 
     /// The index table of `idx` (setup): entry i is the source row of destination row i.
@@ -810,13 +821,9 @@ impl GpuContext {
         distinct(OP, src, dst, "src and dst")?;
         fits_u32(OP, "src_rows * width", table.src_rows * width)?;
         let len = table.rows * width;
+        fits_u32(OP, "rows * width", len)?;
         let groups = self.groups_linear(OP, len.div_ceil(256))?;
-        self.plan(
-            PipelineKey { kernel: Kernel::GatherRows, format: None, aligned: false },
-            &[fits_u32(OP, "rows", table.rows)?, fits_u32(OP, "width", width)?, fits_u32(OP, "rows * width", len)?, 0],
-            &[&src.buf, &table.buf.buf, &dst.buf],
-            groups,
-            None,
-        )
+        let p = GatherParams { rows: fits_u32(OP, "rows", table.rows)?, width: fits_u32(OP, "width", width)?, pad0: 0, pad1: 0 };
+        self.plan(PipelineKey::plain(Kernel::GatherRows), &p, &[src, &table.buf, dst], groups, None)
     }
 }

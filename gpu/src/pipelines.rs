@@ -1,246 +1,54 @@
-//! WGSL sources, explicit bind-group layouts and the pipeline cache.
+//! The pipeline cache: every pipeline of the kernel table, compiled once.
 //!
-//! A pipeline is identified by [`PipelineKey`] = (kernel, weight format, shape class). Every
-//! pipeline the adapter can run is compiled by [`PipelineCache::build`] when the context is
-//! created, inside a validation error scope, so a shader error surfaces at open as
-//! [`GpuError::Shader`], never on the first step.
-//!
-//! Shader modules are composed from the per-family `.wgsl` files: a weight-reading kernel gets
-//! one section of `weights.wgsl` (its format's decoder) prepended; `reduce.wgsl` supplies the
-//! workgroup reductions. A file is split into sections at lines `//@section NAME`; the text
-//! before the first marker is common to every variant.
+//! A pipeline is identified by [`PipelineKey`] = (kernel, weight type, shape class). The keys
+//! come from the table ([`crate::kernels::KERNELS`]): one per weight type a kernel decodes, both
+//! shape classes where it has `ALIGNED`, the SUBGROUP kernels only where the adapter has the
+//! feature. Every pipeline is compiled by [`PipelineCache::build`] when the context is created,
+//! inside a validation error scope, so a shader error surfaces at open as
+//! [`GpuError::Shader`], never on the first step. Kernels whose composed source is the same
+//! share one shader module.
 
 use std::collections::HashMap;
+use std::sync::Arc;
+
+use ftact_quant::WType;
 
 use crate::block_on::block_on;
 use crate::error::GpuError;
-use crate::ops::Act;
-use crate::WFormat;
+use crate::kernels::{Access, Kernel, KERNELS};
 
-const WEIGHTS: &str = include_str!("shaders/weights.wgsl");
-const REDUCE: &str = include_str!("shaders/reduce.wgsl");
-const MATMUL: &str = include_str!("shaders/matmul.wgsl");
-const MATVEC: &str = include_str!("shaders/matvec.wgsl");
-const NORM: &str = include_str!("shaders/norm.wgsl");
-const ACT: &str = include_str!("shaders/act.wgsl");
-const SOFTMAX: &str = include_str!("shaders/softmax.wgsl");
-const ROPE: &str = include_str!("shaders/rope.wgsl");
-const ATTENTION: &str = include_str!("shaders/attention.wgsl");
-const KV: &str = include_str!("shaders/kv.wgsl");
-const GATHER: &str = include_str!("shaders/gather.wgsl");
-const SAMPLER: &str = include_str!("shaders/sampler.wgsl");
-
-/// One compute entry point.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Kernel {
-    /// Tiled 64 × 64 matmul (many tokens).
-    Matmul,
-    /// One-to-eight-token matvec, workgroup-memory reduction.
-    MatvecWorkgroup,
-    /// One-to-eight-token matvec, subgroupAdd reduction (adapter feature SUBGROUP).
-    MatvecSubgroup,
-    RmsNorm,
-    VarNorm,
-    AddBias,
-    Act(Act),
-    SiluMul,
-    Add,
-    Softmax,
-    Mrope,
-    Attention,
-    /// Block-diagonal non-causal attention: each query row attends to its segment of rows
-    /// (a per-row (start, len) table; the ViT's windows / whole images in one dispatch).
-    AttentionSegments,
-    KvAppend,
-    /// KV append with keys and values from two buffers (q/k/v projected separately).
-    KvAppendSplit,
-    KvExtract,
-    /// dst[dst_off + i] = src[src_off + i] (contiguous f32 copy; src_off settable per step).
-    Copy,
-    /// dst[i, :] = src[idx[i], :] (row gather by a u32 index table; the window permutation).
-    GatherRows,
-    /// One diffusers scheduler update of the action sample (coefficients per planned step).
-    SamplerStep,
-    /// dst[r, :] = cat(x[r, :], mask): the action adaptor's input.
-    AdaptorIn,
-}
-
-/// Cache key: the kernel, the weight format it decodes (None for kernels without weights) and
+/// Cache key: the kernel, the weight type it decodes (None for kernels without weights) and
 /// the shape class (`aligned`: k % 4 == 0, W read as 4-element groups — the `ALIGNED`
-/// pipeline-overridable constant).
+/// pipeline-overridable constant; false for kernels without it).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct PipelineKey {
-    pub kernel: Kernel,
-    pub format: Option<WFormat>,
-    pub aligned: bool,
+pub(crate) struct PipelineKey {
+    pub(crate) kernel: Kernel,
+    pub(crate) wtype: Option<WType>,
+    pub(crate) aligned: bool,
 }
 
-#[derive(Clone, Copy)]
-pub(crate) enum Bind {
-    Uniform,
-    Read,
-    ReadWrite,
-}
+impl PipelineKey {
+    /// `kernel` without weights or shape class.
+    pub(crate) fn plain(kernel: Kernel) -> PipelineKey {
+        PipelineKey { kernel, wtype: None, aligned: false }
+    }
 
-/// Binding signature of a kernel: (binding index, kind). Binding 0 is always the uniform
-/// parameter block, binding 1 the weights where there are any.
-pub(crate) fn signature(k: Kernel) -> &'static [(u32, Bind)] {
-    use Bind::*;
-    match k {
-        Kernel::Matmul | Kernel::MatvecWorkgroup | Kernel::MatvecSubgroup | Kernel::RmsNorm | Kernel::VarNorm => {
-            &[(0, Uniform), (1, Read), (2, Read), (3, ReadWrite)]
-        }
-        Kernel::AddBias => &[(0, Uniform), (1, Read), (2, ReadWrite)],
-        Kernel::Act(_) | Kernel::Softmax => &[(0, Uniform), (2, ReadWrite)],
-        Kernel::SiluMul | Kernel::Add => &[(0, Uniform), (2, ReadWrite), (3, Read)],
-        Kernel::Mrope => &[(0, Uniform), (2, ReadWrite), (3, Read), (4, Read)],
-        Kernel::Attention => &[(0, Uniform), (2, Read), (3, Read), (4, Read), (5, ReadWrite)],
-        Kernel::AttentionSegments => &[(0, Uniform), (2, Read), (3, Read), (4, Read), (5, ReadWrite), (6, Read)],
-        Kernel::GatherRows => &[(0, Uniform), (2, Read), (3, Read), (4, ReadWrite)],
-        Kernel::SamplerStep | Kernel::AdaptorIn => &[(0, Uniform), (2, ReadWrite), (3, Read), (4, ReadWrite)],
-        Kernel::KvAppend => &[(0, Uniform), (2, Read), (3, ReadWrite), (4, ReadWrite)],
-        Kernel::KvAppendSplit => &[(0, Uniform), (2, Read), (3, ReadWrite), (4, ReadWrite), (7, Read)],
-        Kernel::KvExtract | Kernel::Copy => &[(0, Uniform), (5, Read), (6, ReadWrite)],
+    /// "entry/TYPE/class": the pipeline's label.
+    fn label(&self) -> String {
+        format!("{}/{}/{}", self.kernel.info().entry, self.wtype.map_or("-", |t| t.name()), if self.aligned { "aligned" } else { "any" })
     }
 }
 
-fn entry(k: Kernel) -> &'static str {
-    match k {
-        Kernel::Matmul => "matmul",
-        Kernel::MatvecWorkgroup => "matvec_wg",
-        Kernel::MatvecSubgroup => "matvec_sg",
-        Kernel::RmsNorm => "rmsnorm",
-        Kernel::VarNorm => "varnorm",
-        Kernel::AddBias => "add_bias",
-        Kernel::Act(a) => a.entry(),
-        Kernel::SiluMul => "silu_mul",
-        Kernel::Add => "add",
-        Kernel::Softmax => "softmax",
-        Kernel::Mrope => "mrope",
-        Kernel::Attention => "attention",
-        Kernel::AttentionSegments => "attention_seg",
-        Kernel::KvAppend => "kv_append",
-        Kernel::KvAppendSplit => "kv_append_split",
-        Kernel::KvExtract => "kv_extract",
-        Kernel::Copy => "copy_f32",
-        Kernel::GatherRows => "gather_rows",
-        Kernel::SamplerStep => "sampler_step",
-        Kernel::AdaptorIn => "adaptor_in",
-    }
-}
-
-/// The text of `file` before its first `//@section` marker plus the named section's body.
-fn section(file: &str, name: Option<&str>) -> String {
-    let mut parts = file.split("//@section ");
-    let mut out = parts.next().unwrap_or("").to_string();
-    if let Some(name) = name {
-        for p in parts {
-            let (head, body) = p.split_once('\n').unwrap_or((p, ""));
-            if head.trim() == name {
-                out.push_str(body);
-            }
-        }
-    }
-    out
-}
-
-fn format_section(f: WFormat) -> &'static str {
-    match f {
-        WFormat::F32 => "f32",
-        WFormat::F16 => "f16",
-        WFormat::BF16 => "bf16",
-        WFormat::Q8_0 => "q8_0",
-    }
-}
-
-/// Module identity: kernels sharing it share one compiled module.
-#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug)]
-enum ModuleId {
-    Matmul(WFormat),
-    MatvecWg(WFormat),
-    MatvecSg(WFormat),
-    Norm(WFormat),
-    Act(WFormat),
-    Softmax,
-    Rope,
-    Attention,
-    Kv,
-    Gather,
-    Sampler,
-}
-
-fn module_id(key: &PipelineKey) -> ModuleId {
-    let f = key.format.unwrap_or(WFormat::F32);
-    match key.kernel {
-        Kernel::Matmul => ModuleId::Matmul(f),
-        Kernel::MatvecWorkgroup => ModuleId::MatvecWg(f),
-        Kernel::MatvecSubgroup => ModuleId::MatvecSg(f),
-        Kernel::RmsNorm | Kernel::VarNorm => ModuleId::Norm(f),
-        Kernel::AddBias | Kernel::Act(_) | Kernel::SiluMul | Kernel::Add => ModuleId::Act(f),
-        Kernel::Softmax => ModuleId::Softmax,
-        Kernel::Mrope => ModuleId::Rope,
-        Kernel::Attention | Kernel::AttentionSegments => ModuleId::Attention,
-        Kernel::KvAppend | Kernel::KvAppendSplit | Kernel::KvExtract | Kernel::Copy => ModuleId::Kv,
-        Kernel::GatherRows => ModuleId::Gather,
-        Kernel::SamplerStep | Kernel::AdaptorIn => ModuleId::Sampler,
-    }
-}
-
-fn module_source(id: ModuleId) -> String {
-    let w = |f: WFormat| section(WEIGHTS, Some(format_section(f)));
-    match id {
-        ModuleId::Matmul(f) => w(f) + MATMUL,
-        ModuleId::MatvecWg(f) => w(f) + &section(MATVEC, Some("workgroup")),
-        ModuleId::MatvecSg(f) => w(f) + &section(MATVEC, Some("subgroup")),
-        ModuleId::Norm(f) => w(f) + REDUCE + NORM,
-        ModuleId::Act(f) => w(f) + ACT,
-        ModuleId::Softmax => REDUCE.to_string() + SOFTMAX,
-        ModuleId::Rope => ROPE.to_string(),
-        ModuleId::Attention => ATTENTION.to_string(),
-        ModuleId::Kv => KV.to_string(),
-        ModuleId::Gather => GATHER.to_string(),
-        ModuleId::Sampler => SAMPLER.to_string(),
-    }
-}
-
-/// Every pipeline this adapter gets: all formats and both shape classes for the weight
-/// kernels, the subgroup matvec only with SUBGROUP.
+/// Every pipeline this adapter gets.
 pub(crate) fn all_keys(subgroup: bool) -> Vec<PipelineKey> {
     let mut keys = Vec::new();
-    let key = |kernel, format, aligned| PipelineKey { kernel, format, aligned };
-    for f in WFormat::ALL {
-        for aligned in [false, true] {
-            keys.push(key(Kernel::Matmul, Some(f), aligned));
-            keys.push(key(Kernel::MatvecWorkgroup, Some(f), aligned));
-            if subgroup {
-                keys.push(key(Kernel::MatvecSubgroup, Some(f), aligned));
+    for e in KERNELS.iter().filter(|e| subgroup || !e.subgroup) {
+        let wtypes: Vec<Option<WType>> = if e.wtypes.is_empty() { vec![None] } else { e.wtypes.iter().copied().map(Some).collect() };
+        for wtype in wtypes {
+            for aligned in if e.aligned { &[false, true][..] } else { &[false][..] } {
+                keys.push(PipelineKey { kernel: e.kernel, wtype, aligned: *aligned });
             }
         }
-        if f != WFormat::Q8_0 {
-            for k in [Kernel::RmsNorm, Kernel::VarNorm, Kernel::AddBias] {
-                keys.push(key(k, Some(f), false));
-            }
-        }
-    }
-    for a in Act::ALL {
-        keys.push(key(Kernel::Act(a), None, false));
-    }
-    for k in [
-        Kernel::SiluMul,
-        Kernel::Add,
-        Kernel::Softmax,
-        Kernel::Mrope,
-        Kernel::Attention,
-        Kernel::AttentionSegments,
-        Kernel::KvAppend,
-        Kernel::KvAppendSplit,
-        Kernel::KvExtract,
-        Kernel::Copy,
-        Kernel::GatherRows,
-        Kernel::SamplerStep,
-        Kernel::AdaptorIn,
-    ] {
-        keys.push(key(k, None, false));
     }
     keys
 }
@@ -257,31 +65,30 @@ pub(crate) struct PipelineCache {
 
 impl PipelineCache {
     pub(crate) fn build(device: &wgpu::Device, subgroup: bool) -> Result<PipelineCache, GpuError> {
-        let mut modules: HashMap<ModuleId, wgpu::ShaderModule> = HashMap::new();
+        let mut modules: HashMap<String, wgpu::ShaderModule> = HashMap::new();
         let mut map = HashMap::new();
         for key in all_keys(subgroup) {
-            let name = format!("{:?}/{}/{}", key.kernel, key.format.map_or("-", |f| f.name()), if key.aligned { "aligned" } else { "any" });
+            let info = key.kernel.info();
+            let name = key.label();
             let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-            let id = module_id(&key);
+            let source = info.source(key.wtype);
             let module = modules
-                .entry(id)
-                .or_insert_with(|| {
-                    device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                        label: Some(&format!("{id:?}")),
-                        source: wgpu::ShaderSource::Wgsl(module_source(id).into()),
-                    })
+                .entry(source)
+                .or_insert_with_key(|src| {
+                    device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(&name), source: wgpu::ShaderSource::Wgsl(src.clone().into()) })
                 })
                 .clone();
-            let entries: Vec<wgpu::BindGroupLayoutEntry> = signature(key.kernel)
+            let entries: Vec<wgpu::BindGroupLayoutEntry> = info
+                .binds
                 .iter()
-                .map(|&(binding, kind)| wgpu::BindGroupLayoutEntry {
-                    binding,
+                .map(|b| wgpu::BindGroupLayoutEntry {
+                    binding: b.slot,
                     visibility: wgpu::ShaderStages::COMPUTE,
                     ty: wgpu::BindingType::Buffer {
-                        ty: match kind {
-                            Bind::Uniform => wgpu::BufferBindingType::Uniform,
-                            Bind::Read => wgpu::BufferBindingType::Storage { read_only: true },
-                            Bind::ReadWrite => wgpu::BufferBindingType::Storage { read_only: false },
+                        ty: match b.access {
+                            Access::Uniform => wgpu::BufferBindingType::Uniform,
+                            Access::Read => wgpu::BufferBindingType::Storage { read_only: true },
+                            Access::ReadWrite => wgpu::BufferBindingType::Storage { read_only: false },
                         },
                         has_dynamic_offset: false,
                         min_binding_size: None,
@@ -292,24 +99,21 @@ impl PipelineCache {
             let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(&name), entries: &entries });
             let pl =
                 device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some(&name), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
-            let uses_aligned = matches!(key.kernel, Kernel::Matmul | Kernel::MatvecWorkgroup | Kernel::MatvecSubgroup);
-            let constants: &[(&str, f64)] = if !uses_aligned {
-                &[]
-            } else if key.aligned {
-                &[("ALIGNED", 1.0)]
-            } else {
-                &[("ALIGNED", 0.0)]
+            let constants: &[(&str, f64)] = match (info.aligned, key.aligned) {
+                (false, _) => &[],
+                (true, true) => &[("ALIGNED", 1.0)],
+                (true, false) => &[("ALIGNED", 0.0)],
             };
             let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(&name),
                 layout: Some(&pl),
                 module: &module,
-                entry_point: Some(entry(key.kernel)),
+                entry_point: Some(info.entry),
                 compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: false },
                 cache: None,
             });
             if let Some(e) = block_on(scope.pop()) {
-                return Err(GpuError::Shader { pipeline: name, message: e.to_string() });
+                return Err(GpuError::Shader { pipeline: name, source: Arc::new(e) });
             }
             map.insert(key, CachedPipeline { pipeline, layout });
         }
@@ -317,13 +121,40 @@ impl PipelineCache {
     }
 
     pub(crate) fn get(&self, key: &PipelineKey) -> Result<&CachedPipeline, GpuError> {
-        self.map.get(key).ok_or_else(|| GpuError::Unsupported {
-            what: format!("pipeline {:?} ({:?}, aligned {})", key.kernel, key.format, key.aligned),
-            needs: if key.kernel == Kernel::MatvecSubgroup { "SUBGROUP" } else { "a pipeline of this format/shape class" },
+        self.map.get(key).ok_or_else(|| {
+            let info = key.kernel.info();
+            let needs = if info.subgroup {
+                "the adapter feature SUBGROUP"
+            } else if key.wtype.is_some_and(|t| !info.wtypes.contains(&t)) {
+                "a weight type this kernel decodes"
+            } else {
+                "a pipeline of this weight type / shape class"
+            };
+            GpuError::Unsupported { what: format!("pipeline {}", key.label()), needs }
         })
     }
 
     pub(crate) fn len(&self) -> usize {
         self.map.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_cover_the_table() {
+        let (without, with) = (all_keys(false), all_keys(true));
+        // 3 matrix kernels × 4 types × 2 classes, 3 vector kernels × 3 types, 18 plain kernels
+        assert_eq!(with.len(), 24 + 9 + 18);
+        assert_eq!(without.len(), with.len() - 8);
+        for e in &KERNELS {
+            assert!(with.iter().any(|k| k.kernel == e.kernel), "{:?} has no pipeline", e.kernel);
+        }
+        let mut dedup = with.clone();
+        dedup.sort_by_key(|k| k.label());
+        dedup.dedup();
+        assert_eq!(dedup.len(), with.len());
     }
 }

@@ -3,7 +3,7 @@
 
 mod common;
 
-use ftact_gpu::{GpuError, WFormat};
+use ftact_gpu::{GpuError, WType};
 
 #[test]
 fn context_opens_and_reports() {
@@ -18,17 +18,41 @@ fn context_opens_and_reports() {
 fn shape_errors_are_reported() {
     let Some(ctx) = common::ctx() else { return };
     // wrong byte count
-    let e = ctx.upload_weight("w", &[0u8; 10], WFormat::F32, 2, 2).unwrap_err();
+    let e = ctx.upload_weight("w", &[0u8; 10], WType::F32, 2, 2).unwrap_err();
     assert!(matches!(&e, GpuError::Shape { expected, found, .. } if expected == "16" && found == "10"), "{e}");
     // q8_0: ceil(k / 32) blocks of 34 bytes per row
-    assert!(ctx.upload_weight("w", &[0u8; 34], WFormat::Q8_0, 1, 16).is_ok());
-    assert!(ctx.upload_weight("w", &[0u8; 34], WFormat::Q8_0, 1, 33).is_err());
-    let w = ctx.upload_weight("w", &[0u8; 4 * 6], WFormat::F32, 2, 3).unwrap();
+    assert!(ctx.upload_weight("w", &[0u8; 34], WType::Q8_0, 1, 16).is_ok());
+    assert!(ctx.upload_weight("w", &[0u8; 34], WType::Q8_0, 1, 33).is_err());
+    let w = ctx.upload_weight("w", &[0u8; 4 * 6], WType::F32, 2, 3).unwrap();
     let x = ctx.tensor("x", 5).unwrap();
     let y = ctx.tensor("y", 4).unwrap();
     // x needs m * k = 6
     let e = ctx.matmul_op(&w, &x, &y, 2).unwrap_err();
     assert!(e.to_string().contains("x [m, k]"), "{e}");
+}
+
+#[test]
+fn weight_types_without_a_kernel_are_refused_at_upload() {
+    let Some(ctx) = common::ctx() else { return };
+    // vectors (norm weights, biases) are element formats: q8_0 has no vector kernel
+    let e = ctx.upload_vector("ln.bias", &[0u8; 34], WType::Q8_0, 32).unwrap_err();
+    match &e {
+        GpuError::WeightType { what, found, supported } => {
+            assert!(what.contains("ln.bias") && what.contains("vector"), "{e}");
+            assert_eq!((*found, *supported), (WType::Q8_0, &[WType::F32, WType::F16, WType::BF16][..]));
+        }
+        _ => panic!("not a WeightType error: {e}"),
+    }
+    assert_eq!(e.to_string(), "GPU weight `ln.bias` (vector): weight type Q8_0 has no GPU kernel (supported: F32, F16, BF16)");
+    assert!(std::error::Error::source(&e).is_none());
+    // every type has a matrix kernel; a one-row q8_0 matrix is still not a norm weight
+    for t in [WType::F32, WType::F16, WType::BF16, WType::Q8_0] {
+        assert!(ctx.upload_weight("w", &vec![0u8; t.mat_bytes(2, 32).unwrap()], t, 2, 32).is_ok(), "{t}");
+    }
+    let q = ctx.upload_weight("q", &[0u8; 34], WType::Q8_0, 1, 32).unwrap();
+    let (x, out) = (ctx.tensor("x", 32).unwrap(), ctx.tensor("out", 32).unwrap());
+    let e = ctx.rmsnorm_op(&x, &q, 1e-6, &out, 1).unwrap_err();
+    assert!(e.to_string().contains("F32/F16/BF16 vector") && e.to_string().contains("Q8_0 [1, 32]"), "{e}");
 }
 
 /// The context's creation writes nothing to stderr, even where the GPU stack would (Mesa's

@@ -2,22 +2,13 @@
 //! on edge shapes. Tolerance: relative 1e-5 of Σ|x_i·w_i| per output.
 mod common;
 
-use ftact_gpu::{GpuContext, MatmulKernel, WFormat};
+use ftact_gpu::{GpuContext, MatmulKernel};
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{Kernels, WMat, WType};
 
 const MS: [usize; 5] = [1, 2, 7, 64, 130];
 const KS: [usize; 5] = [32, 64, 96, 1000, 1024];
 const NS: [usize; 4] = [1, 3, 33, 256];
-
-fn wtype(f: WFormat) -> WType {
-    match f {
-        WFormat::F32 => WType::F32,
-        WFormat::F16 => WType::F16,
-        WFormat::BF16 => WType::BF16,
-        WFormat::Q8_0 => WType::Q8_0,
-    }
-}
 
 fn kernels(ctx: &GpuContext) -> Vec<MatmulKernel> {
     let mut v = vec![MatmulKernel::Tiled, MatmulKernel::MatvecWorkgroup];
@@ -27,11 +18,10 @@ fn kernels(ctx: &GpuContext) -> Vec<MatmulKernel> {
     v
 }
 
-fn run_format(f: WFormat) {
+fn run_format(wt: WType) {
     let Some(ctx) = common::ctx() else { return };
     let pool = ThreadPool::new(1);
     let cpu = Kernels::scalar();
-    let wt = wtype(f);
     let mut ran = 0;
     for &k in &KS {
         for &n in &NS {
@@ -44,7 +34,7 @@ fn run_format(f: WFormat) {
             for r in 0..n {
                 wt.decode_into(&bytes[r * rb..(r + 1) * rb], 0, &mut wd[r * k..(r + 1) * k]);
             }
-            let w = ctx.upload_weight("w", &bytes, f, n, k).unwrap();
+            let w = ctx.upload_weight("w", &bytes, wt, n, k).unwrap();
             for &m in &MS {
                 let x = common::rand_vec((m * 31 + k) as u64, m * k);
                 let mut want = vec![0.0f32; m * n];
@@ -63,30 +53,30 @@ fn run_format(f: WFormat) {
                     ctx.write(&yb, &vec![f32::NAN; m * n]).unwrap();
                     let mut got = vec![0.0f32; m * n];
                     ctx.run_and_read(&[&op], &mut [(&rbk, &mut got)]).unwrap();
-                    common::check(&format!("{f} {kern:?} m={m} k={k} n={n}"), &got, &want, &scale, 1e-5);
+                    common::check(&format!("{wt} {kern:?} m={m} k={k} n={n}"), &got, &want, &scale, 1e-5);
                     ran += 1;
                 }
             }
         }
     }
-    println!("{f}: {ran} matmul cases on {}", ctx.report().name);
+    println!("{wt}: {ran} matmul cases on {}", ctx.report().name);
 }
 
 #[test]
 fn matmul_f32() {
-    run_format(WFormat::F32);
+    run_format(WType::F32);
 }
 #[test]
 fn matmul_f16() {
-    run_format(WFormat::F16);
+    run_format(WType::F16);
 }
 #[test]
 fn matmul_bf16() {
-    run_format(WFormat::BF16);
+    run_format(WType::BF16);
 }
 #[test]
 fn matmul_q8_0() {
-    run_format(WFormat::Q8_0);
+    run_format(WType::Q8_0);
 }
 
 /// Plan once, run many: the same ops (bind groups made once) over new inputs, two matmuls in
@@ -103,8 +93,8 @@ fn plan_once_run_many() {
     let mut b2 = Vec::new();
     ftact_quant::encode_mat(WType::BF16, &w1f, k, &mut b1);
     ftact_quant::encode_mat(WType::F16, &w2f, h, &mut b2);
-    let w1 = ctx.upload_weight("w1", &b1, WFormat::BF16, h, k).unwrap();
-    let w2 = ctx.upload_weight("w2", &b2, WFormat::F16, n, h).unwrap();
+    let w1 = ctx.upload_weight("w1", &b1, WType::BF16, h, k).unwrap();
+    let w2 = ctx.upload_weight("w2", &b2, WType::F16, n, h).unwrap();
     let x = ctx.tensor("x", m * k).unwrap();
     let t = ctx.tensor("t", m * h).unwrap();
     let y = ctx.tensor("y", m * n).unwrap();

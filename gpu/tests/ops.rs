@@ -3,31 +3,22 @@
 mod common;
 
 use common::{check, rand_vec};
-use ftact_gpu::{Act, AttentionFull, AttentionShape, WFormat};
+use ftact_gpu::{Act, AttentionFull, AttentionShape};
 use ftact_kernels::ops;
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{WType, WVec};
 
 const REL: f32 = 1e-5;
 
-fn wt(f: WFormat) -> WType {
-    match f {
-        WFormat::F32 => WType::F32,
-        WFormat::F16 => WType::F16,
-        WFormat::BF16 => WType::BF16,
-        WFormat::Q8_0 => WType::Q8_0,
-    }
-}
-
 #[test]
 fn norms_odd_widths_all_formats() {
     let Some(ctx) = common::ctx() else { return };
-    for f in [WFormat::F32, WFormat::F16, WFormat::BF16] {
+    for f in [WType::F32, WType::F16, WType::BF16] {
         for &(m, d) in &[(1usize, 1usize), (3, 7), (5, 257), (2, 1001), (4, 3584)] {
             let x: Vec<f32> = rand_vec((m * d) as u64, m * d).iter().map(|v| v * 3.0 + 0.5).collect();
             let wv: Vec<f32> = rand_vec(d as u64 + 9, d);
             let mut wb = Vec::new();
-            ftact_quant::encode_all(wt(f), &wv, &mut wb);
+            ftact_quant::encode_all(f, &wv, &mut wb);
             let w = ctx.upload_vector("norm w", &wb, f, d).unwrap();
             let xb = ctx.tensor_from("x", &x).unwrap();
             let ob = ctx.tensor("out", m * d).unwrap();
@@ -37,7 +28,7 @@ fn norms_odd_widths_all_formats() {
                 ctx.run(&[&op]).unwrap();
                 let got = ctx.read(&ob).unwrap();
                 let mut want = vec![0.0f32; m * d];
-                let wvec = WVec { bytes: &wb, wtype: wt(f), len: d };
+                let wvec = WVec { bytes: &wb, wtype: f, len: d };
                 if name == "rmsnorm" {
                     ops::rmsnorm(&x, wvec, eps, &mut want)
                 } else {
@@ -90,18 +81,18 @@ fn activations_bias_residual() {
         let scale: Vec<f32> = x.iter().zip(&up).map(|(a, b)| a.abs() + b.abs()).collect();
         check(&format!("add len={len}"), &ctx.read(&xb).unwrap(), &want, &scale, REL);
     }
-    for f in [WFormat::F32, WFormat::F16, WFormat::BF16] {
+    for f in [WType::F32, WType::F16, WType::BF16] {
         for &(m, n) in &[(1usize, 1usize), (3, 33), (130, 257)] {
             let y = rand_vec((m + n) as u64, m * n);
             let bv = rand_vec(n as u64 * 3, n);
             let mut bb = Vec::new();
-            ftact_quant::encode_all(wt(f), &bv, &mut bb);
+            ftact_quant::encode_all(f, &bv, &mut bb);
             let b = ctx.upload_vector("b", &bb, f, n).unwrap();
             let yb = ctx.tensor_from("y", &y).unwrap();
             let op = ctx.add_bias_op(&yb, &b, m).unwrap();
             ctx.run(&[&op]).unwrap();
             let mut want = y.clone();
-            ops::add_bias(&mut want, WVec { bytes: &bb, wtype: wt(f), len: n });
+            ops::add_bias(&mut want, WVec { bytes: &bb, wtype: f, len: n });
             let scale: Vec<f32> = y.iter().zip(&want).map(|(a, b)| a.abs() + (b - a).abs()).collect();
             check(&format!("add_bias {f} m={m} n={n}"), &ctx.read(&yb).unwrap(), &want, &scale, REL);
         }

@@ -188,6 +188,12 @@ fn buffers_ops_and_readbacks_of_another_context_are_refused() {
     let op = ctx.copy_op(&a, 0, &b, 0, 8).unwrap();
     let rb = ctx.readback(&b, 8).unwrap();
     assert!(ctx.owns(&op) && !other.owns(&op));
+    // planning with another context's buffers or weights
+    let e = other.copy_op(&a, 0, &b, 0, 8).unwrap_err();
+    assert!(e.to_string().contains("another context"), "{e}");
+    let w = ctx.upload_weight("w", &[0u8; 4 * 8], ftact_gpu::WType::F32, 1, 8).unwrap();
+    let (x, y) = (other.tensor("x", 8).unwrap(), other.tensor("y", 1).unwrap());
+    assert!(other.matmul_op(&w, &x, &y, 1).unwrap_err().to_string().contains("another context"));
     let e = other.write(&a, &[1.0; 8]).unwrap_err();
     assert!(e.to_string().contains("another context"), "{e}");
     assert!(other.write_i32(&a, &[1; 8]).is_err());

@@ -3,8 +3,9 @@
 //   silu, sigmoid, relu, gelu_erf, gelu_tanh: x = f(x)
 //   silu_mul: x = silu(x) * y            (SwiGLU: x = gate, y = up)
 //   add:      x += y                     (residual)
-//   add_bias: x[i] += b[i % n]           (b = the weight vector at binding 1, any float format)
-struct Params { len: u32, n: u32, pad0: u32, pad1: u32 }
+//   add_bias: x[i] += b[i % n]           (section `bias`: b = the weight vector at binding 1,
+//                                         any float format, its decoder prepended)
+struct Params { len: u32, n: u32, pad0: u32, pad1: u32 }   // n: add_bias only
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read_write> x: array<f32>;
 @group(0) @binding(3) var<storage, read> y: array<f32>;
@@ -79,6 +80,8 @@ fn add(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3
     if (i < p.len) { x[i] += y[i]; }
 }
 
+//@section bias
+// add_bias only: the weight vector (any float format) at binding 1.
 @compute @workgroup_size(256)
 fn add_bias(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = idx(wid, nwg, l);

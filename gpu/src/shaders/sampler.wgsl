@@ -3,8 +3,8 @@
 // (min(g, 65535), ceil(g / 65535)) groups of 256 for g = ceil(len / 256).
 //
 // sampler_step (x = the sample [len], m = the model output [len], h = the dpmsolver++ history:
-// the previous step's x0 prediction [len]), coefficients c[0..6] per planned step (f32 bits, from
-// the f64 values of ftact_model::sampler::Sampler, which runs these formulas in f64):
+// the previous step's x0 prediction [len]), coefficients c[0..6] per planned step (f32, rounded
+// from the f64 values of ftact_model::sampler::Sampler, which runs these formulas in f64):
 //   kind 0 dpmsolver++ first order, 1 second order (midpoint with the history), c = [1/α_s0,
 //     1 − σ_s0, a, b, ½·b/r0]: x0 = eps ? ((x − m) + c1·m)·c0 : m;
 //     x = c2·x − c3·x0 [− c4·(x0 − h)]; h = x0
@@ -18,18 +18,20 @@
 // cases of tests/sampler.rs), while x − m is then exact (Sterbenz) and (1 − σ)·m is small.
 //
 // adaptor_in: dst[r, :] = cat(x[r, :], mask) for r < rows (dst [rows, 2a]); the mask is read at
-// an offset (the act's cat(state, mask) input holds it).
-struct Params { len: u32, kind: u32, flags: u32, a: u32, c: array<vec4<u32>, 2> }
+// mask_off (the act's cat(state, mask) input holds it).
+// One section per entry point (each with its parameter block); the text before them is shared.
+fn idx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    return (wid.x + wid.y * nwg.x) * 256u + lid;
+}
+
+//@section step
+struct Params { len: u32, kind: u32, flags: u32, pad: u32, c: array<vec4<f32>, 2> }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read_write> x: array<f32>;
 @group(0) @binding(3) var<storage, read> m: array<f32>;
 @group(0) @binding(4) var<storage, read_write> h: array<f32>;
 
-fn coef(i: u32) -> f32 { return bitcast<f32>(p.c[i / 4u][i % 4u]); }
-
-fn idx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
-    return (wid.x + wid.y * nwg.x) * 256u + lid;
-}
+fn coef(i: u32) -> f32 { return p.c[i / 4u][i % 4u]; }
 
 @compute @workgroup_size(256)
 fn sampler_step(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -56,8 +58,14 @@ fn sampler_step(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) 
     }
 }
 
-// adaptor_in reuses the bindings: x (2) is dst [rows, 2a] here, m (3) the sample [rows, a] and
-// h (4) holds the mask [a] at offset `kind`; len = rows · 2a.
+//@section adaptor
+struct Params { len: u32, mask_off: u32, a: u32, pad: u32 }
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(2) var<storage, read_write> dst: array<f32>;
+@group(0) @binding(3) var<storage, read> x: array<f32>;
+@group(0) @binding(4) var<storage, read> mask: array<f32>;
+
+// len = rows · 2a
 @compute @workgroup_size(256)
 fn adaptor_in(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = idx(wid, nwg, l);
@@ -65,5 +73,5 @@ fn adaptor_in(@builtin(local_invocation_index) l: u32, @builtin(workgroup_id) wi
     let w = 2u * p.a;
     let r = i / w;
     let c = i % w;
-    if (c < p.a) { x[i] = m[r * p.a + c]; } else { x[i] = h[p.kind + c - p.a]; }
+    if (c < p.a) { dst[i] = x[r * p.a + c]; } else { dst[i] = mask[p.mask_off + c - p.a]; }
 }

@@ -1,12 +1,13 @@
-// Weight decoders, one section per storage format. Exactly one section is prepended to a
-// shader that reads weights; every format binds the raw little-endian bytes of a row-major
-// [rows, k] matrix (or a [len] vector, r = 0) as u32 words at binding 1 and defines
+// Weight decoders, one section per storage format, named as ftact_quant::WType::name().
+// Exactly one section is prepended to a shader that reads weights; every format binds the raw
+// little-endian bytes of a row-major [rows, k] matrix (or a [len] vector, r = 0) as u32 words
+// at binding 1 and defines
 //   w_get(r, c, k)  -> f32        element (r, c), any c < k
 //   w_get4(r, c, k) -> vec4<f32>  elements (r, c..c+3); needs c % 4 == 0 and k % 4 == 0
 // Values are widened to f32 (exact for every format); all arithmetic on them is f32.
 // f16 uses unpack2x16float on u32 words, so no `enable f16;` (SHADER_F16) is needed.
 
-//@section f32
+//@section F32
 @group(0) @binding(1) var<storage, read> w: array<u32>;
 fn w_get(r: u32, c: u32, k: u32) -> f32 {
     return bitcast<f32>(w[r * k + c]);
@@ -16,7 +17,7 @@ fn w_get4(r: u32, c: u32, k: u32) -> vec4<f32> {
     return bitcast<vec4<f32>>(vec4<u32>(w[i], w[i + 1u], w[i + 2u], w[i + 3u]));
 }
 
-//@section f16
+//@section F16
 @group(0) @binding(1) var<storage, read> w: array<u32>;
 fn w_get(r: u32, c: u32, k: u32) -> f32 {
     let i = r * k + c;
@@ -28,7 +29,7 @@ fn w_get4(r: u32, c: u32, k: u32) -> vec4<f32> {
     return vec4<f32>(unpack2x16float(w[j]), unpack2x16float(w[j + 1u]));
 }
 
-//@section bf16
+//@section BF16
 @group(0) @binding(1) var<storage, read> w: array<u32>;
 fn bf16_lo(word: u32) -> f32 { return bitcast<f32>(word << 16u); }
 fn bf16_hi(word: u32) -> f32 { return bitcast<f32>(word & 0xffff0000u); }
@@ -44,7 +45,7 @@ fn w_get4(r: u32, c: u32, k: u32) -> vec4<f32> {
     return vec4<f32>(bf16_lo(a), bf16_hi(a), bf16_lo(b), bf16_hi(b));
 }
 
-//@section q8_0
+//@section Q8_0
 // Row r holds ceil(k / 32) blocks of 34 bytes: { f16 scale, 32 x i8 }, the last one
 // zero-padded (ftact_quant::Q8_0Format); value = scale * q.
 // 34 is not a multiple of 4, so blocks are read through u32 words at byte offsets; the scale
