@@ -103,7 +103,7 @@ pub struct RopeTable {
     pub npos: usize,
 }
 
-/// A row-index table for [`GpuContext::gather_rows_op`]: u32 [rows] on the device, built on the
+/// A row-index table for [`GpuContext::gather_rows_op`]: u32 `[rows]` on the device, built on the
 /// CPU at setup (the ViT's window permutation and its inverse).
 #[derive(Clone, Debug)]
 pub struct IndexTable {
@@ -345,7 +345,7 @@ impl GpuContext {
         self.plan(PipelineKey::plain(Kernel::Softmax), &p, &[x], groups, None)
     }
 
-    /// The RoPE cos/sin table for positions 0..npos (setup): angle = p · inv_freq[i] in f64,
+    /// The RoPE cos/sin table for positions 0..npos (setup): angle = `p · inv_freq[i]` in f64,
     /// cos/sin rounded to f32, as `ops::mrope`. inv_freq: f64 [head_dim / 2] (`ops::rope_inv_freq`).
     pub fn rope_table(&self, inv_freq: &[f64], npos: usize) -> Result<RopeTable, GpuError> {
         let half = inv_freq.len();
@@ -584,7 +584,7 @@ impl GpuContext {
     }
 
     /// Appends m rows of new keys / values to the caches at positions start.. (per step via
-    /// [`Op::set_start`]): key row r, head g is src[k_off + r * src_stride + g * hd ..][..hd]
+    /// [`Op::set_start`]): key row r, head g is `src[k_off + r * src_stride + g * hd ..][..hd]`
     /// (values at v_off), so the fused qkv output can be the source.
     // one op launch: its buffers, offsets and sizes
     #[allow(clippy::too_many_arguments)]
@@ -723,8 +723,8 @@ impl GpuContext {
         self.plan(PipelineKey::plain(Kernel::KvExtract), &p, &[cache, out], groups, Some(slot))
     }
 
-    /// One action-sampler update in place on `x` (f32 [len]) from the model output `out`
-    /// (f32 [len]) and the dpmsolver++ history `hist` (f32 [len]: the last x0 prediction; read
+    /// One action-sampler update in place on `x` (f32 `[len]`) from the model output `out`
+    /// (f32 `[len]`) and the dpmsolver++ history `hist` (f32 `[len]`: the last x0 prediction; read
     /// and written by the dpmsolver++ kinds only), with the coefficients of one planned step
     /// (`sampler.wgsl`).
     pub fn sampler_step_op(&self, x: &GpuBuffer, out: &GpuBuffer, hist: &GpuBuffer, len: usize, step: SamplerStep) -> Result<Op, GpuError> {
@@ -747,7 +747,7 @@ impl GpuContext {
         self.plan(PipelineKey::plain(Kernel::SamplerStep), &p, &[x, out, hist], groups, None)
     }
 
-    /// dst[r, :] = cat(x[r, :], mask) for r < rows: x f32 [rows, a], the mask f32 [a] at
+    /// `dst[r, :] = cat(x[r, :], mask)` for r < rows: x f32 `[rows, a]`, the mask f32 `[a]` at
     /// `mask[mask_off..]`, dst f32 [rows, 2a] (the action adaptor's input).
     pub fn adaptor_in_op(&self, x: &GpuBuffer, mask: &GpuBuffer, mask_off: usize, dst: &GpuBuffer, rows: usize, a: usize) -> Result<Op, GpuError> {
         const OP: &str = "adaptor_in";
@@ -809,7 +809,7 @@ impl GpuContext {
         Ok(IndexTable { buf, rows: idx.len(), src_rows: idx.iter().max().map_or(0, |&m| m + 1) })
     }
 
-    /// dst[i, :] = src[idx[i], :] for the `table.rows` rows of the table, rows of `width` f32
+    /// `dst[i, :] = src[idx[i], :]` for the `table.rows` rows of the table, rows of `width` f32
     /// (src [≥ table.src_rows, width], dst [≥ table.rows, width], distinct).
     pub fn gather_rows_op(&self, src: &GpuBuffer, table: &IndexTable, width: usize, dst: &GpuBuffer) -> Result<Op, GpuError> {
         const OP: &str = "gather_rows";
