@@ -120,6 +120,14 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
             if vshape.len() != 2 || vshape[1] != d {
                 return Err(bad(format!("`vision_embeds`: expected shape [n_img_tokens, {d}], found {vshape:?}")));
             }
+            let need: usize = grids.iter().map(|g| g.tokens(cfg.vision.merge)).sum();
+            if vshape[0] != need {
+                return Err(bad(format!(
+                    "the prompt's <|image_pad|> tokens need {need} image token rows of width {d}, found {} values ({} rows)",
+                    v.len(),
+                    vshape[0]
+                )));
+            }
             (grids, Images::Tokens(v))
         }
         "pixel_values" => {

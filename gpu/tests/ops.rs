@@ -296,7 +296,7 @@ fn kv_append_and_plan_extraction() {
 
 #[test]
 fn kv_append_split_copy_and_moving_extraction() {
-    // The ops the GPU step adds (model/src/wgpu_backend.rs): keys and values from separate
+    // The ops the text decoder and the plan need (model/src/arch, run by runtime/src/exec/wgpu.rs): keys and values from separate
     // projections, a contiguous copy whose source offset moves per step, and plan-KV
     // extraction at a position set per step. All exact.
     let Some(ctx) = common::ctx() else { return };

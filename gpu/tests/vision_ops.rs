@@ -1,4 +1,4 @@
-//! The ops the GPU vision tower adds (model/src/wgpu_vision.rs) vs the CPU kernels
+//! The ops the vision tower needs (model/src/arch/vision.rs, run by runtime/src/exec/wgpu.rs) vs the CPU kernels
 //! (`ftact_kernels::ops`) on edge shapes: the row gather of the window permutation (exact),
 //! the 2-D rotary in place on the q / k column blocks of a fused qkv (`mrope_strided_op` vs
 //! `ops::mrope` with sections [hd/4, hd/4, 0] and inv_freq = cat(f, f)), and block-diagonal

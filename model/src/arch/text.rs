@@ -7,8 +7,8 @@
 //!
 //! Row counts that depend on the prompt length may be run at their bound (graph.rs): rows past
 //! the real prompt hold zero embeddings at position 0, their cache entries lie at positions
-//! >= L, and every later forward overwrites those positions before a real row attends to them
-//! (a forward of m rows at start s attends to positions < s + m only).
+//! L and beyond, and every later forward overwrites those positions before a real row attends
+//! to them (a forward of m rows at start s attends to positions below s + m only).
 
 use ftact_kernels::{ops, WMat, WVec};
 

@@ -75,9 +75,13 @@ pub struct CpuExec<'a> {
 
 impl<'a> CpuExec<'a> {
     /// Validates `g` and allocates everything its stages use, on `threads` workers.
-    pub fn new(mut g: Graph<'a>, threads: usize) -> Result<CpuExec<'a>> {
+    pub fn new(g: Graph<'a>, threads: usize) -> Result<CpuExec<'a>> {
+        CpuExec::with_ctx(g, Ctx::new(threads))
+    }
+
+    /// [`CpuExec::new`] on given kernels and pool (tests pin the scalar reference kernels).
+    pub fn with_ctx(mut g: Graph<'a>, ctx: Ctx) -> Result<CpuExec<'a>> {
         g.validate()?;
-        let ctx = Ctx::new(threads);
         let (nf, ni) = g.elements();
         let mut f = Vec::new();
         let mut i = Vec::new();
