@@ -258,7 +258,9 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
     let wp = t.get("waypoints").map(|w| w.2.clone()).unwrap_or_default();
     let note = match backend {
         Backend::Cpu => String::new(),
-        Backend::Wgpu => format!(" on {} (the whole step on the GPU; CPU: preprocessing, embedding gather)", t.describe),
+        Backend::Wgpu => {
+            format!(" on {} (wgpu: vision tower, text decoder, plan, action model and its sampler; CPU: preprocessing, embedding gather)", t.describe)
+        }
     };
     finish(out, &outs, &wp, &note)
 }

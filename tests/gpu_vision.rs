@@ -60,7 +60,7 @@ fn cpu_forward(kernels: Kernels, vision: &VisionModel, c: &VisionConfig, grids: 
 /// Runs the vision graph for `grids` on the wgpu executor on two frame sets (`pv`, then a
 /// perturbed copy, so nothing may carry over between runs) and checks each against the CPU
 /// executor. Returns the failures; prints the figures.
-fn check_model(label: &str, gpu: &GpuContext, md: &ModelDir, grids: &[Grid], pv: &[f32], reference: Option<&[f64]>) -> Vec<String> {
+fn check_model(label: &str, gpu: &std::sync::Arc<GpuContext>, md: &ModelDir, grids: &[Grid], pv: &[f32], reference: Option<&[f64]>) -> Vec<String> {
     let model = md.model().unwrap_or_else(|e| panic!("{label}: {e}"));
     let c = &md.config.vision;
     let t0 = std::time::Instant::now();

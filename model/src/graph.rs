@@ -481,8 +481,9 @@ impl<'a> Graph<'a> {
                 need(*v, rows.max * w)?;
                 need(*kc, w * cap)?;
                 need(*vc, w * cap)?;
-                distinct(*k, *kc)?;
-                distinct(*v, *vc)?;
+                for (a, b) in [(*k, *kc), (*k, *vc), (*v, *kc), (*v, *vc), (*kc, *vc)] {
+                    distinct(a, b)?;
+                }
                 if start.max + rows.max > *cap {
                     return Err(format!("positions up to {} exceed the cache capacity {cap}", start.max + rows.max));
                 }
@@ -495,13 +496,18 @@ impl<'a> Graph<'a> {
                 need(*out, rows.max * heads * head_dim)?;
                 need(*kc, kv_heads * head_dim * cap)?;
                 need(*vc, kv_heads * head_dim * cap)?;
-                distinct(*q, *out)?;
+                for b in [*q, *kc, *vc] {
+                    distinct(b, *out)?;
+                }
                 if start.max + rows.max > *cap {
                     return Err(format!("positions up to {} exceed the cache capacity {cap}", start.max + rows.max));
                 }
             }
             Op::AttentionFull { q, k, v, out, m, n, heads, head_dim } => {
                 let w = heads * head_dim;
+                if k.stride != v.stride {
+                    return Err(format!("key stride {} and value stride {} differ (one key/value row stride)", k.stride, v.stride));
+                }
                 strided(q, *m, w)?;
                 strided(k, *n, w)?;
                 strided(v, *n, w)?;
@@ -512,6 +518,9 @@ impl<'a> Graph<'a> {
             }
             Op::AttentionSegments { q, k, v, out, rows, heads, head_dim, segs } => {
                 let w = heads * head_dim;
+                if k.stride != v.stride {
+                    return Err(format!("key stride {} and value stride {} differ (one key/value row stride)", k.stride, v.stride));
+                }
                 for s in [q, k, v] {
                     strided(s, *rows, w)?;
                     distinct(s.buf, *out)?;
@@ -556,7 +565,9 @@ impl<'a> Graph<'a> {
                 need(*x, n)?;
                 need(*out, n)?;
                 need(*hist, n)?;
-                distinct(*x, *out)?;
+                for (a, b) in [(*x, *out), (*x, *hist), (*out, *hist)] {
+                    distinct(a, b)?;
+                }
             }
         }
         Ok(())
@@ -590,7 +601,10 @@ impl<'a> Graph<'a> {
 
 /// The values a stage's caller writes and reads, by buffer: what an executor offers its
 /// caller between runs (the CPU one points into its arena, the wgpu one into host mirrors
-/// uploaded before the next run and filled by readbacks).
+/// uploaded before the next run and filled by readbacks). The host owns a host_write buffer
+/// whole: after `f32_mut`, every element is the host's (the wgpu executor uploads the whole
+/// mirror), so a caller that writes part of one must not rely on the device having changed
+/// the rest.
 pub trait HostIo {
     /// the f32 buffer `b` (host_write), to fill before the next run
     fn f32_mut(&mut self, b: BufId) -> &mut [f32];

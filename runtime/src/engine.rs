@@ -181,10 +181,7 @@ pub fn compile<'a>(g: Graph<'a>, backend: Backend, threads: usize) -> Result<Box
     match backend {
         Backend::Cpu => Ok(Box::new(CpuExec::new(g, threads)?)),
         #[cfg(feature = "wgpu")]
-        Backend::Wgpu => {
-            let _ = g;
-            Err(ModelError::Backend { what: "wgpu: placeholder".into() })
-        }
+        Backend::Wgpu => Ok(Box::new(crate::exec::wgpu::WgpuExec::new(g)?)),
         #[cfg(not(feature = "wgpu"))]
         Backend::Wgpu => Err(no_wgpu()),
     }

@@ -174,12 +174,12 @@ pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&
 /// The GPU context, or None (test skipped, saying so) when there is no adapter and
 /// FTACT_REQUIRE_GPU is not 1 (CI sets it, with Mesa's llvmpipe installed: there the GPU tests
 /// fail instead). Any other context error fails.
-pub fn gpu_context() -> Option<ftact_gpu::GpuContext> {
+pub fn gpu_context() -> Option<std::sync::Arc<ftact_gpu::GpuContext>> {
     use ftact_gpu::GpuError;
     match ftact_gpu::GpuContext::new() {
         Ok(c) => {
             eprintln!("GPU adapter: {}", c.report());
-            Some(c)
+            Some(std::sync::Arc::new(c))
         }
         Err(e @ GpuError::NoAdapter { .. }) => {
             if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {

@@ -49,7 +49,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use ftact_gpu::{AttentionShape, GpuBuffer, GpuWeight, IndexTable, Readback, RopeTable, SegmentTable, WFormat};
+use ftact_gpu::{AttentionShape, GpuBuffer, GpuWeight, IndexTable, Readback, RopeTable, SegmentTable};
 /// Re-exported so that users of this executor (the CLI, tests) need no direct ftact-gpu dependency.
 pub use ftact_gpu::{GpuContext, GpuError};
 use ftact_model::config::NormKind;
@@ -339,16 +339,14 @@ impl<'a> WgpuExec<'a> {
                 Weight::Mat(m) => (m.wtype, "matrix"),
                 Weight::Vec(v) => (v.wtype, "vector"),
             };
-            let f =
-                WFormat::from_name(wtype.name()).ok_or_else(|| unsupported(format!("wgpu executor: weight {i} ({kind}) has weight type {}", wtype.name())))?;
             let label = format!("weight {i}");
             let gw = match w {
-                Weight::Mat(m) => ctx.upload_weight(&label, m.bytes, f, m.rows, m.cols),
-                Weight::Vec(v) => ctx.upload_vector(&label, v.bytes, f, v.len),
+                Weight::Mat(m) => ctx.upload_weight(&label, m.bytes, m.wtype, m.rows, m.cols),
+                Weight::Vec(v) => ctx.upload_vector(&label, v.bytes, v.wtype, v.len),
             };
-            weights.push(gw.map_err(|e| match gerr(e) {
-                ModelError::Unsupported { what } => unsupported(format!("{what} (weight {i}, a {} {kind})", wtype.name())),
-                e => e,
+            weights.push(gw.map_err(|e| match e {
+                e @ ftact_gpu::GpuError::WeightType { .. } => unsupported(format!("wgpu executor: {e} (weight {i}, a {} {kind})", wtype.name())),
+                e => gerr(e),
             })?);
         }
         let mut bufs = Vec::with_capacity(g.bufs.len());
