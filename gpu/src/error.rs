@@ -118,8 +118,8 @@ mod tests {
         assert!(e.to_string().contains("during run: Error occurred when trying to async map a buffer"), "{e}");
         let m = GpuError::Map { found: "pending".into(), source: None };
         assert!(m.source().is_none());
-        let w = GpuError::WeightType { what: "`x.weight` (matrix)".into(), found: WType::Q8_0, supported: &[WType::F32, WType::F16] };
-        assert_eq!(w.to_string(), "GPU weight `x.weight` (matrix): weight type Q8_0 has no GPU kernel (supported: F32, F16)");
+        let w = GpuError::WeightType { what: "`weight 3` (matrix)".into(), found: WType::Q8_0, supported: &[WType::F32, WType::F16] };
+        assert_eq!(w.to_string(), "GPU weight `weight 3` (matrix): weight type Q8_0 has no GPU kernel (supported: F32, F16)");
         assert!(w.source().is_none());
     }
 

@@ -10,7 +10,7 @@ use std::path::Path;
 use ftact_quant::{encode_all, WType};
 
 use ftact_model::config::Config;
-use ftact_model::error::Result;
+use ftact_model::error::{ModelError, Result};
 use ftact_model::rng::Xoshiro256;
 
 use crate::st_write::{Decl, Writer};
@@ -149,6 +149,15 @@ pub fn write_weights(c: &Config, dir: &Path, seed: u64, wtype: WType, progress: 
 /// Writes the tensors of `c` whose names pass `keep` to one safetensors file (benchmarks write
 /// only the part they time, e.g. `visual.*`).
 pub fn write_filtered(c: &Config, path: &Path, seed: u64, wtype: WType, keep: impl Fn(&str) -> bool, mut progress: impl FnMut(usize, usize)) -> Result<()> {
+    // element formats only: q8_0 is a block format whose files carry a quant section
+    if !matches!(wtype, WType::F32 | WType::F16 | WType::BF16) {
+        return Err(ModelError::input(format!(
+            "synth writes F32, F16 or BF16 elements, not {} (a {} model comes from convert::synth_converted, `ftact synth --dtype {}`)",
+            wtype.name(),
+            wtype.name(),
+            wtype.name().to_lowercase()
+        )));
+    }
     let entries: Vec<Entry> = manifest(c).into_iter().filter(|e| keep(&e.name)).collect();
     let decls: Vec<Decl> = entries.iter().map(|e| Decl { name: e.name.clone(), dtype: wtype.name(), shape: e.shape.clone(), elem: wtype.size() }).collect();
     let total = decls.iter().fold(0usize, |a, d| a.saturating_add(d.bytes()));
