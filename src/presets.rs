@@ -7,9 +7,9 @@
 use std::io::Read;
 use std::path::Path;
 
+use ftact_model::error::{Result, StoreError};
 use ftact_model::files::{self, PartialFile};
 use ftact_model::tokenizer::{TOKENIZER_CONFIG_JSON, TOKENIZER_JSON};
-use ftact_model::{ModelError, Result};
 
 /// How a preset's tokenizer.json is stored in the binary.
 enum TokenizerJson {
@@ -61,13 +61,13 @@ impl Preset {
             TokenizerJson::Text(t) => files::write_atomic(&dest, t.as_bytes())?,
             TokenizerJson::Gzip(gz) => {
                 let mut p = PartialFile::create(&dest)?;
-                let io = |e: std::io::Error| ModelError::Io { path: dest.clone(), what: e.to_string() };
+                let io = |e: std::io::Error| StoreError::io(&dest, e);
                 // inflated as it is written (bounded as any tokenizer.json ftact reads)
                 let mut json = flate2::read::GzDecoder::new(gz).take(files::MAX_JSON_BYTES);
                 std::io::copy(&mut json, p.file()).map_err(io)?;
                 p.commit()?;
             }
         }
-        files::write_atomic(&dir.join(TOKENIZER_CONFIG_JSON), self.tokenizer_config_json.as_bytes())
+        Ok(files::write_atomic(&dir.join(TOKENIZER_CONFIG_JSON), self.tokenizer_config_json.as_bytes())?)
     }
 }

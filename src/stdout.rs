@@ -41,6 +41,12 @@ impl From<ModelError> for Fail {
     }
 }
 
+impl From<ftact_model::error::StoreError> for Fail {
+    fn from(e: ftact_model::error::StoreError) -> Fail {
+        Fail::Run(e.to_string())
+    }
+}
+
 /// Writes `s` to stdout (flushed, so a closed pipe is seen here and not at exit).
 pub fn print(s: &str) -> Result<(), Fail> {
     let mut out = std::io::stdout().lock();

@@ -120,7 +120,8 @@ fn line_ids(tok: &Tokenizer, line: &[u8], n: usize, specials: Specials, s: &mut 
         return Err(bad("empty; expected a JSON string".into()));
     }
     // serde_json counts lines and columns within this line; only the column means anything here
-    let v = ftact_model::json::parse_slice(body).map_err(|e| bad(format!("not a JSON string: {}", e.replace(" at line 1 column ", " at column "))))?;
+    let v =
+        ftact_model::json::parse_slice(body).map_err(|e| bad(format!("not a JSON string: {}", e.to_string().replace(" at line 1 column ", " at column "))))?;
     let text = v.as_str().ok_or_else(|| bad(format!("expected a JSON string, found `{}`", crate::shown(&v.to_string()))))?;
     if text.len() > s.max_bytes() {
         *s = Scratch::new(text.len().next_power_of_two());

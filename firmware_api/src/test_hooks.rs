@@ -8,7 +8,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::{engine_ref, ftact_engine, guard, invalid, Fail, FTACT_E_BUFFER_TOO_SMALL, FTACT_E_NOT_READY};
+use crate::abi::{FTACT_E_BUFFER_TOO_SMALL, FTACT_E_NOT_READY};
+use crate::check::engine_ref;
+use crate::ftact_engine;
+use crate::guard::{guard, invalid, Fail, R};
 
 #[derive(Default)]
 struct State {
@@ -57,7 +60,7 @@ impl Hooks {
     }
 }
 
-unsafe fn stage_name(stage: *const c_char) -> crate::R<&'static str> {
+unsafe fn stage_name(stage: *const c_char) -> R<&'static str> {
     if stage.is_null() {
         return Err(invalid("stage is NULL"));
     }

@@ -1,12 +1,23 @@
 //! The model crate's one error type. Every variant names what was being read (file, tensor,
 //! field) and, where it applies, what was expected and what was found, so that a message alone
 //! tells a robot integrator which file to fix.
+//!
+//! What the file-format layer refuses (a weight file that cannot be opened or mapped, a
+//! malformed safetensors header, a missing tensor, a JSON file that is not JSON, ...) arrives
+//! as [`ModelError::Store`], the [`StoreError`] itself: its message unchanged, its cause (the OS
+//! error, the JSON parser's error) still reachable through [`std::error::Error::source`].
 
 use std::fmt;
 use std::path::PathBuf;
 
+pub use ftact_store::StoreError;
+
 #[derive(Debug, Clone, PartialEq)]
 pub enum ModelError {
+    /// The file-format layer refused a file or a tensor (`ftact-store`): I/O, safetensors
+    /// layout, strict JSON, a tensor missing or of the wrong shape or dtype. `source()` is the
+    /// [`StoreError`].
+    Store(StoreError),
     /// A file could not be opened, mapped or read.
     Io { path: PathBuf, what: String },
     /// A safetensors file is malformed (header, offsets, dtypes).
@@ -53,6 +64,7 @@ impl ModelError {
 impl fmt::Display for ModelError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
+            ModelError::Store(e) => e.fmt(f),
             ModelError::Io { path, what } => write!(f, "{}: {}", path.display(), what),
             ModelError::SafeTensors { path, what } => write!(f, "{}: malformed safetensors: {}", path.display(), what),
             ModelError::MissingTensor { name } => write!(f, "missing tensor `{name}`"),
@@ -74,6 +86,56 @@ impl fmt::Display for ModelError {
     }
 }
 
-impl std::error::Error for ModelError {}
+impl std::error::Error for ModelError {
+    /// The [`StoreError`] of [`ModelError::Store`]; the other variants are the model's own
+    /// refusals and have no underlying cause.
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ModelError::Store(e) => Some(e),
+            ModelError::Io { .. }
+            | ModelError::SafeTensors { .. }
+            | ModelError::MissingTensor { .. }
+            | ModelError::Shape { .. }
+            | ModelError::DType { .. }
+            | ModelError::Config { .. }
+            | ModelError::Input { .. }
+            | ModelError::BufferTooSmall { .. }
+            | ModelError::NotReady { .. }
+            | ModelError::Busy { .. }
+            | ModelError::Numeric { .. }
+            | ModelError::Unsupported { .. }
+            | ModelError::Backend { .. } => None,
+        }
+    }
+}
+
+impl From<StoreError> for ModelError {
+    fn from(e: StoreError) -> Self {
+        ModelError::Store(e)
+    }
+}
 
 pub type Result<T> = std::result::Result<T, ModelError>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::error::Error;
+
+    #[test]
+    fn store_errors_keep_their_message_and_their_cause() {
+        let missing = std::env::temp_dir().join(format!("ftact-model-error-missing-{}", std::process::id()));
+        let se = ftact_store::store::open_dir(&missing).err().unwrap();
+        let me: ModelError = se.clone().into();
+        assert_eq!(me.to_string(), se.to_string(), "the message is the store's, unchanged");
+        assert_eq!(me, ModelError::Store(se.clone()));
+        assert_eq!(me.clone(), me);
+        let src = me.source().and_then(|s| s.downcast_ref::<StoreError>()).expect("source() is the StoreError");
+        assert_eq!(*src, se);
+        assert!(src.source().is_some_and(|s| s.is::<std::io::Error>()), "and its cause the OS error: {src:?}");
+        let json: ModelError = ftact_store::json::parse_str("{\"a\": 1, \"a\": 2}").unwrap_err().into();
+        assert!(json.to_string().contains("duplicate key `a`"), "{json}");
+        assert!(json.source().and_then(|s| s.source()).is_some_and(|s| s.is::<serde_json::Error>()));
+        assert!(ModelError::input("x").source().is_none());
+    }
+}

@@ -2,28 +2,30 @@
 //! Fast-ThinkAct pipeline (DESIGN.md): the Qwen2.5-VL vision tower and text decoder, the plan
 //! (latent reasoning, spatial tokens, waypoints, plan KV) and the RDT-style action model.
 //!
+//! The files underneath (safetensors maps, strict JSON, bounded regular-file reads) are the
+//! `ftact-store` crate, re-exported here as [`files`], [`json`] and [`store`]; its errors arrive
+//! as [`ModelError::Store`].
+//!
 //! Lifetimes: a [`ModelDir`] owns the parsed [`Config`] and the memory-mapped [`store::Store`];
 //! a [`Model`] borrows views into it (nothing is copied); `*State` structs own all scratch and
 //! are allocated once.
 //!
 //! What a controller does not need lives outside this crate, so that libftact (firmware_api)
 //! does not link it: the tools that write or rewrite a model directory (convert, import-rdt,
-//! synth, the torch unpickler, the safetensors writer) are the `ftact-offline` crate (`offline/`).
+//! synth, the torch unpickler) are the `ftact-offline` crate (`offline/`), and the safetensors
+//! writer is `ftact-store`'s `writer` feature, which only ftact-offline turns on.
 
 pub mod action;
 pub mod budget;
 pub mod config;
 pub mod engine;
 pub mod error;
-pub mod files;
 pub mod image;
-pub mod json;
 pub mod linear;
 pub mod plan;
 pub mod prompt;
 pub mod rng;
 pub mod sampler;
-pub mod store;
 pub mod text;
 pub mod tokenizer;
 pub mod vision;
@@ -31,6 +33,9 @@ pub mod vision;
 pub mod wgpu_backend;
 #[cfg(feature = "wgpu")]
 pub mod wgpu_vision;
+
+/// The file-format layer (`ftact-store`), under the names the model's files and the tools use.
+pub use ftact_store::{files, json, store};
 
 use std::path::{Path, PathBuf};
 
@@ -54,7 +59,7 @@ pub struct ModelDir {
 
 /// A JSON file of the model directory: a regular file, bounded in size, UTF-8.
 fn read_json(path: &Path) -> Result<String> {
-    files::read_regular_string(path, files::MAX_JSON_BYTES)
+    Ok(files::read_regular_string(path, files::MAX_JSON_BYTES)?)
 }
 
 impl ModelDir {
@@ -83,7 +88,7 @@ impl ModelDir {
         // A converted model (`ftact convert`): q8_0 matrices are U8 blocks listed in the quant
         // section; they are checked here and then served zero-copy like any other weight.
         if let Some(q) = &config.ftact.quant {
-            store.apply_quant(q)?;
+            store.apply_quant(&q.tensors)?;
         }
         Ok(ModelDir { dir: dir.to_path_buf(), config, store, tokenizer })
     }

@@ -29,7 +29,7 @@ use ftact_quant::{WType, BLOCK_Q8_0_BYTES, QK8_0};
 use serde_json::Value;
 
 use ftact_model::config::{Config, QuantConfig};
-use ftact_model::error::{ModelError, Result};
+use ftact_model::error::{ModelError, Result, StoreError};
 use ftact_model::files::{self, PartialDir};
 use ftact_model::store::{self, StDType};
 use ftact_model::tokenizer::{Tokenizer, TOKENIZER_CONFIG_JSON, TOKENIZER_JSON};
@@ -99,7 +99,7 @@ pub fn manifest_bytes(c: &Config, src: WType, t: Option<Target>) -> usize {
 }
 
 fn io(path: &Path, e: std::io::Error) -> ModelError {
-    ModelError::Io { path: path.to_path_buf(), what: e.to_string() }
+    StoreError::io(path, e).into()
 }
 
 /// One output tensor: where its values come from and how they are written.
@@ -381,7 +381,7 @@ pub fn synth_converted(c: &Config, cfg_json: &str, ft_json: &str, dir: &Path, se
         o.insert("quant".into(), Value::Object(qj));
     }
     files::write_atomic(&dir.join("config.json"), cfg_json.as_bytes())?;
-    files::write_atomic(&dir.join("ftact.json"), (serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n").as_bytes())
+    Ok(files::write_atomic(&dir.join("ftact.json"), (serde_json::to_string_pretty(&ft).unwrap_or_default() + "\n").as_bytes())?)
 }
 
 /// `ftact inspect DIR`: every tensor (name, format, logical shape, bytes) and, per component

@@ -518,7 +518,7 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
     data_file.commit()?;
     if let Err(e) = index_file.commit() {
         let _ = std::fs::remove_file(&out_path);
-        return Err(e);
+        return Err(e.into());
     }
     if let Err(e) = ftact_file.commit() {
         match &old_index_bytes {
@@ -530,7 +530,7 @@ pub fn import_rdt(rdt: &Path, into: &Path) -> Result<ImportReport> {
             }
         }
         let _ = std::fs::remove_file(&out_path);
-        return Err(e);
+        return Err(e.into());
     }
 
     Ok(ImportReport {

@@ -6,13 +6,15 @@
 //! - [`import_rdt`]: an RDT action-model checkpoint into a model directory (`ftact import-rdt`);
 //! - [`synth`]: deterministic random weights for a configuration (`ftact synth`, the tests);
 //! - [`torch_zip`]: the reader of PyTorch zip checkpoints (a pickle VM that runs nothing);
-//! - [`st_write`]: the streaming safetensors writer they all write through.
+//! - [`st_write`]: the streaming safetensors writer they all write through (`ftact-store`'s
+//!   feature `writer`, re-exported here).
 //!
 //! What they read back goes through ftact-model's own loader ([`ftact_model::ModelDir`]), so a
 //! directory they write is one the engine opens.
 
 pub mod convert;
 pub mod import_rdt;
-pub mod st_write;
 pub mod synth;
 pub mod torch_zip;
+
+pub use ftact_store::st_write;

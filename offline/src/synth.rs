@@ -177,5 +177,5 @@ pub fn write_filtered(c: &Config, path: &Path, seed: u64, wtype: WType, keep: im
         }
         progress(done, total);
     }
-    w.finish()
+    Ok(w.finish()?)
 }

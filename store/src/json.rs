@@ -8,25 +8,39 @@
 //! not a stack overflow.
 
 use std::fmt;
+use std::sync::Arc;
 
 use serde::de::{self, Deserialize, Deserializer, MapAccess, SeqAccess, Visitor};
 use serde_json::{Map, Value};
 
-/// Parses `text` into a [`Value`], refusing duplicate object keys at any depth. The error text
-/// names the key and serde_json's line and column.
-pub fn parse_str(text: &str) -> Result<Value, String> {
-    let mut de = serde_json::Deserializer::from_str(text);
-    let v = StrictValue::deserialize(&mut de).map_err(|e| e.to_string())?;
-    de.end().map_err(|e| e.to_string())?;
-    Ok(v.0)
+use crate::error::{Shared, StoreError};
+
+/// Parses `text` into a [`Value`], refusing duplicate object keys at any depth. The error
+/// ([`StoreError::Json`], the parser's error as its source) names the key and serde_json's line
+/// and column.
+pub fn parse_str(text: &str) -> Result<Value, StoreError> {
+    parse_strict(serde_json::Deserializer::from_str(text)).map_err(json_error)
 }
 
 /// [`parse_str`] on bytes (which must be UTF-8, as RFC 8259 requires).
-pub fn parse_slice(bytes: &[u8]) -> Result<Value, String> {
-    let mut de = serde_json::Deserializer::from_slice(bytes);
-    let v = StrictValue::deserialize(&mut de).map_err(|e| e.to_string())?;
-    de.end().map_err(|e| e.to_string())?;
+pub fn parse_slice(bytes: &[u8]) -> Result<Value, StoreError> {
+    parse_slice_raw(bytes).map_err(json_error)
+}
+
+/// [`parse_slice`] with the parser's own error, for readers that make it the source of an error
+/// naming their file.
+pub(crate) fn parse_slice_raw(bytes: &[u8]) -> Result<Value, serde_json::Error> {
+    parse_strict(serde_json::Deserializer::from_slice(bytes))
+}
+
+fn parse_strict<'de, R: serde_json::de::Read<'de>>(mut de: serde_json::Deserializer<R>) -> Result<Value, serde_json::Error> {
+    let v = StrictValue::deserialize(&mut de)?;
+    de.end()?;
     Ok(v.0)
+}
+
+fn json_error(e: serde_json::Error) -> StoreError {
+    StoreError::Json { source: Shared(Arc::new(e)) }
 }
 
 struct StrictValue(Value);
@@ -103,7 +117,7 @@ mod tests {
             r#"[{"n": null, "n": null}]"#,
             "{\"\\u0061\": 1, \"a\": 2}",
         ] {
-            let e = parse_str(text).unwrap_err();
+            let e = parse_str(text).unwrap_err().to_string();
             assert!(e.contains("duplicate key"), "{text}: {e}");
             assert!(parse_slice(text.as_bytes()).is_err());
         }

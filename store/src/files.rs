@@ -20,11 +20,7 @@ use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use crate::error::{ModelError, Result};
-
-fn io(path: &Path, what: impl Into<String>) -> ModelError {
-    ModelError::Io { path: path.to_path_buf(), what: what.into() }
-}
+use crate::error::{Result, StoreError};
 
 /// What a non-regular file is, for refusal messages ("a FIFO", "a directory", ...).
 pub fn kind_name(t: std::fs::FileType) -> &'static str {
@@ -48,10 +44,10 @@ pub fn kind_name(t: std::fs::FileType) -> &'static str {
 /// Opens `path` for reading if (after following symlinks) it is a regular file. Never blocks:
 /// FIFOs and devices are refused without being waited on.
 pub fn open_regular(path: &Path) -> Result<File> {
-    let f = OpenOptions::new().read(true).custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY).open(path).map_err(|e| io(path, e.to_string()))?;
-    let meta = f.metadata().map_err(|e| io(path, e.to_string()))?;
+    let f = OpenOptions::new().read(true).custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY).open(path).map_err(|e| StoreError::io(path, e))?;
+    let meta = f.metadata().map_err(|e| StoreError::io(path, e))?;
     if !meta.file_type().is_file() {
-        return Err(io(path, format!("is {}; only regular files (or symlinks to them) are read", kind_name(meta.file_type()))));
+        return Err(StoreError::NotRegular { path: path.to_path_buf(), found: kind_name(meta.file_type()) });
     }
     Ok(f)
 }
@@ -60,16 +56,16 @@ pub fn open_regular(path: &Path) -> Result<File> {
 /// anything is allocated (and again while reading, in case the file grows).
 pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
     let f = open_regular(path)?;
-    let len = f.metadata().map_err(|e| io(path, e.to_string()))?.len();
+    let len = f.metadata().map_err(|e| StoreError::io(path, e))?.len();
     if len > max_bytes {
-        return Err(io(path, format!("is {len} bytes; the limit for this file is {max_bytes} bytes")));
+        return Err(StoreError::TooLarge { path: path.to_path_buf(), size: len, limit: max_bytes });
     }
-    let cap = usize::try_from(len).map_err(|_| io(path, format!("is {len} bytes, more than this machine can address")))?;
+    let cap = usize::try_from(len).map_err(|_| StoreError::file(path, format!("is {len} bytes, more than this machine can address")))?;
     let mut buf = Vec::new();
-    buf.try_reserve_exact(cap).map_err(|_| io(path, format!("cannot allocate {len} bytes to read it")))?;
-    f.take(max_bytes.saturating_add(1)).read_to_end(&mut buf).map_err(|e| io(path, e.to_string()))?;
+    buf.try_reserve_exact(cap).map_err(|_| StoreError::file(path, format!("cannot allocate {len} bytes to read it")))?;
+    f.take(max_bytes.saturating_add(1)).read_to_end(&mut buf).map_err(|e| StoreError::io(path, e))?;
     if buf.len() as u64 > max_bytes {
-        return Err(io(path, format!("grew past the limit of {max_bytes} bytes while being read")));
+        return Err(StoreError::file(path, format!("grew past the limit of {max_bytes} bytes while being read")));
     }
     Ok(buf)
 }
@@ -77,7 +73,7 @@ pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
 /// [`read_regular`] for a UTF-8 text file.
 pub fn read_regular_string(path: &Path, max_bytes: u64) -> Result<String> {
     let bytes = read_regular(path, max_bytes)?;
-    String::from_utf8(bytes).map_err(|e| io(path, format!("is not UTF-8 text (invalid byte at offset {})", e.utf8_error().valid_up_to())))
+    String::from_utf8(bytes).map_err(|e| StoreError::file(path, format!("is not UTF-8 text (invalid byte at offset {})", e.utf8_error().valid_up_to())))
 }
 
 /// The largest JSON file ftact reads (config.json, ftact.json, an index): real ones are a few
@@ -90,9 +86,11 @@ pub const MAX_JSON_BYTES: u64 = 64 << 20;
 pub fn check_output_target(path: &Path) -> Result<()> {
     match std::fs::symlink_metadata(path) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
-        Err(e) => Err(io(path, e.to_string())),
+        Err(e) => Err(StoreError::io(path, e)),
         Ok(m) if m.file_type().is_file() => Ok(()),
-        Ok(m) => Err(io(path, format!("exists and is {}; outputs replace only regular files (refusing to replace it)", kind_name(m.file_type())))),
+        Ok(m) => {
+            Err(StoreError::file(path, format!("exists and is {}; outputs replace only regular files (refusing to replace it)", kind_name(m.file_type()))))
+        }
     }
 }
 
@@ -101,7 +99,7 @@ static SEQ: AtomicU64 = AtomicU64::new(0);
 /// `NAME.partial.<pid>.<n>` beside `dest`; unique within this process, and exclusive creation
 /// makes it unique against every other.
 fn partial_name(dest: &Path, attempt: u32) -> Result<PathBuf> {
-    let name = dest.file_name().ok_or_else(|| io(dest, "has no file name"))?;
+    let name = dest.file_name().ok_or_else(|| StoreError::file(dest, "has no file name"))?;
     let mut n = OsString::from(".");
     n.push(name);
     n.push(format!(".partial.{}.{}.{attempt}", std::process::id(), SEQ.fetch_add(1, Ordering::Relaxed)));
@@ -125,10 +123,10 @@ impl PartialFile {
             match OpenOptions::new().write(true).create_new(true).mode(0o644).open(&tmp) {
                 Ok(f) => return Ok(PartialFile { dest: dest.to_path_buf(), tmp, file: Some(f) }),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
-                Err(e) => return Err(io(&tmp, e.to_string())),
+                Err(e) => return Err(StoreError::io(&tmp, e)),
             }
         }
-        Err(io(dest, "could not create a unique temporary beside it"))
+        Err(StoreError::file(dest, "could not create a unique temporary beside it"))
     }
     pub fn file(&mut self) -> &mut File {
         // only `commit` takes the file, and it consumes `self`
@@ -141,10 +139,10 @@ impl PartialFile {
     /// Flushes, re-checks the destination and renames the temporary over it.
     pub fn commit(mut self) -> Result<()> {
         let f = self.file.take().expect("PartialFile committed twice");
-        f.sync_all().map_err(|e| io(&self.tmp, e.to_string()))?;
+        f.sync_all().map_err(|e| StoreError::io(&self.tmp, e))?;
         drop(f);
         check_output_target(&self.dest)?;
-        std::fs::rename(&self.tmp, &self.dest).map_err(|e| io(&self.dest, e.to_string()))?;
+        std::fs::rename(&self.tmp, &self.dest).map_err(|e| StoreError::io(&self.dest, e))?;
         self.tmp = PathBuf::new();
         Ok(())
     }
@@ -163,7 +161,7 @@ pub fn write_atomic(dest: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     let mut p = PartialFile::create(dest)?;
     let tmp = p.tmp_path().to_path_buf();
-    p.file().write_all(bytes).map_err(|e| io(&tmp, e.to_string()))?;
+    p.file().write_all(bytes).map_err(|e| StoreError::io(&tmp, e))?;
     p.commit()
 }
 
@@ -183,10 +181,10 @@ impl PartialDir {
             match std::fs::create_dir(&tmp) {
                 Ok(()) => return Ok(PartialDir { dest: dest.to_path_buf(), tmp }),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
-                Err(e) => return Err(io(&tmp, e.to_string())),
+                Err(e) => return Err(StoreError::io(&tmp, e)),
             }
         }
-        Err(io(dest, "could not create a unique temporary directory beside it"))
+        Err(StoreError::file(dest, "could not create a unique temporary directory beside it"))
     }
     pub fn path(&self) -> &Path {
         &self.tmp
@@ -196,15 +194,18 @@ impl PartialDir {
     pub fn commit(mut self) -> Result<()> {
         match std::fs::symlink_metadata(&self.dest) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => return Err(io(&self.dest, e.to_string())),
+            Err(e) => return Err(StoreError::io(&self.dest, e)),
             Ok(m) if m.file_type().is_dir() => {
                 // remove_dir fails unless it is empty: nothing of anyone's is deleted
-                std::fs::remove_dir(&self.dest)
-                    .map_err(|e| io(&self.dest, format!("exists and cannot be replaced ({e}); the output directory must be new or empty")))?;
+                std::fs::remove_dir(&self.dest).map_err(|e| {
+                    StoreError::io_with(&self.dest, e, |e| format!("exists and cannot be replaced ({e}); the output directory must be new or empty"))
+                })?;
             }
-            Ok(m) => return Err(io(&self.dest, format!("exists and is {}; the output must be a new or empty directory", kind_name(m.file_type())))),
+            Ok(m) => {
+                return Err(StoreError::file(&self.dest, format!("exists and is {}; the output must be a new or empty directory", kind_name(m.file_type()))))
+            }
         }
-        std::fs::rename(&self.tmp, &self.dest).map_err(|e| io(&self.dest, e.to_string()))?;
+        std::fs::rename(&self.tmp, &self.dest).map_err(|e| StoreError::io(&self.dest, e))?;
         self.tmp = PathBuf::new();
         Ok(())
     }

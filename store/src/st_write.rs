@@ -1,10 +1,10 @@
 //! A streaming safetensors writer: the header is written from the declared shapes first, then
 //! each tensor's bytes in order, so a multi-gigabyte model (`ftact synth --preset 3b`) never has
-//! to exist in memory. The file layout is the one [`ftact_model::store`] reads (the reference
+//! to exist in memory. The file layout is the one [`crate::store`] reads (the reference
 //! implementation's): tensors back to back from data offset 0, the JSON header padded with
 //! spaces to a multiple of 8 bytes, nothing after the last tensor.
 //!
-//! Output goes through [`ftact_model::files::PartialFile`]: a temporary created exclusively beside
+//! Output goes through [`crate::files::PartialFile`]: a temporary created exclusively beside
 //! the destination (a unique name, never someone else's `.partial`), renamed over it only when
 //! every declared byte has been written; a destination that is a symlink, a directory or a device
 //! node is refused, and a failed or abandoned write removes its temporary.
@@ -13,8 +13,8 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use ftact_model::error::{ModelError, Result};
-use ftact_model::files::PartialFile;
+use crate::error::{Result, StoreError};
+use crate::files::PartialFile;
 
 pub struct Decl {
     pub name: String,
@@ -46,26 +46,21 @@ pub struct Writer {
     written: usize,
 }
 
-fn io(path: &Path, e: std::io::Error) -> ModelError {
-    ModelError::Io { path: path.to_path_buf(), what: e.to_string() }
-}
-
 /// The safetensors header for `decls`, padded with spaces to a multiple of 8 bytes. Refuses
 /// declarations whose sizes or offsets overflow.
 pub fn header(decls: &[Decl]) -> Result<Vec<u8>> {
     let mut map = serde_json::Map::new();
     let mut off = 0usize;
     for d in decls {
-        let end = d
-            .checked_bytes()
-            .and_then(|n| off.checked_add(n))
-            .ok_or_else(|| ModelError::Input { what: format!("tensor `{}` {:?} x {} bytes: its size or end offset overflows", d.name, d.shape, d.elem) })?;
+        let end = d.checked_bytes().and_then(|n| off.checked_add(n)).ok_or_else(|| StoreError::Declaration {
+            what: format!("tensor `{}` {:?} x {} bytes: its size or end offset overflows", d.name, d.shape, d.elem),
+        })?;
         if map.insert(d.name.clone(), serde_json::json!({"dtype": d.dtype, "shape": d.shape, "data_offsets": [off, end]})).is_some() {
-            return Err(ModelError::Input { what: format!("tensor `{}` is declared twice", d.name) });
+            return Err(StoreError::Declaration { what: format!("tensor `{}` is declared twice", d.name) });
         }
         off = end;
     }
-    let mut h = serde_json::to_vec(&serde_json::Value::Object(map)).map_err(|e| ModelError::Input { what: format!("safetensors header: {e}") })?;
+    let mut h = serde_json::to_vec(&serde_json::Value::Object(map)).map_err(|e| StoreError::Declaration { what: format!("safetensors header: {e}") })?;
     while h.len() % 8 != 0 {
         h.push(b' ');
     }
@@ -79,10 +74,10 @@ impl Writer {
         let mut partial = PartialFile::create(path)?;
         let tmp = partial.tmp_path().to_path_buf();
         // a second handle on the same open file: buffered writes, then `partial` syncs and renames
-        let f = partial.file().try_clone().map_err(|e| io(&tmp, e))?;
+        let f = partial.file().try_clone().map_err(|e| StoreError::io(&tmp, e))?;
         let mut out = BufWriter::with_capacity(1 << 20, f);
-        out.write_all(&(h.len() as u64).to_le_bytes()).map_err(|e| io(&tmp, e))?;
-        out.write_all(&h).map_err(|e| io(&tmp, e))?;
+        out.write_all(&(h.len() as u64).to_le_bytes()).map_err(|e| StoreError::io(&tmp, e))?;
+        out.write_all(&h).map_err(|e| StoreError::io(&tmp, e))?;
         let mut w = Writer { out, partial, tmp, decls, next: 0, written: 0 };
         w.skip_complete();
         Ok(w)
@@ -103,12 +98,12 @@ impl Writer {
             return Ok(()); // a 0-byte tensor is complete as soon as it is current
         }
         let Some(d) = self.decls.get(self.next) else {
-            return Err(ModelError::Io { path: self.tmp.clone(), what: format!("internal: {} bytes written after the last declared tensor", bytes.len()) });
+            return Err(StoreError::file(&self.tmp, format!("internal: {} bytes written after the last declared tensor", bytes.len())));
         };
         if bytes.len() > d.bytes() - self.written {
-            return Err(ModelError::Io { path: self.tmp.clone(), what: format!("internal: more bytes than tensor `{}` declares ({})", d.name, d.bytes()) });
+            return Err(StoreError::file(&self.tmp, format!("internal: more bytes than tensor `{}` declares ({})", d.name, d.bytes())));
         }
-        self.out.write_all(bytes).map_err(|e| io(&self.tmp, e))?;
+        self.out.write_all(bytes).map_err(|e| StoreError::io(&self.tmp, e))?;
         self.written += bytes.len();
         self.skip_complete();
         Ok(())
@@ -119,9 +114,9 @@ impl Writer {
     pub fn finish_uncommitted(mut self) -> Result<PartialFile> {
         if self.next != self.decls.len() {
             let name = self.decls.get(self.next).map(|d| d.name.clone()).unwrap_or_default();
-            return Err(ModelError::Io { path: self.tmp.clone(), what: format!("internal: tensor `{name}` was not written") });
+            return Err(StoreError::file(&self.tmp, format!("internal: tensor `{name}` was not written")));
         }
-        self.out.flush().map_err(|e| io(&self.tmp, e))?;
+        self.out.flush().map_err(|e| StoreError::io(&self.tmp, e))?;
         Ok(self.partial)
     }
 

@@ -43,16 +43,24 @@
 //! Quantized models (quant/README.md): a q8_0 matrix is a `U8 [rows, ceil(cols/32)·34]` tensor
 //! listed with its logical shape in ftact.json `quant.tensors`. [`Store::apply_quant`] checks
 //! each one (dtype, block count, finite scales) and from then on it is served by [`Store::mat`]
-//! as a `WMat` of `WType::Q8_0` pointing into the map: no copy, no repacking.
+//! as a `WMat` of `WType::Q8_0` pointing into the map: no copy, no repacking. The list comes
+//! from the caller (the model reads it from ftact.json) as a plain map of names to shapes.
+//!
+//! [`Store::name_of`] goes the other way, from a view's bytes back to the tensor's name (for
+//! labels and messages), by a binary search over the tensors' address ranges sorted at open.
+//!
+//! Every refusal is a [`StoreError`] naming the file or the tensor; a header or index that is
+//! not JSON keeps the parser's error as its `source()`, a failed open or map the OS error.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use ftact_kernels::{WMat, WType, WVec};
 use memmap2::Mmap;
 use serde_json::Value;
 
-use crate::error::{ModelError, Result};
+use crate::error::{Result, Shared, StoreError};
 use crate::files;
 
 /// Element types a safetensors file may hold. Weights must be F32/F16/BF16 (or Q8_0: U8 bytes
@@ -137,7 +145,18 @@ struct MappedFile {
 /// All weight files of a model directory, mapped, and the index of their tensors.
 pub struct Store {
     files: Vec<MappedFile>,
-    tensors: HashMap<String, TensorInfo>,
+    /// by canonical name (the key shared with `spans`)
+    tensors: HashMap<Arc<str>, TensorInfo>,
+    /// every tensor's data as an address range in the maps, sorted by (start, end) when the
+    /// store is opened: what [`Store::name_of`] searches
+    spans: Vec<Span>,
+}
+
+/// The mapped bytes of one tensor, as addresses.
+struct Span {
+    start: usize,
+    end: usize,
+    name: Arc<str>,
 }
 
 /// The largest header accepted, the reference implementation's `MAX_HEADER_SIZE`: real headers
@@ -220,7 +239,7 @@ fn json_values(json: &[u8]) -> usize {
 /// header reader: [`open_file`] and [`open_dir`] call it on the mapped file; it is public so the
 /// fuzz targets can call it on bytes.
 pub fn parse_header(path: &Path, file: &[u8]) -> Result<Header> {
-    let st = |what: String| ModelError::st(path, what);
+    let st = |what: String| StoreError::st(path, what);
     let len = file.len();
     let Some(len8) = file.first_chunk::<8>() else {
         return Err(st(format!("file is {len} bytes, shorter than the 8-byte header length")));
@@ -248,9 +267,9 @@ pub fn parse_header(path: &Path, file: &[u8]) -> Result<Header> {
     if values > MAX_HEADER_VALUES {
         return Err(st(format!("header holds about {values} JSON values; the limit is {MAX_HEADER_VALUES} (refused before parsing it)")));
     }
-    let header = crate::json::parse_slice(&h[..json_end]).map_err(|e| st(format!("header is not valid JSON: {e} {hint}")))?;
+    let header = crate::json::parse_slice_raw(&h[..json_end]).map_err(|e| not_json(path, format!("header is not valid JSON: {e} {hint}"), e))?;
     if h[json_end - 1] != b'}' {
-        // parse_slice accepts trailing JSON whitespace; the format's padding is spaces only
+        // the JSON parser accepts trailing JSON whitespace; the format's padding is spaces only
         return Err(st(format!(
             "byte 0x{:02x} at file offset {} follows the JSON header; only spaces (0x20) may pad the header {hint}",
             h[json_end - 1],
@@ -326,7 +345,7 @@ pub fn parse_header(path: &Path, file: &[u8]) -> Result<Header> {
 /// One `name -> {dtype, shape, data_offsets}` entry, checked on its own (the tiling is checked
 /// by the caller).
 fn tensor_entry(path: &Path, name: &str, entry: &Value, data_start: usize, data_len: usize) -> Result<HeaderTensor> {
-    let bad = |what: String| ModelError::st(path, format!("tensor `{name}`: {what}"));
+    let bad = |what: String| StoreError::st(path, format!("tensor `{name}`: {what}"));
     let dtype_name = entry.get("dtype").and_then(Value::as_str).ok_or_else(|| bad("no `dtype` string".into()))?;
     let Some((dtype_static, bits)) = known_dtype(dtype_name) else {
         let known: Vec<&str> = DTYPES.iter().map(|(n, _)| *n).collect();
@@ -387,14 +406,14 @@ fn tensor_entry(path: &Path, name: &str, entry: &Value, data_start: usize, data_
 /// documented aliases), more than [`MAX_TENSORS`] tensors or [`MAX_SHARDS`] shards. Public for
 /// the fuzz targets.
 pub fn parse_index(path: &Path, bytes: &[u8]) -> Result<Vec<(String, String)>> {
-    let st = |what: String| ModelError::st(path, what);
+    let st = |what: String| StoreError::st(path, what);
     // 4 counted per entry (key, `:`, file name, `,`) and some metadata
     let limit = 4 * MAX_TENSORS + 4096;
     let values = json_values(bytes);
     if values > limit {
         return Err(st(format!("holds about {values} JSON values; the limit for an index is {limit} (refused before parsing it)")));
     }
-    let v: Value = crate::json::parse_slice(bytes).map_err(|e| st(format!("not JSON: {e}")))?;
+    let v: Value = crate::json::parse_slice_raw(bytes).map_err(|e| not_json(path, format!("not JSON: {e}"), e))?;
     let top = v.as_object().ok_or_else(|| st(format!("is {}, not a JSON object", json_kind(&v))))?;
     let map = top.get("weight_map").and_then(Value::as_object).ok_or_else(|| st("no `weight_map` object".into()))?;
     if map.len() > MAX_TENSORS {
@@ -427,7 +446,7 @@ pub fn parse_index(path: &Path, bytes: &[u8]) -> Result<Vec<(String, String)>> {
 /// `model.safetensors.index.json` if it exists, else the single `*.safetensors` file.
 pub fn open_dir(dir: &Path) -> Result<Store> {
     let index = dir.join("model.safetensors.index.json");
-    let mut store = Store { files: Vec::new(), tensors: HashMap::new() };
+    let mut store = Store::empty();
     // anything by that name (a dangling link, a FIFO) is the index, and its reader says what is wrong
     if std::fs::symlink_metadata(&index).is_ok() {
         let bytes = files::read_regular(&index, files::MAX_JSON_BYTES)?;
@@ -440,51 +459,49 @@ pub fn open_dir(dir: &Path) -> Result<Store> {
         }
         // Every tensor the index names must be in the shard it names.
         for (name, f) in &map {
-            match store.tensors.get(&canonical(name)) {
+            match store.tensors.get(canonical(name).as_str()) {
                 Some(t) if store.files[t.file].path.file_name().and_then(|s| s.to_str()) == Some(f.as_str()) => {}
                 Some(t) => {
-                    return Err(ModelError::st(&index, format!("tensor `{name}` is listed in `{f}` but found in {}", store.files[t.file].path.display())))
+                    return Err(StoreError::st(&index, format!("tensor `{name}` is listed in `{f}` but found in {}", store.files[t.file].path.display())))
                 }
-                None => return Err(ModelError::st(&index, format!("tensor `{name}` is listed in `{f}` but that file does not contain it"))),
+                None => return Err(StoreError::st(&index, format!("tensor `{name}` is listed in `{f}` but that file does not contain it"))),
             }
         }
     } else {
         let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| io(dir, e))?
+            .map_err(|e| StoreError::io(dir, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().and_then(|s| s.to_str()) == Some("safetensors"))
             .collect();
         found.sort();
         match found.len() {
-            0 => return Err(ModelError::Io { path: dir.to_path_buf(), what: "no *.safetensors file and no model.safetensors.index.json".into() }),
+            0 => return Err(StoreError::file(dir, "no *.safetensors file and no model.safetensors.index.json")),
             1 => store.add_file(&found[0])?,
-            _ => {
-                return Err(ModelError::Io {
-                    path: dir.to_path_buf(),
-                    what: format!("{} safetensors files but no model.safetensors.index.json to say which to use", found.len()),
-                })
-            }
+            _ => return Err(StoreError::file(dir, format!("{} safetensors files but no model.safetensors.index.json to say which to use", found.len()))),
         }
     }
+    store.index_spans();
     Ok(store)
 }
 
 /// Maps one safetensors file (trace inputs, a single weight file).
 pub fn open_file(path: &Path) -> Result<Store> {
-    let mut store = Store { files: Vec::new(), tensors: HashMap::new() };
+    let mut store = Store::empty();
     store.add_file(path)?;
+    store.index_spans();
     Ok(store)
 }
 
-fn io(path: &Path, e: std::io::Error) -> ModelError {
-    ModelError::Io { path: path.to_path_buf(), what: e.to_string() }
+/// A [`StoreError::SafeTensors`] caused by the JSON parser's error `e`.
+fn not_json(path: &Path, what: String, e: serde_json::Error) -> StoreError {
+    StoreError::SafeTensors { path: path.to_path_buf(), what, source: Some(Shared(Arc::new(e))) }
 }
 
 /// An empty vector with room for `n` values, or an error naming the tensor (never an abort:
 /// `n` comes from a file).
 fn alloc_vec<T>(name: &str, n: usize) -> Result<Vec<T>> {
     let mut v = Vec::new();
-    v.try_reserve_exact(n).map_err(|_| ModelError::Input { what: format!("tensor `{name}`: cannot allocate {n} values to read it") })?;
+    v.try_reserve_exact(n).map_err(|_| StoreError::Alloc { name: name.to_string(), values: n })?;
     Ok(v)
 }
 
@@ -511,32 +528,69 @@ impl TensorInfo {
 }
 
 impl Store {
+    fn empty() -> Store {
+        Store { files: Vec::new(), tensors: HashMap::new(), spans: Vec::new() }
+    }
+
+    /// Builds [`Store::spans`] once every file is mapped (the maps do not move: an `Mmap` owns
+    /// its mapping wherever the struct goes).
+    fn index_spans(&mut self) {
+        let mut spans = Vec::with_capacity(self.tensors.len());
+        for (name, t) in &self.tensors {
+            let base = self.files[t.file].map.as_ptr() as usize;
+            spans.push(Span { start: base + t.start, end: base + t.end, name: Arc::clone(name) });
+        }
+        spans.sort_unstable_by_key(|s| (s.start, s.end));
+        self.spans = spans;
+    }
+
+    /// The canonical name of the tensor whose mapped data holds all of `bytes` (a weight view's
+    /// bytes, [`Store::bytes`], or part of them), with ` [bytes A..B]` appended when `bytes` is
+    /// a proper sub-range (A, B: offsets into the tensor's data). None for bytes that are not
+    /// inside one tensor's data (another buffer, a header, a range across two tensors) and for
+    /// an empty slice (it would be inside every tensor that begins or ends there). For labels
+    /// and messages: a binary search, no allocation but the returned name.
+    pub fn name_of(&self, bytes: &[u8]) -> Option<String> {
+        if bytes.is_empty() {
+            return None;
+        }
+        let a = bytes.as_ptr() as usize;
+        let b = a.checked_add(bytes.len())?;
+        // the last span beginning at or before `a`: among spans that begin at one address the
+        // empty ones sort first, so this is the one with data there
+        let s = &self.spans[self.spans.partition_point(|s| s.start <= a).checked_sub(1)?];
+        if b > s.end {
+            return None;
+        }
+        Some(if (a, b) == (s.start, s.end) { s.name.to_string() } else { format!("{} [bytes {}..{}]", s.name, a - s.start, b - s.start) })
+    }
+
     fn add_file(&mut self, path: &Path) -> Result<()> {
         let file = files::open_regular(path)?;
-        let len = file.metadata().map_err(|e| io(path, e))?.len();
+        let len = file.metadata().map_err(|e| StoreError::io(path, e))?.len();
         if len < 8 {
-            return Err(ModelError::st(path, format!("file is {len} bytes, shorter than the 8-byte header length")));
+            return Err(StoreError::st(path, format!("file is {len} bytes, shorter than the 8-byte header length")));
         }
         // SAFETY: the file is mapped read-only; like every mmap-based loader we rely on the model
         // files not being truncated while the engine runs (documented in the README).
-        let map = unsafe { Mmap::map(&file) }.map_err(|e| io(path, e))?;
+        let map = unsafe { Mmap::map(&file) }.map_err(|e| StoreError::io(path, e))?;
         let header = parse_header(path, &map)?;
         let total = self.tensors.len().saturating_add(header.tensors.len());
         if total > MAX_TENSORS {
-            return Err(ModelError::st(path, format!("brings the model to {total} tensors; the limit is {MAX_TENSORS}")));
+            return Err(StoreError::st(path, format!("brings the model to {total} tensors; the limit is {MAX_TENSORS}")));
         }
         let file_idx = self.files.len();
         for t in header.tensors {
             let canon = canonical(&t.name);
-            if let Some(prev) = self.tensors.get(&canon) {
+            if let Some(prev) = self.tensors.get(canon.as_str()) {
                 let other = self.files.get(prev.file).map_or_else(|| "this file".to_string(), |f| f.path.display().to_string());
-                return Err(ModelError::st(
+                return Err(StoreError::st(
                     path,
                     format!("tensor `{}`: the same tensor as `{}` (canonical name `{canon}`) in {other}", t.name, prev.file_name),
                 ));
             }
             self.tensors.insert(
-                canon,
+                Arc::from(canon),
                 TensorInfo {
                     dtype: t.dtype,
                     dtype_name: t.dtype_name,
@@ -558,7 +612,7 @@ impl Store {
     }
 
     pub fn names(&self) -> impl Iterator<Item = &str> {
-        self.tensors.keys().map(String::as_str)
+        self.tensors.keys().map(|k| &**k)
     }
 
     /// The raw bytes of a tensor, borrowed from the map.
@@ -569,7 +623,7 @@ impl Store {
     /// Lock every mapped page in RAM (for robots that must not page-fault in a control step).
     pub fn mlock(&self) -> Result<()> {
         for f in &self.files {
-            f.map.lock().map_err(|e| ModelError::Io { path: f.path.clone(), what: format!("mlock failed: {e}") })?;
+            f.map.lock().map_err(|e| StoreError::io_with(&f.path, e, |e| format!("mlock failed: {e}")))?;
         }
         Ok(())
     }
@@ -580,7 +634,7 @@ impl Store {
     }
 
     fn get(&self, name: &str) -> Result<&TensorInfo> {
-        self.tensors.get(name).ok_or_else(|| ModelError::MissingTensor { name: name.to_string() })
+        self.tensors.get(name).ok_or_else(|| StoreError::MissingTensor { name: name.to_string() })
     }
 
     fn weight(&self, name: &str, shape: &[usize]) -> Result<(&TensorInfo, WType)> {
@@ -590,23 +644,23 @@ impl Store {
         let w = match t.dtype {
             StDType::W(w) => w,
             StDType::U8 => {
-                return Err(ModelError::DType {
+                return Err(StoreError::DType {
                     name: name.to_string(),
                     expected: "F32, F16, BF16, or Q8_0 (U8 blocks listed in ftact.json `quant.tensors`)".into(),
                     found: "U8 not listed in `quant.tensors`".into(),
                 })
             }
-            _ => return Err(ModelError::DType { name: name.to_string(), expected: "F32, F16 or BF16".into(), found: t.dtype_name.clone() }),
+            _ => return Err(StoreError::DType { name: name.to_string(), expected: "F32, F16 or BF16".into(), found: t.dtype_name.clone() }),
         };
         if t.shape != shape {
-            return Err(ModelError::Shape { name: name.to_string(), expected: shape.to_vec(), found: t.shape.clone() });
+            return Err(StoreError::Shape { name: name.to_string(), expected: shape.to_vec(), found: t.shape.clone() });
         }
         Ok((t, w))
     }
 
     /// Tensor names in file order (file, then offset): the order the converter streams them.
     pub fn names_in_file_order(&self) -> Vec<&str> {
-        let mut v: Vec<(&str, usize, usize)> = self.tensors.iter().map(|(n, t)| (n.as_str(), t.file, t.start)).collect();
+        let mut v: Vec<(&str, usize, usize)> = self.tensors.iter().map(|(n, t)| (&**n, t.file, t.start)).collect();
         v.sort_unstable_by_key(|&(_, f, s)| (f, s));
         v.into_iter().map(|(n, _, _)| n).collect()
     }
@@ -619,15 +673,18 @@ impl Store {
     /// data once. That is deliberate (quant/README.md): it turns a NaN scale into an error at
     /// open instead of a NaN action, and it pre-faults the file-backed pages so the first
     /// control step does not pay the page faults. It runs on all cores.
-    pub fn apply_quant(&mut self, q: &crate::config::QuantConfig) -> Result<()> {
+    ///
+    /// `tensors` is ftact.json's `quant.tensors`: name (either spelling) → logical shape.
+    pub fn apply_quant(&mut self, tensors: &BTreeMap<String, Vec<usize>>) -> Result<()> {
         use ftact_quant::{q8_0, BLOCK_Q8_0_BYTES, QK8_0};
-        let mut checks: Vec<(String, usize, usize, usize)> = Vec::with_capacity(q.tensors.len()); // name, file, start, cols
-        for (name, shape) in &q.tensors {
+        let mut checks: Vec<(String, usize, usize, usize)> = Vec::with_capacity(tensors.len()); // name, file, start, cols
+        for (name, shape) in tensors {
             let canon = canonical(name);
             let path = |t: &TensorInfo| self.files[t.file].path.clone();
-            let t = self.tensors.get(&canon).ok_or_else(|| ModelError::MissingTensor { name: format!("{name} (listed in ftact.json `quant.tensors`)") })?;
+            let t =
+                self.tensors.get(canon.as_str()).ok_or_else(|| StoreError::MissingTensor { name: format!("{name} (listed in ftact.json `quant.tensors`)") })?;
             if t.dtype != StDType::U8 {
-                return Err(ModelError::DType {
+                return Err(StoreError::DType {
                     name: name.clone(),
                     expected: "U8 (q8_0 blocks, as listed in ftact.json `quant.tensors`)".into(),
                     found: t.dtype_name.clone(),
@@ -635,7 +692,7 @@ impl Store {
             }
             // the logical shape comes from ftact.json: every product is checked (a wrapped one
             // could match a small stored shape)
-            let bad_shape = |what: String| ModelError::st(&path(t), format!("q8_0 tensor `{name}` {shape:?} (ftact.json `quant.tensors`): {what}"));
+            let bad_shape = |what: String| StoreError::st(&path(t), format!("q8_0 tensor `{name}` {shape:?} (ftact.json `quant.tensors`): {what}"));
             let Some((&rows, rest)) = shape.split_first() else { return Err(bad_shape("has no dimensions".into())) };
             let cols = rest.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or_else(|| bad_shape("its column count overflows".into()))?;
             let blocks = cols.div_ceil(QK8_0);
@@ -644,7 +701,7 @@ impl Store {
             let want = [rows, row_bytes];
             if t.stored_shape != want {
                 let per_row = t.stored_shape.get(1).map_or(0, |w| *w) as f64 / BLOCK_Q8_0_BYTES as f64;
-                return Err(ModelError::st(
+                return Err(StoreError::st(
                     &path(t),
                     format!(
                         "q8_0 tensor `{name}` {shape:?}: wrong scale count: stored as U8 {:?} ({per_row} blocks of 34 bytes per row, {} rows), \
@@ -659,14 +716,14 @@ impl Store {
         // Scan the scales on all cores, tensors dealt round-robin (big and small ones alternate).
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(checks.len()).max(1);
         let files = &self.files;
-        let tensors = &self.tensors;
+        let infos = &self.tensors;
         let bad: Option<(String, q8_0::BadScale)> = std::thread::scope(|s| {
             let hs: Vec<_> = (0..threads)
                 .map(|t| {
                     let checks = &checks;
                     s.spawn(move || {
                         for (name, file, start, cols) in checks.iter().skip(t).step_by(threads) {
-                            let info = &tensors[name];
+                            let info = &infos[name.as_str()];
                             let bytes = &files[*file].map[*start..info.end];
                             if let Err(e) = q8_0::check_scales(bytes, *cols) {
                                 return Some((name.clone(), e));
@@ -679,14 +736,14 @@ impl Store {
             hs.into_iter().filter_map(|h| h.join().unwrap_or(None)).next()
         });
         if let Some((name, e)) = bad {
-            let t = &self.tensors[&name];
-            return Err(ModelError::st(
+            let t = &self.tensors[name.as_str()];
+            return Err(StoreError::st(
                 &self.files[t.file].path,
                 format!("q8_0 tensor `{name}`: row {} block {} has a non-finite scale ({}); the file is corrupt", e.row, e.block, e.value),
             ));
         }
-        for (name, shape) in &q.tensors {
-            if let Some(t) = self.tensors.get_mut(&canonical(name)) {
+        for (name, shape) in tensors {
+            if let Some(t) = self.tensors.get_mut(canonical(name).as_str()) {
                 t.dtype = StDType::W(WType::Q8_0);
                 t.dtype_name = "Q8_0".into();
                 t.shape = shape.clone();
@@ -726,7 +783,7 @@ impl Store {
                 WType::F32.decode_into(b, 0, &mut v);
                 v
             }
-            _ => return Err(ModelError::DType { name: name.into(), expected: "F32".into(), found: t.dtype_name.clone() }),
+            _ => return Err(StoreError::DType { name: name.into(), expected: "F32".into(), found: t.dtype_name.clone() }),
         };
         Ok(Some((t.shape.clone(), v)))
     }
@@ -746,7 +803,7 @@ impl Store {
                 v.extend(b.chunks_exact(4).map(|c| i64::from(i32::from_le_bytes([c[0], c[1], c[2], c[3]]))));
                 v
             }
-            _ => return Err(ModelError::DType { name: name.into(), expected: "I64 or I32".into(), found: t.dtype_name.clone() }),
+            _ => return Err(StoreError::DType { name: name.into(), expected: "I64 or I32".into(), found: t.dtype_name.clone() }),
         };
         Ok(Some((t.shape.clone(), v)))
     }
@@ -756,7 +813,114 @@ impl Store {
         let Some(t) = self.tensors.get(name) else { return Ok(None) };
         match t.dtype {
             StDType::U8 => Ok(Some((t.shape.clone(), self.bytes(t)))),
-            _ => Err(ModelError::DType { name: name.into(), expected: "U8".into(), found: t.dtype_name.clone() }),
+            _ => Err(StoreError::DType { name: name.into(), expected: "U8".into(), found: t.dtype_name.clone() }),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A safetensors file of `(name, dtype, shape, bytes)` tensors, back to back, in that order.
+    fn file_bytes(tensors: &[(&str, &str, &[usize], usize)]) -> Vec<u8> {
+        let mut header = serde_json::Map::new();
+        let mut off = 0;
+        for &(name, dtype, shape, len) in tensors {
+            header.insert(name.into(), serde_json::json!({"dtype": dtype, "shape": shape, "data_offsets": [off, off + len]}));
+            off += len;
+        }
+        let mut h = serde_json::to_vec(&Value::Object(header)).unwrap();
+        while !h.len().is_multiple_of(8) {
+            h.push(b' ');
+        }
+        let mut out = (h.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(&h);
+        out.extend((0..off).map(|i| i as u8));
+        out
+    }
+
+    fn write(tag: &str, bytes: &[u8]) -> PathBuf {
+        let p = std::env::temp_dir().join(format!("ftact-store-{tag}-{}.safetensors", std::process::id()));
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+
+    #[test]
+    fn name_of_finds_the_tensor_of_a_view_and_of_a_sub_range() {
+        let p = write(
+            "name-of",
+            &file_bytes(&[
+                ("model.language_model.embed_tokens.weight", "F32", &[2, 4], 32),
+                ("empty", "F32", &[0], 0),
+                ("b", "F32", &[4], 16),
+                ("c", "U8", &[3], 3),
+            ]),
+        );
+        let st = open_file(&p).unwrap();
+        let other = open_file(&p).unwrap();
+        std::fs::remove_file(&p).unwrap();
+        let emb = st.mat("model.embed_tokens.weight", 2, 4).unwrap().bytes;
+        // canonical (Hub) spelling, whole view
+        assert_eq!(st.name_of(emb).as_deref(), Some("model.embed_tokens.weight"));
+        assert_eq!(st.name_of(&emb[4..12]).as_deref(), Some("model.embed_tokens.weight [bytes 4..12]"));
+        assert_eq!(st.name_of(&emb[31..]).as_deref(), Some("model.embed_tokens.weight [bytes 31..32]"));
+        let b = st.vec("b", 4).unwrap().bytes;
+        assert_eq!(st.name_of(b).as_deref(), Some("b"), "b begins where the empty tensor is");
+        assert_eq!(st.name_of(&b[..4]).as_deref(), Some("b [bytes 0..4]"));
+        let c = st.read_u8("c").unwrap().unwrap().1;
+        assert_eq!(st.name_of(c).as_deref(), Some("c"), "the last tensor, up to the end of the map");
+        // a range across two tensors, an empty slice, the header, another store's map, the heap
+        let all = &st.files[0].map[..];
+        let data_start = all.len() - 51;
+        assert_eq!(st.name_of(&all[data_start + 30..data_start + 34]), None);
+        assert_eq!(st.name_of(&emb[..0]), None);
+        assert_eq!(st.name_of(&all[..8]), None);
+        assert_eq!(st.name_of(&all[data_start..]), None);
+        assert_eq!(st.name_of(other.vec("b", 4).unwrap().bytes), None);
+        assert_eq!(st.name_of(&[1u8, 2, 3]), None);
+        assert_eq!(other.name_of(other.vec("b", 4).unwrap().bytes).as_deref(), Some("b"));
+    }
+
+    #[test]
+    fn name_of_across_shards() {
+        let d = std::env::temp_dir().join(format!("ftact-store-shards-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("a.safetensors"), file_bytes(&[("x", "U8", &[8], 8), ("y", "U8", &[8], 8)])).unwrap();
+        std::fs::write(d.join("b.safetensors"), file_bytes(&[("z", "U8", &[8], 8)])).unwrap();
+        let index = r#"{"metadata": {}, "weight_map": {"x": "a.safetensors", "y": "a.safetensors", "z": "b.safetensors"}}"#;
+        std::fs::write(d.join("model.safetensors.index.json"), index).unwrap();
+        let st = open_dir(&d).unwrap();
+        std::fs::remove_dir_all(&d).unwrap();
+        for n in ["x", "y", "z"] {
+            let bytes = st.read_u8(n).unwrap().unwrap().1;
+            assert_eq!(st.name_of(bytes).as_deref(), Some(n));
+            assert_eq!(st.name_of(&bytes[1..2]), Some(format!("{n} [bytes 1..2]")));
+        }
+    }
+
+    #[test]
+    fn errors_name_the_file_and_keep_their_cause() {
+        use std::error::Error;
+        let missing = std::env::temp_dir().join(format!("ftact-store-missing-{}", std::process::id()));
+        let e = open_file(&missing).err().unwrap();
+        assert!(matches!(&e, StoreError::Io { path, .. } if *path == missing), "{e:?}");
+        assert!(e.source().and_then(|s| s.downcast_ref::<std::io::Error>()).is_some_and(|s| s.kind() == std::io::ErrorKind::NotFound));
+        let mut bad = file_bytes(&[("a", "U8", &[1], 1)]);
+        bad[8] = b'[';
+        let p = write("bad-json", &bad);
+        let e = open_file(&p).err().unwrap();
+        std::fs::remove_file(&p).unwrap();
+        assert!(e.to_string().contains("malformed safetensors: header does not begin with `{`"), "{e}");
+        let p = write("not-json", &{
+            let mut b = file_bytes(&[("a", "U8", &[1], 1)]);
+            b[9] = b'!';
+            b
+        });
+        let e = open_file(&p).err().unwrap();
+        std::fs::remove_file(&p).unwrap();
+        assert!(e.to_string().contains("header is not valid JSON"), "{e}");
+        assert!(e.source().is_some_and(|s| s.is::<serde_json::Error>()), "{e:?}");
     }
 }
