@@ -8,7 +8,6 @@
 //! (a short or missing part is an empty file; L is clamped to what is there).
 
 use std::path::PathBuf;
-use std::sync::OnceLock;
 
 use ftact_model::store;
 
@@ -18,8 +17,10 @@ pub const SHARDS: [&str; 2] = ["model-00001-of-00002.safetensors", "model-00002-
 pub const INDEX: &str = "model.safetensors.index.json";
 
 fn dir() -> &'static PathBuf {
-    static D: OnceLock<PathBuf> = OnceLock::new();
-    D.get_or_init(|| super::scratch_dir("index"))
+    // one per thread, not per process: the stable replay (tests/fuzz_regressions.rs) runs this
+    // body on two test threads at once, and a file rewritten under another thread's map is a SIGBUS
+    thread_local!(static D: &'static PathBuf = Box::leak(Box::new(super::scratch_dir("index"))));
+    D.with(|p| *p)
 }
 
 /// The three files of one input (the seed builder writes inputs with [`join`]).

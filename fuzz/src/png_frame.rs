@@ -3,7 +3,6 @@
 //! demo's waypoint overlay drawn on the decoded frame.
 
 use std::path::PathBuf;
-use std::sync::OnceLock;
 
 use super::Outcome;
 
@@ -12,8 +11,10 @@ use super::Outcome;
 pub mod png_io;
 
 fn file() -> &'static PathBuf {
-    static F: OnceLock<PathBuf> = OnceLock::new();
-    F.get_or_init(|| super::scratch_dir("png").join("frame.png"))
+    // one per thread, not per process: the stable replay (tests/fuzz_regressions.rs) runs this
+    // body on two test threads at once, and a file rewritten under another thread's map is a SIGBUS
+    thread_local!(static F: &'static PathBuf = Box::leak(Box::new(super::scratch_dir("png").join("frame.png"))));
+    F.with(|p| *p)
 }
 
 /// Waypoints as the demo draws them (f32 [K, 6]), inside, on and outside the frame, and NaN:

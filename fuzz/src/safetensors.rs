@@ -3,15 +3,16 @@
 //! model is opened; every accepted tensor is then viewed through the Store's public accessors.
 
 use std::path::PathBuf;
-use std::sync::OnceLock;
 
 use ftact_model::store::{self, StDType, Store};
 
 use super::Outcome;
 
 fn file() -> &'static PathBuf {
-    static F: OnceLock<PathBuf> = OnceLock::new();
-    F.get_or_init(|| super::scratch_dir("safetensors").join("model.safetensors"))
+    // one per thread, not per process: the stable replay (tests/fuzz_regressions.rs) runs this
+    // body on two test threads at once, and a file rewritten under another thread's map is a SIGBUS
+    thread_local!(static F: &'static PathBuf = Box::leak(Box::new(super::scratch_dir("safetensors").join("model.safetensors"))));
+    F.with(|p| *p)
 }
 
 pub fn run(data: &[u8]) -> Outcome {

@@ -3,15 +3,16 @@
 //! reads RDT checkpoints; every tensor it returns is then borrowed from the map.
 
 use std::path::PathBuf;
-use std::sync::OnceLock;
 
 use ftact_offline::torch_zip::TorchCheckpoint;
 
 use super::Outcome;
 
 fn file() -> &'static PathBuf {
-    static F: OnceLock<PathBuf> = OnceLock::new();
-    F.get_or_init(|| super::scratch_dir("torch_zip").join("pytorch_model.bin"))
+    // one per thread, not per process: the stable replay (tests/fuzz_regressions.rs) runs this
+    // body on two test threads at once, and a file rewritten under another thread's map is a SIGBUS
+    thread_local!(static F: &'static PathBuf = Box::leak(Box::new(super::scratch_dir("torch_zip").join("pytorch_model.bin"))));
+    F.with(|p| *p)
 }
 
 pub fn run(data: &[u8]) -> Outcome {
