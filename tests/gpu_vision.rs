@@ -20,7 +20,7 @@ use ftact_gpu::GpuContext;
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::Kernels;
 use ftact_model::config::VisionConfig;
-use ftact_model::graph::{Graph, HostIo};
+use ftact_model::graph::Graph;
 use ftact_model::prompt::Grid;
 use ftact_model::vision::VisionModel;
 use ftact_model::{store, Config, ModelDir};

@@ -238,6 +238,9 @@ pub struct Graph<'a> {
     pub indices: Vec<Vec<usize>>,
     pub samplers: Vec<Sampler>,
     pub stages: Vec<Stage>,
+    /// per weight, what it is (the tensor name from the store, see [`Graph::label_weights`]);
+    /// empty until labelled
+    pub labels: Vec<String>,
     /// weight ids by (address, length): a view used by several stages is one weight
     dedup: HashMap<(usize, usize), WeightId>,
 }
@@ -259,6 +262,7 @@ impl<'a> Graph<'a> {
             indices: Vec::new(),
             samplers: Vec::new(),
             stages: Vec::new(),
+            labels: Vec::new(),
             dedup: HashMap::new(),
         }
     }
@@ -333,6 +337,11 @@ impl<'a> Graph<'a> {
     }
     pub fn vec(&mut self, v: WVec<'a>) -> WeightId {
         self.weight(Weight::Vec(v))
+    }
+    /// Names every weight by its bytes (`Store::name_of`: the tensor, and the row range of a
+    /// part of one), for messages and GPU labels, so that no builder spells a name.
+    pub fn label_weights(&mut self, name_of: impl Fn(&[u8]) -> Option<String>) {
+        self.labels = self.weights.iter().enumerate().map(|(i, w)| name_of(w.bytes()).unwrap_or_else(|| format!("weight {i}"))).collect();
     }
     pub fn rope(&mut self, inv_freq: Vec<f64>, max_pos: usize) -> RopeId {
         self.ropes.push(Rope { inv_freq, max_pos });

@@ -5,30 +5,35 @@
 //! (`image`), prompts (`prompt`) and the tokenizer. What runs the graphs (the CPU and wgpu
 //! executors) and the engine are ftact-runtime's.
 //!
+//! The files underneath (safetensors maps, strict JSON, bounded regular-file reads) are the
+//! `ftact-store` crate, re-exported here as [`files`], [`json`] and [`store`]; its errors arrive
+//! as [`ModelError::Store`].
+//!
 //! Lifetimes: a [`ModelDir`] owns the parsed [`Config`] and the memory-mapped [`store::Store`];
 //! a [`Model`] borrows views into it (nothing is copied); a graph borrows the same views, and
 //! the executor that compiles it owns all scratch, allocated once.
 //!
 //! What a controller does not need lives outside this crate, so that libftact (firmware_api)
 //! does not link it: the tools that write or rewrite a model directory (convert, import-rdt,
-//! synth, the torch unpickler, the safetensors writer) are the `ftact-offline` crate (`offline/`).
+//! synth, the torch unpickler) are the `ftact-offline` crate (`offline/`), and the safetensors
+//! writer is `ftact-store`'s `writer` feature, which only ftact-offline turns on.
 
 pub mod arch;
 pub mod budget;
 pub mod config;
 pub mod error;
-pub mod files;
 pub mod graph;
 pub mod image;
-pub mod json;
 pub mod linear;
 pub mod prompt;
 pub mod rng;
 pub mod sampler;
-pub mod store;
 pub mod tokenizer;
 
 pub use arch::{action, plan, text, vision};
+
+/// The file-format layer (`ftact-store`), under the names the model's files and the tools use.
+pub use ftact_store::{files, json, store};
 
 use std::path::{Path, PathBuf};
 
@@ -52,7 +57,7 @@ pub struct ModelDir {
 
 /// A JSON file of the model directory: a regular file, bounded in size, UTF-8.
 fn read_json(path: &Path) -> Result<String> {
-    files::read_regular_string(path, files::MAX_JSON_BYTES)
+    Ok(files::read_regular_string(path, files::MAX_JSON_BYTES)?)
 }
 
 impl ModelDir {
@@ -81,7 +86,7 @@ impl ModelDir {
         // A converted model (`ftact convert`): q8_0 matrices are U8 blocks listed in the quant
         // section; they are checked here and then served zero-copy like any other weight.
         if let Some(q) = &config.ftact.quant {
-            store.apply_quant(q)?;
+            store.apply_quant(&q.tensors)?;
         }
         Ok(ModelDir { dir: dir.to_path_buf(), config, store, tokenizer })
     }
@@ -91,6 +96,7 @@ impl ModelDir {
         let c = &self.config;
         Ok(Model {
             cfg: c,
+            store: &self.store,
             vision: VisionModel::load(&self.store, &c.vision)?,
             text: TextModel::load(&self.store, &c.text)?,
             plan: PlanWeights::load(&self.store, c)?,
@@ -105,6 +111,8 @@ impl ModelDir {
 /// Borrowed views of every weight, nested as the tensor names are.
 pub struct Model<'a> {
     pub cfg: &'a Config,
+    /// the store the views point into (labels for a graph's weights: [`store::Store::name_of`])
+    pub store: &'a Store,
     pub vision: VisionModel<'a>,
     pub text: TextModel<'a>,
     pub plan: PlanWeights<'a>,

@@ -290,13 +290,15 @@ impl Engine {
         let n_img = c.n_images();
         let grids = vec![Grid { t: 1, h: f.image_height / vc.patch, w: f.image_width / vc.patch }; n_img];
         let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
-        let (pg_graph, graph) = PlanGraph::build(&model, &grids, c.max_prompt_len(), true)?;
+        let (mut pg_graph, graph) = PlanGraph::build(&model, &grids, c.max_prompt_len(), true)?;
+        pg_graph.label_weights(|b| md.store.name_of(b));
         let plan_exec = compile(pg_graph, opts.backend, opts.plan_threads)?;
         let mut reads = vec![graph.waypoints];
         reads.extend(graph.mem_k.iter().chain(&graph.mem_v));
         let (run, noise, ones, mems) = match (&f.action, &model.action) {
             (Some(a), Some(am)) => {
-                let (ag, agraph) = am.build(a, k)?;
+                let (mut ag, agraph) = am.build(a, k)?;
+                ag.label_weights(|b| md.store.name_of(b));
                 let exec = compile(ag, opts.backend, opts.act_threads.max(1))?;
                 let mems = [PlanMemory::new(a, k), PlanMemory::new(a, k), PlanMemory::new(a, k)];
                 (Some(Actor { exec, graph: agraph, mem_seq: 0 }), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))

@@ -80,7 +80,8 @@ pub fn run(model: &Model, backend: Backend, threads: usize, grids: &[Grid], ids:
     let cfg = model.cfg;
     // sized for the template's longest prompt, which bounds this one (the caller checked)
     let max_prompt = cfg.max_prompt_len().max(ids.len());
-    let (g, mut pg) = PlanGraph::build(model, grids, max_prompt, matches!(images, Images::Pixels(_)))?;
+    let (mut g, mut pg) = PlanGraph::build(model, grids, max_prompt, matches!(images, Images::Pixels(_)))?;
+    g.label_weights(|b| model.store.name_of(b));
     let ptaps = taps(&g);
     let mut exec = compile(g, backend, threads)?;
     let mut out = Vec::new();
@@ -119,7 +120,8 @@ pub fn run(model: &Model, backend: Backend, threads: usize, grids: &[Grid], ids:
         let k = cfg.ftact.plan.spatial_tokens;
         let mut mem = PlanMemory::new(a, k);
         pg.read_memory(exec.as_ref(), &mut mem);
-        let (ag, mut agraph) = am.build(a, k)?;
+        let (mut ag, mut agraph) = am.build(a, k)?;
+        ag.label_weights(|b| model.store.name_of(b));
         let ataps = taps(&ag);
         let mut aexec = compile(ag, backend, threads)?;
         agraph.load_memory(aexec.as_mut(), &mem);

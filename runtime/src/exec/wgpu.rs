@@ -68,7 +68,7 @@ const NO_MIRROR: u32 = u32::MAX;
 fn gerr(e: GpuError) -> ModelError {
     match e {
         GpuError::Shape { .. } | GpuError::Unsupported { .. } => ModelError::Unsupported { what: format!("wgpu executor: {e}") },
-        _ => ModelError::Backend { what: format!("wgpu executor: {e}") },
+        _ => ModelError::device("wgpu executor", e),
     }
 }
 
@@ -319,7 +319,7 @@ impl<'a> WgpuExec<'a> {
     /// `g` on it. No adapter (or no device) is [`ModelError::Backend`], saying so.
     pub fn new(g: Graph<'a>) -> Result<WgpuExec<'a>> {
         // GpuError::NoAdapter says "no GPU adapter found (backends tried: ...)" and how to get one
-        let ctx = GpuContext::new().map_err(|e| ModelError::Backend { what: format!("FTACT_BACKEND_WGPU (the wgpu executor): {e}") })?;
+        let ctx = GpuContext::new().map_err(|e| ModelError::device("FTACT_BACKEND_WGPU (the wgpu executor)", e))?;
         WgpuExec::with_context(Arc::new(ctx), g)
     }
 
@@ -339,13 +339,13 @@ impl<'a> WgpuExec<'a> {
                 Weight::Mat(m) => (m.wtype, "matrix"),
                 Weight::Vec(v) => (v.wtype, "vector"),
             };
-            let label = format!("weight {i}");
+            let label = g.labels.get(i).cloned().unwrap_or_else(|| format!("weight {i}"));
             let gw = match w {
                 Weight::Mat(m) => ctx.upload_weight(&label, m.bytes, m.wtype, m.rows, m.cols),
                 Weight::Vec(v) => ctx.upload_vector(&label, v.bytes, v.wtype, v.len),
             };
             weights.push(gw.map_err(|e| match e {
-                e @ ftact_gpu::GpuError::WeightType { .. } => unsupported(format!("wgpu executor: {e} (weight {i}, a {} {kind})", wtype.name())),
+                e @ ftact_gpu::GpuError::WeightType { .. } => unsupported(format!("wgpu executor: {e} ({label}, a {} {kind})", wtype.name())),
                 e => gerr(e),
             })?);
         }
