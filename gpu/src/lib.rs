@@ -43,6 +43,9 @@ mod ops;
 mod params;
 mod pipelines;
 
+#[doc(hidden)]
+pub mod testing;
+
 pub use buffers::{GpuBuffer, GpuWeight, Readback};
 pub use context::{AdapterReport, GpuContext};
 pub use error::GpuError;

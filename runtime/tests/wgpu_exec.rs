@@ -17,7 +17,7 @@
 #![cfg(feature = "wgpu")]
 
 use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 use ftact_kernels::{ops, WMat, WType, WVec};
 use ftact_model::config::{BetaSchedule, NormKind, Prediction, SamplerConfig, SamplerKind};
@@ -27,7 +27,7 @@ use ftact_model::prompt::{self, Grid};
 use ftact_model::sampler::Sampler;
 use ftact_model::{Config, ModelDir, ModelError};
 use ftact_runtime::exec::cpu::CpuExec;
-use ftact_runtime::exec::wgpu::{GpuContext, GpuError, WgpuExec};
+use ftact_runtime::exec::wgpu::{GpuContext, WgpuExec};
 use ftact_runtime::exec::Executor;
 
 const TOL: f64 = 1e-4;
@@ -35,26 +35,7 @@ const TOL_Q8: f64 = 5e-2;
 
 /// The shared context, or None (skipped, saying so) without an adapter unless FTACT_REQUIRE_GPU=1.
 fn gpu() -> Option<Arc<GpuContext>> {
-    static CTX: OnceLock<Result<Arc<GpuContext>, GpuError>> = OnceLock::new();
-    let r = CTX.get_or_init(|| {
-        let t = std::time::Instant::now();
-        let c = GpuContext::new().map(Arc::new);
-        if let Ok(c) = &c {
-            eprintln!("GPU adapter: {} (context + pipelines in {:.2} s)", c.report(), t.elapsed().as_secs_f64());
-        }
-        c
-    });
-    match r {
-        Ok(c) => Some(c.clone()),
-        Err(e @ GpuError::NoAdapter { .. }) => {
-            if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
-                panic!("FTACT_REQUIRE_GPU=1 but: {e}");
-            }
-            eprintln!("SKIPPED: no GPU adapter ({e})");
-            None
-        }
-        Err(e) => panic!("GPU context creation failed: {e}"),
-    }
+    ftact_gpu::testing::context()
 }
 
 /// Deterministic values in [-1, 1) (xorshift).

@@ -175,21 +175,7 @@ pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&
 /// FTACT_REQUIRE_GPU is not 1 (CI sets it, with Mesa's llvmpipe installed: there the GPU tests
 /// fail instead). Any other context error fails.
 pub fn gpu_context() -> Option<std::sync::Arc<ftact_gpu::GpuContext>> {
-    use ftact_gpu::GpuError;
-    match ftact_gpu::GpuContext::new() {
-        Ok(c) => {
-            eprintln!("GPU adapter: {}", c.report());
-            Some(std::sync::Arc::new(c))
-        }
-        Err(e @ GpuError::NoAdapter { .. }) => {
-            if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
-                panic!("FTACT_REQUIRE_GPU=1 but: {e}");
-            }
-            eprintln!("SKIPPED: no GPU adapter ({e})");
-            None
-        }
-        Err(e) => panic!("GPU context creation failed: {e}"),
-    }
+    ftact_gpu::testing::context()
 }
 
 /// A STORED zip archive of `entries` (name, bytes), as torch.save lays it out (no ZIP64).

@@ -261,16 +261,7 @@ pub fn text_model(dir: &Path) -> PathBuf {
 /// Whether the wgpu backend has an adapter. Without one the GPU tests are skipped, saying so —
 /// except under FTACT_REQUIRE_GPU=1 (CI, with Mesa's llvmpipe installed), where they fail.
 pub fn gpu_available() -> bool {
-    match ftact_gpu::GpuContext::new() {
-        Ok(_) => true,
-        Err(e) => {
-            if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
-                panic!("FTACT_REQUIRE_GPU=1 but: {e}");
-            }
-            eprintln!("SKIPPED: no GPU adapter ({e})");
-            false
-        }
-    }
+    ftact_gpu::testing::context().is_some()
 }
 
 /// A version-1 observation of `imgs` and `state` (no mask, noise drawn from `seed`, the model's

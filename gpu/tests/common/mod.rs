@@ -3,31 +3,13 @@
 
 use std::sync::OnceLock;
 
-use ftact_gpu::{GpuContext, GpuError};
+use ftact_gpu::GpuContext;
 
 /// The shared context, or None (test skipped) when there is no adapter and
-/// FTACT_REQUIRE_GPU is not 1. Any other error fails.
+/// FTACT_REQUIRE_GPU is not 1 (`ftact_gpu::testing`). Any other error fails.
 pub fn ctx() -> Option<&'static GpuContext> {
-    static CTX: OnceLock<Result<GpuContext, GpuError>> = OnceLock::new();
-    let r = CTX.get_or_init(|| {
-        let t = std::time::Instant::now();
-        let c = GpuContext::new();
-        if let Ok(c) = &c {
-            eprintln!("GPU adapter: {} (context + pipelines in {:.2} s)", c.report(), t.elapsed().as_secs_f64());
-        }
-        c
-    });
-    match r {
-        Ok(c) => Some(c),
-        Err(e @ GpuError::NoAdapter { .. }) => {
-            if std::env::var("FTACT_REQUIRE_GPU").as_deref() == Ok("1") {
-                panic!("FTACT_REQUIRE_GPU=1 but: {e}");
-            }
-            eprintln!("SKIPPED: no GPU adapter ({e})");
-            None
-        }
-        Err(e) => panic!("GPU context creation failed: {e}"),
-    }
+    static CTX: OnceLock<Option<std::sync::Arc<GpuContext>>> = OnceLock::new();
+    CTX.get_or_init(ftact_gpu::testing::context).as_deref()
 }
 
 /// Deterministic values in [-1, 1) (xorshift).
