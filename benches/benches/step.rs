@@ -6,9 +6,10 @@
 //! `cargo bench -p ftact-benches --bench step [-- small|3b] [--dtype bf16|q8_0|f16] [--backend cpu|wgpu]
 //! [--reps N]` (FTACT_BENCH_THREADS overrides the thread count; `--dtype` may be repeated).
 //! Random weights are synthesized once under target/bench-models (3b: ~10 GB in bf16). The same
-//! command on two commits is how a change is shown not to lose speed (median per stage).
+//! command on two commits is how a change is shown not to lose speed (median per stage). Each
+//! run also prints the step's latency distribution (p50, p99, max over the `--reps` steps).
 
-use ftact_benches::{median, triad};
+use ftact_benches::{median, quantile, triad};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -127,6 +128,11 @@ fn main() {
             med(5),
             med(6)
         );
+            // The step's latency distribution (ask for `--reps 100` to read a p99).
+            let steps: Vec<f64> = rows.iter().map(|r| r[6]).collect();
+            let (p50, p99) = (quantile(steps.clone(), 0.5), quantile(steps.clone(), 0.99));
+            let max = steps.iter().cloned().fold(0.0, f64::max);
+            println!("        step latency over {} steps: p50 {p50:.1}, p99 {p99:.1}, max {max:.1} ms (p99/p50 {:.3})", steps.len(), p99 / p50);
             // The latent steps stream every text weight once per token: a bandwidth-bound stage.
             let t = &c.text;
             let text_params = t.layers * (t.hidden * (t.heads + 2 * t.kv_heads) * t.head_dim + t.heads * t.head_dim * t.hidden + 3 * t.hidden * t.ffn);

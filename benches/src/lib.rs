@@ -9,6 +9,13 @@ pub fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The `q`-quantile (0..=1, nearest rank) of a set of timings.
+pub fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let i = ((v.len() as f64 * q).ceil() as usize).clamp(1, v.len().max(1)) - 1;
+    v[i]
+}
+
 /// STREAM triad a = b + s·c over three arrays of `floats` f32 on `threads` threads; GB/s counted
 /// as 3 arrays moved, best of 5. Size the arrays far beyond the last-level cache.
 pub fn triad(threads: usize, floats: usize) -> f64 {
