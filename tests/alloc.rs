@@ -9,7 +9,7 @@ use std::sync::atomic::Ordering;
 
 use ftact_model::graph::HostIo;
 use ftact_model::image::{Frame, PixelFormat, Preprocessor};
-use ftact_model::plan::PlanGraph;
+use ftact_model::plan::{PlanGraph, Stages};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::store;
 use ftact_model::ModelDir;
@@ -35,7 +35,7 @@ fn vision_and_plan_allocate_nothing_after_warm_up() {
     let (_, instr) = inp.read_i64("instruction_ids").unwrap().unwrap();
     let grids: Vec<Grid> = g.chunks(3).map(|r| Grid { t: r[0] as usize, h: r[1] as usize, w: r[2] as usize }).collect();
     for threads in [1, 3] {
-        let (g, mut pg) = PlanGraph::build(&model, &grids, cfg.max_prompt_len(), true).unwrap();
+        let (g, mut pg) = PlanGraph::build(&model, &grids, cfg.max_prompt_len(), Stages::ENGINE).unwrap();
         let mut ex = CpuExec::new(g, threads).unwrap();
         let v = pg.vision.as_ref().unwrap();
         let (vstage, vpix) = (v.stage, v.pixel_values);

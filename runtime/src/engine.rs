@@ -21,7 +21,7 @@ use std::time::Instant;
 use ftact_model::action::{ActGraph, PlanMemory};
 use ftact_model::graph::{BufId, Graph};
 use ftact_model::image::{Frame, Preprocessor};
-use ftact_model::plan::PlanGraph;
+use ftact_model::plan::{PlanGraph, Stages};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::rng::Xoshiro256;
 use ftact_model::tokenizer::{Scratch, Tokenizer};
@@ -290,7 +290,7 @@ impl Engine {
         let n_img = c.n_images();
         let grids = vec![Grid { t: 1, h: f.image_height / vc.patch, w: f.image_width / vc.patch }; n_img];
         let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
-        let (mut pg_graph, graph) = PlanGraph::build(&model, &grids, c.max_prompt_len(), true)?;
+        let (mut pg_graph, graph) = PlanGraph::build(&model, &grids, c.max_prompt_len(), Stages::ENGINE)?;
         pg_graph.label_weights(|b| md.store.name_of(b));
         let plan_exec = compile(pg_graph, opts.backend, opts.plan_threads)?;
         let mut reads = vec![graph.waypoints];

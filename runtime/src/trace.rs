@@ -6,7 +6,7 @@
 
 use ftact_model::action::PlanMemory;
 use ftact_model::graph::{BufId, Graph, HostIo, StageId, Tap};
-use ftact_model::plan::PlanGraph;
+use ftact_model::plan::{PlanGraph, Stages};
 use ftact_model::prompt::Grid;
 use ftact_model::{Model, ModelError, Result};
 
@@ -80,7 +80,7 @@ pub fn run(model: &Model, backend: Backend, threads: usize, grids: &[Grid], ids:
     let cfg = model.cfg;
     // sized for the template's longest prompt, which bounds this one (the caller checked)
     let max_prompt = cfg.max_prompt_len().max(ids.len());
-    let (mut g, mut pg) = PlanGraph::build(model, grids, max_prompt, matches!(images, Images::Pixels(_)))?;
+    let (mut g, mut pg) = PlanGraph::build(model, grids, max_prompt, Stages { vision: matches!(images, Images::Pixels(_)), plan_kv: true })?;
     g.label_weights(|b| model.store.name_of(b));
     let ptaps = taps(&g);
     let mut exec = compile(g, backend, threads)?;

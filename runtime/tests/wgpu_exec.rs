@@ -22,7 +22,7 @@ use std::sync::Arc;
 use ftact_kernels::{ops, WMat, WType, WVec};
 use ftact_model::config::{BetaSchedule, NormKind, Prediction, SamplerConfig, SamplerKind};
 use ftact_model::graph::{Act, BufId, Expr, Graph, HostIo, Op, Segment, StageId, Strided, Tap};
-use ftact_model::plan::PlanGraph;
+use ftact_model::plan::{PlanGraph, Stages};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::sampler::Sampler;
 use ftact_model::{Config, ModelDir, ModelError};
@@ -578,10 +578,10 @@ fn arch_parity(wtype: WType, vision: bool, tol: f64) {
     let max_prompt = cfg.max_prompt_len();
     let label = format!("{}{}", wtype.name(), if vision { "" } else { " (image tokens given)" });
     eprintln!("{label}:");
-    let (g, mut pg_cpu) = PlanGraph::build(&model, &grids, max_prompt, vision).unwrap();
+    let (g, mut pg_cpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true }).unwrap();
     let ptaps = taps(&g);
     let cpu = CpuExec::new(g, 2).unwrap();
-    let (g, mut pg_gpu) = PlanGraph::build(&model, &grids, max_prompt, vision).unwrap();
+    let (g, mut pg_gpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true }).unwrap();
     let gpu = WgpuExec::with_context(ctx.clone(), g).unwrap_or_else(|e| panic!("{label}: {e}"));
     let mut pr = Pair { cpu, gpu, failures: Vec::new() };
     let prompts: Vec<Vec<i64>> = [f.max_instruction_tokens, 2, 9]

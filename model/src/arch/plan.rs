@@ -62,6 +62,20 @@ impl<'a> PlanWeights<'a> {
     }
 }
 
+/// Which optional stages a planner graph has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Stages {
+    /// the vision tower (else the caller writes `image_tokens`)
+    pub vision: bool,
+    /// the trace-only `plan_kv` stage and its buffer (with an action model)
+    pub plan_kv: bool,
+}
+
+impl Stages {
+    /// What the engine runs: the vision tower, no trace stage.
+    pub const ENGINE: Stages = Stages { vision: true, plan_kv: false };
+}
+
 /// The planner graph's buffers, stages and parameters the host side touches.
 pub struct PlanGraph {
     pub vision: Option<VisionIo>,
@@ -95,9 +109,9 @@ pub struct PlanGraph {
 }
 
 impl PlanGraph {
-    /// The planner's graph for prompts of up to `max_prompt` tokens holding images of `grids`;
-    /// with `vision`, the vision tower runs in it (else the caller writes `image_tokens`).
-    pub fn build<'a>(model: &Model<'a>, grids: &[Grid], max_prompt: usize, vision: bool) -> Result<(Graph<'a>, PlanGraph)> {
+    /// The planner's graph for prompts of up to `max_prompt` tokens holding images of `grids`,
+    /// with the optional `stages`.
+    pub fn build<'a>(model: &Model<'a>, grids: &[Grid], max_prompt: usize, stages: Stages) -> Result<(Graph<'a>, PlanGraph)> {
         let cfg = model.cfg;
         let (c, pc) = (&cfg.text, &cfg.ftact.plan);
         let d = c.hidden;
@@ -109,7 +123,7 @@ impl PlanGraph {
             return Err(ModelError::Unsupported { what: format!("plan: {rows} prompt rows, {m_steps} latent steps, {k} spatial tokens") });
         }
         let mut g = Graph::new();
-        let vio = if vision { Some(model.vision.build(&mut g, &cfg.vision, grids)?) } else { None };
+        let vio = if stages.vision { Some(model.vision.build(&mut g, &cfg.vision, grids)?) } else { None };
         let merge = cfg.vision.merge;
         let tok: Vec<usize> = grids.iter().map(|g| g.tokens(merge)).collect();
         let n_tok: usize = tok.iter().sum();
@@ -192,6 +206,8 @@ impl PlanGraph {
         let mut plan_kv_stage = None;
         if let (Some(a), Some(am), Some(kvp)) = (&cfg.ftact.action, &model.action, &model.plan.kv_proj) {
             plan_memory(&mut g, sp, am, kvp, a, k, &flat_k, &flat_v, &mut mem_k, &mut mem_v);
+        }
+        if let (true, Some(_), Some(_)) = (stages.plan_kv, &model.action, &model.plan.kv_proj) {
             // trace only: [N, 2, kv_heads, K, hd] from the caches at the spatial positions
             let st = g.stage("plan_kv");
             let (kvh, hd) = (c.kv_heads, c.head_dim);
