@@ -367,7 +367,8 @@ def make_gguf(torch, model, cfg, args, workdir):
                      num_hidden_layers=tc.num_hidden_layers, num_attention_heads=tc.num_attention_heads,
                      num_key_value_heads=tc.num_key_value_heads, rms_norm_eps=tc.rms_norm_eps,
                      max_position_embeddings=4096, tie_word_embeddings=True,
-                     rope_parameters={"rope_type": "default", "rope_theta": 1e6})
+                     rope_parameters={"rope_type": "default",
+                                      "rope_theta": float(tc.rope_parameters["rope_theta"])})
     with torch.device("meta"):
         q = Qwen2ForCausalLM(qc)
     sd = {("model." + k): v.to(torch.bfloat16) for k, v in model.model.language_model.state_dict().items()
@@ -473,6 +474,14 @@ def main():
     REPO = os.path.abspath(args.repo)
 
     info = machine_info()
+    try:
+        head = subprocess.run(["git", "-C", REPO, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", REPO, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        info["commit"] = head + (" (with uncommitted changes)" if dirty else "")
+    except OSError:
+        info["commit"] = "?"
     rows, notes = {}, []
     print(f"machine: {info['cpu']}, {info['cores']} cores; ISA " +
           " ".join(f"{k}={'yes' if v else 'no'}" for k, v in info["isa"].items()), flush=True)
@@ -539,6 +548,7 @@ def main():
     print()
     print(f"## small preset, 224x224, {args.threads} threads, median of {args.reps} after {args.warmup} warm-up "
           f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})")
+    print(f"ftact at {REPO}, commit {info['commit']}")
     print(f"machine: {info['cpu']}, {info['cores']} cores, ISA: " +
           ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in info["isa"].items()))
     print(f"torch {tinfo['version']} (BLAS {tinfo['blas']}, CPU capability {tinfo['cpu_capability']}), transformers "
