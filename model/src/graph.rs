@@ -446,6 +446,13 @@ impl<'a> Graph<'a> {
             }
             need(s.buf, s.off + (rows - 1) * s.stride + width)
         };
+        // the attention kernels take one row stride for keys and values
+        let one_kv_stride = |k: &Strided, v: &Strided| {
+            if k.stride != v.stride {
+                return Err(format!("key stride {} and value stride {} differ (one key/value row stride)", k.stride, v.stride));
+            }
+            Ok(())
+        };
         let wmat = |w: WeightId| match self.weights.get(w.0 as usize) {
             Some(Weight::Mat(m)) => Ok(*m),
             _ => Err(format!("weight {} is not a matrix", w.0)),
@@ -514,9 +521,7 @@ impl<'a> Graph<'a> {
             }
             Op::AttentionFull { q, k, v, out, m, n, heads, head_dim } => {
                 let w = heads * head_dim;
-                if k.stride != v.stride {
-                    return Err(format!("key stride {} and value stride {} differ (one key/value row stride)", k.stride, v.stride));
-                }
+                one_kv_stride(k, v)?;
                 strided(q, *m, w)?;
                 strided(k, *n, w)?;
                 strided(v, *n, w)?;
@@ -527,9 +532,7 @@ impl<'a> Graph<'a> {
             }
             Op::AttentionSegments { q, k, v, out, rows, heads, head_dim, segs } => {
                 let w = heads * head_dim;
-                if k.stride != v.stride {
-                    return Err(format!("key stride {} and value stride {} differ (one key/value row stride)", k.stride, v.stride));
-                }
+                one_kv_stride(k, v)?;
                 for s in [q, k, v] {
                     strided(s, *rows, w)?;
                     distinct(s.buf, *out)?;

@@ -26,12 +26,11 @@ use ftact_model::plan::{PlanGraph, Stages};
 use ftact_model::prompt::{self, Grid};
 use ftact_model::sampler::Sampler;
 use ftact_model::{Config, ModelDir, ModelError};
-use ftact_runtime::exec::cpu::CpuExec;
+use ftact_runtime::exec::cpu::{CpuExec, Ctx};
 use ftact_runtime::exec::wgpu::{GpuContext, WgpuExec};
 use ftact_runtime::exec::Executor;
 
 const TOL: f64 = 1e-4;
-const TOL_Q8: f64 = 5e-2;
 
 /// The shared context, or None (skipped, saying so) without an adapter unless FTACT_REQUIRE_GPU=1.
 fn gpu() -> Option<Arc<GpuContext>> {
@@ -567,7 +566,16 @@ fn run_tapped(pr: &mut Pair, taps: &[Vec<Tap>], s: StageId, params: &[usize], ex
 /// The planner's and the actor's graphs of the tiny preset in `wtype` on both executors: the
 /// vision stage (or image tokens given), then three plans with prompts of different lengths in a
 /// row (prefill, latents, spatial with the plan memory, plan KV), then two acts.
+/// q8_0 runs against the CPU's scalar reference kernels: the detected ones quantize the
+/// activations of small-row matmuls to int8, which the GPU kernels do not.
 fn arch_parity(wtype: WType, vision: bool, tol: f64) {
+    let cpu_exec = |g| {
+        if wtype == WType::Q8_0 {
+            CpuExec::with_ctx(g, Ctx { kernels: ftact_kernels::Kernels::scalar(), pool: ftact_kernels::pool::ThreadPool::new(2) }).unwrap()
+        } else {
+            CpuExec::new(g, 2).unwrap()
+        }
+    };
     let Some(ctx) = gpu() else { return };
     let dir = tiny(wtype);
     let md = ModelDir::open(&dir).unwrap_or_else(|e| panic!("{e}"));
@@ -580,7 +588,7 @@ fn arch_parity(wtype: WType, vision: bool, tol: f64) {
     eprintln!("{label}:");
     let (g, mut pg_cpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true }).unwrap();
     let ptaps = taps(&g);
-    let cpu = CpuExec::new(g, 2).unwrap();
+    let cpu = cpu_exec(g);
     let (g, mut pg_gpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true }).unwrap();
     let gpu = WgpuExec::with_context(ctx.clone(), g).unwrap_or_else(|e| panic!("{label}: {e}"));
     let mut pr = Pair { cpu, gpu, failures: Vec::new() };
@@ -627,7 +635,7 @@ fn arch_parity(wtype: WType, vision: bool, tol: f64) {
     pg_cpu.read_memory(&pr.cpu, &mut pm);
     let (g, mut ag) = am.build(a, k).unwrap();
     let ataps = taps(&g);
-    let cpu = CpuExec::new(g, 2).unwrap();
+    let cpu = cpu_exec(g);
     let (g, _) = am.build(a, k).unwrap();
     let gpu = WgpuExec::with_context(ctx.clone(), g).unwrap_or_else(|e| panic!("{label}: {e}"));
     let mut act = Pair { cpu, gpu, failures: std::mem::take(&mut pr.failures) };
@@ -663,6 +671,6 @@ fn tiny_bf16_and_f16_graphs_match_the_cpu() {
 }
 
 #[test]
-fn tiny_q8_0_graphs_stay_near_the_cpu() {
-    arch_parity(WType::Q8_0, true, TOL_Q8);
+fn tiny_q8_0_graphs_match_the_cpu_reference_kernels() {
+    arch_parity(WType::Q8_0, true, TOL);
 }
