@@ -146,9 +146,10 @@ impl Kernels {
         let f: MatmulFn = if m > v.int8_max_m { v.exact } else { v.f };
         let t = pool.n_threads().max(1);
         let n_chunks = t.min(n.div_ceil(COL_GRANULE)).max(1);
-        // Rows are split only when columns alone cannot feed all threads; 8 rows keep the
-        // widest register tile (6 rows) mostly full.
-        let m_chunks = (t / n_chunks).min(m.div_ceil(8)).max(1);
+        // Rows are split only when columns alone cannot feed all threads, into chunks of at
+        // least `pack_min_m` rows: then every chunk takes the same path (packed or dot-product
+        // tiles) as the whole m, so the result does not depend on the thread count.
+        let m_chunks = (t / n_chunks).min(m / matmul::pack_min_m(w.wtype)).max(1);
         // Balanced column boundaries rounded to the granule: chunk c is [col(c), col(c+1)).
         let col = |c: usize| if c == n_chunks { n } else { (n * c / n_chunks) / COL_GRANULE * COL_GRANULE };
         let row = |c: usize| m * c / m_chunks;

@@ -36,10 +36,21 @@ pub fn add_bias(y: &mut [f32] /* f32 [m, n] */, b: WVec) {
     if n == 0 {
         return;
     }
-    for row in y.chunks_exact_mut(n) {
-        for (i, v) in row.iter_mut().enumerate() {
-            *v += b.get(i);
+    // Decode the bias once per chunk of 64 (not once per row: a per-element decode of a bf16 or
+    // q8_0 vector for each of m rows cost as much as the add), then add it to every row.
+    let mut buf = [0.0f32; 64];
+    let mut j0 = 0;
+    while j0 < n {
+        let j1 = (j0 + 64).min(n);
+        for (j, t) in (j0..j1).zip(buf.iter_mut()) {
+            *t = b.get(j);
         }
+        for row in y.chunks_exact_mut(n) {
+            for (v, t) in row[j0..j1].iter_mut().zip(&buf) {
+                *v += *t;
+            }
+        }
+        j0 = j1;
     }
 }
 

@@ -23,6 +23,7 @@ use crate::WType;
 
 #[cfg(target_arch = "aarch64")]
 mod neon;
+mod packed;
 mod scalar;
 #[cfg(target_arch = "x86_64")]
 mod x86;
@@ -137,6 +138,23 @@ pub fn variants(wtype: WType) -> Vec<Variant> {
 pub(crate) const WT_F32: u8 = 0;
 pub(crate) const WT_F16: u8 = 1;
 pub(crate) const WT_BF16: u8 = 2;
+/// q8_0 (only the packed driver takes it as a tag; the dot-product tiles have their own code).
+pub(crate) const WT_Q8: u8 = 3;
+
+/// Rows of x from which every variant's exact path uses the packed outer-product driver
+/// (`packed.rs`) instead of the dot-product tiles, for f32 / f16 / bf16 weights: below it the W
+/// panel copy is not amortized (kernels/README.md, "Speed").
+pub const PACK_MIN_M: usize = 32;
+/// The same for q8_0, whose dot-product tile widens every weight once per 4 x rows.
+pub const PACK_MIN_M_Q8: usize = 16;
+
+/// [`PACK_MIN_M`] or [`PACK_MIN_M_Q8`] for `wtype`.
+pub const fn pack_min_m(wtype: WType) -> usize {
+    match wtype {
+        WType::Q8_0 => PACK_MIN_M_Q8,
+        _ => PACK_MIN_M,
+    }
+}
 
 /// Scalar decode of element `i` of a raw weight pointer, for the k tails of the SIMD tiles.
 ///
@@ -287,6 +305,9 @@ macro_rules! simd_matmul {
             }
             if m == 1 {
                 return streams::<NR1, WT>(x, k, w, n, y);
+            }
+            if m >= $crate::matmul::PACK_MIN_M {
+                return packed::<WT>(x, m, k, w, n, y, ldy);
             }
             let ws = $crate::matmul::wsize(WT);
             // Few rows: no reuse of W to block for, stream it once with the whole k.
@@ -467,6 +488,9 @@ macro_rules! simd_matmul_q8 {
                 }
                 return;
             }
+            if m >= $crate::matmul::PACK_MIN_M_Q8 {
+                return packed::<{ $crate::matmul::WT_Q8 }>(x, m, k, w, n, y, ldy);
+            }
             let ldw = $crate::WType::Q8_0.row_bytes(k);
             let kc_max = if m <= MRQ { k } else { KC };
             const XLD: usize = KC + 16;
@@ -512,6 +536,7 @@ macro_rules! simd_matmul_q8 {
         }
     };
 }
+pub(crate) use packed::simd_packed;
 pub(crate) use simd_matmul_q8;
 
 /// Generates the integer-dot q8_0 tile and driver inside an ISA module from `zero`, `fma`,

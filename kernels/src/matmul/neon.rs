@@ -9,7 +9,7 @@
 //! 1.95 (`stdarch_neon_dotprod`), so `sdot` is emitted by inline `asm!` in a function compiled with
 //! `#[target_feature(enable = "neon,dotprod")]`.
 
-use super::{simd_matmul, simd_matmul_q8, MatmulFn, Variant, WT_BF16, WT_F16, WT_F32};
+use super::{simd_matmul, simd_matmul_q8, simd_packed, MatmulFn, Variant, WT_BF16, WT_F16, WT_F32};
 use crate::WType;
 use core::arch::aarch64::*;
 
@@ -87,6 +87,11 @@ const KC: usize = 512;
 const MRQ: usize = 4;
 const NRQ: usize = 4;
 const NRQ1: usize = 8;
+// Packed tile: 8 rows × 3 vectors = 24 accumulators + 3 panel vectors + 1 broadcast of the 32
+// v registers; the panel (256 × 12 floats, 12 KiB) stays in L1.
+const PMR: usize = 8;
+const PNV: usize = 3;
+const PKC: usize = 256;
 
 /// 4 int8 weights widened to f32 (`sxtl` twice, `scvtf`).
 #[target_feature(enable = "neon")]
@@ -116,6 +121,36 @@ fn mul(a: V, b: V) -> V {
 #[inline]
 fn zero() -> V {
     vdupq_n_f32(0.0)
+}
+#[target_feature(enable = "neon")]
+#[inline]
+unsafe fn storex(p: *mut f32, v: V) {
+    unsafe { core::ptr::write_unaligned(p as *mut float32x4_t, v) }
+}
+/// `ld1r`: one float in every lane.
+#[target_feature(enable = "neon")]
+#[inline]
+unsafe fn bcast(p: *const f32) -> V {
+    unsafe { vld1q_dup_f32(p) }
+}
+#[target_feature(enable = "neon")]
+#[inline]
+fn add(a: V, b: V) -> V {
+    vaddq_f32(a, b)
+}
+/// The packed driver transposes 4 × 4 blocks in registers (`transpose`).
+const TRANSPOSE: bool = true;
+/// 4 × 4 transpose (`trn1`/`trn2` on 32- then 64-bit lanes): out[l] lane r = v[r] lane l.
+#[target_feature(enable = "neon")]
+#[inline]
+fn transpose(v: [V; 4]) -> [V; 4] {
+    let t0 = vtrn1q_f32(v[0], v[1]);
+    let t1 = vtrn2q_f32(v[0], v[1]);
+    let t2 = vtrn1q_f32(v[2], v[3]);
+    let t3 = vtrn2q_f32(v[2], v[3]);
+    let f = |a: V| vreinterpretq_f64_f32(a);
+    let g = |a: float64x2_t| vreinterpretq_f32_f64(a);
+    [g(vtrn1q_f64(f(t0), f(t2))), g(vtrn1q_f64(f(t1), f(t3))), g(vtrn2q_f64(f(t0), f(t2))), g(vtrn2q_f64(f(t1), f(t3)))]
 }
 #[target_feature(enable = "neon")]
 #[inline]
@@ -158,6 +193,7 @@ fn hsum4(a: V, b: V, c: V, d: V) -> [f32; 4] {
 
 simd_matmul!("neon");
 simd_matmul_q8!("neon");
+simd_packed!("neon");
 
 fn leaf(w: WType) -> MatmulFn {
     match w {

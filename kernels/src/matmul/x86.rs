@@ -49,7 +49,7 @@ fn has_avx2() -> bool {
 }
 
 mod avx2 {
-    use super::super::{simd_matmul, simd_matmul_q8, simd_q8_int, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use super::super::{simd_matmul, simd_matmul_q8, simd_packed, simd_q8_int, MatmulFn, WT_BF16, WT_F16, WT_F32};
     use crate::WType;
     use core::arch::x86_64::*;
 
@@ -64,11 +64,64 @@ mod avx2 {
     const MRQ: usize = 4;
     const NRQ: usize = 2;
     const NRQ1: usize = 4;
+    // Packed tile: 6 rows × 2 vectors = 12 accumulators + 2 panel vectors + 1 broadcast; the
+    // panel (256 × 16 floats, 16 KiB) stays in L1.
+    const PMR: usize = 6;
+    const PNV: usize = 2;
+    const PKC: usize = 256;
 
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
     fn zero() -> V {
         _mm256_setzero_ps()
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn storex(p: *mut f32, v: V) {
+        unsafe { _mm256_storeu_ps(p, v) }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn bcast(p: *const f32) -> V {
+        unsafe { _mm256_broadcast_ss(&*p) }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn add(a: V, b: V) -> V {
+        _mm256_add_ps(a, b)
+    }
+    /// The packed driver transposes 8 × 8 blocks in registers (`transpose`).
+    const TRANSPOSE: bool = true;
+    /// 8 × 8 transpose: out[l] lane r = v[r] lane l.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn transpose(v: [V; 8]) -> [V; 8] {
+        let t0 = _mm256_unpacklo_ps(v[0], v[1]);
+        let t1 = _mm256_unpackhi_ps(v[0], v[1]);
+        let t2 = _mm256_unpacklo_ps(v[2], v[3]);
+        let t3 = _mm256_unpackhi_ps(v[2], v[3]);
+        let t4 = _mm256_unpacklo_ps(v[4], v[5]);
+        let t5 = _mm256_unpackhi_ps(v[4], v[5]);
+        let t6 = _mm256_unpacklo_ps(v[6], v[7]);
+        let t7 = _mm256_unpackhi_ps(v[6], v[7]);
+        let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        [
+            _mm256_permute2f128_ps::<0x20>(s0, s4),
+            _mm256_permute2f128_ps::<0x20>(s1, s5),
+            _mm256_permute2f128_ps::<0x20>(s2, s6),
+            _mm256_permute2f128_ps::<0x20>(s3, s7),
+            _mm256_permute2f128_ps::<0x31>(s0, s4),
+            _mm256_permute2f128_ps::<0x31>(s1, s5),
+            _mm256_permute2f128_ps::<0x31>(s2, s6),
+            _mm256_permute2f128_ps::<0x31>(s3, s7),
+        ]
     }
     /// 8 int8 weights widened to f32.
     #[target_feature(enable = "avx2,fma,f16c")]
@@ -137,6 +190,7 @@ mod avx2 {
 
     simd_matmul!("avx2,fma,f16c");
     simd_matmul_q8!("avx2,fma,f16c");
+    simd_packed!("avx2,fma,f16c");
 
     // Integer-dot q8_0 (`avx2_i8`): 1 × 4 tile for m = 1, R × 2 for m = 2..4.
     const NI: usize = 2;
@@ -207,7 +261,7 @@ mod avx2 {
 }
 
 mod avx512 {
-    use super::super::{simd_matmul, simd_matmul_q8, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use super::super::{simd_matmul, simd_matmul_q8, simd_packed, MatmulFn, WT_BF16, WT_F16, WT_F32};
     use crate::WType;
     use core::arch::x86_64::*;
 
@@ -222,11 +276,37 @@ mod avx512 {
     const MRQ: usize = 4;
     const NRQ: usize = 4;
     const NRQ1: usize = 8;
+    // Packed tile: 12 rows × 2 vectors = 24 accumulators + 2 panel vectors + 1 broadcast of
+    // the 32 zmm; the panel (128 × 32 floats, 16 KiB) stays in L1.
+    const PMR: usize = 12;
+    const PNV: usize = 2;
+    const PKC: usize = 256;
 
     #[target_feature(enable = "avx512f")]
     #[inline]
     fn zero() -> V {
         _mm512_setzero_ps()
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn storex(p: *mut f32, v: V) {
+        unsafe { _mm512_storeu_ps(p, v) }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn bcast(p: *const f32) -> V {
+        unsafe { _mm512_set1_ps(*p) }
+    }
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn add(a: V, b: V) -> V {
+        _mm512_add_ps(a, b)
+    }
+    /// The packed driver packs element by element here (no 16 × 16 register transpose).
+    const TRANSPOSE: bool = false;
+    #[inline(always)]
+    fn transpose(v: [V; L]) -> [V; L] {
+        v
     }
     /// 16 int8 weights widened to f32.
     #[target_feature(enable = "avx512f")]
@@ -299,6 +379,7 @@ mod avx512 {
 
     simd_matmul!("avx512f");
     simd_matmul_q8!("avx512f");
+    simd_packed!("avx512f");
 
     /// The exact q8_0 driver, the m > 4 path of `avx512vnni`.
     ///
