@@ -292,7 +292,13 @@ impl Engine {
         let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
         let (mut pg_graph, graph) = PlanGraph::build(&model, &grids, c.max_prompt_len(), Stages::ENGINE)?;
         pg_graph.label_weights(|b| md.store.name_of(b));
-        let plan_exec = compile(pg_graph, opts.backend, opts.plan_threads)?;
+        let mut plan_exec = compile(pg_graph, opts.backend, opts.plan_threads)?;
+        // The template's tokens before the first image block, prefilled once into the cache
+        // rows every prefill then attends to (plan.rs; DESIGN §1.2).
+        if let Some(pf) = &graph.prefix {
+            graph.prefix_inputs(&model, plan_exec.as_mut());
+            plan_exec.run(pf.stage, &graph.params, &[])?;
+        }
         let mut reads = vec![graph.waypoints];
         reads.extend(graph.mem_k.iter().chain(&graph.mem_v));
         let (run, noise, ones, mems) = match (&f.action, &model.action) {

@@ -80,7 +80,7 @@ pub fn run(model: &Model, backend: Backend, threads: usize, grids: &[Grid], ids:
     let cfg = model.cfg;
     // sized for the template's longest prompt, which bounds this one (the caller checked)
     let max_prompt = cfg.max_prompt_len().max(ids.len());
-    let (mut g, mut pg) = PlanGraph::build(model, grids, max_prompt, Stages { vision: matches!(images, Images::Pixels(_)), plan_kv: true })?;
+    let (mut g, mut pg) = PlanGraph::build(model, grids, max_prompt, Stages { vision: matches!(images, Images::Pixels(_)), plan_kv: true, prefix: false })?;
     g.label_weights(|b| model.store.name_of(b));
     let ptaps = taps(&g);
     let mut exec = compile(g, backend, threads)?;

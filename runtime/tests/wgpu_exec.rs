@@ -586,10 +586,10 @@ fn arch_parity(wtype: WType, vision: bool, tol: f64) {
     let max_prompt = cfg.max_prompt_len();
     let label = format!("{}{}", wtype.name(), if vision { "" } else { " (image tokens given)" });
     eprintln!("{label}:");
-    let (g, mut pg_cpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true }).unwrap();
+    let (g, mut pg_cpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true, prefix: vision }).unwrap();
     let ptaps = taps(&g);
     let cpu = cpu_exec(g);
-    let (g, mut pg_gpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true }).unwrap();
+    let (g, mut pg_gpu) = PlanGraph::build(&model, &grids, max_prompt, Stages { vision, plan_kv: true, prefix: vision }).unwrap();
     let gpu = WgpuExec::with_context(ctx.clone(), g).unwrap_or_else(|e| panic!("{label}: {e}"));
     let mut pr = Pair { cpu, gpu, failures: Vec::new() };
     let prompts: Vec<Vec<i64>> = [f.max_instruction_tokens, 2, 9]
@@ -614,6 +614,13 @@ fn arch_parity(wtype: WType, vision: bool, tol: f64) {
             pr.write(pg_cpu.image_tokens, &t);
         }
     }
+    // the engine's form (with vision) prefills the template's prefix once, in its own stage
+    if let Some(pf) = &pg_cpu.prefix {
+        pg_cpu.prefix_inputs(&model, &mut pr.cpu);
+        pg_gpu.prefix_inputs(&model, &mut pr.gpu);
+        run_tapped(&mut pr, &ptaps, pf.stage, &pg_cpu.params, &[], &label, tol);
+    }
+    assert_eq!(pg_cpu.prefix.is_some(), vision, "{label}: the tiny template has tokens before its image");
     let mem: Vec<(BufId, usize)> = pg_cpu.mem_k.iter().chain(&pg_cpu.mem_v).map(|&b| (b, f.plan.spatial_tokens * f.action.as_ref().unwrap().hidden)).collect();
     for prompt_ids in &prompts {
         pg_cpu.inputs(&model, prompt_ids, &grids, &mut pr.cpu).unwrap();

@@ -8,6 +8,12 @@
 //! Stages: `vision`, `prefill`, `latents`, `spatial` (with the waypoints and the plan memory)
 //! and, for traces only, `plan_kv` (the cached plan KV in DESIGN §3's layout). Per-call
 //! parameters: the prompt length L and the first row of each image's tokens in the prompt.
+//!
+//! With [`Stages::prefix`] the template's tokens before the first image block (DESIGN §1.2: they
+//! do not depend on the frame; with the instruction after the image, as in Qwen's chat template,
+//! they are constants of the template) get their own `prefix` stage, which the engine runs once
+//! at open: `prefill` then runs only the rows from the first image block on, at cache position
+//! P0, attending to the prefix's cached keys and values. Nothing else writes cache rows < P0.
 //! The host side ([`PlanGraph::inputs`]) gathers the embedding rows of the prompt from the
 //! mapped table and computes the M-RoPE positions; nothing there allocates.
 
@@ -69,11 +75,22 @@ pub struct Stages {
     pub vision: bool,
     /// the trace-only `plan_kv` stage and its buffer (with an action model)
     pub plan_kv: bool,
+    /// a `prefix` stage for the template's tokens before the first image block, prefilled once
+    /// (when the template has such tokens and no instruction among them; else one prefill)
+    pub prefix: bool,
 }
 
 impl Stages {
-    /// What the engine runs: the vision tower, no trace stage.
-    pub const ENGINE: Stages = Stages { vision: true, plan_kv: false };
+    /// What the engine runs: the vision tower, the prefix prefilled once, no trace stage.
+    pub const ENGINE: Stages = Stages { vision: true, plan_kv: false, prefix: true };
+}
+
+/// The prefix stage of a planner graph (see the module header).
+pub struct Prefix {
+    pub stage: StageId,
+    ids: Vec<i64>, // i64 [P0] the template's ids before the first image block
+    x: BufId,      // f32 [P0, d] their embeddings (host-written), then the prefix's residual stream
+    pos: BufId,    // i64 [3, P0] their M-RoPE positions (text before any image: t = h = w = index)
 }
 
 /// The planner graph's buffers, stages and parameters the host side touches.
@@ -84,13 +101,15 @@ pub struct PlanGraph {
     pub spatial_stage: StageId,
     /// trace only: the cached plan KV into `plan_kv` (with an action model)
     pub plan_kv_stage: Option<StageId>,
+    /// the prefix stage, when the graph has one (run it after [`PlanGraph::prefix_inputs`])
+    pub prefix: Option<Prefix>,
     /// f32 [n_img_tokens, d]: the vision tower's output, or written by the caller without one
     pub image_tokens: BufId,
     pub waypoints: BufId,  // f32 [K, 6]
     pub mem_k: Vec<BufId>, // per action block f32 [K, D] (k-normed)
     pub mem_v: Vec<BufId>, // per action block f32 [K, D]
     x: BufId,              // f32 [rows, d] the prompt's embeddings (host-written; image rows copied in)
-    pos_pre: BufId,        // i64 [3, rows]
+    pos_pre: BufId,        // i64 [3, rows - P0] the positions of the rows prefill runs
     pos_lat: Vec<BufId>,   // per latent step i64 [3]
     pos_tail: BufId,       // i64 [3, bridge + K]
     p_len: ParamId,
@@ -131,11 +150,14 @@ impl PlanGraph {
             Some(v) => v.tokens,
             None => g.input("plan.image_tokens", n_tok * d),
         };
-        let p_len = g.param("prompt length", 1, rows);
-        let p_img: Vec<ParamId> = tok.iter().map(|&t| g.param("image token row", 0, rows.saturating_sub(t))).collect();
+        // P0: template entries before the first image block, if they hold no instruction
+        let first_img = cfg.ftact.template.iter().position(|&t| t == -1).unwrap_or(0);
+        let p0 = if stages.prefix && first_img > 0 && first_img < rows && !cfg.ftact.template[..first_img].contains(&-2) { first_img } else { 0 };
+        let p_len = g.param("prompt length", p0 + 1, rows);
+        let p_img: Vec<ParamId> = tok.iter().map(|&t| g.param("image token row", p0, rows.saturating_sub(t).max(p0))).collect();
         let tb = TextBufs::new(&mut g, c, cap, rows.max(tail));
         let x = g.writable(tb.x);
-        let pos_pre = g.input_i64("plan.pos_prefill", 3 * rows);
+        let pos_pre = g.input_i64("plan.pos_prefill", 3 * (rows - p0));
         let pos_lat: Vec<BufId> = (0..m_steps).map(|m| g.input_i64(format!("plan.pos_latent.{m}"), 3)).collect();
         let pos_tail = g.input_i64("plan.pos_tail", 3 * tail);
         let latents = g.buf("plan.latents", m_steps * d);
@@ -148,22 +170,37 @@ impl PlanGraph {
             model.plan.spatial_tokens.row_into(j, &mut tail_in[(nb + j) * d..(nb + j + 1) * d]);
         }
         let tail_in = g.constant("plan.tail_embeddings", tail_in);
-        let len = g.expr(p_len, 1, 0)?;
+        let p0i = p0 as i64;
+        // the rows prefill runs: the whole prompt, or the rows from P0 on (x row 0 = prompt row P0)
+        let len = g.expr(p_len, 1, -p0i)?;
 
-        // prefill: image tokens into their rows, then one forward of the prompt
+        let prefix = if p0 > 0 {
+            let st = g.stage("prefix");
+            let px = g.buf("text.x_prefix", p0 * d);
+            let px = g.writable(px);
+            let ppos = g.input_i64("plan.pos_prefix", 3 * p0);
+            model.text.forward(&mut g, st, c, &tb.with_input(px), Expr::c(p0), ppos, p0, Expr::c(0), None);
+            Some(Prefix { stage: st, ids: cfg.ftact.template[..p0].to_vec(), x: px, pos: ppos })
+        } else {
+            None
+        };
+
+        // prefill: image tokens into their rows, then one forward of the prompt (after P0)
         let pre = g.stage("prefill");
         let mut t0 = 0;
         for (j, &t) in tok.iter().enumerate() {
-            let dst = g.expr(p_img[j], d as i64, 0)?;
+            let dst = g.expr(p_img[j], d as i64, -p0i * d as i64)?;
             g.copy(pre, image_tokens, Expr::c(t0 * d), x, dst, t * d);
             t0 += t;
         }
-        model.text.forward(&mut g, pre, c, &tb, len, pos_pre, rows, Expr::c(0), None);
-        g.tap(pre, "prefill_hidden", tb.out, vec![len, Expr::c(d)]);
+        model.text.forward(&mut g, pre, c, &tb, len, pos_pre, rows - p0, Expr::c(p0), None);
+        if p0 == 0 {
+            g.tap(pre, "prefill_hidden", tb.out, vec![len, Expr::c(d)]);
+        }
 
         // latent steps: z_1 is the last prefill row; feeding z_m gives z_{m+1}
         let lat = g.stage("latents");
-        let last = g.expr(p_len, d as i64, -(d as i64))?;
+        let last = g.expr(p_len, d as i64, -(((p0 + 1) * d) as i64))?;
         g.copy(lat, tb.out, last, latents, Expr::c(0), d);
         for (m, &pos) in pos_lat.iter().enumerate() {
             g.copy_c(lat, latents, m * d, x, 0, d);
@@ -230,6 +267,7 @@ impl PlanGraph {
             latents_stage: lat,
             spatial_stage: sp,
             plan_kv_stage,
+            prefix,
             image_tokens,
             waypoints,
             mem_k,
@@ -264,17 +302,24 @@ impl PlanGraph {
         }
         prompt::check_input_ids(cfg, ids, grids, self.rows)?;
         let l = ids.len();
+        // prompt row i is x row i - p0: the prefix's rows are in the cache already
+        let p0 = self.prefix.as_ref().map_or(0, |p| p.ids.len());
+        if let Some(pf) = &self.prefix {
+            if l <= p0 || ids[..p0] != pf.ids[..] {
+                return Err(ModelError::input(format!("plan: the prompt does not start with the template's {p0} prefilled tokens")));
+            }
+        }
         let x = io.f32_mut(self.x);
         x[..self.rows * d].fill(0.0);
         let mut img = 0;
-        for (i, &id) in ids.iter().enumerate() {
+        for (i, &id) in ids.iter().enumerate().skip(p0) {
             if id == cfg.tokens.image {
                 if i == 0 || ids[i - 1] != cfg.tokens.image {
                     self.params[self.p_img[img].0 as usize] = i;
                     img += 1;
                 }
             } else {
-                model.text.embed(id, &mut x[i * d..(i + 1) * d]);
+                model.text.embed(id, &mut x[(i - p0) * d..(i - p0 + 1) * d]);
             }
         }
         let p = prompt::rope_index(cfg, ids, grids, &mut self.pos[..3 * l]);
@@ -287,7 +332,9 @@ impl PlanGraph {
         let pre = io.i64_mut(self.pos_pre);
         pre.fill(0);
         for a in 0..3 {
-            pre[a * self.rows..a * self.rows + l].copy_from_slice(&self.pos[a * l..(a + 1) * l]);
+            // the prefix's positions are 0..p0 on every axis ([`PlanGraph::prefix_inputs`])
+            debug_assert!((0..p0).all(|i| self.pos[a * l + i] == i as i64));
+            pre[a * (self.rows - p0)..a * (self.rows - p0) + l - p0].copy_from_slice(&self.pos[a * l + p0..(a + 1) * l]);
         }
         for (m, &b) in self.pos_lat.iter().enumerate() {
             io.i64_mut(b).fill(p + 1 + m as i64);
@@ -303,6 +350,25 @@ impl PlanGraph {
         self.max_pos = p;
         self.len = l;
         Ok(())
+    }
+
+    /// Writes the prefix stage's inputs (the embeddings of the template's tokens before the first
+    /// image block and their positions 0..P0); run `prefix.stage` next. Without a prefix stage
+    /// this does nothing.
+    pub fn prefix_inputs(&self, model: &Model, io: &mut dyn HostIo) {
+        let Some(pf) = &self.prefix else { return };
+        let d = model.cfg.text.hidden;
+        let p0 = pf.ids.len();
+        let x = io.f32_mut(pf.x);
+        for (i, &id) in pf.ids.iter().enumerate() {
+            model.text.embed(id, &mut x[i * d..(i + 1) * d]);
+        }
+        let pos = io.i64_mut(pf.pos);
+        for a in 0..3 {
+            for (i, p) in pos[a * p0..(a + 1) * p0].iter_mut().enumerate() {
+                *p = i as i64;
+            }
+        }
     }
 
     /// The M-RoPE positions of the last prompt: i64 [3, L].

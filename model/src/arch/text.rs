@@ -79,6 +79,7 @@ impl<'a> TextModel<'a> {
 
 /// The decoder's buffers in a graph: activations for forwards of up to `max_m` rows and the
 /// KV cache of `cap` positions.
+#[derive(Clone)]
 pub struct TextBufs {
     pub cap: usize,
     pub max_m: usize,
@@ -97,6 +98,11 @@ pub struct TextBufs {
 }
 
 impl TextBufs {
+    /// The same buffers with the forward's input (and residual stream) in `x` instead.
+    pub fn with_input(&self, x: BufId) -> TextBufs {
+        TextBufs { x, ..self.clone() }
+    }
+
     pub fn new(g: &mut Graph, c: &TextConfig, cap: usize, max_m: usize) -> TextBufs {
         let (d, q, kv) = (c.hidden, c.heads * c.head_dim, c.kv_heads * c.head_dim);
         let mut inv_freq = vec![0f64; c.head_dim / 2];
