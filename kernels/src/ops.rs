@@ -3,13 +3,65 @@
 //! transformers `qwen2_5_vl` (Qwen2RMSNorm, apply_multimodal_rotary_pos_emb with rotate_half,
 //! eager causal GQA attention) and `activations.py` (GELU erf / tanh).
 //!
-//! Scalar on purpose: these are O(m·d) next to the O(m·d²) matmuls. Loops that matter
-//! (attention dot products) are written with independent partial sums so LLVM vectorizes them
-//! at the baseline ISA. Single-threaded unless noted. Buffers are documented as `dtype [shape]`,
-//! row-major (kernels/README.md).
+//! Portable Rust, no intrinsics: these are O(m·d) next to the O(m·d²) matmuls, but at the
+//! profile's scale (issue 14: norms, activations and the softmax were a third of the vision
+//! tower and the action model) they must vectorize. So every hot loop is branch-free and
+//! written with independent partial sums, which LLVM vectorizes at the baseline ISA:
+//! exp is a polynomial with Cody–Waite range reduction (`exp_f32`, `exp_f64`) instead of a libm
+//! call per element, weight vectors are decoded once per call, and the statistics of the norms
+//! stay in f64 (partial sums). Single-threaded unless noted. Buffers are documented as
+//! `dtype [shape]`, row-major (kernels/README.md).
 
 use crate::pool::ThreadPool;
 use crate::{SyncPtr, WVec};
+
+/// Widest row whose weight vector the norms decode once per call onto the stack (the 3B text
+/// width is 2048; wider rows decode per row).
+const NORM_STACK: usize = 4096;
+
+/// Sum of `f(v)` over `x` in f64 with 8 independent partial sums (vectorizable).
+#[inline(always)]
+fn sum_f64(x: &[f32], f: impl Fn(f64) -> f64) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let c = x.chunks_exact(8);
+    let r = c.remainder();
+    for ch in c {
+        for l in 0..8 {
+            acc[l] += f(ch[l] as f64);
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for &v in r {
+        s += f(v as f64);
+    }
+    s
+}
+
+/// out[r] = x[r] · scale(x[r]) · w for each row of width d = w.len, with the weight decoded
+/// once (rows up to [`NORM_STACK`]).
+#[inline(always)]
+fn scale_rows(x: &[f32], w: WVec, out: &mut [f32], scale: impl Fn(&[f32]) -> f32) {
+    let d = w.len;
+    let mut wbuf = [0.0f32; NORM_STACK];
+    let once = d <= NORM_STACK;
+    if once {
+        for (i, t) in wbuf[..d].iter_mut().enumerate() {
+            *t = w.get(i);
+        }
+    }
+    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+        let inv = scale(xr);
+        if once {
+            for ((o, &v), &wv) in or.iter_mut().zip(xr).zip(&wbuf[..d]) {
+                *o = (v * inv) * wv;
+            }
+        } else {
+            for (i, (o, &v)) in or.iter_mut().zip(xr).enumerate() {
+                *o = (v * inv) * w.get(i);
+            }
+        }
+    }
+}
 
 /// out[r] = x[r] * rsqrt(mean(x[r]^2) + eps) * w for each row of width d = w.len
 /// (HF Qwen2RMSNorm: f32 compute, the weight multiplies the normalized row).
@@ -21,13 +73,10 @@ pub fn rmsnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /*
         return;
     }
     debug_assert!(x.len().is_multiple_of(d) && out.len() >= x.len());
-    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-        let ss: f64 = xr.iter().map(|&v| (v as f64) * (v as f64)).sum();
-        let inv = (1.0 / (ss / d as f64 + eps as f64).sqrt()) as f32;
-        for (i, (o, &v)) in or.iter_mut().zip(xr).enumerate() {
-            *o = (v * inv) * w.get(i);
-        }
-    }
+    scale_rows(x, w, out, |xr| {
+        let ss = sum_f64(xr, |v| v * v);
+        (1.0 / (ss / d as f64 + eps as f64).sqrt()) as f32
+    });
 }
 
 /// y[r, :] += b (bias add; rows of width b.len).
@@ -122,25 +171,81 @@ pub fn mrope_strided(
     }
 }
 
+/// e^x in f32, branch-free (vectorizes): n = round(x·log2 e) by the 1.5·2^23 trick,
+/// r = x − n·ln 2 in two parts (Cody–Waite), e^r by its Taylor polynomial to r^7 (|r| ≤ ln2/2:
+/// truncation < 4e-9 relative), times 2^n through the exponent bits. x is clamped to
+/// [−87.33, 88.37] (the result stays normal: 1.2e-38 at the bottom instead of a subnormal or 0,
+/// 2.4e38 at the top instead of +inf); NaN stays NaN. Within 2 ulp (tests/ops.rs).
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75; // ln 2 with its low 12 mantissa bits zero: n·LN2_HI is exact
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
+    let x = x.clamp(-87.33, 88.37);
+    let t = x * LOG2E + MAGIC;
+    let n = t - MAGIC;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    // The low mantissa bits of t hold n in [-126, 127] (two's complement): 2^n = (n + 127) << 23,
+    // integer ops only (an `as i32` cast would not vectorize). A NaN x gives a NaN p.
+    p * f32::from_bits(t.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127) << 23)
+}
+
+/// e^x in f64, branch-free: as [`exp_f32`] with the 1.5·2^52 rounding trick and the Taylor
+/// polynomial to r^13 (truncation < 1e-17 relative); x clamped to [−708, 709]. For the
+/// activations the reference computes in f64 (GELU tanh) at f64-like accuracy.
+#[inline(always)]
+pub fn exp_f64(x: f64) -> f64 {
+    const LN2_HI: f64 = 0.693_147_180_369_123_8; // ln 2, low mantissa bits zero
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 · 2^52
+    let x = x.clamp(-708.0, 709.0);
+    let t = x * std::f64::consts::LOG2_E + MAGIC;
+    let n = t - MAGIC;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 6_227_020_800.0;
+    for c in [
+        1.0 / 479_001_600.0,
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + c;
+    }
+    // the low bits of t hold n (two's complement, |n| < 2^31): 2^n = (n + 1023) << 52
+    let nb = t.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(1023) << 52;
+    p * f64::from_bits(nb)
+}
+
 /// gate[i] = silu(gate[i]) * up[i] (SwiGLU; silu(x) = x / (1 + exp(-x))).
 pub fn silu_mul(gate: &mut [f32] /* f32 [len] */, up: &[f32] /* f32 [len] */) {
     debug_assert!(up.len() >= gate.len());
     for (g, &u) in gate.iter_mut().zip(up) {
-        *g = *g / (1.0 + (-*g).exp()) * u;
+        *g = *g / (1.0 + exp_f32(-*g)) * u;
     }
 }
 
 /// silu(x) = x / (1 + exp(-x)) in place.
 pub fn silu(x: &mut [f32]) {
     for v in x {
-        *v = *v / (1.0 + (-*v).exp());
+        *v = *v / (1.0 + exp_f32(-*v));
     }
 }
 
 /// sigmoid(x) = 1 / (1 + exp(-x)) in place.
 pub fn sigmoid(x: &mut [f32]) {
     for v in x {
-        *v = 1.0 / (1.0 + (-*v).exp());
+        *v = 1.0 / (1.0 + exp_f32(-*v));
     }
 }
 
@@ -165,11 +270,13 @@ pub fn gelu_erf(x: &mut [f32]) {
 
 /// GELU, tanh approximation (HF "gelu_pytorch_tanh", torch `approximate='tanh'`):
 /// x/2 · (1 + tanh(√(2/π) · (x + 0.044715 x³))), computed in f64.
+/// As x/2 · (1 + tanh u) = x / (1 + e^{-2u}), with [`exp_f64`] (vectorizes; no cancellation in
+/// the negative tail).
 pub fn gelu_tanh(x: &mut [f32]) {
     const C: f64 = 0.797_884_560_802_865_4; // sqrt(2/pi)
     for v in x {
         let t = *v as f64;
-        *v = (0.5 * t * (1.0 + (C * (t + 0.044715 * t * t * t)).tanh())) as f32;
+        *v = (t / (1.0 + exp_f64(-2.0 * C * (t + 0.044715 * t * t * t)))) as f32;
     }
 }
 
@@ -225,11 +332,18 @@ fn erfc_cf(x: f64) -> f64 {
 /// Numerically stable softmax in place (max-subtracted). An empty slice is left alone.
 pub fn softmax(x: &mut [f32]) {
     let mx = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-    let mut sum = 0.0f32;
     for v in x.iter_mut() {
-        *v = (*v - mx).exp();
-        sum += *v;
+        *v = exp_f32(*v - mx);
     }
+    let mut acc = [0.0f32; 8];
+    let c = x.chunks_exact(8);
+    let mut sum = c.remainder().iter().sum::<f32>();
+    for ch in c {
+        for l in 0..8 {
+            acc[l] += ch[l];
+        }
+    }
+    sum += ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
     let inv = 1.0 / sum;
     for v in x.iter_mut() {
         *v *= inv;
@@ -378,14 +492,11 @@ pub fn varnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /*
     if d == 0 {
         return;
     }
-    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-        let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
-        let var = if d > 1 { xr.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (d - 1) as f64 } else { 0.0 };
-        let r = (1.0 / (var + eps as f64).sqrt()) as f32;
-        for (i, (o, &v)) in or.iter_mut().zip(xr).enumerate() {
-            *o = v * r * w.get(i);
-        }
-    }
+    scale_rows(x, w, out, |xr| {
+        let mean = sum_f64(xr, |v| v) / d as f64;
+        let var = if d > 1 { sum_f64(xr, |v| (v - mean) * (v - mean)) / (d - 1) as f64 } else { 0.0 };
+        (1.0 / (var + eps as f64).sqrt()) as f32
+    });
 }
 
 /// Residual add: x[i] += y[i] over the shorter of the two (the blocks' `x += f(x)`).

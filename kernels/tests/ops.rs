@@ -111,6 +111,33 @@ fn erf_and_gelu() {
 }
 
 #[test]
+fn exp_polynomials_against_libm() {
+    // f32: within 2 ulp of the correctly rounded value over the unclamped range
+    let mut worst = 0.0f64;
+    for i in -873_300..=883_700 {
+        let x = i as f32 * 1e-4;
+        let want = (x as f64).exp();
+        let got = ops::exp_f32(x) as f64;
+        let ulp = (want as f32).abs() * f32::EPSILON;
+        worst = worst.max((got - want).abs() / ulp as f64);
+    }
+    assert!(worst <= 2.0, "exp_f32: worst {worst} ulp");
+    assert!(ops::exp_f32(f32::NAN).is_nan());
+    assert_eq!(ops::exp_f32(0.0), 1.0);
+    let (lo, hi) = (ops::exp_f32(-1e4), ops::exp_f32(1e4));
+    assert!(lo > 0.0 && lo.is_normal() && lo < 1.3e-38 && hi.is_finite() && hi > 2.0e38, "clamped ends {lo} {hi}");
+    // f64: within a few ulp (6e-16 relative) over the unclamped range
+    let mut worst = 0.0f64;
+    for i in -70_800..=70_899 {
+        let x = i as f64 * 0.01 + 0.003_7;
+        let want = x.exp();
+        worst = worst.max(((ops::exp_f64(x) - want) / want).abs());
+    }
+    assert!(worst <= 6e-16, "exp_f64: worst relative error {worst:e}");
+    assert!(ops::exp_f64(f64::NAN).is_nan());
+}
+
+#[test]
 fn softmax_stable() {
     let mut x = vec![1000.0f32, 1001.0, 999.0, -1e30];
     ops::softmax(&mut x);

@@ -7,6 +7,10 @@
 //! that an op never reads and writes the same buffer except through one `&mut` (in-place ops),
 //! and buffers are disjoint ranges of the arena, so the slices one op receives never overlap;
 //! [`Arena::r`] / [`Arena::w`] are the only `unsafe` here.
+//!
+//! Profiling: with `FTACT_PROFILE_OPS` set in the environment when a graph is compiled, every
+//! op is timed (per stage and op kind; matmuls by row count, with their GFLOP/s) and the totals
+//! are printed to stderr when the executor is dropped. Off, it costs one branch per run.
 
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{ops, Kernels};
@@ -71,6 +75,88 @@ pub struct CpuExec<'a> {
     arena: Arena,
     scores: Vec<f32>, // f32 [threads, widest attention]
     samplers: Vec<Sampler>,
+    /// with FTACT_PROFILE_OPS: per stage × op kind (calls, seconds, matmul flops)
+    prof: Option<Vec<(u64, f64, f64)>>,
+}
+
+/// Op kinds of the profile; matmuls split by row count (decode, tens of rows, many).
+const KINDS: [&str; 17] = [
+    "linear m=1",
+    "linear m=2..31",
+    "linear m>=32",
+    "norm",
+    "rope",
+    "kv_append",
+    "attention (cache)",
+    "attention (full)",
+    "attention (segments)",
+    "add",
+    "add_weight",
+    "activation",
+    "silu_mul",
+    "copy",
+    "gather_rows",
+    "adaptor_in",
+    "sampler_step",
+];
+
+/// The profile bucket of `op` and its matmul flops.
+fn kind(g: &Graph, op: &Op, params: &[usize]) -> (usize, f64) {
+    match op {
+        Op::Linear { w, rows, .. } => {
+            let m = rows.eval(params);
+            let (n, k) = match g.weights[w.0 as usize] {
+                Weight::Mat(wm) => (wm.rows, wm.cols),
+                Weight::Vec(_) => (0, 0),
+            };
+            (
+                if m <= 1 {
+                    0
+                } else if m < 32 {
+                    1
+                } else {
+                    2
+                },
+                2.0 * (m * n * k) as f64,
+            )
+        }
+        Op::Norm { .. } => (3, 0.0),
+        Op::Rope { .. } => (4, 0.0),
+        Op::KvAppend { .. } => (5, 0.0),
+        Op::Attention { .. } => (6, 0.0),
+        Op::AttentionFull { .. } => (7, 0.0),
+        Op::AttentionSegments { .. } => (8, 0.0),
+        Op::Add { .. } => (9, 0.0),
+        Op::AddWeight { .. } => (10, 0.0),
+        Op::Act { .. } => (11, 0.0),
+        Op::SiluMul { .. } => (12, 0.0),
+        Op::Copy { .. } => (13, 0.0),
+        Op::GatherRows { .. } => (14, 0.0),
+        Op::AdaptorIn { .. } => (15, 0.0),
+        Op::SamplerStep { .. } => (16, 0.0),
+    }
+}
+
+impl Drop for CpuExec<'_> {
+    fn drop(&mut self) {
+        let Some(p) = &self.prof else { return };
+        let mut out = String::from("ftact op profile (CPU executor):\n");
+        for (si, st) in self.g.stages.iter().enumerate() {
+            let rows = &p[si * KINDS.len()..(si + 1) * KINDS.len()];
+            let total: f64 = rows.iter().map(|r| r.1).sum();
+            if total == 0.0 {
+                continue;
+            }
+            out += &format!("  stage {:<10} {:>10.1} ms\n", st.name, total * 1e3);
+            for (k, &(n, t, fl)) in rows.iter().enumerate() {
+                if n > 0 {
+                    let gf = if fl > 0.0 { format!("{:>8.1} GFLOP/s", fl / t / 1e9) } else { String::new() };
+                    out += &format!("    {:<22} {:>8} calls {:>10.2} ms {:>5.1}% {gf}\n", KINDS[k], n, t * 1e3, 100.0 * t / total);
+                }
+            }
+        }
+        eprint!("{out}");
+    }
 }
 
 impl<'a> CpuExec<'a> {
@@ -119,7 +205,8 @@ impl<'a> CpuExec<'a> {
         }
         let scores = vec![0f32; ctx.pool.n_threads().max(1) * widest];
         let samplers = std::mem::take(&mut g.samplers);
-        Ok(CpuExec { g, ctx, arena: Arena { f, i, at }, scores, samplers })
+        let prof = std::env::var_os("FTACT_PROFILE_OPS").map(|_| vec![(0u64, 0f64, 0f64); g.stages.len() * KINDS.len()]);
+        Ok(CpuExec { g, ctx, arena: Arena { f, i, at }, scores, samplers, prof })
     }
 
     pub fn ctx(&self) -> &Ctx {
@@ -275,8 +362,21 @@ impl Executor for CpuExec<'_> {
     fn run(&mut self, s: StageId, params: &[usize], _reads: &[BufId]) -> Result<()> {
         self.g.check_params(params)?;
         let st = self.g.stages.get(s.0 as usize).ok_or_else(|| ModelError::input(format!("no stage {}", s.0)))?;
-        for op in &st.ops {
-            exec(&self.g, &self.ctx, &self.arena, &mut self.scores, &mut self.samplers, op, params);
+        match &mut self.prof {
+            None => {
+                for op in &st.ops {
+                    exec(&self.g, &self.ctx, &self.arena, &mut self.scores, &mut self.samplers, op, params);
+                }
+            }
+            Some(p) => {
+                for op in &st.ops {
+                    let t = std::time::Instant::now();
+                    exec(&self.g, &self.ctx, &self.arena, &mut self.scores, &mut self.samplers, op, params);
+                    let (k, fl) = kind(&self.g, op, params);
+                    let e = &mut p[s.0 as usize * KINDS.len() + k];
+                    *e = (e.0 + 1, e.1 + t.elapsed().as_secs_f64(), e.2 + fl);
+                }
+            }
         }
         Ok(())
     }
