@@ -116,6 +116,76 @@ impl Kernels {
         format!("matmul f32={} bf16={} f16={} q8_0={}", name(WType::F32), name(WType::BF16), name(WType::F16), name(WType::Q8_0))
     }
 
+    /// [`ops::attention_full`] (same contract, but `scratch` of
+    /// [`Kernels::attention_full_scratch`] floats per thread) as two matmuls per head with this
+    /// table's f32 leaf: each task (one head) copies Q_h [m, hd], K_h [n, hd] and V_hᵀ [hd, n]
+    /// into contiguous scratch, S = Q_h·K_hᵀ·scale, a softmax per row, then out_h = S·V_h
+    /// written in place into `out`'s columns of head h. The per-row form reached ~11 GFLOP/s per
+    /// core on the vision windows (n dots of hd, then n axpys of hd, per query row).
+    pub fn attention_full(
+        &self,
+        pool: &ThreadPool,
+        q: &[f32],
+        q_stride: usize,
+        m: usize,
+        k: &[f32],
+        v: &[f32],
+        kv_stride: usize,
+        n: usize,
+        heads: usize,
+        hd: usize,
+        scratch: &mut [f32],
+        out: &mut [f32],
+    ) {
+        if m == 0 || n == 0 || heads == 0 {
+            return;
+        }
+        let width = heads * hd;
+        let per = Kernels::attention_full_scratch(m, n, hd);
+        // Hard checks: the tasks below write through raw pointers.
+        assert!(q_stride >= width && kv_stride >= width, "attention_full: strides smaller than heads*hd");
+        assert!(q.len() >= (m - 1) * q_stride + width && out.len() >= m * width);
+        assert!(k.len() >= (n - 1) * kv_stride + width && v.len() >= (n - 1) * kv_stride + width);
+        assert!(scratch.len() >= pool.n_threads() * per, "attention_full: scratch must be [n_threads, Kernels::attention_full_scratch(m, n, hd)]");
+        let mm = self.mm[wtype_index(WType::F32)].exact;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let sp = SyncPtr(scratch.as_mut_ptr());
+        let op = SyncPtr(out.as_mut_ptr());
+        let task = |h: usize, thread: usize| {
+            // SAFETY: scratch region `thread` is used by one task at a time; bounds checked above.
+            let sc = unsafe { std::slice::from_raw_parts_mut(sp.get().add(thread * per), per) };
+            let (qh, rest) = sc.split_at_mut(m * hd);
+            let (kh, rest) = rest.split_at_mut(n * hd);
+            let (vt, s) = rest.split_at_mut(hd * n);
+            for r in 0..m {
+                qh[r * hd..(r + 1) * hd].copy_from_slice(&q[r * q_stride + h * hd..][..hd]);
+            }
+            for p in 0..n {
+                kh[p * hd..(p + 1) * hd].copy_from_slice(&k[p * kv_stride + h * hd..][..hd]);
+                for (c, &x) in v[p * kv_stride + h * hd..][..hd].iter().enumerate() {
+                    vt[c * n + p] = x;
+                }
+            }
+            // SAFETY: the f32 leaf resolved for this CPU; x [m, hd], W [n, hd] / [hd, n] as f32
+            // bytes, y rows of stride n / width: all within the slices above (and out[r, h, :]
+            // for r < m belongs to this task alone).
+            unsafe {
+                mm(qh.as_ptr(), m, hd, kh.as_ptr() as *const u8, n, s.as_mut_ptr(), n);
+                for row in s[..m * n].chunks_exact_mut(n) {
+                    row.iter_mut().for_each(|x| *x *= scale);
+                    ops::softmax(row);
+                }
+                mm(s.as_ptr(), m, n, vt.as_ptr() as *const u8, hd, op.get().add(h * hd), width);
+            }
+        };
+        pool.run(heads, &task);
+    }
+
+    /// Scratch floats per pool thread [`Kernels::attention_full`] needs: Q_h, K_h, V_hᵀ and S.
+    pub const fn attention_full_scratch(m: usize, n: usize, hd: usize) -> usize {
+        m * hd + 2 * n * hd + m * n
+    }
+
     /// The matmul leaf this table uses for weights of type `w`.
     pub fn matmul_variant(&self, w: WType) -> Variant {
         self.mm[wtype_index(w)]

@@ -6,7 +6,7 @@ mod common;
 use common::Rng;
 use ftact_kernels::ops;
 use ftact_kernels::pool::ThreadPool;
-use ftact_kernels::{WType, WVec};
+use ftact_kernels::{Kernels, WType, WVec};
 use ftact_quant::encode_all;
 
 fn close(got: f32, want: f64, rel: f64, abs: f64) -> bool {
@@ -284,7 +284,15 @@ fn attention_matches_naive_gqa() {
 #[test]
 fn attention_full_matches_naive() {
     let mut rng = Rng(11);
-    for &(m, n, heads, hd, extra) in &[(1usize, 1usize, 1usize, 4usize, 0usize), (5, 7, 3, 8, 0), (9, 4, 2, 16, 5), (67, 6, 4, 8, 3)] {
+    for &(m, n, heads, hd, extra) in &[
+        (1usize, 1usize, 1usize, 4usize, 0usize),
+        (5, 7, 3, 8, 0),
+        (9, 4, 2, 16, 5),
+        (67, 6, 4, 8, 3),
+        (40, 64, 2, 64, 0),
+        (19, 6, 8, 64, 7),
+        (33, 45, 3, 37, 2),
+    ] {
         let w = heads * hd;
         let (qs, ks) = (w + extra, w + 2 * extra);
         let q: Vec<f32> = rng.vec(m * qs).iter().map(|v| v * 2.0).collect();
@@ -292,9 +300,14 @@ fn attention_full_matches_naive() {
         let v = rng.vec(n * ks);
         for threads in [1usize, 3] {
             let pool = ThreadPool::new(threads);
-            let mut scores = vec![0f32; threads * n];
+            let mut scores = vec![0f32; threads * n.max(Kernels::attention_full_scratch(m, n, hd))];
             let mut out = vec![0f32; m * w];
+            let mut out_d = vec![f32::NAN; m * w];
             ops::attention_full(&pool, &q, qs, m, &k, &v, ks, n, heads, hd, &mut scores, &mut out);
+            // the matmul form, with the detected and the scalar kernel tables
+            Kernels::detect().attention_full(&pool, &q, qs, m, &k, &v, ks, n, heads, hd, &mut scores, &mut out_d);
+            let mut out_s = vec![f32::NAN; m * w];
+            Kernels::scalar().attention_full(&pool, &q, qs, m, &k, &v, ks, n, heads, hd, &mut scores, &mut out_s);
             for r in 0..m {
                 for h in 0..heads {
                     let s: Vec<f64> = (0..n)
@@ -307,6 +320,10 @@ fn attention_full_matches_naive() {
                         let want: f64 = (0..n).map(|p| e[p] / z * v[p * ks + h * hd + i] as f64).sum();
                         let got = out[r * w + h * hd + i];
                         assert!(close(got, want, 1e-5, 1e-6), "m{m} n{n} h{h} [{r},{i}] {got} vs {want}");
+                        let got = out_d[r * w + h * hd + i];
+                        assert!(close(got, want, 1e-5, 1e-6), "detected: m{m} n{n} h{h} [{r},{i}] {got} vs {want}");
+                        let got = out_s[r * w + h * hd + i];
+                        assert!(close(got, want, 1e-5, 1e-6), "scalar table: m{m} n{n} h{h} [{r},{i}] {got} vs {want}");
                     }
                 }
             }

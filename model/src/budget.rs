@@ -89,7 +89,9 @@ pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_f
         sum(&[
             mul(&[4, n, 9 * ch + 2 * v.ffn]),
             mul(&[4, cells, 8 * ch + v.out_hidden]),
-            mul(&[4, plan_threads, per_image]),
+            // per thread: the attention's Q, K, Vᵀ and scores of the widest (full) segment
+            // (ftact_kernels::Kernels::attention_full_scratch)
+            mul(&[4, plan_threads, per_image, 3 * (ch / v.heads.max(1)) + per_image]),
             mul(&[8, 8 * cells + 3 * n + ch]),
         ]),
     )?;
@@ -127,7 +129,11 @@ pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_f
                 mul(&[4, 2 * da + 8 * ad + 256 + 2 * (k + 1) * ad]),
                 mul(&[4, a.depth, 2 * ad]),
                 mul(&[4, a.sampler.steps + 4, h, da]),
-                mul(&[4, act_threads, seq.max(k + 1)]),
+                // per thread: Q, K, Vᵀ and scores of the self- (seq keys) or cross-attention
+                // (k + 1 keys), whichever has more keys
+                mul(&[4, act_threads, seq, ad / a.heads.max(1)]),
+                mul(&[8, act_threads, seq.max(k + 1), ad / a.heads.max(1)]),
+                mul(&[4, act_threads, seq, seq.max(k + 1)]),
                 mul(&[8, 8, a.sampler.train_timesteps + a.sampler.steps + 2]),
             ]),
         )?;

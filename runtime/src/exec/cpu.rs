@@ -73,7 +73,7 @@ pub struct CpuExec<'a> {
     g: Graph<'a>,
     ctx: Ctx,
     arena: Arena,
-    scores: Vec<f32>, // f32 [threads, widest attention]
+    scores: Vec<f32>, // f32 [threads, widest attention's scratch] (scores, or scores + one head's K/V)
     samplers: Vec<Sampler>,
     /// with FTACT_PROFILE_OPS: per stage × op kind (calls, seconds, matmul flops)
     prof: Option<Vec<(u64, f64, f64)>>,
@@ -192,13 +192,15 @@ impl<'a> CpuExec<'a> {
                 }
             }
         }
-        let mut widest = 0usize;
+        let mut widest = 0usize; // scratch floats per thread of the widest attention
         for st in &g.stages {
             for op in &st.ops {
                 widest = widest.max(match op {
                     Op::Attention { cap, .. } => *cap,
-                    Op::AttentionFull { n, .. } => *n,
-                    Op::AttentionSegments { segs, .. } => g.segs[segs.0 as usize].iter().map(|s| s.len).max().unwrap_or(0),
+                    Op::AttentionFull { m, n, head_dim, .. } => Kernels::attention_full_scratch(*m, *n, *head_dim),
+                    Op::AttentionSegments { segs, head_dim, .. } => {
+                        g.segs[segs.0 as usize].iter().map(|s| Kernels::attention_full_scratch(s.len, s.len, *head_dim)).max().unwrap_or(0)
+                    }
                     _ => 0,
                 });
             }
@@ -268,14 +270,27 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sam
                 ops::attention(&ctx.pool, &a.r(*q)[..m * w], m, *heads, *kv_heads, *head_dim, a.r(*kc), a.r(*vc), *cap, s0, scores, &mut a.w(*out)[..m * w]);
             }
             Op::AttentionFull { q, k, v, out, m, n, heads, head_dim } => {
-                ops::attention_full(&ctx.pool, a.strided(q), q.stride, *m, a.strided(k), a.strided(v), k.stride, *n, *heads, *head_dim, scores, a.w(*out));
+                ctx.kernels.attention_full(
+                    &ctx.pool,
+                    a.strided(q),
+                    q.stride,
+                    *m,
+                    a.strided(k),
+                    a.strided(v),
+                    k.stride,
+                    *n,
+                    *heads,
+                    *head_dim,
+                    scores,
+                    a.w(*out),
+                );
             }
             Op::AttentionSegments { q, k, v, out, heads, head_dim, segs, .. } => {
                 let w = heads * head_dim;
                 let (qs, ks, vs, o) = (a.strided(q), a.strided(k), a.strided(v), a.w(*out));
                 for sg in &g.segs[segs.0 as usize] {
                     let (s0, n) = (sg.start, sg.len);
-                    ops::attention_full(
+                    ctx.kernels.attention_full(
                         &ctx.pool,
                         &qs[s0 * q.stride..],
                         q.stride,
