@@ -1,5 +1,7 @@
 //! matmul benchmark at Qwen2.5-VL-3B text-decoder shapes (k = 2048 hidden; n = 2048 for q/o,
-//! n = 11008 for gate/up), prefill m = 256 and decode m = 1, f32 and bf16 weights.
+//! n = 11008 for gate/up), prefill m = 256 and decode m = 1, f32, bf16, f16 and q8_0 weights
+//! (each next to faer's f32 product of the same shape; max|diff| against faer includes the
+//! weight format's rounding).
 //! ftact (`Kernels::detect()`, `ThreadPool` of T threads) is compared with faer 0.24's
 //! `matmul` on the same f32 product in the same run (faer has no bf16 input; the bf16 rows are
 //! compared with faer on the f32 weights, i.e. what using faer would cost).
@@ -69,7 +71,7 @@ fn main() {
             let ym = MatMut::from_row_major_slice_mut(&mut y_faer, m, n);
             matmul(ym, Accum::Replace, xm, wt, 1.0f32, par);
         });
-        for wtype in [WType::F32, WType::BF16] {
+        for wtype in [WType::F32, WType::BF16, WType::F16, WType::Q8_0] {
             let mut wb = Vec::new();
             ftact_quant::encode_all(wtype, &wf, &mut wb);
             let w = WMat { bytes: &wb, wtype, rows: n, cols: k };

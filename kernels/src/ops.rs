@@ -227,6 +227,37 @@ pub fn exp_f64(x: f64) -> f64 {
     p * f64::from_bits(nb)
 }
 
+/// Elements below which the `*_par` forms run on the calling thread only (waking the pool costs
+/// more than 16k elements of exp).
+const PAR_MIN: usize = 16 * 1024;
+
+/// `f` over contiguous chunks of `x`, one per pool thread (`x.len() < PAR_MIN`: on the caller).
+pub fn map_par(pool: &ThreadPool, x: &mut [f32], f: fn(&mut [f32])) {
+    let (len, t) = (x.len(), pool.n_threads().max(1));
+    if len < PAR_MIN || t == 1 {
+        return f(x);
+    }
+    let xp = SyncPtr(x.as_mut_ptr());
+    // SAFETY: chunk c is [len·c/t, len·(c+1)/t): disjoint across tasks, inside x, which the
+    // pool's join keeps borrowed.
+    pool.run(t, &|c, _| f(unsafe { std::slice::from_raw_parts_mut(xp.get().add(len * c / t), len * (c + 1) / t - len * c / t) }));
+}
+
+/// [`silu_mul`] over contiguous chunks, one per pool thread.
+pub fn silu_mul_par(pool: &ThreadPool, gate: &mut [f32], up: &[f32]) {
+    let (len, t) = (gate.len(), pool.n_threads().max(1));
+    assert!(up.len() >= len, "silu_mul_par: up shorter than gate");
+    if len < PAR_MIN || t == 1 {
+        return silu_mul(gate, up);
+    }
+    let gp = SyncPtr(gate.as_mut_ptr());
+    pool.run(t, &|c, _| {
+        let (lo, hi) = (len * c / t, len * (c + 1) / t);
+        // SAFETY: as in `map_par`: disjoint chunks of gate; up is only read.
+        silu_mul(unsafe { std::slice::from_raw_parts_mut(gp.get().add(lo), hi - lo) }, &up[lo..hi])
+    });
+}
+
 /// gate[i] = silu(gate[i]) * up[i] (SwiGLU; silu(x) = x / (1 + exp(-x))).
 pub fn silu_mul(gate: &mut [f32] /* f32 [len] */, up: &[f32] /* f32 [len] */) {
     debug_assert!(up.len() >= gate.len());

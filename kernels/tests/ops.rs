@@ -63,6 +63,26 @@ fn add_bias_and_activations() {
     }
 }
 
+#[test]
+fn parallel_forms_equal_the_serial_ones() {
+    let mut rng = Rng(8);
+    for len in [5usize, 16 * 1024 - 1, 16 * 1024, 100_003] {
+        let x: Vec<f32> = rng.vec(len).iter().map(|v| v * 8.0).collect();
+        let up = rng.vec(len);
+        for t in [1usize, 2, 3] {
+            let pool = ThreadPool::new(t);
+            let (mut a, mut b) = (x.clone(), x.clone());
+            ops::silu_mul(&mut a, &up);
+            ops::silu_mul_par(&pool, &mut b, &up);
+            assert_eq!(a, b, "silu_mul len {len} threads {t}");
+            let (mut a, mut b) = (x.clone(), x.clone());
+            ops::gelu_erf(&mut a);
+            ops::map_par(&pool, &mut b, ops::gelu_erf);
+            assert_eq!(a, b, "map_par(gelu_erf) len {len} threads {t}");
+        }
+    }
+}
+
 /// erf by its Maclaurin series (alternating), summed in f64 with enough terms; accurate to
 /// ~1e-14 for |z| <= 3 (the largest term is ~1e3 there).
 fn erf_taylor(z: f64) -> f64 {

@@ -318,17 +318,18 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sam
             }
             Op::Act { act, x, len } => {
                 let x = &mut a.w(*x)[..len.eval(params)];
-                match act {
-                    Act::Silu => ops::silu(x),
-                    Act::Sigmoid => ops::sigmoid(x),
-                    Act::Relu => ops::relu(x),
-                    Act::GeluErf => ops::gelu_erf(x),
-                    Act::GeluTanh => ops::gelu_tanh(x),
-                }
+                let f: fn(&mut [f32]) = match act {
+                    Act::Silu => ops::silu,
+                    Act::Sigmoid => ops::sigmoid,
+                    Act::Relu => ops::relu,
+                    Act::GeluErf => ops::gelu_erf,
+                    Act::GeluTanh => ops::gelu_tanh,
+                };
+                ops::map_par(&ctx.pool, x, f);
             }
             Op::SiluMul { gate, up, len } => {
                 let n = len.eval(params);
-                ops::silu_mul(&mut a.w(*gate)[..n], &a.r(*up)[..n]);
+                ops::silu_mul_par(&ctx.pool, &mut a.w(*gate)[..n], &a.r(*up)[..n]);
             }
             Op::Copy { src, src_off, dst, dst_off, len } => {
                 let (so, d0) = (src_off.eval(params), dst_off.eval(params));
