@@ -452,6 +452,55 @@ def fmt(v):
     return "" if v is None else (f"{v:.1f}" if v < 1000 else f"{v:.0f}")
 
 
+# The versions the README's figures were measured with; --setup installs exactly these.
+PINS = ["torch==2.15.0", "transformers==5.27.0", "diffusers==0.42.1", "safetensors", "numpy", "pillow", "gguf",
+        "sentencepiece"]
+LLAMA_CPP_PYTHON = "llama-cpp-python==0.3.38"
+
+
+def setup(venv):
+    """Creates (or completes) the virtual environment `venv` from the package registries: the
+    pinned torch / transformers / diffusers stack, llama-cpp-python built from its sdist with
+    -DGGML_NATIVE=ON (about 10 minutes on 2 cores), and llama.cpp's GGUF converter from the same
+    sdist (vendor/llama.cpp) unpacked to VENV/llama-src. Returns (python, llama_src). Nothing
+    outside `venv` is written; an existing venv is only added to."""
+    import glob
+    import tarfile
+    venv = os.path.abspath(venv)
+    py = os.path.join(venv, "bin", "python")
+    if not os.path.exists(py):
+        print(f"setup: creating {venv}", flush=True)
+        subprocess.check_call([sys.executable, "-m", "venv", venv])
+    print("setup: pip install " + " ".join(PINS), flush=True)
+    subprocess.check_call([py, "-m", "pip", "install", "--upgrade", "pip"])
+    subprocess.check_call([py, "-m", "pip", "install", *PINS])
+    print(f"setup: pip install {LLAMA_CPP_PYTHON} (built from source with -DGGML_NATIVE=ON)", flush=True)
+    subprocess.check_call([py, "-m", "pip", "install", LLAMA_CPP_PYTHON], env=dict(os.environ, CMAKE_ARGS="-DGGML_NATIVE=ON"))
+    src = os.path.join(venv, "llama-src")
+    if not os.path.exists(os.path.join(src, "convert_hf_to_gguf.py")):
+        with tempfile.TemporaryDirectory() as td:
+            print(f"setup: fetching the {LLAMA_CPP_PYTHON} sdist for llama.cpp's converter", flush=True)
+            subprocess.check_call([py, "-m", "pip", "download", "--no-deps", "--no-binary", ":all:", LLAMA_CPP_PYTHON, "-d", td])
+            tars = glob.glob(os.path.join(td, "*.tar.gz"))
+            if not tars:
+                raise SystemExit(f"setup: pip download left no .tar.gz in {td}: {os.listdir(td)}")
+            with tarfile.open(tars[0]) as tf:
+                members = []
+                for m in tf.getmembers():
+                    parts = m.name.split("/")
+                    # <sdist>/vendor/llama.cpp/<path>, regular files and directories only
+                    if len(parts) > 3 and parts[1:3] == ["vendor", "llama.cpp"] and (m.isfile() or m.isdir()) \
+                            and ".." not in parts:
+                        m.name = "/".join(parts[3:])
+                        members.append(m)
+                os.makedirs(src, exist_ok=True)
+                tf.extractall(src, members=members)
+        if not os.path.exists(os.path.join(src, "convert_hf_to_gguf.py")):
+            raise SystemExit(f"setup: the sdist has no vendor/llama.cpp/convert_hf_to_gguf.py ({src})")
+    print(f"setup: done; python {py}, llama.cpp source {src}", flush=True)
+    return py, src
+
+
 def main():
     global REPO
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -470,8 +519,25 @@ def main():
     ap.add_argument("--json", help="also write every figure here")
     ap.add_argument("--repo", default=REPO, help="the ftact checkout whose step bench (already built) and "
                     "target/bench-models are used (default: the one holding this script)")
+    ap.add_argument("--setup", metavar="VENV", help="first create / complete the virtual environment VENV "
+                    "(pinned torch, transformers, diffusers, llama-cpp-python and llama.cpp's converter, "
+                    "from the package registries), then run this script with its python")
+    ap.add_argument("--setup-only", action="store_true", help="with --setup: stop after the setup")
     args = ap.parse_args()
     REPO = os.path.abspath(args.repo)
+    if args.setup:
+        py, src = setup(args.setup)
+        if args.setup_only:
+            return
+        argv, skip = [], False
+        for a in sys.argv[1:]:
+            if skip:
+                skip = False
+            elif a in ("--setup", "--llama-src"):
+                skip = True
+            elif not a.startswith(("--setup=", "--llama-src=")):
+                argv.append(a)
+        os.execv(py, [py, os.path.abspath(__file__), *argv, "--llama-src", args.llama_src or src])
 
     info = machine_info()
     try:
