@@ -78,6 +78,9 @@ impl<T> SyncPtr<T> {
 /// (4 or 8 W rows; 3 on AVX2 leaves a short tail) divides most chunks.
 const COL_GRANULE: usize = 8;
 
+/// Query rows from which [`Kernels::attention`] runs the causal attention as matmuls.
+pub const ATTN_MATMUL_MIN_M: usize = 8;
+
 /// Table of kernel function pointers, resolved once at start-up.
 #[derive(Clone, Copy, Debug)]
 pub struct Kernels {
@@ -179,6 +182,87 @@ impl Kernels {
             }
         };
         pool.run(heads, &task);
+    }
+
+    /// [`ops::attention`] (same contract, but `scratch` of [`Kernels::attention_scratch`]
+    /// floats per thread): for m ≥ [`ATTN_MATMUL_MIN_M`] query rows (prefill) as two matmuls
+    /// per head with this table's f32 leaf, S = Q_h·K_gᵀ over the cache positions 0..start+m
+    /// (K_g read in place: the cache is [kv_heads, cap, hd]), a softmax of each row over its
+    /// causal prefix 0..=start+r (the rest of the row is zero), then out_h = S·V_g with V_gᵀ
+    /// copied; fewer rows (the latent steps, the spatial forward) take the per-row form.
+    pub fn attention(
+        &self,
+        pool: &ThreadPool,
+        q: &[f32],
+        m: usize,
+        n_heads: usize,
+        kv_heads: usize,
+        hd: usize,
+        k_cache: &[f32],
+        v_cache: &[f32],
+        cap: usize,
+        start: usize,
+        scratch: &mut [f32],
+        out: &mut [f32],
+    ) {
+        if m < ATTN_MATMUL_MIN_M || n_heads == 0 {
+            return ops::attention(pool, q, m, n_heads, kv_heads, hd, k_cache, v_cache, cap, start, scratch, out);
+        }
+        let width = n_heads * hd;
+        let l = start + m; // keys of the last row
+        let per = Kernels::attention_scratch(m, cap, hd);
+        // Hard checks: the tasks below write through raw pointers.
+        assert!(kv_heads > 0 && n_heads.is_multiple_of(kv_heads), "attention: n_heads {n_heads} not a multiple of kv_heads {kv_heads}");
+        assert!(l <= cap, "attention: rows up to position {l} exceed cache capacity {cap}");
+        assert!(q.len() >= m * width && out.len() >= m * width);
+        assert!(k_cache.len() >= kv_heads * cap * hd && v_cache.len() >= kv_heads * cap * hd);
+        assert!(scratch.len() >= pool.n_threads() * per, "attention: scratch must be [n_threads, Kernels::attention_scratch(m, cap, hd)]");
+        let group = n_heads / kv_heads;
+        let mm = self.mm[wtype_index(WType::F32)].exact;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let sp = SyncPtr(scratch.as_mut_ptr());
+        let op = SyncPtr(out.as_mut_ptr());
+        let task = |h: usize, thread: usize| {
+            let g = h / group;
+            // SAFETY: scratch region `thread` is used by one task at a time; bounds checked above.
+            let sc = unsafe { std::slice::from_raw_parts_mut(sp.get().add(thread * per), per) };
+            let (qh, rest) = sc.split_at_mut(m * hd);
+            let (vt, s) = rest.split_at_mut(hd * l);
+            for r in 0..m {
+                qh[r * hd..(r + 1) * hd].copy_from_slice(&q[(r * n_heads + h) * hd..][..hd]);
+            }
+            let kg = &k_cache[g * cap * hd..(g * cap + l) * hd];
+            for p in 0..l {
+                for (c, &x) in v_cache[(g * cap + p) * hd..][..hd].iter().enumerate() {
+                    vt[c * l + p] = x;
+                }
+            }
+            // SAFETY: the f32 leaf resolved for this CPU; x [m, hd], W = K_g [l, hd] / V_gᵀ
+            // [hd, l] as f32 bytes, y rows of stride l / width: all within the slices above
+            // (and out[r, h, :] for r < m belongs to this task alone).
+            unsafe {
+                mm(qh.as_ptr(), m, hd, kg.as_ptr() as *const u8, l, s.as_mut_ptr(), l);
+                for (r, row) in s[..m * l].chunks_exact_mut(l).enumerate() {
+                    let (live, masked) = row.split_at_mut(start + r + 1);
+                    live.iter_mut().for_each(|x| *x *= scale);
+                    ops::softmax(live);
+                    masked.iter_mut().for_each(|x| *x = 0.0);
+                }
+                mm(s.as_ptr(), m, l, vt.as_ptr() as *const u8, hd, op.get().add(h * hd), width);
+            }
+        };
+        pool.run(n_heads, &task);
+    }
+
+    /// Scratch floats per pool thread [`Kernels::attention`] needs for m rows over a cache of
+    /// `cap` positions: Q_h, V_gᵀ and S (or the per-row form's score row).
+    pub const fn attention_scratch(m: usize, cap: usize, hd: usize) -> usize {
+        let mat = m * hd + hd * cap + m * cap;
+        if m >= ATTN_MATMUL_MIN_M && mat > cap {
+            mat
+        } else {
+            cap
+        }
     }
 
     /// Scratch floats per pool thread [`Kernels::attention_full`] needs: Q_h, K_h, V_hᵀ and S.

@@ -177,9 +177,10 @@ fn all_variants_edge_shapes() {
         let vs = variants(wt);
         assert_eq!(vs[0].name, "scalar");
         ran.push(format!("{wt}: {}", vs.iter().map(|v| v.name).collect::<Vec<_>>().join(", ")));
-        // 16 / 32: the packed driver's thresholds (q8_0 / other types); 45: a packed m tail on
+        // 5 / 13: the 5-row tile alone and after 4-row tiles; 16 / 32: the packed driver's
+        // thresholds (q8_0 / other types); 45: a packed m tail on
         // every ISA (AVX2 6-row, AVX-512 12-row, NEON 8-row tiles)
-        for &m in &[1usize, 2, 3, 5, 16, 32, 45, 64] {
+        for &m in &[1usize, 2, 3, 5, 13, 16, 32, 45, 64] {
             // q8_0 blocks are 32 wide: whole blocks (32, 64, 96, 1024) and padded rows
             for &k in &[1usize, 3, 7, 8, 15, 16, 17, 31, 32, 33, 64, 96, 100, 1000, 1024] {
                 for &n in &[1usize, 2, 3, 5, 9, 16, 33, 130] {

@@ -281,7 +281,8 @@ fn attention_matches_naive_gqa() {
     let mut rng = Rng(99);
     for &(nh, kvh) in &[(4usize, 4usize), (4, 2), (6, 2), (14, 2), (7, 1)] {
         for &hd in &[16usize, 13] {
-            for &(m, start) in &[(1usize, 0usize), (1, 9), (5, 0), (3, 4), (8, 20)] {
+            // m >= 8: Kernels::attention's matmul form (prefill), with and without cached rows
+            for &(m, start) in &[(1usize, 0usize), (1, 9), (5, 0), (3, 4), (8, 20), (12, 0), (16, 9)] {
                 let cap = 32;
                 let q: Vec<f32> = rng.vec(m * nh * hd).iter().map(|v| v * 2.0).collect();
                 let kc: Vec<f32> = rng.vec(kvh * cap * hd).iter().map(|v| v * 2.0).collect();
@@ -294,6 +295,19 @@ fn attention_matches_naive_gqa() {
                     ops::attention(&pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scores, &mut out);
                     for i in 0..out.len() {
                         assert!(close(out[i], want[i], 1e-5, 1e-6), "nh={nh} kvh={kvh} hd={hd} m={m} start={start} t={t} [{i}] {} vs {}", out[i], want[i]);
+                    }
+                    let mut scratch = vec![f32::NAN; t * Kernels::attention_scratch(m, cap, hd)];
+                    for (name, kern) in [("detected", Kernels::detect()), ("scalar", Kernels::scalar())] {
+                        out.fill(f32::NAN);
+                        kern.attention(&pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scratch, &mut out);
+                        for i in 0..out.len() {
+                            assert!(
+                                close(out[i], want[i], 1e-5, 1e-6),
+                                "{name} table: nh={nh} kvh={kvh} hd={hd} m={m} start={start} t={t} [{i}] {} vs {}",
+                                out[i],
+                                want[i]
+                            );
+                        }
                     }
                 }
             }

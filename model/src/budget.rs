@@ -66,7 +66,19 @@ pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_f
     let tail = p.bridge_token_ids.len() + p.spatial_tokens;
     let max_m = max_prompt.max(tail);
     add("text KV cache", mul(&[2, t.layers, kv, cap, 4]))?;
-    add("text activations", sum(&[mul(&[max_m, 3 * d + 2 * q + 2 * kv + 2 * t.ffn, 4]), mul(&[plan_threads, cap, 4]), mul(&[hd, 4])]))?;
+    add(
+        "text activations",
+        sum(&[
+            mul(&[max_m, 3 * d + 2 * q + 2 * kv + 2 * t.ffn, 4]),
+            // per thread: the attention's score row, or Q_h, V_gᵀ and S of the matmul form
+            // (ftact_kernels::Kernels::attention_scratch)
+            mul(&[plan_threads, cap, 4]),
+            mul(&[plan_threads, max_m, hd, 4]),
+            mul(&[plan_threads, hd, cap, 4]),
+            mul(&[plan_threads, max_m, cap, 4]),
+            mul(&[hd, 4]),
+        ]),
+    )?;
     let n_act_layers = f.action.as_ref().map_or(0, |a| a.depth);
     add(
         "plan buffers",

@@ -316,9 +316,11 @@ macro_rules! simd_matmul {
             const XLD: usize = KC + 16;
             let pack = m > MR;
             // 64-byte aligned so packed x loads never split a cache line.
+            // room for the 5-row tile too (see below)
+            const XR: usize = if MR > 5 { MR } else { 5 };
             #[repr(C, align(64))]
-            struct XTile([f32; MR * XLD]);
-            let mut xbuf = XTile([0.0f32; MR * XLD]);
+            struct XTile([f32; XR * XLD]);
+            let mut xbuf = XTile([0.0f32; XR * XLD]);
             let xbuf = &mut xbuf.0;
             let mut kb = 0;
             while kb < k {
@@ -330,7 +332,10 @@ macro_rules! simd_matmul {
                     let je = (jb + nc).min(n);
                     let mut i = 0;
                     while i < m {
-                        let r = MR.min(m - i);
+                        // A 5-row remainder runs as one 5-row tile (`NR5` W rows wide) instead
+                        // of MR + 1 rows: W is then widened once, not twice (m = 5 is the
+                        // spatial forward's K tokens).
+                        let r = if m - i == 5 { 5 } else { MR.min(m - i) };
                         let (xp, ldx) = if pack {
                             // Copy the x tile to rows XPAD floats apart: x rows k floats apart
                             // (k*4 often a multiple of 4 KiB) would all land in the same L1
@@ -348,7 +353,7 @@ macro_rules! simd_matmul {
                             2 => row_strip::<2, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
                             3 => row_strip::<3, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
                             4 => row_strip::<4, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
-                            5 => row_strip::<5, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
+                            5 => row_strip::<5, NR5, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
                             _ => row_strip::<MR, NR, WT>(xp, ldx, k, w, jb, je, kb, kc, yp, ldy, accumulate),
                         }
                         i += r;
@@ -495,10 +500,11 @@ macro_rules! simd_matmul_q8 {
             let kc_max = if m <= MRQ { k } else { KC };
             const XLD: usize = KC + 16;
             let pack = m > MRQ;
+            const XR: usize = if MRQ > 5 { MRQ } else { 5 };
             #[repr(C, align(64))]
-            struct XTile([f32; MRQ * XLD]);
+            struct XTile([f32; XR * XLD]);
             // Packed x tile on the stack (no heap), as in `driver`.
-            let mut xbuf = XTile([0.0f32; MRQ * XLD]);
+            let mut xbuf = XTile([0.0f32; XR * XLD]);
             let xbuf = &mut xbuf.0;
             let mut kb = 0;
             while kb < k {
@@ -511,7 +517,7 @@ macro_rules! simd_matmul_q8 {
                     let je = (jb + nc).min(n);
                     let mut i = 0;
                     while i < m {
-                        let r = MRQ.min(m - i);
+                        let r = if m - i == 5 { 5 } else { MRQ.min(m - i) }; // as in `driver`
                         let (xp, ldx) = if pack {
                             for ii in 0..r {
                                 std::ptr::copy_nonoverlapping(x.add((i + ii) * k + kb), xbuf.as_mut_ptr().add(ii * XLD), kc);
@@ -525,6 +531,7 @@ macro_rules! simd_matmul_q8 {
                             1 => row_strip_q8::<1, NRQ1>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
                             2 => row_strip_q8::<2, NRQ>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
                             3 => row_strip_q8::<3, NRQ>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
+                            5 => row_strip_q8::<5, NRQ5>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
                             _ => row_strip_q8::<MRQ, NRQ>(xp, ldx, w, ldw, jb, je, kb, kc, yp, ldy, accumulate),
                         }
                         i += r;

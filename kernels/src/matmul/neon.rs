@@ -83,12 +83,14 @@ const MR: usize = 6;
 const NR: usize = 4;
 const NR1: usize = 8;
 const KC: usize = 512;
-// q8_0: 16 accumulators + 4 scales + 4 W vectors + 1 x (m = 1: 8 + 8 + 8 + 1) of 32.
+const NR5: usize = 4; // 20 accumulators + 4 W vectors + 1 x
+                      // q8_0: 16 accumulators + 4 scales + 4 W vectors + 1 x (m = 1: 8 + 8 + 8 + 1) of 32.
 const MRQ: usize = 4;
 const NRQ: usize = 4;
 const NRQ1: usize = 8;
-// Packed tile: 8 rows × 3 vectors = 24 accumulators + 3 panel vectors + 1 broadcast of the 32
-// v registers; the panel (256 × 12 floats, 12 KiB) stays in L1.
+const NRQ5: usize = 4; // 20 accumulators + 4 scales + 4 W vectors + 1 x
+                       // Packed tile: 8 rows × 3 vectors = 24 accumulators + 3 panel vectors + 1 broadcast of the 32
+                       // v registers; the panel (256 × 12 floats, 12 KiB) stays in L1.
 const PMR: usize = 8;
 const PNV: usize = 3;
 const PKC: usize = 256;

@@ -60,10 +60,14 @@ mod avx2 {
     const NR: usize = 3;
     const NR1: usize = 8;
     const KC: usize = 512;
+    // the 5-row tile: 10 accumulators + 2 W vectors + 1 x
+    const NR5: usize = 2;
     // q8_0: 8 accumulators + 2 scales + 2 W vectors + 1 x (m = 1: 4 + 4 + 4 + 1) of 16.
     const MRQ: usize = 4;
     const NRQ: usize = 2;
     const NRQ1: usize = 4;
+    // q8_0's 5-row tile: 10 accumulators + 2 scales + 2 W vectors + 1 x
+    const NRQ5: usize = 2;
     // Packed tile: 6 rows × 2 vectors = 12 accumulators + 2 panel vectors + 1 broadcast; the
     // panel (256 × 16 floats, 16 KiB) stays in L1.
     const PMR: usize = 6;
@@ -272,12 +276,14 @@ mod avx512 {
     const NR: usize = 4;
     const NR1: usize = 8;
     const KC: usize = 1024;
-    // q8_0: 16 accumulators + 4 scales + 4 W vectors + 1 x (m = 1: 8 + 8 + 8 + 1) of 32.
+    const NR5: usize = 4; // 20 accumulators + 4 W vectors + 1 x
+                          // q8_0: 16 accumulators + 4 scales + 4 W vectors + 1 x (m = 1: 8 + 8 + 8 + 1) of 32.
     const MRQ: usize = 4;
     const NRQ: usize = 4;
     const NRQ1: usize = 8;
-    // Packed tile: 12 rows × 2 vectors = 24 accumulators + 2 panel vectors + 1 broadcast of
-    // the 32 zmm; the panel (128 × 32 floats, 16 KiB) stays in L1.
+    const NRQ5: usize = 4; // 20 accumulators + 4 scales + 4 W vectors + 1 x
+                           // Packed tile: 12 rows × 2 vectors = 24 accumulators + 2 panel vectors + 1 broadcast of
+                           // the 32 zmm; the panel (128 × 32 floats, 16 KiB) stays in L1.
     const PMR: usize = 12;
     const PNV: usize = 2;
     const PKC: usize = 256;

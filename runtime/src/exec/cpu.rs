@@ -196,7 +196,7 @@ impl<'a> CpuExec<'a> {
         for st in &g.stages {
             for op in &st.ops {
                 widest = widest.max(match op {
-                    Op::Attention { cap, .. } => *cap,
+                    Op::Attention { cap, rows, head_dim, .. } => Kernels::attention_scratch(rows.max, *cap, *head_dim),
                     Op::AttentionFull { m, n, head_dim, .. } => Kernels::attention_full_scratch(*m, *n, *head_dim),
                     Op::AttentionSegments { segs, head_dim, .. } => {
                         g.segs[segs.0 as usize].iter().map(|s| Kernels::attention_full_scratch(s.len, s.len, *head_dim)).max().unwrap_or(0)
@@ -267,7 +267,20 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sam
             Op::Attention { q, kc, vc, out, rows, heads, kv_heads, head_dim, cap, start } => {
                 let (m, s0) = (rows.eval(params), start.eval(params));
                 let w = heads * head_dim;
-                ops::attention(&ctx.pool, &a.r(*q)[..m * w], m, *heads, *kv_heads, *head_dim, a.r(*kc), a.r(*vc), *cap, s0, scores, &mut a.w(*out)[..m * w]);
+                ctx.kernels.attention(
+                    &ctx.pool,
+                    &a.r(*q)[..m * w],
+                    m,
+                    *heads,
+                    *kv_heads,
+                    *head_dim,
+                    a.r(*kc),
+                    a.r(*vc),
+                    *cap,
+                    s0,
+                    scores,
+                    &mut a.w(*out)[..m * w],
+                );
             }
             Op::AttentionFull { q, k, v, out, m, n, heads, head_dim } => {
                 ctx.kernels.attention_full(
