@@ -37,6 +37,10 @@ fn vision_and_plan_allocate_nothing_after_warm_up() {
     for threads in [1, 3] {
         let (g, mut pg) = PlanGraph::build(&model, &grids, cfg.max_prompt_len(), Stages::ENGINE).unwrap();
         let mut ex = CpuExec::new(g, threads).unwrap();
+        // as the engine does at open: the template's prefix, prefilled once
+        let pf = pg.prefix.as_ref().expect("the fixture's template has tokens before its image");
+        pg.prefix_inputs(&model, &mut ex);
+        ex.run(pf.stage, &pg.params, &[]).unwrap();
         let v = pg.vision.as_ref().unwrap();
         let (vstage, vpix) = (v.stage, v.pixel_values);
         let stages = [pg.prefill, pg.latents_stage, pg.spatial_stage];

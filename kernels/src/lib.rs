@@ -81,6 +81,42 @@ const COL_GRANULE: usize = 8;
 /// Query rows from which [`Kernels::attention`] runs the causal attention as matmuls.
 pub const ATTN_MATMUL_MIN_M: usize = 8;
 
+/// One head of both matmul attention forms: S = Q_h·Kᵀ·scale (q [m, hd], k [n, hd]), a softmax
+/// per row — with `causal = Some(start)` over row r's prefix 0..=start+r, the rest zero — then
+/// out[r·ldo ..][..hd] = S·V (vt = Vᵀ [hd, n]); s is scratch [m, n].
+///
+/// # Safety
+/// `mm` must be an f32 [`MatmulFn`] listed for this CPU; `out` must be valid for m rows of hd
+/// floats, `ldo` apart, that nothing else touches during the call.
+#[allow(clippy::too_many_arguments)]
+unsafe fn head_matmuls(
+    mm: MatmulFn,
+    q: &[f32],
+    m: usize,
+    hd: usize,
+    k: &[f32],
+    n: usize,
+    vt: &[f32],
+    s: &mut [f32],
+    scale: f32,
+    causal: Option<usize>,
+    out: *mut f32,
+    ldo: usize,
+) {
+    assert!(q.len() >= m * hd && k.len() >= n * hd && vt.len() >= hd * n && s.len() >= m * n);
+    // SAFETY: the extents are checked above; the leaf and `out` are the caller's (see # Safety).
+    unsafe { mm(q.as_ptr(), m, hd, k.as_ptr() as *const u8, n, s.as_mut_ptr(), n) };
+    for (r, row) in s[..m * n].chunks_exact_mut(n).enumerate() {
+        let live = causal.map_or(n, |start| start + r + 1);
+        let (live, masked) = row.split_at_mut(live);
+        live.iter_mut().for_each(|x| *x *= scale);
+        ops::softmax(live);
+        masked.iter_mut().for_each(|x| *x = 0.0);
+    }
+    // SAFETY: as above.
+    unsafe { mm(s.as_ptr(), m, n, vt.as_ptr() as *const u8, hd, out, ldo) };
+}
+
 /// Table of kernel function pointers, resolved once at start-up.
 #[derive(Clone, Copy, Debug)]
 pub struct Kernels {
@@ -146,9 +182,7 @@ impl Kernels {
         let width = heads * hd;
         let per = Kernels::attention_full_scratch(m, n, hd);
         // Hard checks: the tasks below write through raw pointers.
-        assert!(q_stride >= width && kv_stride >= width, "attention_full: strides smaller than heads*hd");
-        assert!(q.len() >= (m - 1) * q_stride + width && out.len() >= m * width);
-        assert!(k.len() >= (n - 1) * kv_stride + width && v.len() >= (n - 1) * kv_stride + width);
+        ops::assert_full_extents(q, q_stride, m, k, v, kv_stride, n, width, out);
         assert!(scratch.len() >= pool.n_threads() * per, "attention_full: scratch must be [n_threads, Kernels::attention_full_scratch(m, n, hd)]");
         let mm = self.mm[wtype_index(WType::F32)].exact;
         let scale = 1.0 / (hd as f32).sqrt();
@@ -169,17 +203,8 @@ impl Kernels {
                     vt[c * n + p] = x;
                 }
             }
-            // SAFETY: the f32 leaf resolved for this CPU; x [m, hd], W [n, hd] / [hd, n] as f32
-            // bytes, y rows of stride n / width: all within the slices above (and out[r, h, :]
-            // for r < m belongs to this task alone).
-            unsafe {
-                mm(qh.as_ptr(), m, hd, kh.as_ptr() as *const u8, n, s.as_mut_ptr(), n);
-                for row in s[..m * n].chunks_exact_mut(n) {
-                    row.iter_mut().for_each(|x| *x *= scale);
-                    ops::softmax(row);
-                }
-                mm(s.as_ptr(), m, n, vt.as_ptr() as *const u8, hd, op.get().add(h * hd), width);
-            }
+            // SAFETY: `mm` is this CPU's leaf; out[r, h, :] for r < m belongs to this task alone.
+            unsafe { head_matmuls(mm, qh, m, hd, kh, n, vt, s, scale, None, op.get().add(h * hd), width) };
         };
         pool.run(heads, &task);
     }
@@ -237,19 +262,8 @@ impl Kernels {
                     vt[c * l + p] = x;
                 }
             }
-            // SAFETY: the f32 leaf resolved for this CPU; x [m, hd], W = K_g [l, hd] / V_gᵀ
-            // [hd, l] as f32 bytes, y rows of stride l / width: all within the slices above
-            // (and out[r, h, :] for r < m belongs to this task alone).
-            unsafe {
-                mm(qh.as_ptr(), m, hd, kg.as_ptr() as *const u8, l, s.as_mut_ptr(), l);
-                for (r, row) in s[..m * l].chunks_exact_mut(l).enumerate() {
-                    let (live, masked) = row.split_at_mut(start + r + 1);
-                    live.iter_mut().for_each(|x| *x *= scale);
-                    ops::softmax(live);
-                    masked.iter_mut().for_each(|x| *x = 0.0);
-                }
-                mm(s.as_ptr(), m, l, vt.as_ptr() as *const u8, hd, op.get().add(h * hd), width);
-            }
+            // SAFETY: as in `attention_full`.
+            unsafe { head_matmuls(mm, qh, m, hd, kg, l, vt, s, scale, Some(start), op.get().add(h * hd), width) };
         };
         pool.run(n_heads, &task);
     }
@@ -257,9 +271,8 @@ impl Kernels {
     /// Scratch floats per pool thread [`Kernels::attention`] needs for m rows over a cache of
     /// `cap` positions: Q_h, V_gᵀ and S (or the per-row form's score row).
     pub const fn attention_scratch(m: usize, cap: usize, hd: usize) -> usize {
-        let mat = m * hd + hd * cap + m * cap;
-        if m >= ATTN_MATMUL_MIN_M && mat > cap {
-            mat
+        if m >= ATTN_MATMUL_MIN_M {
+            m * hd + hd * cap + m * cap
         } else {
             cap
         }

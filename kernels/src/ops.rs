@@ -231,31 +231,30 @@ pub fn exp_f64(x: f64) -> f64 {
 /// more than 16k elements of exp).
 const PAR_MIN: usize = 16 * 1024;
 
+/// Runs `f(lo, hi)` for one contiguous chunk [lo, hi) of 0..len per pool thread (on the caller
+/// alone below [`PAR_MIN`] elements or with one thread); the chunks are disjoint and cover 0..len.
+fn par_chunks(pool: &ThreadPool, len: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    let t = pool.n_threads().max(1);
+    if len < PAR_MIN || t == 1 {
+        return f(0, len);
+    }
+    pool.run(t, &|c, _| f(len * c / t, len * (c + 1) / t));
+}
+
 /// `f` over contiguous chunks of `x`, one per pool thread (`x.len() < PAR_MIN`: on the caller).
 pub fn map_par(pool: &ThreadPool, x: &mut [f32], f: fn(&mut [f32])) {
-    let (len, t) = (x.len(), pool.n_threads().max(1));
-    if len < PAR_MIN || t == 1 {
-        return f(x);
-    }
     let xp = SyncPtr(x.as_mut_ptr());
-    // SAFETY: chunk c is [len·c/t, len·(c+1)/t): disjoint across tasks, inside x, which the
-    // pool's join keeps borrowed.
-    pool.run(t, &|c, _| f(unsafe { std::slice::from_raw_parts_mut(xp.get().add(len * c / t), len * (c + 1) / t - len * c / t) }));
+    // SAFETY: par_chunks hands out disjoint ranges inside x, which stays borrowed until the
+    // pool has joined.
+    par_chunks(pool, x.len(), &|lo, hi| f(unsafe { std::slice::from_raw_parts_mut(xp.get().add(lo), hi - lo) }));
 }
 
 /// [`silu_mul`] over contiguous chunks, one per pool thread.
 pub fn silu_mul_par(pool: &ThreadPool, gate: &mut [f32], up: &[f32]) {
-    let (len, t) = (gate.len(), pool.n_threads().max(1));
-    assert!(up.len() >= len, "silu_mul_par: up shorter than gate");
-    if len < PAR_MIN || t == 1 {
-        return silu_mul(gate, up);
-    }
+    assert!(up.len() >= gate.len(), "silu_mul_par: up shorter than gate");
     let gp = SyncPtr(gate.as_mut_ptr());
-    pool.run(t, &|c, _| {
-        let (lo, hi) = (len * c / t, len * (c + 1) / t);
-        // SAFETY: as in `map_par`: disjoint chunks of gate; up is only read.
-        silu_mul(unsafe { std::slice::from_raw_parts_mut(gp.get().add(lo), hi - lo) }, &up[lo..hi])
-    });
+    // SAFETY: as in `map_par` (up is only read).
+    par_chunks(pool, gate.len(), &|lo, hi| silu_mul(unsafe { std::slice::from_raw_parts_mut(gp.get().add(lo), hi - lo) }, &up[lo..hi]));
 }
 
 /// gate[i] = silu(gate[i]) * up[i] (SwiGLU; silu(x) = x / (1 + exp(-x))).
@@ -487,9 +486,7 @@ pub fn attention_full(
     }
     let width = heads * hd;
     // Hard checks: the tasks below write through raw pointers.
-    assert!(q_stride >= width && kv_stride >= width, "attention_full: strides smaller than heads*hd");
-    assert!(q.len() >= (m - 1) * q_stride + width && out.len() >= m * width);
-    assert!(k.len() >= (n - 1) * kv_stride + width && v.len() >= (n - 1) * kv_stride + width);
+    assert_full_extents(q, q_stride, m, k, v, kv_stride, n, width, out);
     assert!(scores.len() >= pool.n_threads() * n, "attention_full: scores scratch must be [n_threads, n]");
     let scale = 1.0 / (hd as f32).sqrt();
     let sp = SyncPtr(scores.as_mut_ptr());
@@ -513,6 +510,14 @@ pub fn attention_full(
         }
     };
     pool.run(heads * m, &task);
+}
+
+/// The extents every form of [`attention_full`] writes through raw pointers within (m ≥ 1, n ≥ 1).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn assert_full_extents(q: &[f32], q_stride: usize, m: usize, k: &[f32], v: &[f32], kv_stride: usize, n: usize, width: usize, out: &[f32]) {
+    assert!(q_stride >= width && kv_stride >= width, "attention_full: strides smaller than heads*hd");
+    assert!(q.len() >= (m - 1) * q_stride + width && out.len() >= m * width);
+    assert!(k.len() >= (n - 1) * kv_stride + width && v.len() >= (n - 1) * kv_stride + width);
 }
 
 /// timm ≤ 1.0.12's RmsNorm without apex, as RDT-1B runs it: out = x · rsqrt(var(x) + eps) · w with

@@ -363,12 +363,8 @@ impl PlanGraph {
         for (i, &id) in pf.ids.iter().enumerate() {
             model.text.embed(id, &mut x[i * d..(i + 1) * d]);
         }
-        let pos = io.i64_mut(pf.pos);
-        for a in 0..3 {
-            for (i, p) in pos[a * p0..(a + 1) * p0].iter_mut().enumerate() {
-                *p = i as i64;
-            }
-        }
+        // text before any image: the same M-RoPE rule as the whole prompt's (t = h = w = index)
+        prompt::rope_index(model.cfg, &pf.ids, &[], &mut io.i64_mut(pf.pos)[..3 * p0]);
     }
 
     /// The M-RoPE positions of the last prompt: i64 [3, L].

@@ -73,7 +73,7 @@ pub struct CpuExec<'a> {
     g: Graph<'a>,
     ctx: Ctx,
     arena: Arena,
-    scores: Vec<f32>, // f32 [threads, widest attention's scratch] (scores, or scores + one head's K/V)
+    scores: Vec<f32>, // f32 [threads, widest attention's scratch] (a score row, or Q_h, K_h, Vᵀ and S)
     samplers: Vec<Sampler>,
     /// with FTACT_PROFILE_OPS: per stage × op kind (calls, seconds, matmul flops)
     prof: Option<Vec<(u64, f64, f64)>>,
