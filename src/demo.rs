@@ -127,13 +127,15 @@ pub struct DemoArgs {
     pub steps: usize,
     pub threads: usize,
     pub backend: Backend,
+    /// q8_0 models: f32 activations (`Options::exact_activations`)
+    pub exact_activations: bool,
     pub out: PathBuf,
 }
 
 pub fn demo(d: DemoArgs) -> Result<(), Fail> {
-    let DemoArgs { preset, model, image, instruction, steps, threads, backend, out } = d;
+    let DemoArgs { preset, model, image, instruction, steps, threads, backend, exact_activations, out } = d;
     let (preset, out) = (preset.as_str(), out.as_path());
-    let opts = Options { plan_threads: threads, act_threads: threads, backend, ..Options::default() };
+    let opts = Options { plan_threads: threads, act_threads: threads, backend, exact_activations, ..Options::default() };
     let img = match image {
         Some(p) => png_io::read_rgb(&p, limit(&opts))?,
         None => scene(),
@@ -223,10 +225,12 @@ pub struct RunArgs {
     pub json: bool,
     pub threads: usize,
     pub backend: Backend,
+    /// q8_0 models: f32 activations (`Options::exact_activations`)
+    pub exact_activations: bool,
 }
 
 pub fn run(r: RunArgs) -> Result<(), Fail> {
-    let opts = Options { plan_threads: r.threads, act_threads: r.threads, backend: r.backend, ..Options::default() };
+    let opts = Options { plan_threads: r.threads, act_threads: r.threads, backend: r.backend, exact_activations: r.exact_activations, ..Options::default() };
     let imgs: Vec<Rgb> = r.images.iter().map(|p| png_io::read_rgb(p, limit(&opts))).collect::<Result<_, _>>()?;
     if let Instruction::Text(_) = &r.instruction {
         check_tokenizer(&r.model, "")?;

@@ -37,15 +37,17 @@ ftact — on-robot inference for Fast-ThinkAct-style VLA policies
 
 usage (no command: `ftact demo` with its defaults):
   ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--instruction TEXT | --instruction-ids 1,2,3]
-             [--steps N] [--threads N] [--out OUT.png] [--backend cpu|wgpu]
+             [--steps N] [--threads N] [--out OUT.png] [--backend cpu|wgpu] [--exact-activations]
   ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT | --instruction-ids 1,2,3)
             --state 0.1,0.2,... [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
+            [--exact-activations]
   ftact import-rdt --rdt DIR --into MODEL_DIR
   ftact convert --model IN --out OUT --weights f16|q8_0
   ftact inspect DIR
   ftact tokenize [--special] DIR TEXT
   ftact tokenize [--special] --jsonl DIR < STRINGS.jsonl
   ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
+              [--exact-activations]
   ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16|f16|q8_0]
   ftact help [COMMAND]          this text, or COMMAND's (also `ftact COMMAND --help`)
   ftact --version
@@ -58,7 +60,7 @@ synthesized once (random bf16 weights) into $FTACT_CACHE (else $XDG_CACHE_HOME/f
 
 usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png]
                   [--instruction TEXT | --instruction-ids 1,2,3] [--steps N] [--threads N]
-                  [--out OUT.png] [--backend cpu|wgpu]
+                  [--out OUT.png] [--backend cpu|wgpu] [--exact-activations]
 
   --preset P     tiny, small (default) or 3b
   --model DIR    a model directory instead of the preset
@@ -72,6 +74,9 @@ usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png]
   --threads N    threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
   --out FILE     the overlay PNG (default ftact-demo.png); replaces only a regular file
   --backend B    cpu (default) or wgpu
+  --exact-activations
+                 q8_0 models: f32 activations in every matmul (default: the model's
+                 quant.activations, int8 unless it says f32)
   -h, --help     this text
 
 ";
@@ -81,6 +86,7 @@ ftact run: one step on a model and PNG frames; prints the waypoints and the acti
 
 usage: ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT | --instruction-ids 1,2,3)
                  [--state 0.1,0.2,...] [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
+                 [--exact-activations]
 
   --model DIR            the model directory
   --image FILE           a PNG frame, once per image block of the template, at most 1920x1080
@@ -96,6 +102,8 @@ usage: ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT
                          actions, plan_seq, ms)
   --threads N            threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
   --backend B            cpu (default) or wgpu
+  --exact-activations    q8_0 models: f32 activations in every matmul (default: the model's
+                         quant.activations, int8 unless it says f32)
   -h, --help             this text
 
 ";
@@ -105,6 +113,7 @@ ftact trace: one step from a safetensors file of inputs, writing every named int
 Exits 1 (after writing OUT, for debugging) when an output tensor holds NaN or Inf.
 
 usage: ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
+                   [--exact-activations]
 
   --model DIR     the model directory
   --inputs FILE   the inputs (image | pixel_values | vision_embeds, image_grid_thw,
@@ -114,6 +123,9 @@ usage: ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--
   --out FILE      the outputs; replaces only a regular file
   --threads N     0..=256 (0: one per core)
   --backend B     cpu (default) or wgpu
+  --exact-activations
+                  q8_0 models: f32 activations in every matmul (default: the model's
+                  quant.activations, int8 unless it says f32)
   -h, --help      this text
 
 ";
@@ -489,7 +501,7 @@ fn cmd_help(args: Vec<OsString>) -> Result<(), Fail> {
 }
 
 fn cmd_trace(args: Vec<OsString>) -> Result<(), Fail> {
-    let Some(f) = parse("trace", args, &["model", "inputs", "out", "threads", "backend"], &[], &[], 0)? else { return Ok(()) };
+    let Some(f) = parse("trace", args, &["model", "inputs", "out", "threads", "backend"], &[], &["exact-activations"], 0)? else { return Ok(()) };
     let model = f.need_path("model")?;
     let inputs = f.need_path("inputs")?;
     let out = f.need_path("out")?;
@@ -498,7 +510,8 @@ fn cmd_trace(args: Vec<OsString>) -> Result<(), Fail> {
     check_input_dir("--model", &model)?;
     check_input_file(&inputs)?;
     check_output_file(&out)?;
-    let summary = trace::run_with(&model, &inputs, &out, threads, backend)?;
+    let exact = f.switch("exact-activations");
+    let summary = trace::run_with(&model, &inputs, &out, threads, backend, exact)?;
     stdout::print(&summary)
 }
 
@@ -514,7 +527,7 @@ fn instruction(f: &Flags) -> Result<Option<demo::Instruction>, Fail> {
 
 fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
     let valued = ["preset", "model", "image", "instruction", "instruction-ids", "steps", "threads", "out", "backend"];
-    let Some(f) = parse("demo", args, &valued, &[], &[], 0)? else { return Ok(()) };
+    let Some(f) = parse("demo", args, &valued, &[], &["exact-activations"], 0)? else { return Ok(()) };
     let preset = f.choice("preset", "preset", presets::NAMES, Some("small"))?.unwrap_or("small").to_string();
     let model = f.path("model");
     let image = f.path("image");
@@ -528,12 +541,13 @@ fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
         check_input_dir("--model", m)?;
     }
     check_output_file(&out)?;
-    demo::demo(demo::DemoArgs { preset, model, image, instruction, steps, threads, backend, out })
+    let exact_activations = f.switch("exact-activations");
+    demo::demo(demo::DemoArgs { preset, model, image, instruction, steps, threads, backend, exact_activations, out })
 }
 
 fn cmd_run(args: Vec<OsString>) -> Result<(), Fail> {
     let valued = ["model", "image", "instruction", "instruction-ids", "state", "seed", "overlay", "threads", "backend"];
-    let Some(f) = parse("run", args, &valued, &["image"], &["json"], 0)? else { return Ok(()) };
+    let Some(f) = parse("run", args, &valued, &["image"], &["json", "exact-activations"], 0)? else { return Ok(()) };
     let model = f.need_path("model")?;
     let images: Vec<PathBuf> = f.vals.iter().filter(|(n, _)| *n == "image").map(|(_, v)| PathBuf::from(v)).collect();
     if images.is_empty() {
@@ -550,7 +564,8 @@ fn cmd_run(args: Vec<OsString>) -> Result<(), Fail> {
     if let Some(o) = &overlay {
         check_output_file(o)?;
     }
-    demo::run(demo::RunArgs { model, images, instruction, state, seed, overlay, json, threads, backend })
+    let exact_activations = f.switch("exact-activations");
+    demo::run(demo::RunArgs { model, images, instruction, state, seed, overlay, json, threads, backend, exact_activations })
 }
 
 fn cmd_import_rdt(args: Vec<OsString>) -> Result<(), Fail> {

@@ -92,11 +92,11 @@ pub use ftact_runtime::engine::Backend;
 /// Runs the trace on the CPU and returns a human-readable summary (tensors written, the waypoints).
 #[allow(dead_code)]
 pub fn run(model_dir: &Path, inputs: &Path, out: &Path, threads: usize) -> Result<String> {
-    run_with(model_dir, inputs, out, threads, Backend::Cpu)
+    run_with(model_dir, inputs, out, threads, Backend::Cpu, false)
 }
 
-/// [`run`] on the chosen backend.
-pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, backend: Backend) -> Result<String> {
+/// [`run`] on the chosen backend, the q8_0 matmuls with f32 activations if `exact_activations`.
+pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, backend: Backend, exact_activations: bool) -> Result<String> {
     let md = ModelDir::open(model_dir)?;
     let model = md.model()?;
     let cfg = &md.config;
@@ -236,7 +236,8 @@ pub fn run_with(model_dir: &Path, inputs: &Path, out: &Path, threads: usize, bac
         Images::Tokens(v) => Some(v.clone()),
         Images::Pixels(_) => None,
     };
-    let t = rt::run(&model, backend, threads, &grids, &ids, images, act)?;
+    let acts = Options { exact_activations, ..Options::default() }.activations(cfg);
+    let t = rt::run(&model, backend, threads, acts, &grids, &ids, images, act)?;
     let l = ids.len();
     outs.push(("input_ids".into(), vec![l], Data::I64(ids)));
     outs.push(("position_ids".into(), vec![3, l], Data::I64(t.positions.clone())));

@@ -71,7 +71,9 @@ fn wgpu_converted_models_stay_within_twice_the_inherent_error() {
     if gpu_context().is_none() {
         return;
     }
-    let (table, failures) = check_converted("wgpu", QUANT_COMPARED, TOL, trace_wgpu);
+    use ftact_offline::convert::Target;
+    // the wgpu kernels keep every activation in f32: q8_0 against the weights-only reference
+    let (table, failures) = check_converted("wgpu", QUANT_COMPARED, TOL, &[(Target::Q8_0, "q8_0"), (Target::F16, "f16")], trace_wgpu);
     eprintln!("{}", table.join("\n"));
     assert!(failures.is_empty(), "wgpu accuracy failures:\n{}", failures.join("\n"));
 }

@@ -3,9 +3,8 @@
 //! fixture models converted to q8_0 and f16, and random models with several images of
 //! different grids (padded windows, whole-image segments longer than one 128-row attention
 //! chunk, an odd head count). Bound: relative L2 ≤ 1e-5 for the whole output and for every
-//! image token, against the CPU forward on the scalar reference kernels (exact f32 activations
-//! for every format) and on the detected kernels (what the engine runs; for q8_0 only when
-//! they keep the activations in f32 for the merger's row count). The fixtures' float64
+//! image token, against the CPU forward on the scalar reference kernels and on the detected
+//! kernels, both with exact f32 activations for q8_0 (the GPU's arithmetic). The fixtures' float64
 //! reference (`vision_embeds.f64`) is printed beside them.
 //!
 //! Without a GPU adapter the tests print `SKIPPED: no GPU adapter` and pass — unless
@@ -18,7 +17,7 @@ use std::path::Path;
 use common::*;
 use ftact_gpu::GpuContext;
 use ftact_kernels::pool::ThreadPool;
-use ftact_kernels::Kernels;
+use ftact_kernels::{Activations, Kernels};
 use ftact_model::config::VisionConfig;
 use ftact_model::graph::Graph;
 use ftact_model::prompt::Grid;
@@ -72,22 +71,18 @@ fn check_model(label: &str, gpu: &std::sync::Arc<GpuContext>, md: &ModelDir, gri
     let d = c.out_hidden;
     let mut failures = Vec::new();
     let pv2: Vec<f32> = pv.iter().enumerate().map(|(i, &x)| -0.75 * x + 0.01 * ((i % 97) as f32 - 48.0) / 48.0).collect();
-    let detected = Kernels::detect();
-    // the detected q8_0 kernels quantize the activations of matmuls with m <= int8_max_m
-    let q8_int8 = model.vision.merger.mlp.l0.weight.wtype == WType::Q8_0 && detected.matmul_variant(WType::Q8_0).int8_max_m >= io.n_tokens;
+    // The GPU keeps every activation in f32 (wgpu executor: int8 activations are a CPU
+    // arithmetic), so it is compared with the CPU's exact q8_0 path.
+    let exact = |k: Kernels| k.with_activations(Activations::F32);
     for (run, input) in [pv, &pv2[..]].into_iter().enumerate() {
         let t0 = std::time::Instant::now();
         let got = run_vision(&mut vis, &io, input);
         let gpu_ms = t0.elapsed().as_secs_f64() * 1e3;
-        for (kname, k) in [("scalar", Kernels::scalar()), ("detected", detected)] {
+        for (kname, k) in [("scalar", exact(Kernels::scalar())), ("detected", exact(Kernels::detect()))] {
             let want = cpu_forward(k, &model.vision, c, grids, input);
             let (whole, worst) = errs(&got, &want, d);
-            let gated = !(kname == "detected" && q8_int8);
-            eprintln!(
-                "  {label:<44} run {run} vs CPU {kname:<8}: rel L2 {whole:.2e}, worst token {worst:.2e}{}",
-                if gated { "" } else { " (int8 activations on the CPU: not bounded)" }
-            );
-            if gated && !(whole <= TOL && worst <= TOL) {
+            eprintln!("  {label:<44} run {run} vs CPU {kname:<8}: rel L2 {whole:.2e}, worst token {worst:.2e}");
+            if !(whole <= TOL && worst <= TOL) {
                 failures.push(format!("{label} run {run} vs CPU {kname}: rel L2 {whole:.3e}, worst token {worst:.3e} (tolerance {TOL:e})"));
             }
         }

@@ -1,6 +1,7 @@
 //! Quantized model files: q8_0 bit-exact with gguf-py, the converter (rules, refusal to
 //! re-quantize, nothing half-written), `inspect`, the 3b size budget, and clear errors for
-//! corrupt files (wrong scale count, NaN/Inf scales, truncated data, unknown format).
+//! corrupt files (wrong scale count, NaN/Inf scales, truncated data, unknown format), and the
+//! activations switch (`quant.activations`, `--exact-activations`).
 
 mod common;
 
@@ -238,4 +239,59 @@ fn corrupt_quantized_files_get_clear_errors() {
     });
     let e = open_err(&d);
     assert!(e.contains("U8") && e.contains("quant.tensors"), "{e}");
+}
+
+/// `quant.activations` (ftact.json) and `--exact-activations` choose the same arithmetic: a q8_0
+/// model traced with the flag and a copy whose ftact.json says `f32` agree bit for bit, and
+/// both differ from the default (int8); bad values and non-q8_0 models are refused by name.
+#[test]
+fn the_activations_switch_in_the_file_and_on_the_command_line() {
+    let fx = &model_fixtures()[0];
+    let d = scratch("activations-switch");
+    let q8 = d.join("q8_0");
+    convert::convert(&fx.join("model"), &q8, Target::Q8_0, |_, _| {}).unwrap();
+    let f32_dir = d.join("q8_0-f32");
+    std::fs::create_dir_all(&f32_dir).unwrap();
+    for e in std::fs::read_dir(&q8).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, f32_dir.join(p.file_name().unwrap())).unwrap();
+    }
+    let set = |dir: &Path, v: serde_json::Value| {
+        let mut j = ft_json(dir);
+        j["quant"]["activations"] = v;
+        std::fs::write(dir.join("ftact.json"), serde_json::to_string(&j).unwrap()).unwrap();
+    };
+    set(&f32_dir, serde_json::json!("f32"));
+    let trace = |model: &Path, tag: &str, extra: &[&str]| {
+        let out = d.join(format!("{tag}.safetensors"));
+        let inputs = fx.join("trace_embeds.safetensors");
+        let mut args = vec!["trace", "--model", model.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let o = std::process::Command::new(ftact_bin()).args(&args).output().unwrap();
+        assert!(o.status.success(), "{tag}: {}", String::from_utf8_lossy(&o.stderr));
+        read_all(&out)
+    };
+    let int8 = trace(&q8, "int8", &[]);
+    let flag = trace(&q8, "flag", &["--exact-activations"]);
+    let file = trace(&f32_dir, "file", &[]);
+    let both = trace(&f32_dir, "both", &["--exact-activations"]);
+    for n in ["prefill_hidden", "latents", "waypoints", "actions"] {
+        assert_eq!(flag[n], file[n], "{n}: --exact-activations and quant.activations = f32 differ");
+        assert_eq!(flag[n], both[n], "{n}");
+        assert_ne!(int8[n], flag[n], "{n}: int8 and f32 activations gave the same result");
+    }
+    // int8 written out is the default
+    set(&f32_dir, serde_json::json!("int8"));
+    assert_eq!(trace(&f32_dir, "int8-file", &[])["latents"], int8["latents"]);
+    for (v, want) in [(serde_json::json!("int4"), "`int4`"), (serde_json::json!(8), "expected a string"), (serde_json::json!(null), "expected a string")] {
+        set(&f32_dir, v);
+        let e = open_err(&f32_dir);
+        assert!(e.contains("quant.activations") && e.contains(want), "{e}");
+    }
+    // an f16 model has no activation choice to make
+    let f16 = d.join("f16");
+    convert::convert(&fx.join("model"), &f16, Target::F16, |_, _| {}).unwrap();
+    set(&f16, serde_json::json!("f32"));
+    let e = open_err(&f16);
+    assert!(e.contains("quant.activations") && e.contains("only `q8_0` models"), "{e}");
 }

@@ -6,7 +6,10 @@
 //! The reference generator wrote, beside the float64 reference of the original weights
 //! (`expected.safetensors`), the float64 reference of the weights quantized and dequantized on the
 //! format's grid (`expected_quant.safetensors`: `{fmt}/{name}` for the embeds inputs,
-//! `{fmt}/image/{name}` for frames). inherent = relL2(quantized reference, reference);
+//! `{fmt}/image/{name}` for frames), and for q8_0 with int8 activations (`q8_0_i8/...`: also
+//! the input of every q8_0 matmul quantized per 32-block as the kernels do, DESIGN §2
+//! `quant.activations`). Both activation modes are checked: the default (int8) against
+//! `q8_0_i8`, `--exact-activations` against `q8_0`. inherent = relL2(quantized reference, reference);
 //! ftact = relL2(ftact on the converted model, reference). Required, per fixture, format, input
 //! path and tensor (latents, waypoints, actions): ftact ≤ 2 · inherent, with a floor of 1e-4 —
 //! the f32 parity tolerance — which only binds where the format is (nearly) lossless: f16 of a
@@ -17,24 +20,36 @@ mod common;
 use std::path::Path;
 
 use common::*;
+use ftact_offline::convert::Target;
 
 const NAMES: &[&str] = &["latents", "waypoints", "actions"];
 /// ftact's f32 parity tolerance (tests/parity.rs), the floor of the bound.
 const FLOOR: f64 = 1e-4;
 
-fn trace(model: &Path, inputs: &Path, out: &Path) {
-    let o = std::process::Command::new(ftact_bin())
-        .args(["trace", "--model", model.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--threads", "2"])
-        .output()
-        .unwrap();
+fn trace_with(model: &Path, inputs: &Path, out: &Path, extra: &[&str]) {
+    let mut args = vec!["trace", "--model", model.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--threads", "2"];
+    args.extend_from_slice(extra);
+    let o = std::process::Command::new(ftact_bin()).args(&args).output().unwrap();
     assert!(o.status.success(), "trace of {} failed: {}", model.display(), String::from_utf8_lossy(&o.stderr));
 }
 
+/// The default arithmetic: q8_0 with int8 activations (held to the reference that quantizes
+/// every q8_0 matmul's input the same way), f16 with f32 activations.
 #[test]
 fn converted_models_stay_within_twice_the_inherent_error() {
-    let (table, failures) = check_converted("ftact", NAMES, FLOOR, trace);
+    let targets = [(Target::Q8_0, "q8_0_i8"), (Target::F16, "f16")];
+    let (table, failures) = check_converted("ftact", NAMES, FLOOR, &targets, |m, i, o| trace_with(m, i, o, &[]));
     eprintln!("{}", table.join("\n"));
     assert!(failures.is_empty(), "accuracy failures:\n{}", failures.join("\n"));
+}
+
+/// `--exact-activations`: q8_0 with f32 activations, held to the weights-only reference.
+#[test]
+fn exact_activations_stay_within_twice_the_weight_format_error() {
+    let targets = [(Target::Q8_0, "q8_0")];
+    let (table, failures) = check_converted("exact", NAMES, FLOOR, &targets, |m, i, o| trace_with(m, i, o, &["--exact-activations"]));
+    eprintln!("{}", table.join("\n"));
+    assert!(failures.is_empty(), "accuracy failures (exact activations):\n{}", failures.join("\n"));
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! matmul benchmark at Qwen2.5-VL-3B text-decoder shapes (k = 2048 hidden; n = 2048 for q/o,
 //! n = 11008 for gate/up), prefill m = 256 and decode m = 1, f32, bf16, f16 and q8_0 weights
-//! (each next to faer's f32 product of the same shape; max|diff| against faer includes the
+//! (q8_0 with f32 and with int8 activations; each next to faer's f32 product of the same shape; max|diff| against faer includes the
 //! weight format's rounding).
 //! ftact (`Kernels::detect()`, `ThreadPool` of T threads) is compared with faer 0.24's
 //! `matmul` on the same f32 product in the same run (faer has no bf16 input; the bf16 rows are
@@ -10,7 +10,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use ftact_kernels::pool::ThreadPool;
-use ftact_kernels::{Kernels, WMat, WType};
+use ftact_kernels::{Activations, Kernels, WMat, WType};
 use std::time::{Duration, Instant};
 
 /// Median time of `reps` runs after one warm-up; `reps` shrinks for slow cases to bound runtime.
@@ -58,7 +58,7 @@ fn main() {
     let pool = ThreadPool::new(t);
     let par = if t == 1 { Par::Seq } else { Par::rayon(t) };
     println!("ftact {} | threads T = {t} | faer 0.24 {:?}", kern.describe(), par);
-    println!("{:>6} {:>6} {:>6} {:>5} | {:>12} {:>12} | {:>7} | {:>9}", "m", "k", "n", "W", "ftact GF/s", "faer GF/s", "ratio", "max|diff|");
+    println!("{:>6} {:>6} {:>6} {:>9} | {:>12} {:>12} | {:>7} | {:>9}", "m", "k", "n", "W/acts", "ftact GF/s", "faer GF/s", "ratio", "max|diff|");
     let k = 2048;
     for &(m, n) in &[(256usize, 2048usize), (256, 11008), (1, 2048), (1, 11008)] {
         let x = fill(m * k, 1 + m as u64);
@@ -71,16 +71,26 @@ fn main() {
             let ym = MatMut::from_row_major_slice_mut(&mut y_faer, m, n);
             matmul(ym, Accum::Replace, xm, wt, 1.0f32, par);
         });
-        for wtype in [WType::F32, WType::BF16, WType::F16, WType::Q8_0] {
+        // q8_0 twice: f32 activations (exact) and int8 activations (the default)
+        let cases = [
+            (WType::F32, Activations::F32),
+            (WType::BF16, Activations::F32),
+            (WType::F16, Activations::F32),
+            (WType::Q8_0, Activations::F32),
+            (WType::Q8_0, Activations::Int8),
+        ];
+        for (wtype, act) in cases {
             let mut wb = Vec::new();
             ftact_quant::encode_all(wtype, &wf, &mut wb);
             let w = WMat { bytes: &wb, wtype, rows: n, cols: k };
             let mut y = vec![0.0f32; m * n];
+            let kern = kern.with_activations(act);
             let ft = time_median(|| kern.matmul(&pool, &x, m, w, &mut y));
             let diff = y.iter().zip(&y_faer).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             let flop = 2.0 * (m * n * k) as f64;
             let (gf, gfr) = (flop / ft.as_secs_f64() / 1e9, flop / faer_t.as_secs_f64() / 1e9);
-            println!("{m:>6} {k:>6} {n:>6} {:>5} | {gf:>12.1} {gfr:>12.1} | {:>7.2} | {diff:>9.2e}", wtype.name(), gf / gfr);
+            let name = if wtype == WType::Q8_0 { format!("q8_0/{}", act.name()) } else { wtype.name().to_string() };
+            println!("{m:>6} {k:>6} {n:>6} {name:>9} | {gf:>12.1} {gfr:>12.1} | {:>7.2} | {diff:>9.2e}", gf / gfr);
         }
     }
 }

@@ -4,7 +4,8 @@
 //! bandwidth (memory), so a figure reads as a fraction of what the machine can do.
 //!
 //! `cargo bench -p ftact-benches --bench step [-- small|3b] [--dtype bf16|q8_0|f16] [--backend cpu|wgpu]
-//! [--reps N]` (FTACT_BENCH_THREADS overrides the thread count; `--dtype` may be repeated).
+//! [--reps N] [--exact-activations]` (FTACT_BENCH_THREADS overrides the thread count; `--dtype` may
+//! be repeated; `--exact-activations`: q8_0 with f32 activations).
 //! Random weights are synthesized once under target/bench-models (3b: ~10 GB in bf16). The same
 //! command on two commits is how a change is shown not to lose speed (median per stage). Each
 //! run also prints the step's latency distribution (p50, p99, max over the `--reps` steps).
@@ -41,9 +42,11 @@ const PRESETS: &[(&str, &str, &str)] = &[
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let (mut only, mut dtypes, mut backend, mut reps_arg) = (Vec::new(), Vec::new(), Backend::Cpu, None::<usize>);
+    let mut exact_activations = false;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
+            "--exact-activations" => exact_activations = true,
             "--dtype" => dtypes.push(it.next().expect("--dtype bf16|q8_0|f16").clone()),
             "--backend" => {
                 backend = match it.next().map(String::as_str) {
@@ -87,7 +90,9 @@ fn main() {
                     }
                 }
             }
-            let eng = Engine::open(&dir, &Options { plan_threads: t, act_threads: t, backend, ..Options::default() }).expect("open");
+            let opts = Options { plan_threads: t, act_threads: t, backend, exact_activations, ..Options::default() };
+            let eng = Engine::open(&dir, &opts).expect("open");
+            let acts = opts.activations(eng.config()).name();
             let c = eng.config();
             let a = c.ftact.action.as_ref().expect("action");
             let (w, h) = (640usize, 480usize);
@@ -118,7 +123,7 @@ fn main() {
             }
             let med = |i: usize| median(rows.iter().map(|r| r[i]).collect());
             println!(
-            "{name:>6}: 640x480 frame, {dtype} weights, {backend:?}, {} scratch MB | vision {:.1} | prefill {:.1} | latents {:.1} | spatial {:.1} | action {:.1} | plan {:.1} | step {:.1} ms",
+            "{name:>6}: 640x480 frame, {dtype} weights, {acts} activations, {backend:?}, {} scratch MB | vision {:.1} | prefill {:.1} | latents {:.1} | spatial {:.1} | action {:.1} | plan {:.1} | step {:.1} ms",
             eng.scratch_bytes() / 1_000_000,
             med(0),
             med(1),

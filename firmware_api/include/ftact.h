@@ -25,7 +25,8 @@ enum { FTACT_OK = 0, FTACT_E_INVALID_ARGUMENT = -1, FTACT_E_IO = -2, FTACT_E_MOD
        FTACT_E_UNSUPPORTED = -4, FTACT_E_BUFFER_TOO_SMALL = -5, FTACT_E_NOT_READY = -6,
        FTACT_E_BACKEND = -7, FTACT_E_NUMERIC = -8, FTACT_E_BUSY = -9, FTACT_E_INTERNAL = -99 };
 enum { FTACT_BACKEND_CPU = 0, FTACT_BACKEND_WGPU = 1 };
-enum { FTACT_FLAG_MLOCK = 1u << 0 };                     /* lock weights; open fails if it cannot */
+enum { FTACT_FLAG_MLOCK = 1u << 0,                       /* lock weights; open fails if it cannot */
+       FTACT_FLAG_EXACT_ACTIVATIONS = 1u << 1 };         /* q8_0 models: f32 activations (quant.activations = f32) */
 enum { FTACT_PIXEL_RGB8 = 0, FTACT_PIXEL_BGR8 = 1, FTACT_PIXEL_RGBA8 = 2, FTACT_PIXEL_BGRA8 = 3 };
 
 /**

@@ -30,6 +30,8 @@ pub const FTACT_BACKEND_CPU: u32 = 0;
 pub const FTACT_BACKEND_WGPU: u32 = 1;
 
 pub const FTACT_FLAG_MLOCK: u32 = 1 << 0;
+/// q8_0 models: f32 activations in every matmul (`quant.activations = f32`).
+pub const FTACT_FLAG_EXACT_ACTIVATIONS: u32 = 1 << 1;
 
 pub const FTACT_PIXEL_RGB8: u32 = 0;
 pub const FTACT_PIXEL_BGR8: u32 = 1;

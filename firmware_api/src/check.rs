@@ -11,8 +11,8 @@ use ftact_model::image::{Frame, PixelFormat};
 use ftact_runtime::engine::{Backend, Observation, Options, MAX_FRAME_SIDE, MAX_THREADS};
 
 use crate::abi::{
-    ftact_image, ftact_observation, ftact_options, ftact_step_output, size_of_u32, FTACT_BACKEND_CPU, FTACT_BACKEND_WGPU, FTACT_E_BUSY, FTACT_FLAG_MLOCK,
-    FTACT_OPTIONS_V1_SIZE, OBSERVATION_V1_SIZE, STEP_OUTPUT_V1_SIZE,
+    ftact_image, ftact_observation, ftact_options, ftact_step_output, size_of_u32, FTACT_BACKEND_CPU, FTACT_BACKEND_WGPU, FTACT_E_BUSY,
+    FTACT_FLAG_EXACT_ACTIVATIONS, FTACT_FLAG_MLOCK, FTACT_OPTIONS_V1_SIZE, OBSERVATION_V1_SIZE, STEP_OUTPUT_V1_SIZE,
 };
 use crate::ftact_engine;
 use crate::guard::{invalid, Fail, R};
@@ -48,8 +48,11 @@ pub(crate) unsafe fn engine_options(options: *const ftact_options) -> R<Options>
         FTACT_BACKEND_WGPU => Backend::Wgpu,
         b => return Err(invalid(format!("options->backend {b} is not a FTACT_BACKEND_* value (CPU 0, WGPU 1)"))),
     };
-    if opt.flags & !FTACT_FLAG_MLOCK != 0 {
-        return Err(invalid(format!("options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1)", opt.flags)));
+    if opt.flags & !(FTACT_FLAG_MLOCK | FTACT_FLAG_EXACT_ACTIVATIONS) != 0 {
+        return Err(invalid(format!(
+            "options->flags {:#x} has bits this library does not know (FTACT_FLAG_MLOCK = 1, FTACT_FLAG_EXACT_ACTIVATIONS = 2)",
+            opt.flags
+        )));
     }
     let frame = |field: &str, v: u32, default: usize| -> R<usize> {
         if v == 0 {
@@ -64,6 +67,7 @@ pub(crate) unsafe fn engine_options(options: *const ftact_options) -> R<Options>
         max_frame_width: frame("max_frame_width", opt.max_frame_width, 1920)?,
         max_frame_height: frame("max_frame_height", opt.max_frame_height, 1080)?,
         mlock: opt.flags & FTACT_FLAG_MLOCK != 0,
+        exact_activations: opt.flags & FTACT_FLAG_EXACT_ACTIVATIONS != 0,
         backend,
         max_memory_bytes: u64::from(opt.max_memory_mib) << 20,
     };

@@ -30,6 +30,7 @@ fn expected() -> String {
         ("FTACT_BACKEND_CPU", 0),
         ("FTACT_BACKEND_WGPU", 1),
         ("FTACT_FLAG_MLOCK", 1),
+        ("FTACT_FLAG_EXACT_ACTIVATIONS", 2),
         ("FTACT_PIXEL_RGB8", 0),
         ("FTACT_PIXEL_BGR8", 1),
         ("FTACT_PIXEL_RGBA8", 2),
@@ -74,7 +75,7 @@ fn header_values_and_layouts() {
         ],
         [0, -1, -2, -3, -4, -5, -6, -7, -8, -9, -99]
     );
-    assert_eq!([FTACT_BACKEND_CPU, FTACT_BACKEND_WGPU, FTACT_FLAG_MLOCK, FTACT_ABI_VERSION], [0, 1, 1, 0x10000]);
+    assert_eq!([FTACT_BACKEND_CPU, FTACT_BACKEND_WGPU, FTACT_FLAG_MLOCK, FTACT_FLAG_EXACT_ACTIVATIONS, FTACT_ABI_VERSION], [0, 1, 1, 2, 0x10000]);
     assert_eq!([FTACT_PIXEL_RGB8, FTACT_PIXEL_BGR8, FTACT_PIXEL_RGBA8, FTACT_PIXEL_BGRA8], [0, 1, 2, 3]);
     let d = scratch("layout");
     let want = expected();

@@ -378,6 +378,7 @@ fn options(r: &mut Bytes) -> ftact_options {
     o.flags = match r.u8() % 8 {
         0 => r.u32() & !FTACT_FLAG_MLOCK,
         1 => r.u32(),
+        2 => FTACT_FLAG_EXACT_ACTIVATIONS,
         _ => 0,
     };
     let threads = |r: &mut Bytes| match r.u8() % 8 {

@@ -4,7 +4,7 @@ mod common;
 
 use ftact_gpu::{GpuContext, MatmulKernel};
 use ftact_kernels::pool::ThreadPool;
-use ftact_kernels::{Kernels, WMat, WType};
+use ftact_kernels::{Activations, Kernels, WMat, WType};
 
 const MS: [usize; 5] = [1, 2, 7, 64, 130];
 const KS: [usize; 5] = [32, 64, 96, 1000, 1024];
@@ -21,7 +21,8 @@ fn kernels(ctx: &GpuContext) -> Vec<MatmulKernel> {
 fn run_format(wt: WType) {
     let Some(ctx) = common::ctx() else { return };
     let pool = ThreadPool::new(1);
-    let cpu = Kernels::scalar();
+    // the GPU keeps f32 activations: compare with the exact q8_0 path
+    let cpu = Kernels::scalar().with_activations(Activations::F32);
     let mut ran = 0;
     for &k in &KS {
         for &n in &NS {
@@ -85,7 +86,8 @@ fn matmul_q8_0() {
 fn plan_once_run_many() {
     let Some(ctx) = common::ctx() else { return };
     let pool = ThreadPool::new(1);
-    let cpu = Kernels::scalar();
+    // the GPU keeps f32 activations: compare with the exact q8_0 path
+    let cpu = Kernels::scalar().with_activations(Activations::F32);
     let (m, k, h, n) = (3, 96, 40, 17);
     let w1f = common::rand_vec(1, h * k);
     let w2f = common::rand_vec(2, n * h);

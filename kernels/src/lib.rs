@@ -16,6 +16,7 @@ pub mod pool;
 
 pub use ftact_quant::WType;
 
+pub use matmul::Activations;
 use matmul::{MatmulFn, Variant};
 use pool::ThreadPool;
 
@@ -122,6 +123,8 @@ unsafe fn head_matmuls(
 pub struct Kernels {
     /// Indexed by [`wtype_index`].
     mm: [Variant; 4],
+    /// Which leaf the q8_0 matmuls run (the variant's `int8` or its exact `f`).
+    act: Activations,
 }
 
 #[inline]
@@ -140,19 +143,39 @@ pub const ALL_WTYPES: [WType; 4] = [WType::F32, WType::F16, WType::BF16, WType::
 impl Kernels {
     /// The best variant available on this CPU for each weight type (the last one listed by
     /// [`matmul::variants`], which orders them scalar first, widest last).
+    /// q8_0 matmuls with int8 activations (the default of q8_0 models): see
+    /// [`Kernels::with_activations`].
     pub fn detect() -> Kernels {
-        Kernels { mm: ALL_WTYPES.map(|w| matmul::variants(w).pop().unwrap_or(matmul::scalar_variant(w))) }
+        Kernels { mm: ALL_WTYPES.map(|w| matmul::variants(w).pop().unwrap_or(matmul::scalar_variant(w))), act: Activations::Int8 }
     }
 
-    /// The scalar reference kernels.
+    /// The scalar reference kernels (q8_0 with int8 activations, as [`Kernels::detect`]).
     pub fn scalar() -> Kernels {
-        Kernels { mm: ALL_WTYPES.map(matmul::scalar_variant) }
+        Kernels { mm: ALL_WTYPES.map(matmul::scalar_variant), act: Activations::Int8 }
     }
 
-    /// E.g. "matmul f32=avx512 bf16=avx512 f16=avx512 q8_0=avx512".
+    /// The same table with the q8_0 matmuls on `act` (f32 / f16 / bf16 weights always keep f32
+    /// activations).
+    pub fn with_activations(self, act: Activations) -> Kernels {
+        Kernels { act, ..self }
+    }
+
+    /// What the q8_0 matmuls of this table run.
+    pub fn activations(&self) -> Activations {
+        self.act
+    }
+
+    /// E.g. "matmul f32=avx512 bf16=avx512 f16=avx512 q8_0=avx512vnni (int8 activations)".
     pub fn describe(&self) -> String {
         let name = |w: WType| self.mm[wtype_index(w)].name;
-        format!("matmul f32={} bf16={} f16={} q8_0={}", name(WType::F32), name(WType::BF16), name(WType::F16), name(WType::Q8_0))
+        format!(
+            "matmul f32={} bf16={} f16={} q8_0={} ({} activations)",
+            name(WType::F32),
+            name(WType::BF16),
+            name(WType::F16),
+            name(WType::Q8_0),
+            self.act.name()
+        )
     }
 
     /// [`ops::attention_full`] (same contract, but `scratch` of
@@ -184,7 +207,7 @@ impl Kernels {
         // Hard checks: the tasks below write through raw pointers.
         ops::assert_full_extents(q, q_stride, m, k, v, kv_stride, n, width, out);
         assert!(scratch.len() >= pool.n_threads() * per, "attention_full: scratch must be [n_threads, Kernels::attention_full_scratch(m, n, hd)]");
-        let mm = self.mm[wtype_index(WType::F32)].exact;
+        let mm = self.mm[wtype_index(WType::F32)].f;
         let scale = 1.0 / (hd as f32).sqrt();
         let sp = SyncPtr(scratch.as_mut_ptr());
         let op = SyncPtr(out.as_mut_ptr());
@@ -243,7 +266,7 @@ impl Kernels {
         assert!(k_cache.len() >= kv_heads * cap * hd && v_cache.len() >= kv_heads * cap * hd);
         assert!(scratch.len() >= pool.n_threads() * per, "attention: scratch must be [n_threads, Kernels::attention_scratch(m, cap, hd)]");
         let group = n_heads / kv_heads;
-        let mm = self.mm[wtype_index(WType::F32)].exact;
+        let mm = self.mm[wtype_index(WType::F32)].f;
         let scale = 1.0 / (hd as f32).sqrt();
         let sp = SyncPtr(scratch.as_mut_ptr());
         let op = SyncPtr(out.as_mut_ptr());
@@ -283,9 +306,19 @@ impl Kernels {
         m * hd + 2 * n * hd + m * n
     }
 
-    /// The matmul leaf this table uses for weights of type `w`.
+    /// The matmul variant this table uses for weights of type `w`.
     pub fn matmul_variant(&self, w: WType) -> Variant {
         self.mm[wtype_index(w)]
+    }
+
+    /// The leaf [`Kernels::matmul`] runs for weights of type `w`: the variant's int8 leaf for
+    /// q8_0 with [`Activations::Int8`], its exact leaf otherwise.
+    pub fn matmul_leaf(&self, w: WType) -> MatmulFn {
+        let v = self.mm[wtype_index(w)];
+        match (self.act, v.int8) {
+            (Activations::Int8, Some(f)) => f,
+            _ => v.f,
+        }
     }
 
     /// y[m, n] = x[m, k] · Wᵀ with W = `w` [n, k]; y is fully overwritten.
@@ -308,9 +341,7 @@ impl Kernels {
         if m == 0 || n == 0 {
             return;
         }
-        let v = self.mm[wtype_index(w.wtype)];
-        // The int8-activation choice is made on the whole m (row chunks may be smaller).
-        let f: MatmulFn = if m > v.int8_max_m { v.exact } else { v.f };
+        let f = self.matmul_leaf(w.wtype);
         let t = pool.n_threads().max(1);
         let n_chunks = t.min(n.div_ceil(COL_GRANULE)).max(1);
         // Rows are split only when columns alone cannot feed all threads, into chunks of at

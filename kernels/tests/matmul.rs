@@ -7,7 +7,7 @@ mod common;
 use common::Rng;
 use ftact_kernels::matmul::{q8_0_int8_reference, quantize_x_block, variants, Variant};
 use ftact_kernels::pool::ThreadPool;
-use ftact_kernels::{Kernels, WMat, WType};
+use ftact_kernels::{Activations, Kernels, WMat, WType};
 use ftact_quant::encode_mat;
 
 const WTYPES: [WType; 4] = ftact_kernels::ALL_WTYPES;
@@ -89,13 +89,14 @@ fn int_reference(x: &[f32], m: usize, k: usize, wb: &[u8], n: usize) -> Vec<(f64
 /// (f32 bits; printed at the end of the tests that use it).
 static WORST_BOUND_RATIO: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
 
-/// An integer-dot variant (m <= v.int8_max_m): against the exact-integer reference `ri` within
-/// the f32 summation tolerance, and against the exact f32-activation reference `r` within the
+/// The int8 leaf of a q8_0 variant: against the exact-integer reference `ri` within the f32
+/// summation tolerance, and against the exact f32-activation reference `r` within the
 /// int8-activation bound (+ the f32 tolerance).
 fn check_int_variant(v: &Variant, x: &[f32], m: usize, k: usize, wb: &[u8], n: usize, ldy: usize, r: &[(f64, f64)], ri: &[(f64, f64, f64)]) {
     let mut y = vec![SENTINEL; m * ldy];
+    let f = v.int8.expect("a q8_0 variant has an int8 leaf");
     // SAFETY: buffers sized for the contract; the variant was listed for this CPU.
-    unsafe { (v.f)(x.as_ptr(), m, k, wb.as_ptr(), n, y.as_mut_ptr(), ldy) };
+    unsafe { f(x.as_ptr(), m, k, wb.as_ptr(), n, y.as_mut_ptr(), ldy) };
     for i in 0..m {
         for j in 0..ldy {
             let got = y[i * ldy + j];
@@ -130,12 +131,14 @@ fn with_int_reference(wt: WType, mut vs: Vec<Variant>) -> Vec<Variant> {
     vs
 }
 
-/// Runs `v` on the shape, through `check_int_variant` where it quantizes the activations.
+/// Runs `v`'s exact leaf on the shape (not for `scalar_i8`, whose `f` is its int8 leaf) and,
+/// for q8_0, its int8 leaf through `check_int_variant`.
 fn check_any(v: &Variant, x: &[f32], m: usize, k: usize, wb: &[u8], n: usize, ldy: usize, r: &[(f64, f64)], ri: &Option<Vec<(f64, f64, f64)>>) {
-    if m <= v.int8_max_m {
-        check_int_variant(v, x, m, k, wb, n, ldy, r, ri.as_ref().expect("q8_0 int reference"));
-    } else {
+    if v.name != "scalar_i8" {
         check_variant(v, x, m, k, wb, n, ldy, r);
+    }
+    if v.int8.is_some() {
+        check_int_variant(v, x, m, k, wb, n, ldy, r, ri.as_ref().expect("q8_0 int reference"));
     }
 }
 
@@ -218,11 +221,15 @@ fn all_variants_edge_shapes() {
             if is_x86_feature_detected!("avx512f") {
                 assert!(names.contains(&"avx512"), "{wt}: {names:?}");
             }
-            if wt == WType::Q8_0 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
-                assert!(names.contains(&"avx2_i8"), "{wt}: {names:?}");
-                if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl") {
-                    assert!(names.contains(&"avx512vnni"), "{wt}: {names:?}");
-                }
+            if wt == WType::Q8_0
+                && is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("fma")
+                && is_x86_feature_detected!("f16c")
+                && is_x86_feature_detected!("avx512vnni")
+                && is_x86_feature_detected!("avx512bw")
+                && is_x86_feature_detected!("avx512vl")
+            {
+                assert!(names.contains(&"avx512vnni"), "{wt}: {names:?}");
             }
         }
         #[cfg(target_arch = "aarch64")]
@@ -230,6 +237,8 @@ fn all_variants_edge_shapes() {
             assert!(names.contains(&"neon_dotprod"), "{wt}: {names:?}");
         }
         let _ = &names;
+        // exactly the q8_0 variants have an int8-activation leaf
+        assert!(variants(wt).iter().all(|v| v.int8.is_some() == (wt == WType::Q8_0)), "{wt}: int8 leaves");
     }
 }
 
@@ -280,29 +289,44 @@ fn scalar_reference_is_checked() {
 fn kernels_matmul_through_pool() {
     let mut rng = Rng(1234);
     for wt in WTYPES {
-        let best = Kernels::detect().matmul_variant(wt);
-        for &(m, k, n) in &[(1usize, 300usize, 257usize), (3, 64, 5), (37, 129, 100), (256, 64, 40), (9, 17, 1), (2, 5, 2000)] {
-            let x = rng.vec(m * k);
-            let wv = rng.vec(n * k);
-            let buf = encode_at(wt, &wv, k, 1);
-            let w = WMat { bytes: &buf[1..], wtype: wt, rows: n, cols: k };
-            let mut direct = vec![0.0f32; m * n];
-            // SAFETY: sizes match the contract.
-            unsafe { (best.f)(x.as_ptr(), m, k, w.bytes.as_ptr(), n, direct.as_mut_ptr(), n) };
-            for t in [1usize, 2, 3] {
-                let pool = ThreadPool::new(t);
-                let mut y = vec![f32::NAN; m * n];
-                Kernels::detect().matmul(&pool, &x, m, w, &mut y);
-                // Same leaf on disjoint rectangles, k never split: bitwise equal.
-                assert_eq!(y, direct, "{wt} m={m} k={k} n={n} threads={t}");
-            }
-            // and the scalar table agrees within tolerance
-            let pool = ThreadPool::new(2);
-            let mut ys = vec![0.0f32; m * n];
-            Kernels::scalar().matmul(&pool, &x, m, w, &mut ys);
-            let r = reference(&x, m, k, w.bytes, wt, n);
-            for (i, (&a, &(b, s))) in ys.iter().zip(&r).enumerate() {
-                assert!((a as f64 - b).abs() <= tol(k, s), "scalar table {wt} elem {i}: {a} vs {b}");
+        for act in [Activations::Int8, Activations::F32] {
+            let kern = Kernels::detect().with_activations(act);
+            let leaf = kern.matmul_leaf(wt);
+            let v = kern.matmul_variant(wt);
+            // the table runs the int8 leaf exactly for q8_0 in int8 mode
+            let want_leaf = if wt == WType::Q8_0 && act == Activations::Int8 { v.int8.unwrap() } else { v.f };
+            assert!(std::ptr::fn_addr_eq(leaf, want_leaf), "{wt} {act:?}: wrong leaf");
+            // m = 16 / 40 / 256: the packed drivers, split into row chunks at 2-3 threads
+            for &(m, k, n) in &[(1usize, 300usize, 257usize), (3, 64, 5), (37, 129, 100), (256, 64, 40), (9, 17, 1), (2, 5, 2000), (16, 96, 8), (40, 320, 9)] {
+                let x = rng.vec(m * k);
+                let wv = rng.vec(n * k);
+                let buf = encode_at(wt, &wv, k, 1);
+                let w = WMat { bytes: &buf[1..], wtype: wt, rows: n, cols: k };
+                let mut direct = vec![0.0f32; m * n];
+                // SAFETY: sizes match the contract.
+                unsafe { leaf(x.as_ptr(), m, k, w.bytes.as_ptr(), n, direct.as_mut_ptr(), n) };
+                for t in [1usize, 2, 3] {
+                    let pool = ThreadPool::new(t);
+                    let mut y = vec![f32::NAN; m * n];
+                    kern.matmul(&pool, &x, m, w, &mut y);
+                    // Same leaf on disjoint rectangles, k never split: bitwise equal.
+                    assert_eq!(y, direct, "{wt} {act:?} m={m} k={k} n={n} threads={t}");
+                }
+                // and the scalar table agrees within tolerance (int8: with the int reference)
+                let pool = ThreadPool::new(2);
+                let mut ys = vec![0.0f32; m * n];
+                Kernels::scalar().with_activations(act).matmul(&pool, &x, m, w, &mut ys);
+                if wt == WType::Q8_0 && act == Activations::Int8 {
+                    let ri = int_reference(&x, m, k, w.bytes, n);
+                    for (i, (&a, &(b, s, _))) in ys.iter().zip(&ri).enumerate() {
+                        assert!((a as f64 - b).abs() <= tol(k, s), "scalar int8 table elem {i}: {a} vs {b}");
+                    }
+                } else {
+                    let r = reference(&x, m, k, w.bytes, wt, n);
+                    for (i, (&a, &(b, s))) in ys.iter().zip(&r).enumerate() {
+                        assert!((a as f64 - b).abs() <= tol(k, s), "scalar table {wt} {act:?} elem {i}: {a} vs {b}");
+                    }
+                }
             }
         }
     }
@@ -396,10 +420,25 @@ fn q8_0_int8_variants_bit_exact_on_the_grid() {
         }
         v
     };
-    let ivs: Vec<Variant> = with_int_reference(wt, variants(wt)).into_iter().filter(|v| v.int8_max_m > 0).collect();
+    let ivs: Vec<Variant> = with_int_reference(wt, variants(wt));
     let exact = variants(wt)[0];
-    for &(m, k, n) in &[(1usize, 32usize, 7usize), (1, 1024, 33), (2, 96, 9), (3, 320, 5), (4, 1024, 17), (1, 4160, 3), (1, 16416, 9), (1, 96, 8), (1, 352, 23)]
-    {
+    for &(m, k, n) in &[
+        (1usize, 32usize, 7usize),
+        (1, 1024, 33),
+        (2, 96, 9),
+        (3, 320, 5),
+        (4, 1024, 17),
+        (1, 4160, 3),
+        (1, 16416, 9),
+        (1, 96, 8),
+        (1, 352, 23),
+        // the packed integer drivers (m >= PACK_MIN_M_Q8): row / column / k-chunk tails
+        (16, 96, 9),
+        (20, 320, 37),
+        (45, 1024, 17),
+        (33, 4160, 70),
+        (64, 288, 130),
+    ] {
         let x = ints(m * k, 0.03125, &mut rng); // 2^-5
         let wv = ints(n * k, 0.0078125, &mut rng); // 2^-7
         let buf = encode_at(wt, &wv, k, 1);
@@ -410,7 +449,7 @@ fn q8_0_int8_variants_bit_exact_on_the_grid() {
         for v in &ivs {
             let mut y = vec![f32::NAN; m * n];
             // SAFETY: sizes match the contract; the variant was listed for this CPU.
-            unsafe { (v.f)(x.as_ptr(), m, k, wb.as_ptr(), n, y.as_mut_ptr(), n) };
+            unsafe { (v.int8.unwrap())(x.as_ptr(), m, k, wb.as_ptr(), n, y.as_mut_ptr(), n) };
             assert_eq!(y, want, "{} m={m} k={k} n={n}", v.name);
         }
     }
@@ -423,18 +462,55 @@ fn q8_0_int8_variants_bit_exact_on_the_grid() {
 fn q8_0_int8_variants_propagate_non_finite() {
     let wt = WType::Q8_0;
     let mut rng = Rng(77);
-    let (m, k, n) = (2usize, 100usize, 5usize);
+    let (k, n) = (100usize, 5usize);
     let wv = rng.vec(n * k);
     let buf = encode_at(wt, &wv, k, 0);
-    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+    // m = 20: the packed integer drivers
+    for (m, bad) in [2usize, 20].into_iter().flat_map(|m| [f32::NAN, f32::INFINITY, f32::NEG_INFINITY].map(|b| (m, b))) {
         let mut x = rng.vec(m * k);
         x[k + 70] = bad; // row 1, padded last-but-one block
-        for v in with_int_reference(wt, variants(wt)).iter().filter(|v| v.int8_max_m >= m) {
+        for v in with_int_reference(wt, variants(wt)).iter() {
             let mut y = vec![0f32; m * n];
             // SAFETY: sizes match the contract; the variant was listed for this CPU.
-            unsafe { (v.f)(x.as_ptr(), m, k, buf.as_ptr(), n, y.as_mut_ptr(), n) };
-            assert!(y[..n].iter().all(|v| v.is_finite()), "{}: row 0 {:?}", v.name, &y[..n]);
-            assert!(y[n..].iter().all(|v| v.is_nan()), "{} {bad}: row 1 {:?}", v.name, &y[n..]);
+            unsafe { (v.int8.unwrap())(x.as_ptr(), m, k, buf.as_ptr(), n, y.as_mut_ptr(), n) };
+            assert!(y[..n].iter().all(|v| v.is_finite()), "{} m={m}: row 0 {:?}", v.name, &y[..n]);
+            assert!(y[n..2 * n].iter().all(|v| v.is_nan()), "{} m={m} {bad}: row 1 {:?}", v.name, &y[n..2 * n]);
+            assert!(y[2 * n..].iter().all(|v| v.is_finite()), "{} m={m}: rows 2.. {:?}", v.name, &y[2 * n..]);
         }
     }
+}
+
+/// The packed integer drivers (m >= PACK_MIN_M_Q8) perform the scalar int8 reference's
+/// operations in its order: bit for bit equal on random data (tails of rows, columns, k chunks
+/// and the padded last block; NaN-free), through every variant's int8 leaf.
+#[test]
+fn q8_0_packed_int8_is_bit_exact_with_the_reference() {
+    let wt = WType::Q8_0;
+    let mut rng = Rng(0x001A_7E57);
+    let reference = q8_0_int8_reference();
+    let mut ran = 0;
+    for &m in &[ftact_kernels::matmul::PACK_MIN_M_Q8, 19, 45, 130] {
+        for &k in &[32usize, 100, 256, 300, 1176, 2100] {
+            for &n in &[1usize, 15, 16, 17, 70] {
+                let x = rng.vec(m * k);
+                let wv = rng.vec(n * k);
+                let off = 1 + (m + k + n) % 3;
+                let buf = encode_at(wt, &wv, k, off);
+                let wb = &buf[off..];
+                let ldy = n + (m % 3);
+                let mut want = vec![SENTINEL; m * ldy];
+                // SAFETY: sizes match the contract.
+                unsafe { (reference.f)(x.as_ptr(), m, k, wb.as_ptr(), n, want.as_mut_ptr(), ldy) };
+                for v in variants(wt) {
+                    let mut y = vec![SENTINEL; m * ldy];
+                    // SAFETY: sizes match the contract; the variant was listed for this CPU.
+                    unsafe { (v.int8.unwrap())(x.as_ptr(), m, k, wb.as_ptr(), n, y.as_mut_ptr(), ldy) };
+                    let same = y.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{} m={m} k={k} n={n} ldy={ldy}: differs from scalar_i8", v.name);
+                    ran += 1;
+                }
+            }
+        }
+    }
+    eprintln!("packed int8 bit-exact: {ran} runs");
 }

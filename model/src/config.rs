@@ -19,6 +19,7 @@
 use serde_json::{Map, Value};
 
 use crate::error::{ModelError, Result};
+pub use ftact_kernels::Activations;
 
 const CFG: &str = "config.json";
 const FT: &str = "ftact.json";
@@ -209,6 +210,9 @@ pub struct QuantConfig {
     /// (`[rows, ...]`, cols = the product of the rest). In the file each is
     /// `U8 [rows, ceil(cols/32)·34]`. Empty for `f16` (F16 is a native safetensors dtype).
     pub tensors: std::collections::BTreeMap<String, Vec<usize>>,
+    /// `activations` (q8_0 only): what the q8_0 matmuls compute with; absent: `int8`.
+    /// `F32` for an `f16` model (its matmuls have f32 activations whatever this says).
+    pub activations: Activations,
 }
 
 /// ftact.json.
@@ -350,6 +354,11 @@ impl Config {
         let f = &self.ftact;
         let text = f.template.iter().filter(|&&t| t >= 0).count();
         text + f.max_instruction_tokens + self.n_images() * (self.tokens_per_image() + 2)
+    }
+
+    /// What the q8_0 matmuls compute with (`quant.activations`; `F32` without q8_0 weights).
+    pub fn activations(&self) -> Activations {
+        self.ftact.quant.as_ref().map_or(Activations::F32, |q| q.activations)
     }
 
     /// Tokens fed after the prompt: the M latent steps, the bridge tokens and the K spatial tokens.
@@ -788,7 +797,8 @@ fn parse_ftact(v: &Value, tokenizer: Option<&crate::tokenizer::Tokenizer>) -> Re
 }
 
 /// `quant`: `format` (required), `source_dtype` (optional string), `tensors` (q8_0 only:
-/// `{name: [rows, ...]}`); anything else is refused like every other ftact.json field.
+/// `{name: [rows, ...]}`), `activations` (q8_0 only: `int8` or `f32`); anything else is refused
+/// like every other ftact.json field.
 fn parse_quant(v: &Value) -> Result<QuantConfig> {
     let mut q = Obj::new("quant", v)?;
     let format = q.choice("format", &[("f16", "f16"), ("q8_0", "q8_0")])?.to_string();
@@ -822,8 +832,16 @@ fn parse_quant(v: &Value) -> Result<QuantConfig> {
             }
         }
     }
+    let activations = match q.opt("activations") {
+        None if format == "q8_0" => Activations::Int8,
+        None => Activations::F32,
+        Some(_) if format != "q8_0" => {
+            return Err(ModelError::config(FT, "quant.activations", format!("only `q8_0` models choose their activations (format is `{format}`)")));
+        }
+        Some(_) => q.choice("activations", &[("int8", Activations::Int8), ("f32", Activations::F32)])?,
+    };
     q.finish()?;
-    Ok(QuantConfig { format, source_dtype, tensors })
+    Ok(QuantConfig { format, source_dtype, tensors, activations })
 }
 
 fn parse_action(v: &Value) -> Result<ActionConfig> {

@@ -231,7 +231,9 @@ pub fn convert(src: &Path, out: &Path, t: Target, mut progress: impl FnMut(usize
     files::write_atomic(&tmp.join("config.json"), cfg_text.as_bytes())?;
     let mut ft: Value =
         ftact_model::json::parse_str(&ft_text).map_err(|e| ModelError::Config { file: "ftact.json", field: String::new(), what: format!("not JSON: {e}") })?;
-    let q = QuantConfig { format: t.name().into(), source_dtype: source_dtype.clone(), tensors };
+    // activations: left out of the file (the reader's default, int8 for q8_0)
+    let act = if t == Target::Q8_0 { ftact_model::config::Activations::Int8 } else { ftact_model::config::Activations::F32 };
+    let q = QuantConfig { format: t.name().into(), source_dtype: source_dtype.clone(), tensors, activations: act };
     if let Some(o) = ft.as_object_mut() {
         let mut qj = serde_json::Map::new();
         qj.insert("format".into(), Value::from(q.format.clone()));

@@ -19,6 +19,7 @@ use std::sync::{Mutex, MutexGuard, TryLockError};
 use std::time::Instant;
 
 use ftact_model::action::{ActGraph, PlanMemory};
+use ftact_model::config::Activations;
 use ftact_model::graph::{BufId, Graph};
 use ftact_model::image::{Frame, Preprocessor};
 use ftact_model::plan::{PlanGraph, Stages};
@@ -27,7 +28,7 @@ use ftact_model::rng::Xoshiro256;
 use ftact_model::tokenizer::{Scratch, Tokenizer};
 use ftact_model::{Config, Model, ModelDir, ModelError, Result};
 
-use crate::exec::cpu::CpuExec;
+use crate::exec::cpu::{CpuExec, Ctx};
 use crate::exec::Executor;
 use crate::handoff::{Reader, TripleBuffer, Writer};
 
@@ -63,6 +64,9 @@ pub struct Options {
     pub max_frame_height: usize,
     /// lock the mapped weights in RAM; open fails if it cannot
     pub mlock: bool,
+    /// q8_0 models: f32 activations in every matmul, whatever `quant.activations` says
+    /// (`FTACT_FLAG_EXACT_ACTIVATIONS`, `--exact-activations`); other models ignore it
+    pub exact_activations: bool,
     pub backend: Backend,
     /// the most bytes of scratch (activations, KV cache, frame and sampler buffers) the engine
     /// may allocate at open; 0: [`default_memory_limit`] (half of physical memory). Checked
@@ -77,7 +81,16 @@ pub const MAX_FRAME_SIDE: usize = 16384;
 
 impl Default for Options {
     fn default() -> Options {
-        Options { plan_threads: 0, act_threads: 0, max_frame_width: 1920, max_frame_height: 1080, mlock: false, backend: Backend::Cpu, max_memory_bytes: 0 }
+        Options {
+            plan_threads: 0,
+            act_threads: 0,
+            max_frame_width: 1920,
+            max_frame_height: 1080,
+            mlock: false,
+            exact_activations: false,
+            backend: Backend::Cpu,
+            max_memory_bytes: 0,
+        }
     }
 }
 
@@ -110,6 +123,15 @@ impl Options {
             }
         }
         Ok(())
+    }
+    /// What the q8_0 matmuls of a model of `c` compute with under these options:
+    /// `quant.activations` (int8 by default for q8_0), f32 with `exact_activations`.
+    pub fn activations(&self, c: &Config) -> Activations {
+        if self.exact_activations {
+            Activations::F32
+        } else {
+            c.activations()
+        }
     }
     /// The memory limit in force (`max_memory_bytes`, or the default).
     pub fn memory_limit(&self) -> u64 {
@@ -175,11 +197,12 @@ struct Slot {
 /// A graph compiled for the chosen backend.
 pub type Exec = Box<dyn Executor>;
 
-/// Compiles `g` on `backend`: the CPU executor with `threads` workers, or the wgpu one on a
-/// device context of its own.
-pub fn compile<'a>(g: Graph<'a>, backend: Backend, threads: usize) -> Result<Box<dyn Executor + 'a>> {
+/// Compiles `g` on `backend`: the CPU executor with `threads` workers and its q8_0 matmuls on
+/// `act`, or the wgpu one on a device context of its own (whose kernels keep every activation
+/// in f32: `act` is a CPU arithmetic, README "Decisions").
+pub fn compile<'a>(g: Graph<'a>, backend: Backend, threads: usize, act: Activations) -> Result<Box<dyn Executor + 'a>> {
     match backend {
-        Backend::Cpu => Ok(Box::new(CpuExec::new(g, threads)?)),
+        Backend::Cpu => Ok(Box::new(CpuExec::with_ctx(g, Ctx::new(threads).with_activations(act))?)),
         #[cfg(feature = "wgpu")]
         Backend::Wgpu => Ok(Box::new(crate::exec::wgpu::WgpuExec::new(g)?)),
         #[cfg(not(feature = "wgpu"))]
@@ -292,7 +315,8 @@ impl Engine {
         let pre = Preprocessor::new(opts.max_frame_width, opts.max_frame_height, f.image_height, f.image_width, vc.patch, vc.merge, vc.temporal_patch);
         let (mut pg_graph, graph) = PlanGraph::build(&model, &grids, c.max_prompt_len(), Stages::ENGINE)?;
         pg_graph.label_weights(|b| md.store.name_of(b));
-        let mut plan_exec = compile(pg_graph, opts.backend, opts.plan_threads)?;
+        let act = opts.activations(c);
+        let mut plan_exec = compile(pg_graph, opts.backend, opts.plan_threads, act)?;
         // The template's tokens before the first image block, prefilled once into the cache
         // rows every prefill then attends to (plan.rs; DESIGN §1.2).
         if let Some(pf) = &graph.prefix {
@@ -305,7 +329,7 @@ impl Engine {
             (Some(a), Some(am)) => {
                 let (mut ag, agraph) = am.build(a, k)?;
                 ag.label_weights(|b| md.store.name_of(b));
-                let exec = compile(ag, opts.backend, opts.act_threads.max(1))?;
+                let exec = compile(ag, opts.backend, opts.act_threads.max(1), act)?;
                 let mems = [PlanMemory::new(a, k), PlanMemory::new(a, k), PlanMemory::new(a, k)];
                 (Some(Actor { exec, graph: agraph, mem_seq: 0 }), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))
             }

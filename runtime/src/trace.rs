@@ -5,6 +5,7 @@
 //! file and writes what this returns.
 
 use ftact_model::action::PlanMemory;
+use ftact_model::config::Activations;
 use ftact_model::graph::{BufId, Graph, HostIo, StageId, Tap};
 use ftact_model::plan::{PlanGraph, Stages};
 use ftact_model::prompt::Grid;
@@ -75,15 +76,26 @@ fn run_tapped(
 }
 
 /// The plan (and, with an action model and `act`, the act) for prompt `ids` holding images of
-/// `grids`, on `backend` with `threads` CPU workers.
-pub fn run(model: &Model, backend: Backend, threads: usize, grids: &[Grid], ids: &[i64], images: Images, act: Option<ActInputs>) -> Result<Traced> {
+/// `grids`, on `backend` with `threads` CPU workers, the q8_0 matmuls on `acts`.
+// One call per trace; the arguments are the step's inputs and the executor's three choices.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    model: &Model,
+    backend: Backend,
+    threads: usize,
+    acts: Activations,
+    grids: &[Grid],
+    ids: &[i64],
+    images: Images,
+    act: Option<ActInputs>,
+) -> Result<Traced> {
     let cfg = model.cfg;
     // sized for the template's longest prompt, which bounds this one (the caller checked)
     let max_prompt = cfg.max_prompt_len().max(ids.len());
     let (mut g, mut pg) = PlanGraph::build(model, grids, max_prompt, Stages { vision: matches!(images, Images::Pixels(_)), plan_kv: true, prefix: false })?;
     g.label_weights(|b| model.store.name_of(b));
     let ptaps = taps(&g);
-    let mut exec = compile(g, backend, threads)?;
+    let mut exec = compile(g, backend, threads, acts)?;
     let mut out = Vec::new();
     match (&images, &pg.vision) {
         (Images::Pixels(pv), Some(v)) => {
@@ -123,7 +135,7 @@ pub fn run(model: &Model, backend: Backend, threads: usize, grids: &[Grid], ids:
         let (mut ag, mut agraph) = am.build(a, k)?;
         ag.label_weights(|b| model.store.name_of(b));
         let ataps = taps(&ag);
-        let mut aexec = compile(ag, backend, threads)?;
+        let mut aexec = compile(ag, backend, threads, acts)?;
         agraph.load_memory(aexec.as_mut(), &mem);
         agraph.inputs(aexec.as_mut(), &inp.state, &inp.mask, &inp.noise, a.ctrl_freq);
         run_tapped(aexec.as_mut(), &ataps, agraph.stage, &[], &[agraph.traj], &mut out)?;

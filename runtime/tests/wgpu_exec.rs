@@ -7,10 +7,8 @@
 //!
 //! Bounds: relative L2 ≤ 1e-4 for the whole tensor and for every row with f32, bf16 and f16
 //! weights (both executors widen those weights exactly and keep f32 activations, as
-//! tests/gpu_parity.rs and tests/cli.rs bound the wgpu trace / run). q8_0: the CPU's q8_0 kernels
-//! quantize the activations of small row counts to int8 (VNNI / dotprod), the GPU keeps them in
-//! f32, so the two differ by that rounding (up to 2.7e-2 measured on AVX-512 VNNI); bounded by 5e-2
-//! (the figures are printed).
+//! tests/gpu_parity.rs and tests/cli.rs bound the wgpu trace / run). q8_0 runs against the CPU
+//! executor on exact (f32-activation) kernels, the GPU's arithmetic, with the same bound.
 //!
 //! Without a GPU adapter the tests print `SKIPPED: no GPU adapter` and pass, unless
 //! `FTACT_REQUIRE_GPU=1` (CI, with Mesa's llvmpipe), where they fail.
@@ -566,16 +564,10 @@ fn run_tapped(pr: &mut Pair, taps: &[Vec<Tap>], s: StageId, params: &[usize], ex
 /// The planner's and the actor's graphs of the tiny preset in `wtype` on both executors: the
 /// vision stage (or image tokens given), then three plans with prompts of different lengths in a
 /// row (prefill, latents, spatial with the plan memory, plan KV), then two acts.
-/// q8_0 runs against the CPU's scalar reference kernels: the detected ones quantize the
-/// activations of small-row matmuls to int8, which the GPU kernels do not.
+/// q8_0 runs against the CPU's exact-activation kernels: int8 activations are a CPU arithmetic
+/// the GPU kernels do not have.
 fn arch_parity(wtype: WType, vision: bool, tol: f64) {
-    let cpu_exec = |g| {
-        if wtype == WType::Q8_0 {
-            CpuExec::with_ctx(g, Ctx { kernels: ftact_kernels::Kernels::scalar(), pool: ftact_kernels::pool::ThreadPool::new(2) }).unwrap()
-        } else {
-            CpuExec::new(g, 2).unwrap()
-        }
-    };
+    let cpu_exec = |g| CpuExec::with_ctx(g, Ctx::new(2).with_activations(ftact_kernels::Activations::F32)).unwrap();
     let Some(ctx) = gpu() else { return };
     let dir = tiny(wtype);
     let md = ModelDir::open(&dir).unwrap_or_else(|e| panic!("{e}"));

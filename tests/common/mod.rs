@@ -132,17 +132,26 @@ pub fn read_f64(path: &Path) -> std::collections::BTreeMap<String, Vec<f64>> {
 /// by max(2 × the format's inherent error, `floor`) (the inherent error: the reference computed
 /// with the weights quantized and dequantized, `expected_quant.safetensors`). Returns a table of
 /// the figures and the failures.
-pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&Path, &Path, &Path)) -> (Vec<String>, Vec<String>) {
-    use ftact_offline::convert::{self, Target};
+/// `targets`: the formats to convert to, each with the key prefix of its float64 reference in
+/// `expected_quant.safetensors` (`f16`, `q8_0`: weights on the grid; `q8_0_i8`: the int8
+/// activations too).
+pub fn check_converted(
+    label: &str,
+    names: &[&str],
+    floor: f64,
+    targets: &[(ftact_offline::convert::Target, &str)],
+    trace: impl Fn(&Path, &Path, &Path),
+) -> (Vec<String>, Vec<String>) {
+    use ftact_offline::convert;
     let mut failures = Vec::new();
     let mut table =
-        vec![format!("{:<40} {:<5} {:<6} {:<15} {:>10} {:>10} {:>10} {:>7}", "fixture", "fmt", "input", "tensor", "inherent", label, "vs q-ref", "ratio")];
+        vec![format!("{:<40} {:<7} {:<6} {:<15} {:>10} {:>10} {:>10} {:>7}", "fixture", "ref", "input", "tensor", "inherent", label, "vs q-ref", "ratio")];
     for fx in model_fixtures() {
         let name = fx.file_name().unwrap().to_string_lossy().to_string();
         let exp = read_f64(&fx.join("expected.safetensors"));
         let qexp = read_f64(&fx.join("expected_quant.safetensors"));
         let dir = scratch(&format!("{label}-quant-{name}"));
-        for t in [Target::Q8_0, Target::F16] {
+        for &(t, key) in targets {
             let model = dir.join(t.name());
             convert::convert(&fx.join("model"), &model, t, |_, _| {}).unwrap_or_else(|e| panic!("{name}: convert {}: {e}", t.name()));
             for (input, tag) in [("trace_embeds.safetensors", ""), ("trace_image.safetensors", "image/")] {
@@ -151,7 +160,7 @@ pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&
                 let got = read_all(&out);
                 for n in names {
                     let r = &exp[&format!("{n}.f64")];
-                    let q = &qexp[&format!("{}/{tag}{n}", t.name())];
+                    let q = qexp.get(&format!("{key}/{tag}{n}")).unwrap_or_else(|| panic!("{name}: no {key}/{tag}{n} in expected_quant"));
                     let g = &got[*n].1;
                     assert_eq!(g.len(), r.len(), "{name} {n}");
                     let inherent = rel_l2(q, r);
@@ -160,9 +169,9 @@ pub fn check_converted(label: &str, names: &[&str], floor: f64, trace: impl Fn(&
                     let bound = (2.0 * inherent).max(floor);
                     let path = if tag.is_empty() { "embeds" } else { "image" };
                     let ratio = if inherent > 0.0 { format!("{:.2}", err / inherent) } else { "exact".into() };
-                    table.push(format!("{name:<40} {:<5} {path:<6} {n:<15} {inherent:>10.2e} {err:>10.2e} {vs_q:>10.2e} {ratio:>7}", t.name()));
+                    table.push(format!("{name:<40} {key:<7} {path:<6} {n:<15} {inherent:>10.2e} {err:>10.2e} {vs_q:>10.2e} {ratio:>7}"));
                     if err.is_nan() || err > bound {
-                        failures.push(format!("{name} {} {path} {n}: {label} {err:.3e} > bound {bound:.3e} (inherent {inherent:.3e})", t.name()));
+                        failures.push(format!("{name} {key} {path} {n}: {label} {err:.3e} > bound {bound:.3e} (inherent {inherent:.3e})"));
                     }
                 }
             }

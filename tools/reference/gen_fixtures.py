@@ -493,7 +493,7 @@ def act_fn(name):
 
 
 @torch.no_grad()
-def reference(model, extra, fx, frames, instr, log, ve_override=None):
+def reference(model, extra, fx, frames, instr, log, ve_override=None, checks=True):
     vm = model.model
     lm = vm.language_model
     d = fx["hidden"]
@@ -566,47 +566,51 @@ def reference(model, extra, fx, frames, instr, log, ve_override=None):
     plan_kv = torch.stack(kv)
 
     # ---- checks -------------------------------------------------------------------------------
-    # (a) the whole chain in ONE forward without cache, explicit 4-D causal mask, 3-row positions
-    full_emb = torch.cat([emb, latents, tail], 0)
-    full_pos = torch.cat([pos[:, 0], (P + 1 + torch.arange(fx["M"] + nb + K)).view(1, -1).expand(3, -1)], 1)
-    o_full = lm(inputs_embeds=full_emb[None], position_ids=full_pos[:, None], attention_mask=causal_4d(T),
-                output_attentions=True)
-    hf = o_full.last_hidden_state[0]
-    e_chain = max(rel(hf[:L], prefill), rel(hf[L:L + fx["M"] - 1], latents[1:]), rel(hf[L + fx["M"] - 1], z_last),
-                  rel(hf[T - K:], spatial))
-    # (b) prefill, no cache, 3-row positions, no mask -> create_causal_mask gives a plain causal mask
-    o_b = lm(inputs_embeds=emb[None], position_ids=pos, use_cache=False)
-    # (c) prefill with cache and a 4-row [arange, t, h, w] tensor
-    o_c = lm(inputs_embeds=emb[None], position_ids=torch.cat([torch.arange(L).view(1, 1, L), pos], 0),
-             cache=DynamicCache(config=lm.config), use_cache=True)
-    # (d) the trap: no cache, 4-row tensor whose first row is the (non-contiguous) t positions
-    o_d = lm(inputs_embeds=emb[None], position_ids=torch.cat([pos[:1], pos], 0), use_cache=False)
-    # (d') same 4-row tensor but with the default use_cache (=True from config): transformers creates a
-    # DynamicCache itself, and with a cache the packed-sequence detection is skipped -> plain causal again
-    o_d2 = lm(inputs_embeds=emb[None], position_ids=torch.cat([pos[:1], pos], 0))
-    e_b, e_c, e_d = rel(o_b.last_hidden_state[0], prefill), rel(o_c.last_hidden_state[0], prefill), \
-        rel(o_d.last_hidden_state[0], prefill)
-    e_d2 = rel(o_d2.last_hidden_state[0], prefill)
-    log(f"  mask checks (rel L2 vs cached prefill): full-chain explicit 4-D causal {e_chain:.1e}; "
-        f"3-row use_cache=False {e_b:.1e}; 4-row [arange,t,h,w]+cache {e_c:.1e}; "
-        f"4-row row0=t use_cache=False (packed-sequence mask!) {e_d:.1e}; same with auto-cache {e_d2:.1e}")
-    assert e_chain < 1e-12 and e_b < 1e-12 and e_c < 1e-12 and e_d2 < 1e-12 and e_d > 1e-3
-    # (e) attention entropy (fraction of the uniform entropy over visible keys), per layer
+    # checks=False only for the int8-activation reference (quant_references): rounding activations to a grid is
+    # discontinuous, so an f32-level difference (the unpatched code) can move a value to the next grid point and
+    # the f32-level tolerances below would not hold. Its weights are the q8_0 reference's, which runs them.
     ent = []
-    for a in o_full.attentions:
-        a = a[0]  # heads, T, T
-        H_ = -(a * torch.log(a.clamp_min(1e-300))).sum(-1)
-        Hu = torch.log(torch.arange(1, T + 1, dtype=F64))
-        ent.append(float(H_[:, 1:].sum() / (Hu[1:].sum() * a.shape[0])))
-    log("  text attention entropy / uniform per layer: " + " ".join(f"{e:.2f}" for e in ent))
-    # (f) patched (float64-exact) vs unpatched transformers code: same semantics, f32-level differences only
-    with unpatched():
-        vis_u = vm.visual(torch.from_numpy(pv).to(F64), grid_thw=torch.from_numpy(grid)).pooler_output
-        pre_u = lm(inputs_embeds=emb[None], position_ids=pos, cache=DynamicCache(config=lm.config),
-                   use_cache=True).last_hidden_state[0]
-    e_vu, e_pu = rel(vis_u, vision_embeds64), rel(pre_u, prefill)
-    log(f"  unpatched (transformers' f32 internals) vs float64: vision {e_vu:.1e}, prefill {e_pu:.1e}")
-    assert e_vu < 1e-4 and e_pu < 1e-4
+    if checks:
+        # (a) the whole chain in ONE forward without cache, explicit 4-D causal mask, 3-row positions
+        full_emb = torch.cat([emb, latents, tail], 0)
+        full_pos = torch.cat([pos[:, 0], (P + 1 + torch.arange(fx["M"] + nb + K)).view(1, -1).expand(3, -1)], 1)
+        o_full = lm(inputs_embeds=full_emb[None], position_ids=full_pos[:, None], attention_mask=causal_4d(T),
+                    output_attentions=True)
+        hf = o_full.last_hidden_state[0]
+        e_chain = max(rel(hf[:L], prefill), rel(hf[L:L + fx["M"] - 1], latents[1:]),
+                      rel(hf[L + fx["M"] - 1], z_last), rel(hf[T - K:], spatial))
+        # (b) prefill, no cache, 3-row positions, no mask -> create_causal_mask gives a plain causal mask
+        o_b = lm(inputs_embeds=emb[None], position_ids=pos, use_cache=False)
+        # (c) prefill with cache and a 4-row [arange, t, h, w] tensor
+        o_c = lm(inputs_embeds=emb[None], position_ids=torch.cat([torch.arange(L).view(1, 1, L), pos], 0),
+                 cache=DynamicCache(config=lm.config), use_cache=True)
+        # (d) the trap: no cache, 4-row tensor whose first row is the (non-contiguous) t positions
+        o_d = lm(inputs_embeds=emb[None], position_ids=torch.cat([pos[:1], pos], 0), use_cache=False)
+        # (d') same 4-row tensor but with the default use_cache (=True from config): transformers creates a
+        # DynamicCache itself, and with a cache the packed-sequence detection is skipped -> plain causal again
+        o_d2 = lm(inputs_embeds=emb[None], position_ids=torch.cat([pos[:1], pos], 0))
+        e_b, e_c, e_d = rel(o_b.last_hidden_state[0], prefill), rel(o_c.last_hidden_state[0], prefill), \
+            rel(o_d.last_hidden_state[0], prefill)
+        e_d2 = rel(o_d2.last_hidden_state[0], prefill)
+        log(f"  mask checks (rel L2 vs cached prefill): full-chain explicit 4-D causal {e_chain:.1e}; "
+            f"3-row use_cache=False {e_b:.1e}; 4-row [arange,t,h,w]+cache {e_c:.1e}; "
+            f"4-row row0=t use_cache=False (packed-sequence mask!) {e_d:.1e}; same with auto-cache {e_d2:.1e}")
+        assert e_chain < 1e-12 and e_b < 1e-12 and e_c < 1e-12 and e_d2 < 1e-12 and e_d > 1e-3
+        # (e) attention entropy (fraction of the uniform entropy over visible keys), per layer
+        for a in o_full.attentions:
+            a = a[0]  # heads, T, T
+            H_ = -(a * torch.log(a.clamp_min(1e-300))).sum(-1)
+            Hu = torch.log(torch.arange(1, T + 1, dtype=F64))
+            ent.append(float(H_[:, 1:].sum() / (Hu[1:].sum() * a.shape[0])))
+        log("  text attention entropy / uniform per layer: " + " ".join(f"{e:.2f}" for e in ent))
+        # (f) patched (float64-exact) vs unpatched transformers code: same semantics, f32-level differences only
+        with unpatched():
+            vis_u = vm.visual(torch.from_numpy(pv).to(F64), grid_thw=torch.from_numpy(grid)).pooler_output
+            pre_u = lm(inputs_embeds=emb[None], position_ids=pos, cache=DynamicCache(config=lm.config),
+                       use_cache=True).last_hidden_state[0]
+        e_vu, e_pu = rel(vis_u, vision_embeds64), rel(pre_u, prefill)
+        log(f"  unpatched (transformers' f32 internals) vs float64: vision {e_vu:.1e}, prefill {e_pu:.1e}")
+        assert e_vu < 1e-4 and e_pu < 1e-4
 
     expected = {
         "input_ids": input_ids,
@@ -979,8 +983,13 @@ def action_reference(extra, fx, plan_kv, state, mask, noise, log):
 # dequantized on the format's grid, then the same float64 reference runs on them. The difference
 # to the unquantized reference is what the format itself costs; ftact's quantized outputs are held
 # to 2x that (tests/quant_accuracy.rs).
+# `q8_0_i8` is the q8_0 reference with ftact's default int8 activations as well (DESIGN §2
+# `quant.activations` = int8): ftact's q8_0 kernels multiply the weights by block-quantized input
+# rows, so the input of every product with a q8_0 weight (every linear, and the patch embedding,
+# which ftact runs as a [hidden, 1176] matmul) is put on that grid first (`int8_activations`).
 # ----------------------------------------------------------------------------------------------
 QUANT_FORMATS = ("f16", "q8_0")
+QUANT_I8 = "q8_0_i8"  # key prefix of the q8_0-weights + int8-activations reference
 QUANT_NAMES = ("prefill_hidden", "latents", "spatial_hidden", "waypoints", "plan_kv", "actions")
 
 
@@ -1042,34 +1051,188 @@ def roundtrip(t, fmt):
 
 
 def quantized_copy(model, extra, fmt):
+    """-> (model copy, extra copy, {name: tensor} of the tensors put on the `fmt` grid)."""
     qm = copy.deepcopy(model)
-    n = 0
+    qt = {}
     with torch.no_grad():
         for name, p in qm.named_parameters():
             if name != "lm_head.weight" and quant_rule(name, tuple(p.shape)):
                 p.copy_(roundtrip(p, fmt))
-                n += 1
+                qt[name] = p
     qe = {k: (roundtrip(v, fmt) if quant_rule(k, tuple(v.shape)) else v) for k, v in extra.items()}
-    return qm, qe, n + sum(quant_rule(k, tuple(v.shape)) for k, v in extra.items())
+    qt.update({k: v for k, v in qe.items() if quant_rule(k, tuple(v.shape))})
+    return qm, qe, qt
+
+
+def act_quant_blocks(x):
+    """ftact's int8 activation quantizer (kernels/src/matmul/mod.rs `quantize_x_block`) in float64. x [..., k] ->
+    (q [..., nb, 32], d [..., nb, 1]) per block of 32 along k (nb = ceil(k/32); a partial last block is padded with
+    zeros, which change neither amax nor the real values): d = amax/127, q = rint(x/d) with ties to even like
+    ftact's `round_ties_even` (the weights' Q8_0 rounds half away from zero instead), clamped to [-127, 127] (a
+    no-op up to rounding at the amax element); d == 0 (an all-zero block) -> q = 0."""
+    k = x.shape[-1]
+    nb = -(-k // 32)
+    b = F.pad(x, (0, nb * 32 - k)).reshape(*x.shape[:-1], nb, 32)
+    d = b.abs().amax(-1, keepdim=True) / 127
+    q = torch.round(b / torch.where(d > 0, d, torch.ones_like(d))).clamp(-127, 127)  # torch.round: half to even
+    return q, d
+
+
+def quantize_act_rows(x):
+    """x [..., k] -> x_hat = q * d [..., k]: what ftact's int8-activation q8_0 kernels multiply instead of x."""
+    q, d = act_quant_blocks(x)
+    return (q * d).reshape(*x.shape[:-1], -1)[..., : x.shape[-1]]
+
+
+def np_quantize_x_f32(x32):
+    """Independent transcription of `quantize_x_block` in numpy float32 (the check's reference): rows [r, k] f32 ->
+    (q [r, nb, 32], d [r, nb, 1] f32) with d = amax/127 in f32, id = 1/d in f32, q = rint(f32(x * id))."""
+    r, k = x32.shape
+    nb = -(-k // 32)
+    pad = np.zeros((r, nb * 32), np.float32)
+    pad[:, :k] = x32
+    b = pad.reshape(r, nb, 32)
+    d = np.abs(b).max(-1, keepdims=True) / np.float32(127)
+    idd = np.where(d != 0, np.float32(1) / np.where(d != 0, d, np.float32(1)), np.float32(0))
+    prod = b * idd
+    assert d.dtype == idd.dtype == prod.dtype == np.float32
+    return np.rint(prod), d
+
+
+def check_act_quantizer(log):
+    """act_quant_blocks / quantize_act_rows against np_quantize_x_f32 on random rows (scales 1e-30..3e4, a zero
+    block, heavy tails) of widths 1176 (the patch rows: 36 blocks + 24), 256, 40, 10 and a row of exact ties. f32
+    and f64 may round differently only where x/d is within f32 rounding of a tie (|frac - 1/2| < 1e-4 here, 127 *
+    a few f32 ulps); exact ties go to even in both."""
+    g = np.random.RandomState(909)
+    near_ties = 0
+    for k in (1176, 256, 40, 10):
+        x = g.standard_normal((8, k)) * np.array([1, 1e-3, 3e4, 1e-30, 1, 1, 7, 0.1])[:, None]
+        x[4, :32] = 0  # an all-zero block (or all-zero row when k < 32)
+        x[5] = x[5] ** 3  # heavy tails: most values on few grid points
+        x = x.astype(np.float32)
+        q64, d64 = act_quant_blocks(torch.from_numpy(x).to(F64))
+        q64, d64 = q64.numpy(), d64.numpy()
+        q32, d32 = np_quantize_x_f32(x)
+        nb = q32.shape[1]
+        t = np.zeros((8, nb * 32))
+        t[:, :k] = x
+        t = np.abs(t.reshape(8, nb, 32)) / np.where(d64 > 0, d64, 1)
+        tie = np.abs(t - np.floor(t) - 0.5) < 1e-4
+        diff = q64 != q32
+        assert not (diff & ~tie).any() and (np.abs(q64 - q32) <= 1).all() and np.abs(q64).max() <= 127
+        assert (np.abs(q64).max(-1) == np.where(d64[..., 0] > 0, 127, 0)).all()  # the amax element -> +-127
+        near_ties += int(tie.sum())
+        xh = quantize_act_rows(torch.from_numpy(x).to(F64)).numpy()
+        xh32 = (q32 * d32).reshape(8, -1)[:, :k].astype(np.float64)
+        same = np.repeat(~diff.any(-1), 32, axis=-1).reshape(8, -1)[:, :k]  # blocks where q agrees
+        assert np.all(np.abs(xh - xh32)[same] <= 1e-6 * np.abs(xh)[same])  # d: f64 vs f32 rounding only
+        assert np.isfinite(xh).all() and not xh[4, :32].any()
+        # a 1-D input (the action model's sinusoid / state rows) is one row; the padding is zeros
+        assert np.array_equal(quantize_act_rows(torch.from_numpy(x[0]).to(F64)).numpy(), xh[0])
+        if k % 32:
+            padded = np.zeros((8, nb * 32), np.float32)
+            padded[:, :k] = x
+            assert np.array_equal(quantize_act_rows(torch.from_numpy(padded).to(F64)).numpy()[:, :k], xh)
+    # exact ties: amax 127 -> d = 1, id = 1 exactly in f32 and f64; half to even, not half away from zero
+    ties = np.array([127, 0.5, 1.5, 2.5, -2.5, -0.5, 126.5, -126.5, 3.5], np.float32)
+    want = np.array([127, 0, 2, 2, -2, 0, 126, -126, 4])
+    q64, _ = act_quant_blocks(torch.from_numpy(ties).to(F64))
+    q32, _ = np_quantize_x_f32(ties[None])
+    assert np.array_equal(q64.numpy()[0, :9], want) and np.array_equal(q32[0, 0, :9], want)
+    log(f"int8 activation quantizer: float64 == independent float32 transcription except at {near_ties} near-ties "
+        f"(|frac - 1/2| < 1e-4, where f32 may round the other way); exact ties to even")
+
+
+@contextlib.contextmanager
+def int8_activations(qt):
+    """While active: the input x [..., k] of every F.linear whose weight is one of `qt` (quantized_copy's q8_0 tensors,
+    told apart by storage, not by shape) is replaced by quantize_act_rows(x), and so are the patch embedding's input
+    rows (pixel_values [N, 1176], c t h w: the Conv3d is the [hidden, 1176] q8_0 matmul in ftact). nn.Linear calls
+    torch.nn.functional.linear at call time, as the waypoint head and the action model do here, so patching that
+    attribute reaches all of them. Yields the counts: `linear` {weight data_ptr: calls}, `patch_embed` calls,
+    `other` F.linear calls on weights not in qt. Attention's products, gathers and norms have no q8_0 weight."""
+    ptrs = {t.data_ptr() for t in qt.values()}
+    n = dict(linear={}, patch_embed=0, other=0)
+    linear, pe_forward = F.linear, mq.Qwen2_5_VisionPatchEmbed.forward
+
+    def q_linear(x, w, b=None):
+        if w.data_ptr() not in ptrs:
+            n["other"] += 1
+            return linear(x, w, b)
+        assert x.dtype == F64
+        n["linear"][w.data_ptr()] = n["linear"].get(w.data_ptr(), 0) + 1
+        return linear(quantize_act_rows(x), w, b)
+
+    def q_patch_embed(self, x):
+        k = self.in_channels * self.temporal_patch_size * self.patch_size ** 2
+        assert self.proj.weight.data_ptr() in ptrs and x.dtype == F64 and x.shape[-1] == k == 1176, x.shape
+        n["patch_embed"] += 1
+        return pe_forward(self, quantize_act_rows(x))
+
+    F.linear, mq.Qwen2_5_VisionPatchEmbed.forward = q_linear, q_patch_embed
+    try:
+        yield n
+    finally:
+        F.linear, mq.Qwen2_5_VisionPatchEmbed.forward = linear, pe_forward
+
+
+def i8_reference(qm, qe, qt, fx, frames, instr, ve, state, mask, noise):
+    """The q8_0 reference's main path (reference without its checks, the sampler loop) under int8_activations, with
+    the hooks' counts checked against independent ones: forward pre-hooks on every nn.Linear module, and the action
+    model's linears counted from its structure (per evaluation 3 + 3 state adaptor, 2 + 2 embedders, 9 per block
+    (qkv, proj, kv_proj k/v, cross q/kv/proj, fc1/fc2), 2 final; plus the waypoint head's 2)."""
+    a = fx["action"]
+    mods = [m for m in qm.modules() if isinstance(m, torch.nn.Linear)]
+    runs = {id(m): 0 for m in mods}
+    hooks = [m.register_forward_pre_hook(lambda m, args: runs.__setitem__(id(m), runs[id(m)] + 1)) for m in mods]
+    try:
+        with int8_activations(qt) as n:
+            _, _, _, _, e, _ = reference(qm, qe, fx, frames, instr, lambda s: None, ve_override=ve, checks=False)
+            _, _, e["actions"], _, _ = sample_actions(qe, a, e["plan_kv"], state, mask, noise, float(a["ctrl_freq"]))
+    finally:
+        for h in hooks:
+            h.remove()
+    model_ptrs = {p.data_ptr() for p in qm.parameters()}
+    n_model = sum(c for p, c in n["linear"].items() if p in model_ptrs)
+    n_extra = sum(c for p, c in n["linear"].items() if p not in model_ptrs)
+    assert n_model == sum(runs.values()) > 0, (n_model, sum(runs.values()))
+    assert n_extra == 2 + a["sampler"]["steps"] * (12 + 9 * a["depth"]), n_extra
+    assert n["patch_embed"] == 1 and n["other"] == 0, n  # one vision forward; every linear here has a q8_0 weight
+    # every quantized matrix but the two that are not linears (the embedding gather, the patch Conv3d) was used
+    not_lin = ("embed_tokens.weight", "patch_embed.proj.weight")
+    lin_ptrs = {t.data_ptr() for k, t in qt.items() if not k.endswith(not_lin)}
+    assert set(n["linear"]) == lin_ptrs, len(lin_ptrs ^ set(n["linear"]))
+    return e, dict(linear=n_model + n_extra, weights=len(lin_ptrs))
 
 
 def quant_references(model, extra, fx, frames, instr, ve_in, state, mask, noise, expected, log):
     """`{fmt}/{name}` (trace_embeds inputs: image tokens of the unquantized model) and
-    `{fmt}/image/{name}` (trace_image inputs: the quantized vision tower too), float64."""
+    `{fmt}/image/{name}` (trace_image inputs: the quantized vision tower too), float64, for fmt in QUANT_FORMATS and
+    QUANT_I8 (the q8_0 weights with int8 activations, see int8_activations)."""
     out = {}
     quiet = lambda s: None
-    for fmt in QUANT_FORMATS:
-        qm, qe, n = quantized_copy(model, extra, fmt)
-        figs = []
+    for fmt in QUANT_FORMATS + (QUANT_I8,):
+        if fmt != QUANT_I8:  # QUANT_I8 runs on the q8_0 copy (the loop's previous one)
+            qm, qe, qt = quantized_copy(model, extra, fmt)
+        figs, vs_q8, calls = [], [], None
         for tag, ve in (("", ve_in), ("image/", None)):
-            _, _, _, _, e, _ = reference(qm, qe, fx, frames, instr, quiet, ve_override=ve)
-            a, _ = action_reference(qe, fx, e["plan_kv"], state, mask, noise, quiet)
-            e.update(a)
+            if fmt == QUANT_I8:
+                e, calls = i8_reference(qm, qe, qt, fx, frames, instr, ve, state, mask, noise)
+                d = {k: rel(e[k], out[f"q8_0/{tag}{k}"]) for k in QUANT_NAMES}
+                assert min(d.values()) > 1e-5, d  # the activation quantization did act on every output
+                vs_q8.append(" ".join(f"{k} {d[k]:.1e}" for k in ("latents", "waypoints", "actions")))
+            else:
+                _, _, _, _, e, _ = reference(qm, qe, fx, frames, instr, quiet, ve_override=ve)
+                a, _ = action_reference(qe, fx, e["plan_kv"], state, mask, noise, quiet)
+                e.update(a)
             for k in QUANT_NAMES:
                 out[f"{fmt}/{tag}{k}"] = e[k].to(F64).contiguous()
             figs.append(" ".join(f"{k} {rel(e[k], expected[k]):.1e}" for k in ("latents", "waypoints", "actions")))
-        log(f"  {fmt} reference ({n} tensors on the {fmt} grid), inherent rel L2 vs unquantized: embeds: {figs[0]}; "
-            f"image: {figs[1]}")
+        what = (f"q8_0 weights + int8 activations, {calls['linear']} linear inputs of {calls['weights']} weights + "
+                f"the patch embedding quantized per run" if fmt == QUANT_I8 else f"{len(qt)} tensors on the {fmt} grid")
+        log(f"  {fmt} reference ({what}), inherent rel L2 vs unquantized: embeds: {figs[0]}; image: {figs[1]}"
+            + (f"; vs q8_0: embeds: {vs_q8[0]}; image: {vs_q8[1]}" if vs_q8 else ""))
     return out
 
 
@@ -1182,7 +1345,9 @@ def gen_one(fx, root, log):
         f"tools/reference/gen_fixtures.py (transformers {transformers.__version__}, torch {torch.__version__})")})
     save_file(qexp, os.path.join(fdir, "expected_quant.safetensors"), metadata={"generator": (
         "tools/reference/gen_fixtures.py quant_references: float64 reference with the converted weights on the "
-        "f16 / q8_0 grid")})
+        "f16 / q8_0 grid ({fmt}/NAME: trace_embeds inputs, {fmt}/image/NAME: trace_image inputs); q8_0_i8: the q8_0 "
+        "weights with int8 activations (the input of every q8_0 linear and of the patch embedding quantized per "
+        "32-block of a row, zero-padded: d = amax/127, q = rint(x/d) half to even, x -> q*d)")})
     size = sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(fdir) for f in fs)
     mags = " ".join(f"{k}={float(v.pow(2).mean().sqrt()):.3g}" for k, v in expected.items()
                     if v.dtype == F64 and k != "pixel_values")
@@ -1204,6 +1369,7 @@ def main():
     set_precise(True)
     os.makedirs(args.out, exist_ok=True)
     check_generator_vectors()
+    check_act_quantizer(print)
     write_q8_0_golden(args.out, print)
     total, summary = 0, []
     for fx in FIXTURES:

@@ -19,7 +19,7 @@ int main(void) {
     V(FTACT_OK); V(FTACT_E_INVALID_ARGUMENT); V(FTACT_E_IO); V(FTACT_E_MODEL_FORMAT); V(FTACT_E_UNSUPPORTED);
     V(FTACT_E_BUFFER_TOO_SMALL); V(FTACT_E_NOT_READY); V(FTACT_E_BACKEND); V(FTACT_E_NUMERIC); V(FTACT_E_BUSY);
     V(FTACT_E_INTERNAL);
-    V(FTACT_BACKEND_CPU); V(FTACT_BACKEND_WGPU); V(FTACT_FLAG_MLOCK);
+    V(FTACT_BACKEND_CPU); V(FTACT_BACKEND_WGPU); V(FTACT_FLAG_MLOCK); V(FTACT_FLAG_EXACT_ACTIVATIONS);
     V(FTACT_PIXEL_RGB8); V(FTACT_PIXEL_BGR8); V(FTACT_PIXEL_RGBA8); V(FTACT_PIXEL_BGRA8);
     S(ftact_options); O(ftact_options, struct_size); O(ftact_options, backend); O(ftact_options, flags);
     O(ftact_options, plan_threads); O(ftact_options, act_threads); O(ftact_options, max_frame_width);

@@ -461,6 +461,11 @@ static void misuse_checks(ftact_engine *e, const char *model_dir, const char *co
         int32_t st = ftact_open(model_dir, &op, &out);
         CHECK(st == FTACT_OK || st == FTACT_E_IO, "mlock open: %d %s", st, ftact_last_error(NULL));
         if (st == FTACT_OK) ftact_close(out);
+        /* exact activations: accepted (only q8_0 models compute differently) */
+        ftact_options_init(&op);
+        op.flags = FTACT_FLAG_EXACT_ACTIVATIONS;
+        REQUIRE_OK(ftact_open(model_dir, &op, &out));
+        ftact_close(out);
         ftact_close(NULL);
     }
 

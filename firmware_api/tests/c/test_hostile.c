@@ -307,7 +307,7 @@ static int run_options(const char *model) {
         snprintf(name, sizeof name, "struct_size %u", small_sizes[i]);
         open_with(model, &o, FTACT_E_INVALID_ARGUMENT, "ftact_options.struct_size", name);
     }
-    const uint32_t flags[] = {1u << 7, 1u << 31, UINT32_MAX, FTACT_FLAG_MLOCK | (1u << 5)};
+    const uint32_t flags[] = {1u << 7, 1u << 31, UINT32_MAX, FTACT_FLAG_MLOCK | (1u << 5), FTACT_FLAG_EXACT_ACTIVATIONS | (1u << 2)};
     for (size_t i = 0; i < sizeof flags / sizeof flags[0]; i++) {
         ftact_options_init(&o);
         o.flags = flags[i];

@@ -6,9 +6,9 @@
 //! weight `f16(d)·q` (an 8-bit × 11-bit product is exact in f32), so every variant computes the
 //! f32 product with the format's own grid and nothing else: activations stay f32 (no second
 //! quantization error, no activation buffer). The integer-dot q8_0 variants (`simd_q8_int!`:
-//! `avx2_i8`, `avx512vnni`, `neon_dotprod`) instead quantize the activations to int8 per 32-block
-//! for m <= [`Q8_INT8_MAX_M`] (decode, where the widening path is instruction-bound) and use the
-//! exact path above that. See `kernels/README.md` for the trade-off and the measured accuracy.
+//! every q8_0 variant's `int8` leaf, `Activations::Int8`) instead quantize the activations to int8
+//! per 32-block and multiply with exact int32 block dots (`simd_q8_int!` for few rows,
+//! `simd_packed_i8!` for many). See `kernels/README.md` for the trade-off and the measured accuracy.
 //!
 //! Design: a dot-product micro-kernel that needs no packing. Both x [m, k] and W [n, k] are
 //! contiguous along k, so a register tile of R rows of x × C rows of W keeps R·C vector
@@ -24,6 +24,7 @@ use crate::WType;
 #[cfg(target_arch = "aarch64")]
 mod neon;
 mod packed;
+mod packed_i8;
 mod scalar;
 #[cfg(target_arch = "x86_64")]
 mod x86;
@@ -43,16 +44,13 @@ pub type MatmulFn = unsafe fn(x: *const f32, m: usize, k: usize, w: *const u8, n
 pub struct Variant {
     pub name: &'static str,
     pub wtype: WType,
+    /// The exact leaf: f32 activations, the weights widened (or dequantized) exactly.
     pub f: MatmulFn,
-    /// 0 for the exact variants (activations stay f32). Otherwise the integer-dot q8_0
-    /// variants: for `m <= int8_max_m` the activation rows are quantized to int8 per 32-block
-    /// ([`quantize_x_block`]) and multiplied with integer dot products (the result equals
-    /// [`q8_0_int8_reference`] up to f32 summation order); larger m take the exact f32 path.
-    pub int8_max_m: usize,
-    /// The exact (f32-activation) leaf `f` runs for m > `int8_max_m` (`f` itself for the exact
-    /// variants). `Kernels::matmul` decides on the whole m and calls this one for every row
-    /// chunk when m > `int8_max_m`, so a split into small row chunks cannot change the path.
-    pub exact: MatmulFn,
+    /// q8_0 only (`None` for the other types): the int8-activation leaf, for every m. Each
+    /// activation row is quantized per 32-block ([`quantize_x_block`]) and multiplied with exact
+    /// int32 block dots; the result equals [`q8_0_int8_reference`] up to f32 summation order
+    /// (bit for bit in the packed drivers, m >= [`PACK_MIN_M_Q8`]).
+    pub int8: Option<MatmulFn>,
 }
 
 /// The scalar reference for `wtype`.
@@ -63,21 +61,37 @@ pub fn scalar_variant(wtype: WType) -> Variant {
         WType::BF16 => scalar::matmul_bf16,
         WType::Q8_0 => scalar::matmul_q8_0,
     };
-    Variant { name: "scalar", wtype, f, int8_max_m: 0, exact: f }
+    let int8 = if wtype == WType::Q8_0 { Some(scalar::matmul_q8_0_i8 as MatmulFn) } else { None };
+    Variant { name: "scalar", wtype, f, int8 }
 }
 
-/// The scalar reference of the integer-dot q8_0 variants (not dispatched: it allocates, and
-/// quantizes the activations for every m): activations quantized per 32-block with
-/// [`quantize_x_block`], exact int32 dot per block, `y += (d_w · d_x) · isum` in f32, block order.
+/// The scalar reference of the int8-activation q8_0 leaves as a variant of its own (`f` is
+/// that leaf): activations quantized per 32-block with [`quantize_x_block`], exact int32 dot
+/// per block, `y += (d_w · d_x) · isum` in f32 in block order.
 pub fn q8_0_int8_reference() -> Variant {
-    Variant { name: "scalar_i8", wtype: WType::Q8_0, f: scalar::matmul_q8_0_i8, int8_max_m: usize::MAX, exact: scalar::matmul_q8_0 }
+    Variant { name: "scalar_i8", wtype: WType::Q8_0, f: scalar::matmul_q8_0_i8, int8: Some(scalar::matmul_q8_0_i8) }
 }
 
-/// Rows of x up to which the integer-dot q8_0 variants quantize the activations (decode: the
-/// latent steps and the action sampler run m = 1); above it (prefill, vision: compute-bound and
-/// the largest share of the activation-quantization error) they run the exact f32-widening path.
-/// See `kernels/README.md` (measured accuracy and speed).
-pub const Q8_INT8_MAX_M: usize = 4;
+/// The arithmetic of the matmuls with q8_0 weights (DESIGN §2 `quant.activations`); the other
+/// weight types always keep f32 activations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activations {
+    /// Each input row quantized per 32-block to int8 with an f32 scale ([`quantize_x_block`]),
+    /// int32 block dots: the default of q8_0 models.
+    Int8,
+    /// f32 activations against the exactly dequantized weights.
+    F32,
+}
+
+impl Activations {
+    /// The ftact.json spelling (`int8`, `f32`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Activations::Int8 => "int8",
+            Activations::F32 => "f32",
+        }
+    }
+}
 
 /// Quantizes up to 32 activations (`x.len() <= 32`; missing ones are zero: the padded last
 /// block) to int8 as llama.cpp's `quantize_row_q8_0` does for the activation side: `amax = max|x|`,
@@ -101,8 +115,10 @@ pub fn quantize_x_block(x: &[f32], qs: &mut [i8; 32]) -> f32 {
     let d = f32::from_bits(amax_bits) / 127.0;
     let id = if d != 0.0 { 1.0 / d } else { 0.0 };
     for (p, q) in qs.iter_mut().enumerate() {
-        // |x · id| <= 127 (+ rounding): the saturating cast never clips a real value.
-        *q = if p < x.len() { (x[p] * id).round_ties_even() as i8 } else { 0 };
+        // |x · id| <= 127 (+ rounding) for every block whose 1/d is finite; a block so tiny
+        // that 1/d overflows gives ±inf (NaN for its zeros, cast to 0), clamped to ±127: never
+        // -128, whose negation (the AVX2 sign trick) would overflow.
+        *q = if p < x.len() { (x[p] * id).round_ties_even().clamp(-127.0, 127.0) as i8 } else { 0 };
     }
     d
 }
@@ -544,19 +560,20 @@ macro_rules! simd_matmul_q8 {
     };
 }
 pub(crate) use packed::simd_packed;
+pub(crate) use packed_i8::simd_packed_i8;
 pub(crate) use simd_matmul_q8;
 
 /// Generates the integer-dot q8_0 tile and driver inside an ISA module from `zero`, `fma`,
 /// `hsum`, `mul`, `loadd` (f16 scale broadcast) of `simd_matmul!` plus `prefetch`, `W8` / `loadw8` (one
 /// 32-byte block of int8 weights, prepared once for all x rows), `idot` (int32 lanes whose sum is
 /// the exact dot of a weight block with 32 int8 activations), `cvt` (int32 → f32 lanes) and
-/// `splat`; `NI`/`NI1` W rows per tile (m > 1 / m = 1). `$fallback` is the exact driver used for
-/// m > [`Q8_INT8_MAX_M`].
+/// `splat`; `NI`/`NI1` W rows per tile (m > 1 / m = 1). The ISA module's int8 leaf uses it for
+/// m < [`PACK_MIN_M_Q8`] (decode and the few-row forwards) and the packed integer driver above.
 ///
 /// Per (x row i, W row j, block b): `acc[i][j] += cvt(idot) · (d_w[j,b] · d_x[i,b])` in f32
 /// lanes; one horizontal sum per (i, j) at the end.
 macro_rules! simd_q8_int {
-    ($feat:literal, $fallback:path) => {
+    ($feat:literal) => {
         /// y[i, j] (+)= sum over `nb` blocks of x row i (quantized: `xq.qs/d[i*QXB + b]`) with
         /// W row j (`w` at the chunk's first block of W row 0, rows `ldw` bytes apart).
         #[target_feature(enable = $feat)]
@@ -645,21 +662,11 @@ macro_rules! simd_q8_int {
             }
         }
 
-        /// Integer-dot q8_0 driver with the [`MatmulFn`] contract (exact `$fallback` for
-        /// m > `Q8_INT8_MAX_M`). x rows are quantized `QXR` at a time, k in chunks of `QXB`
-        /// blocks, into a stack buffer; W is streamed once per row group.
+        /// Integer-dot q8_0 driver with the [`MatmulFn`] contract, for any m. x rows are
+        /// quantized `QXR` at a time, k in chunks of `QXB` blocks, into a stack buffer; W is
+        /// streamed once per row group.
         #[target_feature(enable = $feat)]
         pub(crate) unsafe fn driver_i8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
-            if m > $crate::matmul::Q8_INT8_MAX_M {
-                return $fallback(x, m, k, w, n, y, ldy);
-            }
-            driver_i8_all(x, m, k, w, n, y, ldy)
-        }
-
-        /// The integer path for any m (`driver_i8` without the fallback).
-        #[target_feature(enable = $feat)]
-        #[allow(dead_code)]
-        unsafe fn driver_i8_all(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
             use $crate::matmul::{QB, QK, QXB, QXR};
             if k == 0 {
                 for i in 0..m {

@@ -3,11 +3,12 @@
 //! `mod.rs`; bf16 widens with `ushll #16`, f16 with `fcvtl` (`vcvt_f32_f16`, stable since
 //! Rust 1.94; the f16→f32 conversion is base ARMv8 and needs no FP16 extension).
 //!
-//! `neon_dotprod` (q8_0, where `is_aarch64_feature_detected!("dotprod")`): activations quantized
-//! to int8 per 32-block for m <= 4 and multiplied with `sdot` (signed × signed, 4 int32 lanes,
-//! two per block), the exact `neon` driver for larger m. `vdotq_s32` is still unstable in Rust
-//! 1.95 (`stdarch_neon_dotprod`), so `sdot` is emitted by inline `asm!` in a function compiled with
-//! `#[target_feature(enable = "neon,dotprod")]`.
+//! `neon_dotprod` (q8_0, where `is_aarch64_feature_detected!("dotprod")`): the int8-activation
+//! leaf multiplies with `sdot` (signed × signed, 4 int32 lanes): the dot tiles of `simd_q8_int!`
+//! for few rows, the packed integer driver (`simd_packed_i8!`) from `PACK_MIN_M_Q8` rows; plain
+//! `neon` (no dotprod) takes the scalar reference's int8 leaf. `vdotq_s32` is still unstable in
+//! Rust 1.95 (`stdarch_neon_dotprod`), so `sdot` is emitted by inline `asm!` in a function compiled
+//! with `#[target_feature(enable = "neon,dotprod")]`.
 
 use super::{simd_matmul, simd_matmul_q8, simd_packed, MatmulFn, Variant, WT_BF16, WT_F16, WT_F32};
 use crate::WType;
@@ -15,9 +16,11 @@ use core::arch::aarch64::*;
 
 pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     if std::arch::is_aarch64_feature_detected!("neon") {
-        v.push(Variant { name: "neon", wtype, f: leaf(wtype), int8_max_m: 0, exact: leaf(wtype) });
-        if wtype == WType::Q8_0 && std::arch::is_aarch64_feature_detected!("dotprod") {
-            v.push(Variant { name: "neon_dotprod", wtype, f: dotprod::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: driver_q8 });
+        // Without dotprod (ARMv8.0-8.1 cores) the int8 leaf is the scalar reference's.
+        let q8 = wtype == WType::Q8_0;
+        v.push(Variant { name: "neon", wtype, f: leaf(wtype), int8: q8.then_some(super::scalar_variant(wtype).int8).flatten() });
+        if q8 && std::arch::is_aarch64_feature_detected!("dotprod") {
+            v.push(Variant { name: "neon_dotprod", wtype, f: driver_q8, int8: Some(dotprod::int8_leaf) });
         }
     }
 }
@@ -73,7 +76,68 @@ mod dotprod {
     fn splat(v: f32) -> V {
         vdupq_n_f32(v)
     }
-    simd_q8_int!("neon,dotprod", super::driver_q8);
+    simd_q8_int!("neon,dotprod");
+
+    // The packed integer tile: 8 rows × 3 vectors (12 W rows) = 24 int32 accumulators, 3 code
+    // vectors and the x broadcast of the 32 v registers; `sdot` is signed × signed, so the
+    // panel needs no magnitudes.
+    type VI = int32x4_t;
+    const IMR: usize = 8;
+    const INV: usize = 3;
+    const NEEDS_ABS: bool = false;
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    fn izero() -> VI {
+        vdupq_n_s32(0)
+    }
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn iload(p: *const i8) -> VI {
+        unsafe { core::ptr::read_unaligned(p as *const int32x4_t) }
+    }
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn istore(p: *mut i8, v: VI) {
+        unsafe { core::ptr::write_unaligned(p as *mut int32x4_t, v) }
+    }
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn ibcast4(p: *const i8) -> VI {
+        unsafe { vdupq_n_s32(core::ptr::read_unaligned(p as *const i32)) }
+    }
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    fn iabs(v: VI) -> VI {
+        v
+    }
+    /// acc += Σ_t w[4l+t]·x[t] per lane l (`sdot`; `wa` unused).
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn idot4(acc: VI, xb: VI, w: VI, _wa: VI) -> VI {
+        unsafe { sdot(acc, vreinterpretq_s8_s32(w), vreinterpretq_s8_s32(xb)) }
+    }
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    fn icvt(v: VI) -> V {
+        vcvtq_f32_s32(v)
+    }
+    super::super::simd_packed_i8!("neon,dotprod");
+
+    /// The int8-activation q8_0 leaf: the `sdot` tiles for few rows, the packed integer driver
+    /// from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
+    ///
+    /// # Safety
+    /// [`MatmulFn`](super::super::MatmulFn) contract; a CPU with NEON and dotprod.
+    #[target_feature(enable = "neon,dotprod")]
+    pub(super) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+        unsafe {
+            if m >= super::super::PACK_MIN_M_Q8 {
+                packed_i8(x, m, k, w, n, y, ldy)
+            } else {
+                driver_i8(x, m, k, w, n, y, ldy)
+            }
+        }
+    }
 }
 
 type V = float32x4_t;

@@ -3,11 +3,13 @@
 //! left 16, f16 by F16C `vcvtph2ps`, q8_0 by `vpmovsxbd` + `vcvtdq2ps` times the block scale
 //! (q8_0 tiles: AVX2 4×2 / 1×4, AVX-512 4×4 / 1×8, sized for the extra scale registers).
 //!
-//! Integer-dot q8_0 variants (activations quantized to int8 per 32-block for m <= 4, see
-//! `simd_q8_int!`): `avx2_i8` (`vpsignb` sign trick: |w| as u8 times sign(w)·x as i8 with
-//! `vpmaddubsw`, pairs summed by `vpmaddwd`; pair sums <= 2·128·127 never saturate) and
-//! `avx512vnni` (`x86/vnni.rs`: offset weights feeding `vpdpbusd` on ymm, AVX512-VNNI + VL); both
-//! fall back to the exact f32 drivers for larger m (the AVX-512 one wherever AVX-512F is present).
+//! The q8_0 variants' int8-activation leaves (`Variant::int8`, `Activations::Int8`): `avx2`'s is
+//! the integer dot tiles of `simd_q8_int!` for few rows (`vpsignb` sign trick: |w| as u8 times
+//! sign(w)·x as i8 with `vpmaddubsw`, pairs summed by `vpmaddwd`; pair sums <= 2·128·127 never
+//! saturate) and the packed integer driver (`simd_packed_i8!`, the same sign trick) from
+//! `PACK_MIN_M_Q8` rows; `avx512` uses it too (AVX-512 has no `vpsignb`); `avx512vnni`
+//! (`x86/vnni.rs`: offset weights feeding `vpdpbusd` on ymm, AVX512-VNNI + VL) for few rows, the
+//! AVX2 packed integer driver for many.
 
 use super::Variant;
 use crate::WType;
@@ -18,29 +20,23 @@ pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     // F16C is required for every AVX2 variant (not only f16) because the generated tile code is
     // shared across weight types; every AVX2 CPU (Intel since Haswell, AMD since Excavator)
     // has F16C, so nothing is lost.
-    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c") {
-        v.push(Variant { name: "avx2", wtype, f: avx2::leaf(wtype), int8_max_m: 0, exact: avx2::leaf(wtype) });
+    let q8 = wtype == WType::Q8_0;
+    if has_avx2() {
+        v.push(Variant { name: "avx2", wtype, f: avx2::leaf(wtype), int8: q8.then_some(avx2::int8_leaf as super::MatmulFn) });
     }
-    if is_x86_feature_detected!("avx512f") {
-        v.push(Variant { name: "avx512", wtype, f: avx512::leaf(wtype), int8_max_m: 0, exact: avx512::leaf(wtype) });
+    if has_avx2() && is_x86_feature_detected!("avx512f") {
+        // AVX-512F without VNNI: the integer leaf is the AVX2 one (AVX-512 has no `vpsignb`).
+        v.push(Variant { name: "avx512", wtype, f: avx512::leaf(wtype), int8: q8.then_some(avx2::int8_leaf as super::MatmulFn) });
     }
-    if wtype == WType::Q8_0 {
-        // Integer-dot variants last: `Kernels::detect` takes the last one listed.
-        if has_avx2() {
-            // On AVX-512F CPUs without VNNI (this is then the dispatched q8_0 variant), m > 4
-            // (prefill, vision) takes the AVX-512 exact driver, not the AVX2 one.
-            let (f, exact): (super::MatmulFn, super::MatmulFn) =
-                if is_x86_feature_detected!("avx512f") { (avx2::driver_i8_x512, avx512::exact_q8) } else { (avx2::driver_i8, avx2::leaf(wtype)) };
-            v.push(Variant { name: "avx2_i8", wtype, f, int8_max_m: super::Q8_INT8_MAX_M, exact });
-        }
-        if has_avx2()
-            && is_x86_feature_detected!("avx512f")
-            && is_x86_feature_detected!("avx512bw")
-            && is_x86_feature_detected!("avx512vl")
-            && is_x86_feature_detected!("avx512vnni")
-        {
-            v.push(Variant { name: "avx512vnni", wtype, f: vnni::driver_i8, int8_max_m: super::Q8_INT8_MAX_M, exact: avx512::exact_q8 });
-        }
+    // Last: `Kernels::detect` takes the last one listed.
+    if q8
+        && has_avx2()
+        && is_x86_feature_detected!("avx512f")
+        && is_x86_feature_detected!("avx512bw")
+        && is_x86_feature_detected!("avx512vl")
+        && is_x86_feature_detected!("avx512vnni")
+    {
+        v.push(Variant { name: "avx512vnni", wtype, f: avx512::exact_q8, int8: Some(vnni::int8_leaf) });
     }
 }
 
@@ -49,7 +45,7 @@ fn has_avx2() -> bool {
 }
 
 mod avx2 {
-    use super::super::{simd_matmul, simd_matmul_q8, simd_packed, simd_q8_int, MatmulFn, WT_BF16, WT_F16, WT_F32};
+    use super::super::{simd_matmul, simd_matmul_q8, simd_packed, simd_packed_i8, simd_q8_int, MatmulFn, WT_BF16, WT_F16, WT_F32};
     use crate::WType;
     use core::arch::x86_64::*;
 
@@ -196,7 +192,7 @@ mod avx2 {
     simd_matmul_q8!("avx2,fma,f16c");
     simd_packed!("avx2,fma,f16c");
 
-    // Integer-dot q8_0 (`avx2_i8`): 1 × 4 tile for m = 1, R × 2 for m = 2..4.
+    // Integer-dot q8_0 tiles (the int8 leaf below PACK_MIN_M_Q8): 1 × 4 for m = 1, R × 2 above.
     const NI: usize = 2;
     const NI1: usize = 4;
     /// One block's 32 int8 weights and their absolute values (as u8; |-128| = 128 is right).
@@ -237,21 +233,76 @@ mod avx2 {
     fn splat(v: f32) -> V {
         _mm256_set1_ps(v)
     }
-    simd_q8_int!("avx2,fma,f16c", driver_q8);
+    simd_q8_int!("avx2,fma,f16c");
 
-    /// `avx2_i8` where AVX-512F is present: the integer path for m <= 4, the AVX-512 exact
-    /// driver above.
+    // The packed integer tile: 4 rows × 2 vectors (16 W rows) = 8 int32 accumulators, 2 + 2
+    // code / magnitude vectors, the x broadcast and the sign-trick temporaries.
+    type VI = __m256i;
+    const IMR: usize = 4;
+    const INV: usize = 2;
+    const NEEDS_ABS: bool = true;
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn izero() -> VI {
+        _mm256_setzero_si256()
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn iload(p: *const i8) -> VI {
+        unsafe { _mm256_loadu_si256(p as *const __m256i) }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn istore(p: *mut i8, v: VI) {
+        unsafe { _mm256_storeu_si256(p as *mut __m256i, v) }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn ibcast4(p: *const i8) -> VI {
+        unsafe { _mm256_set1_epi32(core::ptr::read_unaligned(p as *const i32)) }
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn iabs(v: VI) -> VI {
+        _mm256_abs_epi8(v)
+    }
+    /// acc += Σ_t w[4l+t]·x[t] per lane l: |w| (u8) × sign(w)·x (i8) with `vpmaddubsw` (pair
+    /// sums <= 2·128·127, never saturating: x is within ±127), pairs summed by `vpmaddwd`.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn idot4(acc: VI, xb: VI, w: VI, wa: VI) -> VI {
+        _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(wa, _mm256_sign_epi8(xb, w)), _mm256_set1_epi16(1)))
+    }
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn icvt(v: VI) -> V {
+        _mm256_cvtepi32_ps(v)
+    }
+    simd_packed_i8!("avx2,fma,f16c");
+
+    /// The int8-activation q8_0 leaf: the integer dot tiles for few rows, the packed integer
+    /// driver from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
     ///
     /// # Safety
-    /// [`MatmulFn`] contract; AVX2 + FMA + F16C and AVX-512F CPU.
+    /// [`MatmulFn`] contract; AVX2 + FMA + F16C CPU.
     #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn driver_i8_x512(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+    pub(super) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
         unsafe {
-            if m > super::super::Q8_INT8_MAX_M {
-                return super::avx512::exact_q8(x, m, k, w, n, y, ldy);
+            if m >= super::super::PACK_MIN_M_Q8 {
+                packed_i8(x, m, k, w, n, y, ldy)
+            } else {
+                driver_i8(x, m, k, w, n, y, ldy)
             }
-            driver_i8_all(x, m, k, w, n, y, ldy)
         }
+    }
+
+    /// The packed integer driver alone (the VNNI variant's many-row path).
+    ///
+    /// # Safety
+    /// [`MatmulFn`] contract; AVX2 + FMA + F16C CPU.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub(super) unsafe fn packed_int8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+        unsafe { packed_i8(x, m, k, w, n, y, ldy) }
     }
 
     pub(super) fn leaf(w: WType) -> MatmulFn {

@@ -32,6 +32,11 @@ impl Ctx {
     pub fn new(threads: usize) -> Ctx {
         Ctx { kernels: Kernels::detect(), pool: ThreadPool::new(threads) }
     }
+
+    /// The same with the q8_0 matmuls on `act`.
+    pub fn with_activations(self, act: ftact_kernels::Activations) -> Ctx {
+        Ctx { kernels: self.kernels.with_activations(act), ..self }
+    }
 }
 
 /// Every buffer of a graph in two allocations.

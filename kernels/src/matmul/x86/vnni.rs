@@ -1,6 +1,6 @@
-//! `avx512vnni`: the integer-dot q8_0 variant for AVX512-VNNI + VL CPUs (activations quantized
-//! to int8 per 32-block for m <= [`Q8_INT8_MAX_M`], the exact AVX-512 driver above that), built
-//! to keep the decode matrix-vector product at the memory-bandwidth limit.
+//! `avx512vnni`: the int8-activation q8_0 leaf for AVX512-VNNI + VL CPUs (activations quantized
+//! to int8 per 32-block), for m < `PACK_MIN_M_Q8`, built to keep the decode matrix-vector
+//! product at the memory-bandwidth limit; more rows take the packed AVX2 integer driver.
 //!
 //! Same arithmetic as the scalar reference `matmul_q8_0_i8` (the same quantizer, exact int32
 //! block dots, one f32 scale `d_w · d_x` per block; only the f32 summation order differs):
@@ -21,7 +21,7 @@
 // fully so the arrays stay in registers (iterator chains would obscure that).
 #![allow(clippy::needless_range_loop)]
 
-use super::super::{Q8_INT8_MAX_M, QB, QK, QXB, QXR, STREAM_PREFETCH as PD};
+use super::super::{QB, QK, QXB, QXR, STREAM_PREFETCH as PD};
 use core::arch::x86_64::*;
 
 /// m = 1: concurrent row streams per register tile.
@@ -42,16 +42,17 @@ struct Scratch {
     sc: [f32; 16 * QXB],     // f32 [R, C, QXB] d_w · d_x of the current m = 2..4 tile (R·C <= 16)
 }
 
-/// The integer-dot q8_0 driver (the [`MatmulFn`](super::super::MatmulFn) contract); the exact
-/// AVX-512 driver for m > [`Q8_INT8_MAX_M`].
+/// The int8-activation q8_0 leaf (the [`MatmulFn`](super::super::MatmulFn) contract), for any m.
 ///
 /// # Safety
 /// [`MatmulFn`](super::super::MatmulFn) contract; AVX512F + BW + VL + VNNI and AVX2 + FMA + F16C CPU.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
-pub(crate) unsafe fn driver_i8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+pub(crate) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
     unsafe {
-        if m > Q8_INT8_MAX_M {
-            return super::avx512::exact_q8(x, m, k, w, n, y, ldy);
+        // Many rows: the packed AVX2 integer driver (bit for bit the scalar reference's, as
+        // on every other ISA; a `vpdpbusd` version of its tile is not written yet).
+        if m >= super::super::PACK_MIN_M_Q8 {
+            return super::avx2::packed_int8(x, m, k, w, n, y, ldy);
         }
         if k == 0 {
             for i in 0..m {
@@ -113,10 +114,10 @@ unsafe fn quantize(x: *const f32, len: usize, qs: &mut [i8; 32], nc: &mut [i32; 
         }
         let d = f32::from_bits(amax_bits) / 127.0;
         let id = _mm512_set1_ps(if d != 0.0 { 1.0 / d } else { 0.0 });
-        // Rust's saturating `as i8`: clamp to [-128, 127] (reached only when 1/d overflows for
-        // tiny blocks), NaN (0 · inf) kept so that it converts to 0x8000_0000, whose low byte
-        // is 0 like the cast's; default MXCSR rounding is to nearest, ties to even.
-        let (lo, hi) = (_mm512_set1_ps(-128.0), _mm512_set1_ps(127.0));
+        // `quantize_x_block`'s clamp to [-127, 127] (reached only when 1/d overflows for tiny
+        // blocks), NaN (0 · inf) kept so that it converts to 0x8000_0000, whose low byte is 0
+        // like the cast's; default MXCSR rounding is to nearest, ties to even.
+        let (lo, hi) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
         let sat = |v: __m512| _mm512_cvtps_epi32(_mm512_min_ps(hi, _mm512_max_ps(lo, _mm512_mul_ps(v, id))));
         let (q0, q1) = (sat(v0), sat(v1));
         _mm_storeu_si128(qs.as_mut_ptr() as *mut __m128i, _mm512_cvtepi32_epi8(q0));

@@ -1,0 +1,213 @@
+//! The many-row q8_0 matmul with int8 activations (m >= [`super::PACK_MIN_M_Q8`]: prefill, the
+//! vision tower, the action model under `Activations::Int8`): the outer-product scheme of
+//! `packed.rs` on integers. The activation rows are quantized per 32-block once per call
+//! ([`super::quantize_x_block`], the one quantizer of every int8 leaf), the weights' int8 codes
+//! are copied (not widened) into stack panels, and the register tile accumulates exact int32
+//! block dots of 4-byte groups; per 32-block the f32 result is advanced as
+//! `y += (d_w · d_x) · isum` — the scalar reference's operations in its order, so the result is
+//! bit for bit [`super::q8_0_int8_reference`]'s (no FMA contraction, y starting from +0).
+//!
+//! Panel layout, per k chunk of `IKC` weights (8 blocks) and `PNRI = INV · L` W rows: group g
+//! (weights 4g .. 4g + 4 of the chunk) of W row c at byte `(g · PNRI + c) · 4`, so one vector
+//! load holds one group of L consecutive W rows, and one 4-byte broadcast of x row i's group g
+//! pairs with it lane by lane (`idot4`: AVX2 `vpsignb` + `vpmaddubsw` + `vpmaddwd`, NEON `sdot`).
+//! The block scales d_w sit beside it as f32 [8, PNRI].
+//!
+//! Loop nest: rows in super-blocks of `IRS`; per super-block and k chunk the x rows are
+//! quantized into a stack buffer (`IRS · IKC` bytes), then per 64 W rows the panels are packed
+//! and every x row tile runs over them; the f32 tile of y is kept in a small stack buffer while
+//! a chunk runs. Stack: 36 KiB of x codes and scales, 34 KiB of panels (AVX2, with |w|).
+
+/// Generates, inside an ISA module, `packed_i8` (the [`super::MatmulFn`] contract for q8_0
+/// weights with int8 activations, any m) from the module's f32 `V`, `L`, `zero`, `loadx`,
+/// `storex`, `mul`, `add`, `splat` and its integer primitives: `VI` (L int32 lanes), `izero`,
+/// `iload` (L·4 bytes), `istore`, `ibcast4` (4 bytes to every lane), `iabs` (lane bytes'
+/// magnitudes, where `NEEDS_ABS`), `idot4(acc, xb, w, wa)` (acc += the dot of each lane's 4
+/// bytes of w with xb's, wa = |w|), `icvt` (int32 → f32), and constants `IMR` (x rows per tile),
+/// `INV` (W vectors per tile), `NEEDS_ABS` (the panel holds |w| too).
+macro_rules! simd_packed_i8 {
+    ($feat:literal) => {
+        const PNRI: usize = INV * L;
+        const PNBI: usize = 64 / PNRI;
+        /// Weights per k chunk (8 q8_0 blocks).
+        const IKC: usize = 256;
+        /// x rows quantized together.
+        const IRS: usize = 128;
+
+        /// W rows [j0, j0 + PNRI) × one k chunk: int8 codes in 4-byte groups (see the module
+        /// header), their magnitudes (`NEEDS_ABS`), the block scales.
+        #[repr(C, align(64))]
+        struct PanelI8 {
+            q: [i8; IKC * PNRI],  // i8 [IKC/4, PNRI, 4]
+            qa: [i8; IKC * PNRI], // i8 [IKC/4, PNRI, 4] |q| (unused without NEEDS_ABS)
+            d: [f32; 8 * PNRI],   // f32 [8, PNRI] d_w of each block
+        }
+
+        /// The quantized x rows of one super-block and k chunk.
+        #[repr(C, align(64))]
+        struct XChunk {
+            q: [i8; IRS * IKC], // i8 [IRS, IKC]
+            d: [f32; IRS * 8],  // f32 [IRS, 8] d_x (NaN: a non-finite block)
+        }
+
+        /// Packs `cols <= PNRI` W rows (`w` at the chunk's first block of the first row, rows
+        /// `ldw` bytes apart) over `nb <= 8` blocks; rows [cols, PNRI) and blocks past nb are 0.
+        #[target_feature(enable = $feat)]
+        unsafe fn pack_i8(w: *const u8, ldw: usize, cols: usize, nb: usize, p: &mut PanelI8) {
+            use $crate::matmul::QB;
+            let q = p.q.as_mut_ptr() as *mut u32;
+            for c in 0..PNRI {
+                for b in 0..8 {
+                    let (d, codes) = if c < cols && b < nb {
+                        let blk = w.add(c * ldw + b * QB);
+                        (half::f16::from_bits(u16::from_le(std::ptr::read_unaligned(blk as *const u16))).to_f32(), blk.add(2))
+                    } else {
+                        (0.0, std::ptr::null())
+                    };
+                    p.d[b * PNRI + c] = d;
+                    for t in 0..8 {
+                        *q.add((b * 8 + t) * PNRI + c) = if codes.is_null() { 0 } else { std::ptr::read_unaligned(codes.add(4 * t) as *const u32) };
+                    }
+                }
+            }
+            if NEEDS_ABS {
+                let mut o = 0;
+                while o < IKC * PNRI {
+                    istore(p.qa.as_mut_ptr().add(o), iabs(iload(p.q.as_ptr().add(o))));
+                    o += 4 * L;
+                }
+            }
+        }
+
+        /// Tile: y[i, c] for i < R, c < cols over `nb` blocks of the panel, x rows of `xc`
+        /// from `xr`; `first`: y starts from 0 (the first k chunk), else from its value.
+        #[target_feature(enable = $feat)]
+        unsafe fn micro_i8<const R: usize>(xc: &XChunk, xr: usize, p: &PanelI8, nb: usize, y: *mut f32, ldy: usize, cols: usize, first: bool) {
+            #[repr(C, align(64))]
+            struct YT([f32; 12 * PNRI]);
+            let mut yt = YT([0.0; 12 * PNRI]);
+            let yp = yt.0.as_mut_ptr();
+            if !first {
+                for i in 0..R {
+                    for c in 0..cols {
+                        *yp.add(i * PNRI + c) = *y.add(i * ldy + c);
+                    }
+                }
+            }
+            for b in 0..nb {
+                let mut acc = [[izero(); INV]; R];
+                for t in 0..8 {
+                    let g = b * 8 + t;
+                    let mut wv = [izero(); INV];
+                    let mut wa = [izero(); INV];
+                    for v in 0..INV {
+                        wv[v] = iload(p.q.as_ptr().add((g * PNRI + v * L) * 4));
+                        if NEEDS_ABS {
+                            wa[v] = iload(p.qa.as_ptr().add((g * PNRI + v * L) * 4));
+                        }
+                    }
+                    for i in 0..R {
+                        let xb = ibcast4(xc.q.as_ptr().add((xr + i) * IKC + 4 * g));
+                        for v in 0..INV {
+                            acc[i][v] = idot4(acc[i][v], xb, wv[v], wa[v]);
+                        }
+                    }
+                }
+                // y += (d_w · d_x) · isum, the reference's three roundings in its order
+                for i in 0..R {
+                    let dx = splat(xc.d[(xr + i) * 8 + b]);
+                    for v in 0..INV {
+                        let s = mul(loadx(p.d.as_ptr().add(b * PNRI + v * L)), dx);
+                        let o = yp.add(i * PNRI + v * L);
+                        storex(o, add(loadx(o), mul(s, icvt(acc[i][v]))));
+                    }
+                }
+            }
+            for i in 0..R {
+                for c in 0..cols {
+                    *y.add(i * ldy + c) = *yp.add(i * PNRI + c);
+                }
+            }
+        }
+
+        /// The packed int8-activation q8_0 driver with the [`MatmulFn`] contract.
+        #[target_feature(enable = $feat)]
+        unsafe fn packed_i8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+            use $crate::matmul::{QB, QK};
+            const { assert!(IMR >= 1 && IMR <= 12 && PNBI >= 1) };
+            if k == 0 {
+                for i in 0..m {
+                    for j in 0..n {
+                        *y.add(i * ldy + j) = 0.0;
+                    }
+                }
+                return;
+            }
+            let ldw = $crate::WType::Q8_0.row_bytes(k);
+            let nbk = k.div_ceil(QK);
+            let mut xc = XChunk { q: [0; IRS * IKC], d: [0.0; IRS * 8] };
+            let mut panels = [const { PanelI8 { q: [0; IKC * PNRI], qa: [0; IKC * PNRI], d: [0.0; 8 * PNRI] } }; PNBI];
+            let mut r0 = 0;
+            while r0 < m {
+                let rs = IRS.min(m - r0);
+                let mut cb = 0;
+                while cb < nbk {
+                    let nb = 8.min(nbk - cb);
+                    for i in 0..rs {
+                        let xr = core::slice::from_raw_parts(x.add((r0 + i) * k), k);
+                        for b in 0..nb {
+                            let p0 = (cb + b) * QK;
+                            let qs = &mut *(xc.q.as_mut_ptr().add(i * IKC + b * QK) as *mut [i8; 32]);
+                            xc.d[i * 8 + b] = $crate::matmul::quantize_x_block(&xr[p0..(p0 + QK).min(k)], qs);
+                        }
+                    }
+                    let first = cb == 0;
+                    let mut jb = 0;
+                    while jb < n {
+                        let mut np = 0;
+                        let mut j = jb;
+                        while np < PNBI && j < n {
+                            let cols = PNRI.min(n - j);
+                            pack_i8(w.add(j * ldw + cb * QB), ldw, cols, nb, &mut panels[np]);
+                            np += 1;
+                            j += cols;
+                        }
+                        let je = j;
+                        let mut i = 0;
+                        while i < rs {
+                            let r = IMR.min(rs - i);
+                            let mut j = jb;
+                            let mut q = 0;
+                            while j < je {
+                                let cols = PNRI.min(je - j);
+                                let pp = &panels[q];
+                                let yp = y.add((r0 + i) * ldy + j);
+                                match r {
+                                    1 => micro_i8::<1>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    2 => micro_i8::<2>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    3 => micro_i8::<3>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    4 => micro_i8::<4>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    5 => micro_i8::<5>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    6 => micro_i8::<6>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    7 => micro_i8::<7>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    8 => micro_i8::<8>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    9 => micro_i8::<9>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    10 => micro_i8::<10>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    11 => micro_i8::<11>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                    _ => micro_i8::<12>(&xc, i, pp, nb, yp, ldy, cols, first),
+                                }
+                                j += cols;
+                                q += 1;
+                            }
+                            i += r;
+                        }
+                        jb = je;
+                    }
+                    cb += nb;
+                }
+                r0 += rs;
+            }
+        }
+    };
+}
+pub(crate) use simd_packed_i8;
