@@ -172,6 +172,18 @@ pub const fn pack_min_m(wtype: WType) -> usize {
     }
 }
 
+/// y[i, j] = 0 for i < m, j < n (the k = 0 product of every driver).
+///
+/// # Safety
+/// `y` must be valid for m rows of n floats, `ldy` apart.
+#[inline(always)]
+pub(crate) unsafe fn zero_y(m: usize, n: usize, y: *mut f32, ldy: usize) {
+    for i in 0..m {
+        // SAFETY: row i is valid for n floats (the caller's contract).
+        unsafe { std::ptr::write_bytes(y.add(i * ldy), 0, n) };
+    }
+}
+
 /// Scalar decode of element `i` of a raw weight pointer, for the k tails of the SIMD tiles.
 ///
 /// # Safety
@@ -312,12 +324,7 @@ macro_rules! simd_matmul {
         #[target_feature(enable = $feat)]
         unsafe fn driver<const WT: u8>(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
             if k == 0 {
-                for i in 0..m {
-                    for j in 0..n {
-                        *y.add(i * ldy + j) = 0.0;
-                    }
-                }
-                return;
+                return $crate::matmul::zero_y(m, n, y, ldy);
             }
             if m == 1 {
                 return streams::<NR1, WT>(x, k, w, n, y);
@@ -502,12 +509,7 @@ macro_rules! simd_matmul_q8 {
         #[target_feature(enable = $feat)]
         unsafe fn driver_q8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
             if k == 0 {
-                for i in 0..m {
-                    for j in 0..n {
-                        *y.add(i * ldy + j) = 0.0;
-                    }
-                }
-                return;
+                return $crate::matmul::zero_y(m, n, y, ldy);
             }
             if m >= $crate::matmul::PACK_MIN_M_Q8 {
                 return packed::<{ $crate::matmul::WT_Q8 }>(x, m, k, w, n, y, ldy);
@@ -669,12 +671,7 @@ macro_rules! simd_q8_int {
         pub(crate) unsafe fn driver_i8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
             use $crate::matmul::{QB, QK, QXB, QXR};
             if k == 0 {
-                for i in 0..m {
-                    for j in 0..n {
-                        *y.add(i * ldy + j) = 0.0;
-                    }
-                }
-                return;
+                return $crate::matmul::zero_y(m, n, y, ldy);
             }
             let ldw = $crate::WType::Q8_0.row_bytes(k);
             let nbk = k.div_ceil(QK);

@@ -179,12 +179,7 @@ macro_rules! simd_packed {
         unsafe fn packed<const WT: u8>(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
             const { assert!(PMR >= 1 && PMR <= 12 && PKC % 32 == 0) };
             if k == 0 {
-                for i in 0..m {
-                    for j in 0..n {
-                        *y.add(i * ldy + j) = 0.0;
-                    }
-                }
-                return;
+                return $crate::matmul::zero_y(m, n, y, ldy);
             }
             let ldw = if WT == $crate::matmul::WT_Q8 { $crate::WType::Q8_0.row_bytes(k) } else { k * $crate::matmul::wsize(WT) };
             let mut wblock = [const { Panel([0.0; PKC * PNR]) }; PNB];

@@ -136,12 +136,7 @@ macro_rules! simd_packed_i8 {
             use $crate::matmul::{QB, QK};
             const { assert!(IMR >= 1 && IMR <= 12 && PNBI >= 1) };
             if k == 0 {
-                for i in 0..m {
-                    for j in 0..n {
-                        *y.add(i * ldy + j) = 0.0;
-                    }
-                }
-                return;
+                return $crate::matmul::zero_y(m, n, y, ldy);
             }
             let ldw = $crate::WType::Q8_0.row_bytes(k);
             let nbk = k.div_ceil(QK);

@@ -55,12 +55,7 @@ pub(crate) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, 
             return super::avx2::packed_int8(x, m, k, w, n, y, ldy);
         }
         if k == 0 {
-            for i in 0..m {
-                for j in 0..n {
-                    *y.add(i * ldy + j) = 0.0;
-                }
-            }
-            return;
+            return super::super::zero_y(m, n, y, ldy);
         }
         let ldw = crate::WType::Q8_0.row_bytes(k);
         let nbk = k.div_ceil(QK);
