@@ -5,6 +5,7 @@
 //! ftact (`Kernels::detect()`, `ThreadPool` of T threads) is compared with faer 0.24's
 //! `matmul` on the same f32 product in the same run (faer has no bf16 input; the bf16 rows are
 //! compared with faer on the f32 weights, i.e. what using faer would cost).
+//! Other shapes: `cargo bench -p ftact-benches --bench matmul -- 5x896x4864 80x896x896` (MxKxN).
 //! T = available cores, or env FTACT_BENCH_THREADS. Reported: median of the reps, GFLOP/s.
 
 use faer::linalg::matmul::matmul;
@@ -59,8 +60,22 @@ fn main() {
     let par = if t == 1 { Par::Seq } else { Par::rayon(t) };
     println!("ftact {} | threads T = {t} | faer 0.24 {:?}", kern.describe(), par);
     println!("{:>6} {:>6} {:>6} {:>9} | {:>12} {:>12} | {:>7} | {:>9}", "m", "k", "n", "W/acts", "ftact GF/s", "faer GF/s", "ratio", "max|diff|");
-    let k = 2048;
-    for &(m, n) in &[(256usize, 2048usize), (256, 11008), (1, 2048), (1, 11008)] {
+    // Shapes from the command line (`MxKxN` each, e.g. a model's own layers), else the 3B ones.
+    let mut shapes: Vec<(usize, usize, usize)> = Vec::new();
+    for a in std::env::args().skip(1).filter(|a| !a.starts_with("--")) {
+        let d: Vec<usize> = a.split('x').filter_map(|s| s.parse().ok()).collect();
+        match d[..] {
+            [m, k, n] if m > 0 && k > 0 && n > 0 && m * k <= 1 << 26 && n * k <= 1 << 28 => shapes.push((m, k, n)),
+            _ => {
+                eprintln!("matmul bench: shape {a:?} is not MxKxN with every side > 0 (m·k <= 2^26, n·k <= 2^28)");
+                std::process::exit(2);
+            }
+        }
+    }
+    if shapes.is_empty() {
+        shapes = [(256usize, 2048usize), (256, 11008), (1, 2048), (1, 11008)].iter().map(|&(m, n)| (m, 2048, n)).collect();
+    }
+    for (m, k, n) in shapes {
         let x = fill(m * k, 1 + m as u64);
         let wf = fill(n * k, 7 + n as u64);
         let mut y_faer = vec![0.0f32; m * n];

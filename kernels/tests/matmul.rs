@@ -235,6 +235,9 @@ fn all_variants_edge_shapes() {
         #[cfg(target_arch = "aarch64")]
         if wt == WType::Q8_0 && std::arch::is_aarch64_feature_detected!("dotprod") {
             assert!(names.contains(&"neon_dotprod"), "{wt}: {names:?}");
+            if std::arch::is_aarch64_feature_detected!("i8mm") {
+                assert_eq!(names.last(), Some(&"neon_i8mm"), "{wt}: {names:?}");
+            }
         }
         let _ = &names;
         // exactly the q8_0 variants have an int8-activation leaf

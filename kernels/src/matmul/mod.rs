@@ -566,7 +566,8 @@ pub(crate) use packed_i8::simd_packed_i8;
 pub(crate) use simd_matmul_q8;
 
 /// Generates the integer-dot q8_0 tile and driver inside an ISA module from `zero`, `fma`,
-/// `hsum`, `mul`, `loadd` (f16 scale broadcast) of `simd_matmul!` plus `prefetch`, `W8` / `loadw8` (one
+/// `hsum`, `mul`, `loadd` (f16 scale broadcast) of `simd_matmul!` plus `quantize_block` (bit for
+/// bit [`quantize_x_block`]), `prefetch`, `W8` / `loadw8` (one
 /// 32-byte block of int8 weights, prepared once for all x rows), `idot` (int32 lanes whose sum is
 /// the exact dot of a weight block with 32 int8 activations), `cvt` (int32 → f32 lanes) and
 /// `splat`; `NI`/`NI1` W rows per tile (m > 1 / m = 1). The ISA module's int8 leaf uses it for
@@ -690,7 +691,7 @@ macro_rules! simd_q8_int {
                         for b in 0..nb {
                             let p0 = (cb + b) * QK;
                             let xs = &xr[p0..(p0 + QK).min(k)];
-                            xq.d[i * cap + b] = $crate::matmul::quantize_x_block(xs, &mut xq.qs[i * cap + b]);
+                            xq.d[i * cap + b] = quantize_block(xs, &mut xq.qs[i * cap + b]);
                         }
                     }
                     let wp = w.add(cb * QB);

@@ -1,8 +1,9 @@
 //! The many-row q8_0 matmul with int8 activations (m >= [`super::PACK_MIN_M_Q8`]: prefill, the
 //! vision tower, the action model under `Activations::Int8`): the outer-product scheme of
-//! `packed.rs` on integers. The activation rows are quantized per 32-block once per call
-//! ([`super::quantize_x_block`], the one quantizer of every int8 leaf), the weights' int8 codes
-//! are copied (not widened) into stack panels, and the register tile accumulates exact int32
+//! `packed.rs` on integers. The activation rows are quantized per 32-block once per call (the
+//! ISA's `quantize_block`: [`super::quantize_x_block`], the one quantizer of every int8 leaf, or a
+//! vectorized copy of it bit for bit), the weights' int8 codes are copied (not widened, L rows at
+//! a time through the ISA's register transpose) into stack panels, and the register tile accumulates exact int32
 //! block dots of 4-byte groups; per 32-block the f32 result is advanced as
 //! `y += (d_w · d_x) · isum` — the scalar reference's operations in its order, so the result is
 //! bit for bit [`super::q8_0_int8_reference`]'s (no FMA contraction, y starting from +0).
@@ -20,7 +21,8 @@
 
 /// Generates, inside an ISA module, `packed_i8` (the [`super::MatmulFn`] contract for q8_0
 /// weights with int8 activations, any m) from the module's f32 `V`, `L`, `zero`, `loadx`,
-/// `storex`, `mul`, `add`, `splat` and its integer primitives: `VI` (L int32 lanes), `izero`,
+/// `storex`, `mul`, `add`, `splat`, `transpose` / `TRANSPOSE` (L × L, used when L divides 8),
+/// `quantize_block` (bit for bit [`super::quantize_x_block`]) and its integer primitives: `VI` (L int32 lanes), `izero`,
 /// `iload` (L·4 bytes), `istore`, `ibcast4` (4 bytes to every lane), `iabs` (lane bytes'
 /// magnitudes, where `NEEDS_ABS`), `idot4(acc, xb, w, wa)` (acc += the dot of each lane's 4
 /// bytes of w with xb's, wa = |w|), `icvt` (int32 → f32), and constants `IMR` (x rows per tile),
@@ -56,17 +58,41 @@ macro_rules! simd_packed_i8 {
         unsafe fn pack_i8(w: *const u8, ldw: usize, cols: usize, nb: usize, p: &mut PanelI8) {
             use $crate::matmul::QB;
             let q = p.q.as_mut_ptr() as *mut u32;
+            let scale = |blk: *const u8| half::f16::from_bits(u16::from_le(std::ptr::read_unaligned(blk as *const u16))).to_f32();
+            // Groups of L rows through the ISA's L × L register transpose of 32-bit lanes (pure
+            // data movement, so any bit pattern passes unchanged): one block's 8 groups of 4
+            // codes are 8 / L vectors per row, and each transposed vector is L consecutive rows
+            // of one group, one store. The remaining rows and blocks go one group at a time.
+            let mut full = 0;
+            if TRANSPOSE && 8 % L == 0 {
+                while full + L <= cols {
+                    for b in 0..nb {
+                        for h in 0..8 / L {
+                            let mut v = [zero(); L];
+                            for (r, vr) in v.iter_mut().enumerate() {
+                                *vr = loadx(w.add((full + r) * ldw + b * QB + 2 + 4 * L * h) as *const f32);
+                            }
+                            for (l, t) in transpose(v).into_iter().enumerate() {
+                                storex(q.add((b * 8 + h * L + l) * PNRI + full) as *mut f32, t);
+                            }
+                        }
+                        for r in 0..L {
+                            p.d[b * PNRI + full + r] = scale(w.add((full + r) * ldw + b * QB));
+                        }
+                    }
+                    full += L;
+                }
+            }
             for c in 0..PNRI {
                 for b in 0..8 {
-                    let (d, codes) = if c < cols && b < nb {
-                        let blk = w.add(c * ldw + b * QB);
-                        (half::f16::from_bits(u16::from_le(std::ptr::read_unaligned(blk as *const u16))).to_f32(), blk.add(2))
-                    } else {
-                        (0.0, std::ptr::null())
-                    };
-                    p.d[b * PNRI + c] = d;
+                    if c < full && b < nb {
+                        continue;
+                    }
+                    // (no pointer is formed past the last row: it might lie outside W)
+                    let blk = if c < cols && b < nb { Some(w.add(c * ldw + b * QB)) } else { None };
+                    p.d[b * PNRI + c] = blk.map_or(0.0, scale);
                     for t in 0..8 {
-                        *q.add((b * 8 + t) * PNRI + c) = if codes.is_null() { 0 } else { std::ptr::read_unaligned(codes.add(4 * t) as *const u32) };
+                        *q.add((b * 8 + t) * PNRI + c) = blk.map_or(0, |blk| std::ptr::read_unaligned(blk.add(2 + 4 * t) as *const u32));
                     }
                 }
             }
@@ -94,9 +120,12 @@ macro_rules! simd_packed_i8 {
                     }
                 }
             }
+            // An opaque trip count keeps LLVM from unrolling the 8 groups and interleaving
+            // them, which hoisted 16 panel vectors per block and spilled them to the stack.
+            let groups = core::hint::black_box(8usize);
             for b in 0..nb {
                 let mut acc = [[izero(); INV]; R];
-                for t in 0..8 {
+                for t in 0..groups {
                     let g = b * 8 + t;
                     let mut wv = [izero(); INV];
                     let mut wa = [izero(); INV];
@@ -153,7 +182,7 @@ macro_rules! simd_packed_i8 {
                         for b in 0..nb {
                             let p0 = (cb + b) * QK;
                             let qs = &mut *(xc.q.as_mut_ptr().add(i * IKC + b * QK) as *mut [i8; 32]);
-                            xc.d[i * 8 + b] = $crate::matmul::quantize_x_block(&xr[p0..(p0 + QK).min(k)], qs);
+                            xc.d[i * 8 + b] = quantize_block(&xr[p0..(p0 + QK).min(k)], qs);
                         }
                     }
                     let first = cb == 0;

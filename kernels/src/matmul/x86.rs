@@ -278,6 +278,48 @@ mod avx2 {
     fn icvt(v: VI) -> V {
         _mm256_cvtepi32_ps(v)
     }
+    /// [`quantize_x_block`](super::super::quantize_x_block) bit for bit, vectorized for whole
+    /// blocks (the scalar one for a row's partial last block): integer max of the magnitude
+    /// bits, the same scalar division and reciprocal, then x · (1/d) clamped to ±127 with NaN
+    /// (0 · inf, only in blocks whose 1/d overflows) set to 0 as the cast does, converted with
+    /// the default MXCSR rounding (nearest, ties to even) and packed with saturation (exact:
+    /// every value is within ±127).
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    pub(super) fn quantize_block(x: &[f32], qs: &mut [i8; 32]) -> f32 {
+        if x.len() != 32 {
+            return super::super::quantize_x_block(x, qs);
+        }
+        // SAFETY: x holds 32 floats, qs 32 bytes.
+        unsafe {
+            let p = x.as_ptr();
+            let v = [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8)), _mm256_loadu_ps(p.add(16)), _mm256_loadu_ps(p.add(24))];
+            let mag = _mm256_set1_epi32(0x7fff_ffff);
+            let m = |a: __m256| _mm256_and_si256(_mm256_castps_si256(a), mag);
+            let a = _mm256_max_epu32(_mm256_max_epu32(m(v[0]), m(v[1])), _mm256_max_epu32(m(v[2]), m(v[3])));
+            let h = _mm_max_epu32(_mm256_castsi256_si128(a), _mm256_extracti128_si256::<1>(a));
+            let h = _mm_max_epu32(h, _mm_shuffle_epi32::<0b01_00_11_10>(h));
+            let h = _mm_max_epu32(h, _mm_shuffle_epi32::<0b10_11_00_01>(h));
+            let amax_bits = _mm_cvtsi128_si32(h) as u32;
+            if amax_bits >= 0x7f80_0000 {
+                *qs = [0; 32];
+                return f32::NAN;
+            }
+            let d = f32::from_bits(amax_bits) / 127.0;
+            let id = _mm256_set1_ps(if d != 0.0 { 1.0 / d } else { 0.0 });
+            let (lo, hi) = (_mm256_set1_ps(-127.0), _mm256_set1_ps(127.0));
+            let q = |a: __m256| {
+                let s = _mm256_mul_ps(a, id);
+                let s = _mm256_and_ps(s, _mm256_cmp_ps::<_CMP_ORD_Q>(s, s));
+                _mm256_cvtps_epi32(_mm256_min_ps(hi, _mm256_max_ps(lo, s)))
+            };
+            // packs interleave the 128-bit lanes: dwords come out as blocks 0,2,4,6,1,3,5,7 of 4
+            let b = _mm256_packs_epi16(_mm256_packs_epi32(q(v[0]), q(v[1])), _mm256_packs_epi32(q(v[2]), q(v[3])));
+            let b = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7));
+            _mm256_storeu_si256(qs.as_mut_ptr() as *mut __m256i, b);
+            d
+        }
+    }
     simd_packed_i8!("avx2,fma,f16c");
 
     /// The int8-activation q8_0 leaf: the integer dot tiles for few rows, the packed integer
@@ -454,5 +496,60 @@ mod avx512 {
             WType::BF16 => driver::<WT_BF16>,
             WType::Q8_0 => driver_q8,
         }
+    }
+}
+
+#[cfg(test)]
+pub(super) mod tests {
+    /// Activation blocks for the vectorized quantizers' tests: `f(case, len, x)` for 4000 cases
+    /// of every length 1..=32 (x zero past len): exact ties after scaling, subnormal and tiny
+    /// blocks (whose 1/d overflows), huge magnitudes, zeros, uniform values, and a NaN / ±Inf
+    /// in some.
+    pub(in super::super) fn quantizer_cases(mut f: impl FnMut(usize, usize, &[f32; 32])) {
+        let mut s = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        for case in 0..4000 {
+            let len = 1 + case % 32;
+            let mut x = [0f32; 32];
+            for v in x.iter_mut().take(len) {
+                let r = next();
+                *v = match case % 7 {
+                    // exact ties after scaling: multiples of amax / 254
+                    0 => ((r % 255) as f32 - 127.0) * 0.5,
+                    1 => f32::from_bits((r as u32) & 0x80ff_ffff), // subnormal and tiny
+                    2 => ((r >> 40) as f32 - 8e6) * 1e30,
+                    3 => 0.0,
+                    _ => ((r >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0,
+                };
+            }
+            if case % 97 == 5 {
+                x[(next() as usize) % len] = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][case % 3];
+            }
+            f(case, len, &x);
+        }
+    }
+
+    /// The AVX2 quantizer of the integer drivers is `quantize_x_block` bit for bit.
+    #[test]
+    fn avx2_quantizer_matches_the_scalar_reference() {
+        if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c")) {
+            return;
+        }
+        let mut full = 0;
+        quantizer_cases(|case, len, x| {
+            let (mut want, mut got) = ([0i8; 32], [0i8; 32]);
+            let dw = super::super::quantize_x_block(&x[..len], &mut want);
+            // SAFETY: the features were detected.
+            let dg = unsafe { super::avx2::quantize_block(&x[..len], &mut got) };
+            assert_eq!(dg.to_bits(), dw.to_bits(), "case {case} len {len}: scale");
+            assert_eq!(got, want, "case {case} len {len}");
+            full += usize::from(len == 32);
+        });
+        assert!(full >= 100, "{full} whole blocks");
     }
 }

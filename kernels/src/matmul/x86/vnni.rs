@@ -291,30 +291,7 @@ mod tests {
         {
             return;
         }
-        let mut s = 0x9E37_79B9_7F4A_7C15u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
-        for case in 0..4000 {
-            let len = 1 + case % 32;
-            let mut x = [0f32; 32];
-            for v in x.iter_mut().take(len) {
-                let r = next();
-                *v = match case % 7 {
-                    // exact ties after scaling: multiples of amax / 254
-                    0 => ((r % 255) as f32 - 127.0) * 0.5,
-                    1 => f32::from_bits((r as u32) & 0x80ff_ffff), // subnormal and tiny
-                    2 => ((r >> 40) as f32 - 8e6) * 1e30,
-                    3 => 0.0,
-                    _ => ((r >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0,
-                };
-            }
-            if case % 97 == 5 {
-                x[(next() as usize) % len] = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][case % 3];
-            }
+        super::super::tests::quantizer_cases(|case, len, x| {
             let mut want = [0i8; 32];
             let dw = super::super::super::quantize_x_block(&x[..len], &mut want);
             let (mut got, mut nc) = ([0i8; 32], [0i32; 8]);
@@ -323,6 +300,6 @@ mod tests {
             assert_eq!(dg.to_bits(), dw.to_bits(), "case {case} len {len}: scale");
             assert_eq!(got, want, "case {case} len {len}");
             assert_eq!(nc, [-16 * want.iter().map(|&q| q as i32).sum::<i32>(); 8], "case {case}");
-        }
+        });
     }
 }
