@@ -125,6 +125,8 @@ pub struct Kernels {
     mm: [Variant; 4],
     /// Which leaf the q8_0 matmuls run (the variant's `int8` or its exact `f`).
     act: Activations,
+    /// The element-wise ops and norms.
+    ew: ops::Elementwise,
 }
 
 #[inline]
@@ -146,12 +148,16 @@ impl Kernels {
     /// q8_0 matmuls with int8 activations (the default of q8_0 models): see
     /// [`Kernels::with_activations`].
     pub fn detect() -> Kernels {
-        Kernels { mm: ALL_WTYPES.map(|w| matmul::variants(w).pop().unwrap_or(matmul::scalar_variant(w))), act: Activations::Int8 }
+        Kernels {
+            mm: ALL_WTYPES.map(|w| matmul::variants(w).pop().unwrap_or(matmul::scalar_variant(w))),
+            act: Activations::Int8,
+            ew: ops::Elementwise::detect(),
+        }
     }
 
     /// The scalar reference kernels (q8_0 with int8 activations, as [`Kernels::detect`]).
     pub fn scalar() -> Kernels {
-        Kernels { mm: ALL_WTYPES.map(matmul::scalar_variant), act: Activations::Int8 }
+        Kernels { mm: ALL_WTYPES.map(matmul::scalar_variant), act: Activations::Int8, ew: ops::Elementwise::baseline() }
     }
 
     /// The same table with the q8_0 matmuls on `act` (f32 / f16 / bf16 weights always keep f32
@@ -165,16 +171,17 @@ impl Kernels {
         self.act
     }
 
-    /// E.g. "matmul f32=avx512 bf16=avx512 f16=avx512 q8_0=avx512vnni (int8 activations)".
+    /// E.g. "matmul f32=avx512 bf16=avx512 f16=avx512 q8_0=avx512vnni (int8 activations), ops avx2".
     pub fn describe(&self) -> String {
         let name = |w: WType| self.mm[wtype_index(w)].name;
         format!(
-            "matmul f32={} bf16={} f16={} q8_0={} ({} activations)",
+            "matmul f32={} bf16={} f16={} q8_0={} ({} activations), ops {}",
             name(WType::F32),
             name(WType::BF16),
             name(WType::F16),
             name(WType::Q8_0),
-            self.act.name()
+            self.act.name(),
+            self.ew.name
         )
     }
 
@@ -304,6 +311,11 @@ impl Kernels {
     /// Scratch floats per pool thread [`Kernels::attention_full`] needs: Q_h, K_h, V_hᵀ and S.
     pub const fn attention_full_scratch(m: usize, n: usize, hd: usize) -> usize {
         m * hd + 2 * n * hd + m * n
+    }
+
+    /// The element-wise ops and norms of this table.
+    pub fn elementwise(&self) -> &ops::Elementwise {
+        &self.ew
     }
 
     /// The matmul variant this table uses for weights of type `w`.

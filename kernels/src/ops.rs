@@ -67,6 +67,7 @@ fn scale_rows(x: &[f32], w: WVec, out: &mut [f32], scale: impl Fn(&[f32]) -> f32
 /// (HF Qwen2RMSNorm: f32 compute, the weight multiplies the normalized row).
 /// The mean of squares is accumulated in f64: it is one value per row and avoids the
 /// summation-order differences an f32 sum would have against the f64 reference.
+#[inline(always)]
 pub fn rmsnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /* f32 [m, d] */) {
     let d = w.len;
     if d == 0 {
@@ -156,17 +157,85 @@ pub fn mrope_strided(
         let mut i = 0;
         for (s, &len) in sections.iter().enumerate() {
             let p = if len > 0 { pos[s * pos_stride + r] as f64 } else { 0.0 };
-            for fi in i..(i + len).min(half) {
-                let a = p * inv_freq[fi];
-                let (sin, cos) = (a.sin() as f32, a.cos() as f32);
-                for h in 0..n_heads {
-                    let base = r * stride + h * head_dim;
-                    let (x1, x2) = (x[base + fi], x[base + fi + half]);
-                    x[base + fi] = x1 * cos - x2 * sin;
-                    x[base + fi + half] = x2 * cos + x1 * sin;
-                }
+            for (fi, &f) in inv_freq.iter().enumerate().take((i + len).min(half)).skip(i) {
+                let (cos, sin) = rope_angle(p, f);
+                rotate(x, r * stride, n_heads, head_dim, fi, cos, sin);
             }
             i += len;
+        }
+    }
+}
+
+/// cos and sin of the angle pos · inv_freq (in f64, the reference's precision), rounded to f32.
+#[inline]
+fn rope_angle(p: f64, inv_freq: f64) -> (f32, f32) {
+    let a = p * inv_freq;
+    (a.cos() as f32, a.sin() as f32)
+}
+
+/// Rotates the pair (fi, fi + head_dim/2) of every head of the row at x[base..] in f32.
+#[inline]
+fn rotate(x: &mut [f32], base: usize, n_heads: usize, head_dim: usize, fi: usize, cos: f32, sin: f32) {
+    let half = head_dim / 2;
+    for h in 0..n_heads {
+        let b = base + h * head_dim;
+        let (x1, x2) = (x[b + fi], x[b + fi + half]);
+        x[b + fi] = x1 * cos - x2 * sin;
+        x[b + fi + half] = x2 * cos + x1 * sin;
+    }
+}
+
+/// The cos / sin table of [`mrope_strided`] for its first m rows: table f32 [m, 2, head_dim/2]
+/// (each row's cosines, then its sines), the same values it computes, so that [`mrope_apply`] with it gives its result bit
+/// for bit. Every q and k of every layer of a stage rotates by the same positions: one table
+/// serves them all (the CPU executor caches it per stage run) instead of a libm sin and cos per
+/// row, frequency and op.
+pub fn mrope_table(
+    m: usize,
+    head_dim: usize,
+    pos: &[i64], /* i64 [3, pos_stride] */
+    pos_stride: usize,
+    sections: [usize; 3],
+    inv_freq: &[f64],
+    table: &mut [f32],
+) {
+    let half = head_dim / 2;
+    debug_assert!(sections.iter().sum::<usize>() == half && table.len() >= m * head_dim && inv_freq.len() >= half);
+    for r in 0..m {
+        let mut i = 0;
+        for (s, &len) in sections.iter().enumerate() {
+            let p = if len > 0 { pos[s * pos_stride + r] as f64 } else { 0.0 };
+            for fi in i..(i + len).min(half) {
+                let (cos, sin) = rope_angle(p, inv_freq[fi]);
+                table[r * head_dim + fi] = cos;
+                table[r * head_dim + half + fi] = sin;
+            }
+            i += len;
+        }
+    }
+}
+
+/// [`mrope_strided`] with the angles from a [`mrope_table`] of at least m rows.
+pub fn mrope_apply(
+    x: &mut [f32], /* f32 [m, stride] */
+    stride: usize,
+    m: usize,
+    n_heads: usize,
+    head_dim: usize,
+    table: &[f32], /* f32 [>= m, 2, head_dim/2] */
+) {
+    let half = head_dim / 2;
+    debug_assert!(m == 0 || (x.len() >= (m - 1) * stride + n_heads * head_dim && table.len() >= m * head_dim));
+    for r in 0..m {
+        let (cos, sin) = table[r * head_dim..(r + 1) * head_dim].split_at(half);
+        for h in 0..n_heads {
+            let (x1, x2) = x[r * stride + h * head_dim..r * stride + (h + 1) * head_dim].split_at_mut(half);
+            // contiguous in the frequency: vectorizes (the per-element arithmetic is rotate's)
+            for fi in 0..half {
+                let (a, b) = (x1[fi], x2[fi]);
+                x1[fi] = a * cos[fi] - b * sin[fi];
+                x2[fi] = b * cos[fi] + a * sin[fi];
+            }
         }
     }
 }
@@ -249,15 +318,109 @@ pub fn map_par(pool: &ThreadPool, x: &mut [f32], f: fn(&mut [f32])) {
     par_chunks(pool, x.len(), &|lo, hi| f(unsafe { std::slice::from_raw_parts_mut(xp.get().add(lo), hi - lo) }));
 }
 
-/// [`silu_mul`] over contiguous chunks, one per pool thread.
-pub fn silu_mul_par(pool: &ThreadPool, gate: &mut [f32], up: &[f32]) {
+/// `f` (a [`silu_mul`]) over contiguous chunks, one per pool thread.
+pub fn silu_mul_par(pool: &ThreadPool, gate: &mut [f32], up: &[f32], f: fn(&mut [f32], &[f32])) {
     assert!(up.len() >= gate.len(), "silu_mul_par: up shorter than gate");
     let gp = SyncPtr(gate.as_mut_ptr());
     // SAFETY: as in `map_par` (up is only read).
-    par_chunks(pool, gate.len(), &|lo, hi| silu_mul(unsafe { std::slice::from_raw_parts_mut(gp.get().add(lo), hi - lo) }, &up[lo..hi]));
+    par_chunks(pool, gate.len(), &|lo, hi| f(unsafe { std::slice::from_raw_parts_mut(gp.get().add(lo), hi - lo) }, &up[lo..hi]));
+}
+
+/// The element-wise ops and norms the executors run, resolved once per CPU
+/// ([`Elementwise::detect`]): the portable functions of this module, or the same bodies compiled
+/// with AVX2 + FMA enabled (twice the vector width of the x86-64 baseline's SSE2). Rust never
+/// contracts `a · b + c` into an FMA and LLVM does not reassociate float sums, so both give the
+/// same bits (test `elementwise_variants_are_bit_identical`).
+#[derive(Clone, Copy, Debug)]
+pub struct Elementwise {
+    pub name: &'static str,
+    pub silu: fn(&mut [f32]),
+    pub sigmoid: fn(&mut [f32]),
+    pub gelu_erf: fn(&mut [f32]),
+    pub gelu_tanh: fn(&mut [f32]),
+    pub silu_mul: fn(&mut [f32], &[f32]),
+    pub rmsnorm: fn(&[f32], WVec, f32, &mut [f32]),
+    pub varnorm: fn(&[f32], WVec, f32, &mut [f32]),
+}
+
+impl Elementwise {
+    /// The portable functions (the reference of the others).
+    pub fn baseline() -> Elementwise {
+        Elementwise { name: "baseline", silu, sigmoid, gelu_erf, gelu_tanh, silu_mul, rmsnorm, varnorm }
+    }
+
+    /// Every table this CPU can run, the baseline first.
+    pub fn variants() -> Vec<Elementwise> {
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
+        let mut v = vec![Elementwise::baseline()];
+        // (aarch64: NEON is the baseline, and nothing wider is detected)
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // SAFETY: both features were detected.
+            v.push(unsafe { avx2::table() });
+        }
+        v
+    }
+
+    /// The widest table this CPU can run.
+    pub fn detect() -> Elementwise {
+        Elementwise::variants().pop().unwrap_or_else(Elementwise::baseline)
+    }
+}
+
+/// The module's bodies compiled with AVX2 + FMA (inlined into these leaves).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Elementwise, WVec};
+
+    #[target_feature(enable = "avx2,fma")]
+    fn silu(x: &mut [f32]) {
+        super::silu(x)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    fn sigmoid(x: &mut [f32]) {
+        super::sigmoid(x)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    fn gelu_erf(x: &mut [f32]) {
+        super::gelu_erf(x)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    fn gelu_tanh(x: &mut [f32]) {
+        super::gelu_tanh(x)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    fn silu_mul(gate: &mut [f32], up: &[f32]) {
+        super::silu_mul(gate, up)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    fn rmsnorm(x: &[f32], w: WVec, eps: f32, out: &mut [f32]) {
+        super::rmsnorm(x, w, eps, out)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    fn varnorm(x: &[f32], w: WVec, eps: f32, out: &mut [f32]) {
+        super::varnorm(x, w, eps, out)
+    }
+
+    /// # Safety
+    /// The CPU has AVX2 and FMA (the functions of the table assume them).
+    pub(super) unsafe fn table() -> Elementwise {
+        // SAFETY (every closure): the caller guarantees AVX2 and FMA.
+        Elementwise {
+            name: "avx2",
+            silu: |x| unsafe { silu(x) },
+            sigmoid: |x| unsafe { sigmoid(x) },
+            gelu_erf: |x| unsafe { gelu_erf(x) },
+            gelu_tanh: |x| unsafe { gelu_tanh(x) },
+            silu_mul: |g, u| unsafe { silu_mul(g, u) },
+            rmsnorm: |x, w, e, o| unsafe { rmsnorm(x, w, e, o) },
+            varnorm: |x, w, e, o| unsafe { varnorm(x, w, e, o) },
+        }
+    }
 }
 
 /// gate[i] = silu(gate[i]) * up[i] (SwiGLU; silu(x) = x / (1 + exp(-x))).
+#[inline(always)]
 pub fn silu_mul(gate: &mut [f32] /* f32 [len] */, up: &[f32] /* f32 [len] */) {
     debug_assert!(up.len() >= gate.len());
     for (g, &u) in gate.iter_mut().zip(up) {
@@ -266,6 +429,7 @@ pub fn silu_mul(gate: &mut [f32] /* f32 [len] */, up: &[f32] /* f32 [len] */) {
 }
 
 /// silu(x) = x / (1 + exp(-x)) in place.
+#[inline(always)]
 pub fn silu(x: &mut [f32]) {
     for v in x {
         *v = *v / (1.0 + exp_f32(-*v));
@@ -273,6 +437,7 @@ pub fn silu(x: &mut [f32]) {
 }
 
 /// sigmoid(x) = 1 / (1 + exp(-x)) in place.
+#[inline(always)]
 pub fn sigmoid(x: &mut [f32]) {
     for v in x {
         *v = 1.0 / (1.0 + exp_f32(-*v));
@@ -291,17 +456,63 @@ pub fn relu(x: &mut [f32]) {
 /// GELU, exact form (HF "gelu", torch `approximate='none'`): x·Φ(x) = x/2 · erfc(-x/√2),
 /// computed in f64. Written with erfc so the negative tail keeps its relative accuracy instead
 /// of cancelling in 1 + erf.
+///
+/// For |x/√2| < 2.5 (all but the far tails) erfc(-x/√2) = 1 ± erf(|x|/√2) by [`erf`]'s series
+/// with its [`ERF_TERMS`] terms always summed (the terms past convergence are below 1e-17 of the
+/// sum) and [`exp_f64`]: no branch, so the loop vectorizes (the data-dependent loop and libm's
+/// exp cost ~30 ns per element, 4 ms of the `small` vision merger). The tails take [`erfc`]
+/// from a saved copy of the chunk.
+#[inline(always)]
 pub fn gelu_erf(x: &mut [f32]) {
-    for v in x {
-        let t = *v as f64;
-        *v = (0.5 * t * erfc(-t * std::f64::consts::FRAC_1_SQRT_2)) as f32;
+    use std::f64::consts::{FRAC_1_SQRT_2, FRAC_2_SQRT_PI};
+    const CHUNK: usize = 64;
+    for chunk in x.chunks_mut(CHUNK) {
+        let mut orig = [0f32; CHUNK];
+        orig[..chunk.len()].copy_from_slice(chunk);
+        for v in chunk.iter_mut() {
+            let t = *v as f64;
+            let z = (t * FRAC_1_SQRT_2).abs().min(ERF_SERIES_MAX);
+            let x2 = 2.0 * z * z;
+            let (mut term, mut sum) = (z, z);
+            for r in ERF_RECIP {
+                term *= x2 * r;
+                sum += term;
+            }
+            let e = FRAC_2_SQRT_PI * exp_f64(-z * z) * sum;
+            let c = if t >= 0.0 { 1.0 + e } else { 1.0 - e };
+            *v = (0.5 * t * c) as f32;
+        }
+        for (v, &o) in chunk.iter_mut().zip(&orig) {
+            let t = o as f64;
+            // also NaN (incomparable)
+            if (t * FRAC_1_SQRT_2).abs().partial_cmp(&ERF_SERIES_MAX) != Some(std::cmp::Ordering::Less) {
+                *v = (0.5 * t * erfc(-t * FRAC_1_SQRT_2)) as f32;
+            }
+        }
     }
 }
+
+/// Where [`erf`] leaves its series for the continued fraction.
+const ERF_SERIES_MAX: f64 = 2.5;
+/// Terms of [`erf`]'s series past the first that reach 1e-17 of the sum for every x below
+/// [`ERF_SERIES_MAX`] (38 at 2.5).
+pub const ERF_TERMS: usize = 40;
+/// The series' term ratios' divisors as reciprocals: 1 / (2n + 1), n = 1 ..= [`ERF_TERMS`].
+const ERF_RECIP: [f64; ERF_TERMS] = {
+    let mut r = [0.0; ERF_TERMS];
+    let mut n = 0;
+    while n < ERF_TERMS {
+        r[n] = 1.0 / (2 * n + 3) as f64;
+        n += 1;
+    }
+    r
+};
 
 /// GELU, tanh approximation (HF "gelu_pytorch_tanh", torch `approximate='tanh'`):
 /// x/2 · (1 + tanh(√(2/π) · (x + 0.044715 x³))), computed in f64.
 /// As x/2 · (1 + tanh u) = x / (1 + e^{-2u}), with [`exp_f64`] (vectorizes; no cancellation in
 /// the negative tail).
+#[inline(always)]
 pub fn gelu_tanh(x: &mut [f32]) {
     const C: f64 = 0.797_884_560_802_865_4; // sqrt(2/pi)
     for v in x {
@@ -318,7 +529,7 @@ pub fn erf(x: f64) -> f64 {
         return x;
     }
     let a = x.abs();
-    let r = if a < 2.5 { erf_series(a) } else { 1.0 - erfc_cf(a) };
+    let r = if a < ERF_SERIES_MAX { erf_series(a) } else { 1.0 - erfc_cf(a) };
     r.copysign(x)
 }
 
@@ -329,7 +540,7 @@ pub fn erfc(x: f64) -> f64 {
     }
     if x < 0.0 {
         2.0 - erfc(-x)
-    } else if x < 2.5 {
+    } else if x < ERF_SERIES_MAX {
         1.0 - erf_series(x)
     } else {
         erfc_cf(x)
@@ -523,6 +734,7 @@ pub(crate) fn assert_full_extents(q: &[f32], q_stride: usize, m: usize, k: &[f32
 /// timm ≤ 1.0.12's RmsNorm without apex, as RDT-1B runs it: out = x · rsqrt(var(x) + eps) · w with
 /// the unbiased variance and x not centred (DESIGN §1.3 `timm_var`). Rows of width d = w.len;
 /// statistics in f64.
+#[inline(always)]
 pub fn varnorm(x: &[f32] /* f32 [m, d] */, w: WVec, eps: f32, out: &mut [f32] /* f32 [m, d] */) {
     let d = w.len;
     if d == 0 {

@@ -73,7 +73,7 @@ fn parallel_forms_equal_the_serial_ones() {
             let pool = ThreadPool::new(t);
             let (mut a, mut b) = (x.clone(), x.clone());
             ops::silu_mul(&mut a, &up);
-            ops::silu_mul_par(&pool, &mut b, &up);
+            ops::silu_mul_par(&pool, &mut b, &up, ops::silu_mul);
             assert_eq!(a, b, "silu_mul len {len} threads {t}");
             let (mut a, mut b) = (x.clone(), x.clone());
             ops::gelu_erf(&mut a);
@@ -254,6 +254,14 @@ fn mrope_strided_matches_contiguous() {
         let want = if in_block { block[(i - off) / stride * nh * hd + (i - off) % stride] } else { fused[i] };
         assert_eq!(got[i].to_bits(), want.to_bits(), "[{i}] (in block: {in_block})");
     }
+    // the table form (one table of more rows than used, applied to the same block) is the same
+    // bit for bit, and touches nothing outside the block
+    let mut table = vec![f32::NAN; (m + 2) * hd];
+    ops::mrope_table(m, hd, &pos, pos_stride, sec, &inv, &mut table);
+    let mut tab = fused.clone();
+    ops::mrope_apply(&mut tab[off..], stride, m, nh, hd, &table);
+    assert!(tab.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "mrope_apply differs from mrope_strided");
+    assert!(table[m * hd..].iter().all(|v| v.is_nan()), "mrope_table wrote past m rows");
 }
 
 fn attention_ref(q: &[f32], m: usize, nh: usize, kvh: usize, hd: usize, kc: &[f32], vc: &[f32], cap: usize, start: usize) -> Vec<f64> {
@@ -386,4 +394,58 @@ fn varnorm_is_timm_unbiased_uncentred() {
             assert!(close(out[r * d + i], want, 1e-6, 1e-7), "[{r},{i}] {} vs {want}", out[r * d + i]);
         }
     }
+}
+
+/// Every element-wise table this CPU runs gives the baseline's bits: activations on lengths with
+/// and without vector tails, over ordinary values, the exp clamps, the GELU erf tails, zeros,
+/// subnormals and non-finite values; both norms on several widths and weight formats.
+#[test]
+fn elementwise_variants_are_bit_identical() {
+    let mut rng = Rng(0xE1E);
+    let base = ops::Elementwise::baseline();
+    let variants = ops::Elementwise::variants();
+    let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+    for v in &variants {
+        for len in [1usize, 7, 8, 9, 31, 64, 65, 1000] {
+            let mut x: Vec<f32> = rng.vec(len).iter().map(|v| v * 12.0).collect();
+            let specials = [0.0, -0.0, 1e-40, -3.6, 3.6, 90.0, -90.0, 1e30, f32::NAN, f32::INFINITY, f32::NEG_INFINITY];
+            for (i, s) in specials.iter().enumerate() {
+                if i < len {
+                    x[(i * 7) % len] = *s;
+                }
+            }
+            let up = rng.vec(len);
+            type ActFn = fn(&mut [f32]);
+            let acts: [(&str, ActFn, ActFn); 4] = [
+                ("silu", base.silu, v.silu),
+                ("sigmoid", base.sigmoid, v.sigmoid),
+                ("gelu_erf", base.gelu_erf, v.gelu_erf),
+                ("gelu_tanh", base.gelu_tanh, v.gelu_tanh),
+            ];
+            for (name, fb, fv) in acts {
+                let (mut a, mut b) = (x.clone(), x.clone());
+                fb(&mut a);
+                fv(&mut b);
+                assert!(same(&a, &b), "{} {name} len {len}", v.name);
+            }
+            let (mut a, mut b) = (x.clone(), x.clone());
+            (base.silu_mul)(&mut a, &up);
+            (v.silu_mul)(&mut b, &up);
+            assert!(same(&a, &b), "{} silu_mul len {len}", v.name);
+        }
+        for (d, wt) in [(1usize, WType::F32), (17, WType::BF16), (64, WType::F16), (896, WType::F32), (5000, WType::BF16)] {
+            let m = 3;
+            let x: Vec<f32> = rng.vec(m * d).iter().map(|v| v * 40.0).collect();
+            let mut wb = Vec::new();
+            encode_all(wt, &rng.vec(d), &mut wb);
+            let w = WVec { bytes: &wb, wtype: wt, len: d };
+            for (name, fb, fv) in [("rmsnorm", base.rmsnorm, v.rmsnorm), ("varnorm", base.varnorm, v.varnorm)] {
+                let (mut a, mut b) = (vec![0f32; m * d], vec![0f32; m * d]);
+                fb(&x, w, 1e-6, &mut a);
+                fv(&x, w, 1e-6, &mut b);
+                assert!(same(&a, &b), "{} {name} d {d} {wt}", v.name);
+            }
+        }
+    }
+    eprintln!("element-wise tables checked: {}", variants.iter().map(|v| v.name).collect::<Vec<_>>().join(", "));
 }

@@ -8,6 +8,13 @@
 //! and buffers are disjoint ranges of the arena, so the slices one op receives never overlap;
 //! [`Arena::r`] / [`Arena::w`] are the only `unsafe` here.
 //!
+//! Rotary tables: every q and k of a stage rotates by the same positions, so the first `Rope` op
+//! of a stage run with a given (frequencies, positions) pair computes the cos / sin table
+//! ([`ops::mrope_table`], sized at compile for the largest row count) and the others reuse it
+//! ([`ops::mrope_apply`]: the same values bit for bit). Valid because no op writes an i64 buffer
+//! (the arena has no i64 write access inside a run): positions change only through the host,
+//! between runs.
+//!
 //! Profiling: with `FTACT_PROFILE_OPS` set in the environment when a graph is compiled, every
 //! op is timed (per stage and op kind; matmuls by row count, with their GFLOP/s) and the totals
 //! are printed to stderr when the executor is dropped. Off, it costs one branch per run.
@@ -15,7 +22,7 @@
 use ftact_kernels::pool::ThreadPool;
 use ftact_kernels::{ops, Kernels};
 use ftact_model::config::NormKind;
-use ftact_model::graph::{Act, BufId, DType, Graph, HostIo, Init, Op, StageId, Strided, Weight, WeightId};
+use ftact_model::graph::{Act, BufId, DType, Graph, HostIo, Init, Op, RopeId, StageId, Strided, Weight, WeightId};
 use ftact_model::sampler::Sampler;
 use ftact_model::{ModelError, Result};
 
@@ -73,13 +80,32 @@ impl Arena {
     }
 }
 
+/// The cos / sin table of the Rope ops that share frequencies and positions (module header).
+struct RopeTab {
+    rope: RopeId,
+    pos: BufId,
+    pos_stride: usize,
+    sections: [usize; 3],
+    head_dim: usize,
+    run: u64,        // the stage run it was computed in (0: never)
+    rows: usize,     // rows computed in that run
+    table: Vec<f32>, // f32 [largest rows of its ops, 2, head_dim/2] (cos, then sin)
+}
+
+/// What ops write besides the arena.
+struct Scratch {
+    scores: Vec<f32>, // f32 [threads, widest attention's scratch] (a score row, or Q_h, K_h, Vᵀ and S)
+    samplers: Vec<Sampler>,
+    ropes: Vec<RopeTab>,
+    run: u64, // stage runs so far
+}
+
 /// A graph compiled for the CPU.
 pub struct CpuExec<'a> {
     g: Graph<'a>,
     ctx: Ctx,
     arena: Arena,
-    scores: Vec<f32>, // f32 [threads, widest attention's scratch] (a score row, or Q_h, K_h, Vᵀ and S)
-    samplers: Vec<Sampler>,
+    sc: Scratch,
     /// with FTACT_PROFILE_OPS: per stage × op kind (calls, seconds, matmul flops)
     prof: Option<Vec<(u64, f64, f64)>>,
 }
@@ -212,8 +238,19 @@ impl<'a> CpuExec<'a> {
         }
         let scores = vec![0f32; ctx.pool.n_threads().max(1) * widest];
         let samplers = std::mem::take(&mut g.samplers);
+        let mut ropes: Vec<RopeTab> = Vec::new();
+        for op in g.stages.iter().flat_map(|st| &st.ops) {
+            if let Op::Rope { rows, head_dim, pos, pos_stride, sections, rope, .. } = *op {
+                let need = rows.max * head_dim;
+                match ropes.iter_mut().find(|t| (t.rope, t.pos, t.pos_stride, t.sections, t.head_dim) == (rope, pos, pos_stride, sections, head_dim)) {
+                    Some(t) if t.table.len() < need => t.table.resize(need, 0.0),
+                    Some(_) => {}
+                    None => ropes.push(RopeTab { rope, pos, pos_stride, sections, head_dim, run: 0, rows: 0, table: vec![0.0; need] }),
+                }
+            }
+        }
         let prof = std::env::var_os("FTACT_PROFILE_OPS").map(|_| vec![(0u64, 0f64, 0f64); g.stages.len() * KINDS.len()]);
-        Ok(CpuExec { g, ctx, arena: Arena { f, i, at }, scores, samplers, prof })
+        Ok(CpuExec { g, ctx, arena: Arena { f, i, at }, sc: Scratch { scores, samplers, ropes, run: 0 }, prof })
     }
 
     pub fn ctx(&self) -> &Ctx {
@@ -223,8 +260,10 @@ impl<'a> CpuExec<'a> {
 
 /// One op (the graph was validated at compile: weights have the kinds and buffers the extents
 /// the op needs).
-fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sampler], op: &Op, params: &[usize]) {
+fn exec(g: &Graph, ctx: &Ctx, a: &Arena, sc: &mut Scratch, op: &Op, params: &[usize]) {
     {
+        let scores = &mut sc.scores[..];
+        let ew = ctx.kernels.elementwise();
         let mat = |w: WeightId| match g.weights[w.0 as usize] {
             Weight::Mat(m) => m,
             Weight::Vec(_) => unreachable!("validated: a matrix"),
@@ -246,15 +285,26 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sam
                 let (wv, m) = (vec(*w), rows.eval(params));
                 let n = m * wv.len;
                 match kind {
-                    NormKind::Rms => ops::rmsnorm(&a.r(*x)[..n], wv, *eps, &mut a.w(*out)[..n]),
-                    NormKind::TimmVar => ops::varnorm(&a.r(*x)[..n], wv, *eps, &mut a.w(*out)[..n]),
+                    NormKind::Rms => (ew.rmsnorm)(&a.r(*x)[..n], wv, *eps, &mut a.w(*out)[..n]),
+                    NormKind::TimmVar => (ew.varnorm)(&a.r(*x)[..n], wv, *eps, &mut a.w(*out)[..n]),
                 }
             }
             Op::Rope { x, rows, heads, head_dim, pos, pos_stride, sections, rope } => {
                 let m = rows.eval(params);
-                let inv = &g.ropes[rope.0 as usize].inv_freq;
+                let key = (*rope, *pos, *pos_stride, *sections, *head_dim);
                 let xs = &mut a.w(x.buf)[x.off..];
-                ops::mrope_strided(xs, x.stride, m, *heads, *head_dim, a.ri(*pos), *pos_stride, *sections, inv);
+                match sc.ropes.iter_mut().find(|t| (t.rope, t.pos, t.pos_stride, t.sections, t.head_dim) == key) {
+                    Some(t) => {
+                        if t.run != sc.run || t.rows < m {
+                            let inv = &g.ropes[rope.0 as usize].inv_freq;
+                            ops::mrope_table(m, *head_dim, a.ri(*pos), *pos_stride, *sections, inv, &mut t.table);
+                            (t.run, t.rows) = (sc.run, m);
+                        }
+                        ops::mrope_apply(xs, x.stride, m, *heads, *head_dim, &t.table);
+                    }
+                    // unreachable: compile made a table for every Rope op
+                    None => ops::mrope_strided(xs, x.stride, m, *heads, *head_dim, a.ri(*pos), *pos_stride, *sections, &g.ropes[rope.0 as usize].inv_freq),
+                }
             }
             Op::KvAppend { k, v, kc, vc, rows, kv_heads, head_dim, cap, start } => {
                 let (m, s0, hd) = (rows.eval(params), start.eval(params), *head_dim);
@@ -337,17 +387,17 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sam
             Op::Act { act, x, len } => {
                 let x = &mut a.w(*x)[..len.eval(params)];
                 let f: fn(&mut [f32]) = match act {
-                    Act::Silu => ops::silu,
-                    Act::Sigmoid => ops::sigmoid,
+                    Act::Silu => ew.silu,
+                    Act::Sigmoid => ew.sigmoid,
                     Act::Relu => ops::relu,
-                    Act::GeluErf => ops::gelu_erf,
-                    Act::GeluTanh => ops::gelu_tanh,
+                    Act::GeluErf => ew.gelu_erf,
+                    Act::GeluTanh => ew.gelu_tanh,
                 };
                 ops::map_par(&ctx.pool, x, f);
             }
             Op::SiluMul { gate, up, len } => {
                 let n = len.eval(params);
-                ops::silu_mul_par(&ctx.pool, &mut a.w(*gate)[..n], &a.r(*up)[..n]);
+                ops::silu_mul_par(&ctx.pool, &mut a.w(*gate)[..n], &a.r(*up)[..n], ew.silu_mul);
             }
             Op::Copy { src, src_off, dst, dst_off, len } => {
                 let (so, d0) = (src_off.eval(params), dst_off.eval(params));
@@ -367,7 +417,7 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, scores: &mut [f32], samplers: &mut [Sam
                 }
             }
             Op::SamplerStep { sampler, step, x, out, .. } => {
-                let s = &mut samplers[sampler.0 as usize];
+                let s = &mut sc.samplers[sampler.0 as usize];
                 if *step == 0 {
                     s.reset();
                 }
@@ -396,16 +446,17 @@ impl Executor for CpuExec<'_> {
     fn run(&mut self, s: StageId, params: &[usize], _reads: &[BufId]) -> Result<()> {
         self.g.check_params(params)?;
         let st = self.g.stages.get(s.0 as usize).ok_or_else(|| ModelError::input(format!("no stage {}", s.0)))?;
+        self.sc.run += 1;
         match &mut self.prof {
             None => {
                 for op in &st.ops {
-                    exec(&self.g, &self.ctx, &self.arena, &mut self.scores, &mut self.samplers, op, params);
+                    exec(&self.g, &self.ctx, &self.arena, &mut self.sc, op, params);
                 }
             }
             Some(p) => {
                 for op in &st.ops {
                     let t = std::time::Instant::now();
-                    exec(&self.g, &self.ctx, &self.arena, &mut self.scores, &mut self.samplers, op, params);
+                    exec(&self.g, &self.ctx, &self.arena, &mut self.sc, op, params);
                     let (k, fl) = kind(&self.g, op, params);
                     let e = &mut p[s.0 as usize * KINDS.len() + k];
                     *e = (e.0 + 1, e.1 + t.elapsed().as_secs_f64(), e.2 + fl);
@@ -418,6 +469,7 @@ impl Executor for CpuExec<'_> {
         self.ctx.kernels.describe()
     }
     fn host_bytes(&self) -> usize {
-        4 * self.arena.f.len() + 8 * self.arena.i.len() + 4 * self.scores.len() + self.samplers.iter().map(|s| s.bytes()).sum::<usize>()
+        let ropes = self.sc.ropes.iter().map(|t| 4 * t.table.len()).sum::<usize>();
+        4 * self.arena.f.len() + 8 * self.arena.i.len() + 4 * self.sc.scores.len() + self.sc.samplers.iter().map(|s| s.bytes()).sum::<usize>() + ropes
     }
 }
