@@ -31,8 +31,10 @@ macro_rules! simd_packed_i8 {
     ($feat:literal) => {
         const PNRI: usize = INV * L;
         const PNBI: usize = 64 / PNRI;
-        /// Weights per k chunk (8 q8_0 blocks).
+        /// Weights per k chunk.
         const IKC: usize = 256;
+        /// q8_0 blocks per k chunk.
+        const NBC: usize = IKC / 32;
         /// x rows quantized together.
         const IRS: usize = 128;
 
@@ -42,14 +44,14 @@ macro_rules! simd_packed_i8 {
         struct PanelI8 {
             q: [i8; IKC * PNRI],  // i8 [IKC/4, PNRI, 4]
             qa: [i8; IKC * PNRI], // i8 [IKC/4, PNRI, 4] |q| (unused without NEEDS_ABS)
-            d: [f32; 8 * PNRI],   // f32 [8, PNRI] d_w of each block
+            d: [f32; NBC * PNRI], // f32 [NBC, PNRI] d_w of each block
         }
 
         /// The quantized x rows of one super-block and k chunk.
         #[repr(C, align(64))]
         struct XChunk {
-            q: [i8; IRS * IKC], // i8 [IRS, IKC]
-            d: [f32; IRS * 8],  // f32 [IRS, 8] d_x (NaN: a non-finite block)
+            q: [i8; IRS * IKC],  // i8 [IRS, IKC]
+            d: [f32; IRS * NBC], // f32 [IRS, NBC] d_x (NaN: a non-finite block)
         }
 
         /// Packs `cols <= PNRI` W rows (`w` at the chunk's first block of the first row, rows
@@ -84,7 +86,7 @@ macro_rules! simd_packed_i8 {
                 }
             }
             for c in 0..PNRI {
-                for b in 0..8 {
+                for b in 0..NBC {
                     if c < full && b < nb {
                         continue;
                     }
@@ -109,11 +111,22 @@ macro_rules! simd_packed_i8 {
         /// from `xr`; `first`: y starts from 0 (the first k chunk), else from its value.
         #[target_feature(enable = $feat)]
         unsafe fn micro_i8<const R: usize>(xc: &XChunk, xr: usize, p: &PanelI8, nb: usize, y: *mut f32, ldy: usize, cols: usize, first: bool) {
+            // The y tile: y itself when the tile has all PNRI columns (rows ldy apart), else a
+            // stack copy (rows PNRI apart) written back at the end. The first k chunk starts
+            // from +0 as the reference does (+0 + -0 is +0, so the zeros must be there).
             #[repr(C, align(64))]
             struct YT([f32; 12 * PNRI]);
-            let mut yt = YT([0.0; 12 * PNRI]);
-            let yp = yt.0.as_mut_ptr();
-            if !first {
+            let mut yt = core::mem::MaybeUninit::<YT>::uninit();
+            let direct = cols == PNRI;
+            let (yp, ld) = if direct { (y, ldy) } else { (yt.as_mut_ptr() as *mut f32, PNRI) };
+            if first || !direct {
+                for i in 0..R {
+                    for v in 0..INV {
+                        storex(yp.add(i * ld + v * L), zero());
+                    }
+                }
+            }
+            if !first && !direct {
                 for i in 0..R {
                     for c in 0..cols {
                         *yp.add(i * PNRI + c) = *y.add(i * ldy + c);
@@ -144,17 +157,19 @@ macro_rules! simd_packed_i8 {
                 }
                 // y += (d_w · d_x) · isum, the reference's three roundings in its order
                 for i in 0..R {
-                    let dx = splat(xc.d[(xr + i) * 8 + b]);
+                    let dx = splat(xc.d[(xr + i) * NBC + b]);
                     for v in 0..INV {
                         let s = mul(loadx(p.d.as_ptr().add(b * PNRI + v * L)), dx);
-                        let o = yp.add(i * PNRI + v * L);
+                        let o = yp.add(i * ld + v * L);
                         storex(o, add(loadx(o), mul(s, icvt(acc[i][v]))));
                     }
                 }
             }
-            for i in 0..R {
-                for c in 0..cols {
-                    *y.add(i * ldy + c) = *yp.add(i * PNRI + c);
+            if !direct {
+                for i in 0..R {
+                    for c in 0..cols {
+                        *y.add(i * ldy + c) = *yp.add(i * PNRI + c);
+                    }
                 }
             }
         }
@@ -169,20 +184,20 @@ macro_rules! simd_packed_i8 {
             }
             let ldw = $crate::WType::Q8_0.row_bytes(k);
             let nbk = k.div_ceil(QK);
-            let mut xc = XChunk { q: [0; IRS * IKC], d: [0.0; IRS * 8] };
-            let mut panels = [const { PanelI8 { q: [0; IKC * PNRI], qa: [0; IKC * PNRI], d: [0.0; 8 * PNRI] } }; PNBI];
+            let mut xc = XChunk { q: [0; IRS * IKC], d: [0.0; IRS * NBC] };
+            let mut panels = [const { PanelI8 { q: [0; IKC * PNRI], qa: [0; IKC * PNRI], d: [0.0; NBC * PNRI] } }; PNBI];
             let mut r0 = 0;
             while r0 < m {
                 let rs = IRS.min(m - r0);
                 let mut cb = 0;
                 while cb < nbk {
-                    let nb = 8.min(nbk - cb);
+                    let nb = NBC.min(nbk - cb);
                     for i in 0..rs {
                         let xr = core::slice::from_raw_parts(x.add((r0 + i) * k), k);
                         for b in 0..nb {
                             let p0 = (cb + b) * QK;
                             let qs = &mut *(xc.q.as_mut_ptr().add(i * IKC + b * QK) as *mut [i8; 32]);
-                            xc.d[i * 8 + b] = quantize_block(&xr[p0..(p0 + QK).min(k)], qs);
+                            xc.d[i * NBC + b] = quantize_block(&xr[p0..(p0 + QK).min(k)], qs);
                         }
                     }
                     let first = cb == 0;
