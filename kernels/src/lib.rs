@@ -92,6 +92,7 @@ pub const ATTN_MATMUL_MIN_M: usize = 8;
 #[allow(clippy::too_many_arguments)]
 unsafe fn head_matmuls(
     mm: MatmulFn,
+    softmax: fn(&mut [f32]),
     q: &[f32],
     m: usize,
     hd: usize,
@@ -111,7 +112,7 @@ unsafe fn head_matmuls(
         let live = causal.map_or(n, |start| start + r + 1);
         let (live, masked) = row.split_at_mut(live);
         live.iter_mut().for_each(|x| *x *= scale);
-        ops::softmax(live);
+        softmax(live);
         masked.iter_mut().for_each(|x| *x = 0.0);
     }
     // SAFETY: as above.
@@ -234,7 +235,7 @@ impl Kernels {
                 }
             }
             // SAFETY: `mm` is this CPU's leaf; out[r, h, :] for r < m belongs to this task alone.
-            unsafe { head_matmuls(mm, qh, m, hd, kh, n, vt, s, scale, None, op.get().add(h * hd), width) };
+            unsafe { head_matmuls(mm, self.ew.softmax, qh, m, hd, kh, n, vt, s, scale, None, op.get().add(h * hd), width) };
         };
         pool.run(heads, &task);
     }
@@ -261,7 +262,7 @@ impl Kernels {
         out: &mut [f32],
     ) {
         if m < ATTN_MATMUL_MIN_M || n_heads == 0 {
-            return ops::attention(pool, q, m, n_heads, kv_heads, hd, k_cache, v_cache, cap, start, scratch, out);
+            return ops::attention_with(self.ew.attention_row, pool, q, m, n_heads, kv_heads, hd, k_cache, v_cache, cap, start, scratch, out);
         }
         let width = n_heads * hd;
         let l = start + m; // keys of the last row
@@ -293,7 +294,7 @@ impl Kernels {
                 }
             }
             // SAFETY: as in `attention_full`.
-            unsafe { head_matmuls(mm, qh, m, hd, kg, l, vt, s, scale, Some(start), op.get().add(h * hd), width) };
+            unsafe { head_matmuls(mm, self.ew.softmax, qh, m, hd, kg, l, vt, s, scale, Some(start), op.get().add(h * hd), width) };
         };
         pool.run(n_heads, &task);
     }

@@ -341,12 +341,14 @@ pub struct Elementwise {
     pub silu_mul: fn(&mut [f32], &[f32]),
     pub rmsnorm: fn(&[f32], WVec, f32, &mut [f32]),
     pub varnorm: fn(&[f32], WVec, f32, &mut [f32]),
+    pub softmax: fn(&mut [f32]),
+    pub attention_row: AttentionRowFn,
 }
 
 impl Elementwise {
     /// The portable functions (the reference of the others).
     pub fn baseline() -> Elementwise {
-        Elementwise { name: "baseline", silu, sigmoid, gelu_erf, gelu_tanh, silu_mul, rmsnorm, varnorm }
+        Elementwise { name: "baseline", silu, sigmoid, gelu_erf, gelu_tanh, silu_mul, rmsnorm, varnorm, softmax, attention_row }
     }
 
     /// Every table this CPU can run, the baseline first.
@@ -401,6 +403,14 @@ mod avx2 {
     fn varnorm(x: &[f32], w: WVec, eps: f32, out: &mut [f32]) {
         super::varnorm(x, w, eps, out)
     }
+    #[target_feature(enable = "avx2,fma")]
+    fn softmax(x: &mut [f32]) {
+        super::softmax(x)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    fn attention_row(q: &[f32], k: &[f32], v: &[f32], scale: f32, s: &mut [f32], o: &mut [f32]) {
+        super::attention_row(q, k, v, scale, s, o)
+    }
 
     /// # Safety
     /// The CPU has AVX2 and FMA (the functions of the table assume them).
@@ -415,6 +425,8 @@ mod avx2 {
             silu_mul: |g, u| unsafe { silu_mul(g, u) },
             rmsnorm: |x, w, e, o| unsafe { rmsnorm(x, w, e, o) },
             varnorm: |x, w, e, o| unsafe { varnorm(x, w, e, o) },
+            softmax: |x| unsafe { softmax(x) },
+            attention_row: |q, k, v, c, s, o| unsafe { attention_row(q, k, v, c, s, o) },
         }
     }
 }
@@ -571,6 +583,7 @@ fn erfc_cf(x: f64) -> f64 {
 }
 
 /// Numerically stable softmax in place (max-subtracted). An empty slice is left alone.
+#[inline(always)]
 pub fn softmax(x: &mut [f32]) {
     let mx = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
     for v in x.iter_mut() {
@@ -592,7 +605,7 @@ pub fn softmax(x: &mut [f32]) {
 }
 
 /// Dot product with 8 independent partial sums (vectorizable without fast-math).
-#[inline]
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
@@ -616,6 +629,45 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// Head h uses kv head h / (n_heads / kv_heads). scores: scratch f32 [pool.n_threads(), cap].
 /// out: f32 [m, n_heads * head_dim].
 pub fn attention(
+    pool: &ThreadPool,
+    q: &[f32],
+    m: usize,
+    n_heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+    k_cache: &[f32],
+    v_cache: &[f32],
+    cap: usize,
+    start: usize,
+    scores: &mut [f32],
+    out: &mut [f32],
+) {
+    attention_with(attention_row, pool, q, m, n_heads, kv_heads, head_dim, k_cache, v_cache, cap, start, scores, out)
+}
+
+/// One query row of [`attention`] over `s.len()` keys: s = q·kᵀ·scale (k, v: rows of `o.len()`
+/// floats), softmax, o = s·v.
+#[inline(always)]
+pub fn attention_row(q: &[f32], k: &[f32], v: &[f32], scale: f32, s: &mut [f32], o: &mut [f32]) {
+    let hd = o.len();
+    for (p, sv) in s.iter_mut().enumerate() {
+        *sv = dot(q, &k[p * hd..][..hd]) * scale;
+    }
+    softmax(s);
+    o.iter_mut().for_each(|v| *v = 0.0);
+    for (p, &pw) in s.iter().enumerate() {
+        for (ov, &vv) in o.iter_mut().zip(&v[p * hd..][..hd]) {
+            *ov += pw * vv;
+        }
+    }
+}
+
+/// An [`attention_row`] (`Elementwise::attention_row`).
+pub type AttentionRowFn = fn(&[f32], &[f32], &[f32], f32, &mut [f32], &mut [f32]);
+
+/// [`attention`] with the per-row body `row` (an [`Elementwise`] table's).
+pub fn attention_with(
+    row: AttentionRowFn,
     pool: &ThreadPool,
     q: &[f32],
     m: usize,
@@ -656,18 +708,9 @@ pub fn attention(
             )
         };
         let qr = &q[(r * n_heads + h) * head_dim..][..head_dim];
-        let kb = &k_cache[kvh * cap * head_dim..];
-        let vb = &v_cache[kvh * cap * head_dim..];
-        for (p, sv) in s.iter_mut().enumerate() {
-            *sv = dot(qr, &kb[p * head_dim..][..head_dim]) * scale;
-        }
-        softmax(s);
-        o.iter_mut().for_each(|v| *v = 0.0);
-        for (p, &pw) in s.iter().enumerate() {
-            for (ov, &vv) in o.iter_mut().zip(&vb[p * head_dim..][..head_dim]) {
-                *ov += pw * vv;
-            }
-        }
+        let kb = &k_cache[kvh * cap * head_dim..(kvh * cap + len) * head_dim];
+        let vb = &v_cache[kvh * cap * head_dim..(kvh * cap + len) * head_dim];
+        row(qr, kb, vb, scale, s, o);
     };
     pool.run(n_heads * m, &task);
 }

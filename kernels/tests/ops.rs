@@ -432,6 +432,18 @@ fn elementwise_variants_are_bit_identical() {
             (base.silu_mul)(&mut a, &up);
             (v.silu_mul)(&mut b, &up);
             assert!(same(&a, &b), "{} silu_mul len {len}", v.name);
+            let fin: Vec<f32> = x.iter().map(|v| if v.is_finite() { v.clamp(-80.0, 80.0) } else { 1.0 }).collect();
+            let (mut a, mut b) = (fin.clone(), fin.clone());
+            (base.softmax)(&mut a);
+            (v.softmax)(&mut b);
+            assert!(same(&a, &b), "{} softmax len {len}", v.name);
+            for hd in [3usize, 64, 80] {
+                let (q, k, vv) = (rng.vec(hd), rng.vec(len * hd), rng.vec(len * hd));
+                let (mut sa, mut sb, mut oa, mut ob) = (vec![0f32; len], vec![0f32; len], vec![0f32; hd], vec![0f32; hd]);
+                (base.attention_row)(&q, &k, &vv, 0.125, &mut sa, &mut oa);
+                (v.attention_row)(&q, &k, &vv, 0.125, &mut sb, &mut ob);
+                assert!(same(&oa, &ob) && same(&sa, &sb), "{} attention_row len {len} hd {hd}", v.name);
+            }
         }
         for (d, wt) in [(1usize, WType::F32), (17, WType::BF16), (64, WType::F16), (896, WType::F32), (5000, WType::BF16)] {
             let m = 3;
