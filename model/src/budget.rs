@@ -108,6 +108,9 @@ pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_f
         ]),
     )?;
     add("image tokens", mul(&[4, cells, d]))?;
+    // the CPU executor's cos / sin tables (runtime/src/exec/cpu.rs): one per positions buffer of
+    // the text stages (prefix, prefill, latents, spatial) and the vision tower's
+    add("rotary tables", sum(&[mul(&[4, 4, max_m, hd]), mul(&[4, n, ch / v.heads.max(1)])]))?;
     add("pixel values", mul(&[4, n, 3 * v.temporal_patch * v.patch * v.patch]))?;
 
     // frame resizing: intermediate between the passes, one row of sums, the resized frame,
@@ -141,6 +144,8 @@ pub fn engine_scratch(c: &Config, plan_threads: usize, act_threads: usize, max_f
                 mul(&[4, 2 * da + 8 * ad + 256 + 2 * (k + 1) * ad]),
                 mul(&[4, a.depth, 2 * ad]),
                 mul(&[4, a.sampler.steps + 4, h, da]),
+                // the timestep tokens of every sampler step and their embedder's hidden layer
+                mul(&[4, 2, a.sampler.steps, ad]),
                 // per thread: Q, K, Vᵀ and scores of the self- (seq keys) or cross-attention
                 // (k + 1 keys), whichever has more keys
                 mul(&[4, act_threads, seq, ad / a.heads.max(1)]),

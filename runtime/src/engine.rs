@@ -329,7 +329,8 @@ impl Engine {
             (Some(a), Some(am)) => {
                 let (mut ag, agraph) = am.build(a, k)?;
                 ag.label_weights(|b| md.store.name_of(b));
-                let exec = compile(ag, opts.backend, opts.act_threads.max(1), act)?;
+                let mut exec = compile(ag, opts.backend, opts.act_threads.max(1), act)?;
+                exec.run(agraph.tables, &[], &[])?;
                 let mems = [PlanMemory::new(a, k), PlanMemory::new(a, k), PlanMemory::new(a, k)];
                 (Some(Actor { exec, graph: agraph, mem_seq: 0 }), vec![0f32; a.horizon * a.action_dim], vec![1f32; a.action_dim], Some(mems))
             }

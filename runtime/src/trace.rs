@@ -136,6 +136,7 @@ pub fn run(
         ag.label_weights(|b| model.store.name_of(b));
         let ataps = taps(&ag);
         let mut aexec = compile(ag, backend, threads, acts)?;
+        aexec.run(agraph.tables, &[], &[])?;
         agraph.load_memory(aexec.as_mut(), &mem);
         agraph.inputs(aexec.as_mut(), &inp.state, &inp.mask, &inp.noise, a.ctrl_freq);
         run_tapped(aexec.as_mut(), &ataps, agraph.stage, &[], &[agraph.traj], &mut out)?;

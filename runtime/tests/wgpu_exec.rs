@@ -638,6 +638,7 @@ fn arch_parity(wtype: WType, vision: bool, tol: f64) {
     let (g, _) = am.build(a, k).unwrap();
     let gpu = WgpuExec::with_context(ctx.clone(), g).unwrap_or_else(|e| panic!("{label}: {e}"));
     let mut act = Pair { cpu, gpu, failures: std::mem::take(&mut pr.failures) };
+    run_tapped(&mut act, &ataps, ag.tables, &[], &[], &format!("{label} act tables"), tol);
     ag.load_memory(&mut act.cpu, &pm);
     ag.load_memory(&mut act.gpu, &pm);
     let chunk = a.horizon * a.action_dim;

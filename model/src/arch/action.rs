@@ -6,10 +6,11 @@
 //! `state_adaptor`; the sequence `[t_emb, freq_emb, s, a_1..a_H] + x_pos_embed` runs through the
 //! blocks (q/k-normed self-attention, cross-attention to the projected plan KV of the matching
 //! VLM layer followed by the state token, GELU(tanh) FFN) and the final layer; the sampler turns
-//! that prediction into the next sample. One stage `act`: the prelude (state token, its key and
-//! value in row K of every block's memory, the ctrl_freq token), then per sampler step the t
-//! token, the adaptor input, the model and the scheduler update, with every sample kept in the
-//! trajectory. The plan part of each block's memory (rows 0..K) is the planner's output
+//! that prediction into the next sample. Stage `act_tables`, run once after compiling: the t
+//! tokens of all S sampler steps (`t_embedder` on the fixed schedule's sinusoids, one batched
+//! MLP). Stage `act`, every act: the prelude (state token, its key and value in row K of every
+//! block's memory, the ctrl_freq token), then per sampler step its t token copied in, the adaptor
+//! input, the model and the scheduler update, with every sample kept in the trajectory. The plan part of each block's memory (rows 0..K) is the planner's output
 //! ([`PlanMemory`], arch/plan.rs), loaded when a new plan is taken.
 
 use ftact_kernels::WVec;
@@ -151,6 +152,8 @@ impl PlanMemory {
 
 /// The actor graph's buffers the host side touches.
 pub struct ActGraph {
+    /// Run once after compiling, before the first `stage`: the timestep tokens.
+    pub tables: StageId,
     pub stage: StageId,
     s_in: BufId,            // f32 [2A] cat(state, mask)
     xs: BufId,              // f32 [H, A] the sample: the noise in
@@ -209,12 +212,13 @@ impl<'a> ActionModel<'a> {
         let adout = t(&mut g, "adaptor_out", h * d);
         let st = t(&mut g, "state_token", d);
         let e1 = t(&mut g, "embedder_hidden", d);
-        let tt = t(&mut g, "t_token", d);
+        // the timestep tokens of all S steps and their embedder's hidden layer (the tables stage)
+        let t_all = t(&mut g, "t_tokens", steps * d);
+        let e1_all = t(&mut g, "t_embedder_hidden", steps * d);
         let ft = t(&mut g, "freq_token", d);
         let kvtmp = t(&mut g, "state_kv", 2 * d);
         let skn = t(&mut g, "state_key", d); // k-normed
         let out = t(&mut g, "model_out", chunk); // [H, A]
-        let sin_t = t(&mut g, "sin_t", 256);
         let ad_in = t(&mut g, "adaptor_in", h * 2 * ad);
         let hist = t(&mut g, "x0_history", chunk);
         let traj = t(&mut g, "sampler_x", (steps + 1) * chunk);
@@ -229,8 +233,15 @@ impl<'a> ActionModel<'a> {
         }
         let sin_all = g.constant("act.sin_t_all_steps", sin_host); // f32 [S, 256]
         let sid = g.sampler(sampler);
-        let s = g.stage("act");
         let m = &self.model;
+        // The timestep tokens depend on the weights and the fixed schedule only: the tables
+        // stage computes all S in one batched MLP, once (`ActGraph::tables`), and every act
+        // copies them in.
+        let tab = g.stage("act_tables");
+        g.linear(tab, &m.t_embedder.mlp0, sin_all, e1_all, Expr::c(steps));
+        g.act(tab, Act::Silu, e1_all, Expr::c(steps * d));
+        g.linear(tab, &m.t_embedder.mlp2, e1_all, t_all, Expr::c(steps));
+        let s = g.stage("act");
         let sa = &self.state_adaptor;
         let c1 = Expr::c(1);
         // Linear → GELU(tanh) → Linear → GELU(tanh) → Linear over `rows` rows
@@ -264,15 +275,11 @@ impl<'a> ActionModel<'a> {
         };
         let (rs, rh) = (Expr::c(seq), Expr::c(h));
         for i in 0..steps {
-            g.copy_c(s, sin_all, i * 256, sin_t, 0, 256);
             g.copy_c(s, xs, 0, traj, i * chunk, chunk);
             g.op(s, Op::AdaptorIn { x: xs, mask: s_in, mask_off: ad, dst: ad_in, rows: h, width: ad });
             // tokens: [t_emb, freq_emb, s, a_1..a_H] + x_pos_embed
-            g.linear(s, &m.t_embedder.mlp0, sin_t, e1, c1);
-            g.act(s, Act::Silu, e1, Expr::c(d));
-            g.linear(s, &m.t_embedder.mlp2, e1, tt, c1);
             adaptor(&mut g, ad_in, h, adout);
-            g.copy_c(s, tt, 0, x, 0, d);
+            g.copy_c(s, t_all, i * d, x, 0, d);
             g.copy_c(s, ft, 0, x, d, d);
             g.copy_c(s, st, 0, x, 2 * d, d);
             g.copy_c(s, adout, 0, x, 3 * d, h * d);
@@ -314,7 +321,7 @@ impl<'a> ActionModel<'a> {
         g.copy_c(s, xs, 0, traj, steps * chunk, chunk);
         g.tap(s, "sampler_x", traj, vec![Expr::c(steps + 1), Expr::c(h), Expr::c(ad)]);
         g.validate()?;
-        let ag = ActGraph { stage: s, s_in, xs, sin_f, mem_k, mem_v, traj, sampler: sid, timesteps, sin: vec![0.0; 256], kd: k * d, chunk };
+        let ag = ActGraph { tables: tab, stage: s, s_in, xs, sin_f, mem_k, mem_v, traj, sampler: sid, timesteps, sin: vec![0.0; 256], kd: k * d, chunk };
         Ok((g, ag))
     }
 }
