@@ -647,18 +647,74 @@ pub fn attention(
 
 /// One query row of [`attention`] over `s.len()` keys: s = q·kᵀ·scale (k, v: rows of `o.len()`
 /// floats), softmax, o = s·v.
+///
+/// Both products are blocked for registers with [`dot`]'s and the plain loop's arithmetic
+/// unchanged: the scores 8 keys at a time (8 lane sums each, then `dot`'s pairing and tail), the
+/// output 64 columns at a time summed over the keys in order (a per-key axpy loaded and stored
+/// all of o for every key).
 #[inline(always)]
 pub fn attention_row(q: &[f32], k: &[f32], v: &[f32], scale: f32, s: &mut [f32], o: &mut [f32]) {
-    let hd = o.len();
-    for (p, sv) in s.iter_mut().enumerate() {
-        *sv = dot(q, &k[p * hd..][..hd]) * scale;
+    let (hd, len) = (o.len(), s.len());
+    let h8 = hd / 8 * 8;
+    let mut p = 0;
+    while p + 8 <= len {
+        let mut acc = [[0f32; 8]; 8]; // [key, lane]
+        for c in (0..h8).step_by(8) {
+            let qc = &q[c..c + 8];
+            for (j, aj) in acc.iter_mut().enumerate() {
+                let kr = &k[(p + j) * hd + c..][..8];
+                for l in 0..8 {
+                    aj[l] += qc[l] * kr[l];
+                }
+            }
+        }
+        for (j, a) in acc.iter().enumerate() {
+            let mut t = ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
+            for c in h8..hd {
+                t += q[c] * k[(p + j) * hd + c];
+            }
+            s[p + j] = t * scale;
+        }
+        p += 8;
+    }
+    for (pp, sv) in s.iter_mut().enumerate().skip(p) {
+        *sv = dot(q, &k[pp * hd..][..hd]) * scale;
     }
     softmax(s);
-    o.iter_mut().for_each(|v| *v = 0.0);
-    for (p, &pw) in s.iter().enumerate() {
-        for (ov, &vv) in o.iter_mut().zip(&v[p * hd..][..hd]) {
-            *ov += pw * vv;
+    // 64 columns at a time: 8 independent accumulators of 8 (one chain of adds over the keys
+    // per 8 columns would wait on the add latency at every key)
+    let mut c0 = 0;
+    while c0 + 64 <= h8 {
+        let mut acc = [[0f32; 8]; 8];
+        for (pp, &w) in s.iter().enumerate() {
+            let vr = &v[pp * hd + c0..][..64];
+            for (ch, a) in acc.iter_mut().enumerate() {
+                for l in 0..8 {
+                    a[l] += w * vr[ch * 8 + l];
+                }
+            }
         }
+        for (ch, a) in acc.iter().enumerate() {
+            o[c0 + ch * 8..c0 + ch * 8 + 8].copy_from_slice(a);
+        }
+        c0 += 64;
+    }
+    for c in (c0..h8).step_by(8) {
+        let mut acc = [0f32; 8];
+        for (pp, &w) in s.iter().enumerate() {
+            let vr = &v[pp * hd + c..][..8];
+            for l in 0..8 {
+                acc[l] += w * vr[l];
+            }
+        }
+        o[c..c + 8].copy_from_slice(&acc);
+    }
+    for c in h8..hd {
+        let mut a = 0.0;
+        for (pp, &w) in s.iter().enumerate() {
+            a += w * v[pp * hd + c];
+        }
+        o[c] = a;
     }
 }
 
