@@ -146,9 +146,12 @@ LAT_LINE = re.compile(r"p50 ([\d.]+), p99 ([\d.]+), max ([\d.]+) ms")
 
 
 def run_ftact(dtype, args):
+    """`dtype` is a weight format, or one with `-exact` appended (`q8_0-exact`: the step bench with
+    --exact-activations, i.e. q8_0 weights with f32 activations)."""
     env = dict(os.environ, FTACT_BENCH_THREADS=str(args.threads))
-    cmd = ["cargo", "bench", "-q", "-p", "ftact-benches", "--bench", "step", "--", "small", "--dtype", dtype,
-           "--reps", str(args.reps)]
+    exact = dtype.endswith("-exact")
+    cmd = ["cargo", "bench", "-q", "-p", "ftact-benches", "--bench", "step", "--", "small", "--dtype",
+           dtype[:-len("-exact")] if exact else dtype, "--reps", str(args.reps)] + (["--exact-activations"] if exact else [])
     wait_idle(f"ftact {dtype}", args)
     with Others():
         p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
@@ -507,7 +510,8 @@ def main():
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--dtypes", default="bf16,q8_0", help="ftact weight formats for the step bench")
+    ap.add_argument("--dtypes", default="bf16,q8_0", help="ftact weight formats for the step bench (a format "
+                    "with -exact appended, e.g. q8_0-exact, runs it with --exact-activations)")
     ap.add_argument("--skip-ftact", action="store_true")
     ap.add_argument("--skip-int8", action="store_true")
     ap.add_argument("--skip-llama", action="store_true")
