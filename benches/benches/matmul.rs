@@ -95,13 +95,17 @@ fn main() {
             (WType::Q8_0, Activations::Int8),
         ];
         for (wtype, act) in cases {
+            // row by row: a q8_0 row with k % 32 != 0 ends in a zero-padded block of its own
             let mut wb = Vec::new();
-            ftact_quant::encode_all(wtype, &wf, &mut wb);
+            for row in wf.chunks_exact(k) {
+                ftact_quant::encode_all(wtype, row, &mut wb);
+            }
             let w = WMat { bytes: &wb, wtype, rows: n, cols: k };
             let mut y = vec![0.0f32; m * n];
             let kern = kern.with_activations(act);
             let ft = time_median(|| kern.matmul(&pool, &x, m, w, &mut y));
-            let diff = y.iter().zip(&y_faer).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            // (a NaN in y, e.g. a refused shape, shows as NaN: f32::max would drop it)
+            let diff = y.iter().zip(&y_faer).map(|(a, b)| (a - b).abs()).fold(0.0f32, |m, d| if d.is_nan() || m.is_nan() { f32::NAN } else { m.max(d) });
             let flop = 2.0 * (m * n * k) as f64;
             let (gf, gfr) = (flop / ft.as_secs_f64() / 1e9, flop / faer_t.as_secs_f64() / 1e9);
             let name = if wtype == WType::Q8_0 { format!("q8_0/{}", act.name()) } else { wtype.name().to_string() };
