@@ -186,10 +186,10 @@ fn rotate(x: &mut [f32], base: usize, n_heads: usize, head_dim: usize, fi: usize
 }
 
 /// The cos / sin table of [`mrope_strided`] for its first m rows: table f32 [m, 2, head_dim/2]
-/// (each row's cosines, then its sines), the same values it computes, so that [`mrope_apply`] with it gives its result bit
-/// for bit. Every q and k of every layer of a stage rotates by the same positions: one table
-/// serves them all (the CPU executor caches it per stage run) instead of a libm sin and cos per
-/// row, frequency and op.
+/// (each row's cosines, then its sines), the values it computes, so that [`mrope_apply`] with
+/// the table gives its result bit for bit. Every q and k of every layer of a stage rotates by the
+/// same positions: one table serves them all (the CPU executor caches it per stage run) instead
+/// of a libm sin and cos per row, frequency and op.
 pub fn mrope_table(
     m: usize,
     head_dim: usize,
