@@ -469,28 +469,20 @@ pub fn relu(x: &mut [f32]) {
 /// computed in f64. Written with erfc so the negative tail keeps its relative accuracy instead
 /// of cancelling in 1 + erf.
 ///
-/// For |x/√2| < 2.5 (all but the far tails) erfc(-x/√2) = 1 ± erf(|x|/√2) by [`erf`]'s series
-/// with its [`ERF_TERMS`] terms always summed (the terms past convergence are below 1e-17 of the
-/// sum) and [`exp_f64`]: no branch, so the loop vectorizes (the data-dependent loop and libm's
-/// exp cost ~30 ns per element, 4 ms of the `small` vision merger). The tails take [`erfc`]
-/// from a saved copy of the chunk.
+/// For |x/√2| < 2.5 (all but the far tails) erfc(-x/√2) = 1 ± erf(|x|/√2) by [`erf`]'s series,
+/// which has no branch, so the loop vectorizes (a data-dependent loop and libm's exp cost ~30 ns
+/// per element, 4 ms of the `small` vision merger). The tails take [`erfc`] from a saved copy of
+/// the chunk.
 #[inline(always)]
 pub fn gelu_erf(x: &mut [f32]) {
-    use std::f64::consts::{FRAC_1_SQRT_2, FRAC_2_SQRT_PI};
+    use std::f64::consts::FRAC_1_SQRT_2;
     const CHUNK: usize = 64;
     for chunk in x.chunks_mut(CHUNK) {
         let mut orig = [0f32; CHUNK];
         orig[..chunk.len()].copy_from_slice(chunk);
         for v in chunk.iter_mut() {
             let t = *v as f64;
-            let z = (t * FRAC_1_SQRT_2).abs().min(ERF_SERIES_MAX);
-            let x2 = 2.0 * z * z;
-            let (mut term, mut sum) = (z, z);
-            for r in ERF_RECIP {
-                term *= x2 * r;
-                sum += term;
-            }
-            let e = FRAC_2_SQRT_PI * exp_f64(-z * z) * sum;
+            let e = erf_series((t * FRAC_1_SQRT_2).abs().min(ERF_SERIES_MAX));
             let c = if t >= 0.0 { 1.0 + e } else { 1.0 - e };
             *v = (0.5 * t * c) as f32;
         }
@@ -508,7 +500,7 @@ pub fn gelu_erf(x: &mut [f32]) {
 const ERF_SERIES_MAX: f64 = 2.5;
 /// Terms of [`erf`]'s series past the first that reach 1e-17 of the sum for every x below
 /// [`ERF_SERIES_MAX`] (38 at 2.5).
-pub const ERF_TERMS: usize = 40;
+const ERF_TERMS: usize = 40;
 /// The series' term ratios' divisors as reciprocals: 1 / (2n + 1), n = 1 ..= [`ERF_TERMS`].
 const ERF_RECIP: [f64; ERF_TERMS] = {
     let mut r = [0.0; ERF_TERMS];
@@ -559,17 +551,18 @@ pub fn erfc(x: f64) -> f64 {
     }
 }
 
-/// A&S 7.1.6, x ≥ 0 small: converges in ≤ ~40 terms for x < 2.5.
+/// A&S 7.1.6 for 0 ≤ x < [`ERF_SERIES_MAX`]: erf(x) = 2/√π · e^{-x²} · Σ 2ⁿ x^{2n+1} / (2n+1)!!,
+/// always [`ERF_TERMS`] terms past the first (the ones past convergence are below 1e-17 of the
+/// sum) with [`exp_f64`], branch-free so that [`gelu_erf`]'s loop vectorizes.
+#[inline(always)]
 fn erf_series(x: f64) -> f64 {
     let x2 = 2.0 * x * x;
     let (mut term, mut sum) = (x, x);
-    let mut n = 0.0;
-    while term > 1e-17 * sum {
-        n += 1.0;
-        term *= x2 / (2.0 * n + 1.0);
+    for r in ERF_RECIP {
+        term *= x2 * r;
         sum += term;
     }
-    std::f64::consts::FRAC_2_SQRT_PI * (-x * x).exp() * sum
+    std::f64::consts::FRAC_2_SQRT_PI * exp_f64(-x * x) * sum
 }
 
 /// Laplace continued fraction erfc(x) = e^{-x²}/√π · 1/(x + (1/2)/(x + 1/(x + (3/2)/(x + …)))),

@@ -22,7 +22,7 @@ pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     if std::arch::is_aarch64_feature_detected!("neon") {
         // Without dotprod (ARMv8.0-8.1 cores) the int8 leaf is the scalar reference's.
         let q8 = wtype == WType::Q8_0;
-        v.push(Variant { name: "neon", wtype, f: leaf(wtype), int8: q8.then_some(super::scalar_variant(wtype).int8).flatten() });
+        v.push(Variant { name: "neon", wtype, f: leaf(wtype), int8: super::scalar_variant(wtype).int8 });
         if q8 && std::arch::is_aarch64_feature_detected!("dotprod") {
             v.push(Variant { name: "neon_dotprod", wtype, f: driver_q8, int8: Some(dotprod::int8_leaf) });
             if std::arch::is_aarch64_feature_detected!("i8mm") {

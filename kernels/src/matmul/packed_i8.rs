@@ -1,12 +1,12 @@
 //! The many-row q8_0 matmul with int8 activations (m >= [`super::PACK_MIN_M_Q8`]: prefill, the
 //! vision tower, the action model under `Activations::Int8`): the outer-product scheme of
 //! `packed.rs` on integers. The activation rows are quantized per 32-block once per call (the
-//! ISA's `quantize_block`: [`super::quantize_x_block`], the one quantizer of every int8 leaf, or a
-//! vectorized copy of it bit for bit), the weights' int8 codes are copied (not widened, L rows at
-//! a time through the ISA's register transpose) into stack panels, and the register tile accumulates exact int32
-//! block dots of 4-byte groups; per 32-block the f32 result is advanced as
-//! `y += (d_w · d_x) · isum` — the scalar reference's operations in its order, so the result is
-//! bit for bit [`super::q8_0_int8_reference`]'s (no FMA contraction, y starting from +0).
+//! ISA's `quantize_block`: [`super::quantize_x_block`], the one quantizer of every int8 leaf, or
+//! a vectorized copy of it bit for bit), the weights' int8 codes are copied (not widened; L rows
+//! at a time through the ISA's register transpose) into stack panels, and the register tile
+//! accumulates exact int32 block dots of 4-byte groups; per 32-block the f32 result is advanced
+//! as `y += (d_w · d_x) · isum` — the scalar reference's operations in its order, so the result
+//! is bit for bit [`super::q8_0_int8_reference`]'s (no FMA contraction, y starting from +0).
 //!
 //! Panel layout, per k chunk of `IKC` weights (8 blocks) and `PNRI = INV · L` W rows: group g
 //! (weights 4g .. 4g + 4 of the chunk) of W row c at byte `(g · PNRI + c) · 4`, so one vector
@@ -16,8 +16,9 @@
 //!
 //! Loop nest: rows in super-blocks of `IRS`; per super-block and k chunk the x rows are
 //! quantized into a stack buffer (`IRS · IKC` bytes), then per 64 W rows the panels are packed
-//! and every x row tile runs over them; the f32 tile of y is kept in a small stack buffer while
-//! a chunk runs. Stack: 36 KiB of x codes and scales, 34 KiB of panels (AVX2, with |w|).
+//! and every x row tile runs over them, accumulating in y itself (a small stack tile only for
+//! the last, narrower panel of a row). Stack: 36 KiB of x codes and scales, 34 KiB of panels
+//! (AVX2, with |w|).
 
 /// Generates, inside an ISA module, `packed_i8` (the [`super::MatmulFn`] contract for q8_0
 /// weights with int8 activations, any m) from the module's f32 `V`, `L`, `zero`, `loadx`,

@@ -10,8 +10,9 @@
 //! tokens of all S sampler steps (`t_embedder` on the fixed schedule's sinusoids, one batched
 //! MLP). Stage `act`, every act: the prelude (state token, its key and value in row K of every
 //! block's memory, the ctrl_freq token), then per sampler step its t token copied in, the adaptor
-//! input, the model and the scheduler update, with every sample kept in the trajectory. The plan part of each block's memory (rows 0..K) is the planner's output
-//! ([`PlanMemory`], arch/plan.rs), loaded when a new plan is taken.
+//! input, the model and the scheduler update, with every sample kept in the trajectory. The plan
+//! part of each block's memory (rows 0..K) is the planner's output ([`PlanMemory`],
+//! arch/plan.rs), loaded when a new plan is taken.
 
 use ftact_kernels::WVec;
 
