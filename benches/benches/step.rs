@@ -10,7 +10,7 @@
 //! command on two commits is how a change is shown not to lose speed (median per stage). Each
 //! run also prints the step's latency distribution (p50, p99, max over the `--reps` steps).
 
-use ftact_benches::{median, quantile, triad};
+use ftact_benches::{median, quantile, read_bw, triad};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -66,8 +66,9 @@ fn main() {
     let threads = std::env::var("FTACT_BENCH_THREADS").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
     let t = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
     let bw = triad(t, 128 << 20);
+    let rd = read_bw(t, 512 << 20);
     let gf = faer_gflops(t);
-    println!("machine, {t} thread(s): STREAM triad {bw:.1} GB/s; faer f32 matmul 256x2048x2048 {gf:.1} GFLOP/s");
+    println!("machine, {t} thread(s): STREAM triad {bw:.1} GB/s; faer f32 matmul 256x2048x2048 {gf:.1} GFLOP/s; read {rd:.1} GB/s");
     for (name, cj, fj) in PRESETS {
         if !only.is_empty() && !only.iter().any(|o| o == name) {
             continue;
@@ -138,11 +139,17 @@ fn main() {
             let (p50, p99) = (quantile(steps.clone(), 0.5), quantile(steps.clone(), 0.99));
             let max = steps.iter().cloned().fold(0.0, f64::max);
             println!("        step latency over {} steps: p50 {p50:.1}, p99 {p99:.1}, max {max:.1} ms (p99/p50 {:.3})", steps.len(), p99 / p50);
-            // The latent steps stream every text weight once per token: a bandwidth-bound stage.
+            // The latent steps stream every text weight once per token: a bandwidth-bound stage,
+            // counted in the bytes this format stores per weight (q8_0: 34 per 32-block).
             let t = &c.text;
             let text_params = t.layers * (t.hidden * (t.heads + 2 * t.kv_heads) * t.head_dim + t.heads * t.head_dim * t.hidden + 3 * t.hidden * t.ffn);
-            let gbs = c.ftact.plan.latent_steps as f64 * (text_params * 2) as f64 / (med(2) * 1e-3) / 1e9;
-            println!("        latent steps stream {gbs:.1} GB/s of bf16-sized weights = {:.2} of triad", gbs / bw);
+            let bytes_per_weight = match dtype.as_str() {
+                "f32" => 4.0,
+                "q8_0" => 34.0 / 32.0,
+                _ => 2.0,
+            };
+            let gbs = c.ftact.plan.latent_steps as f64 * text_params as f64 * bytes_per_weight / (med(2) * 1e-3) / 1e9;
+            println!("        latent steps stream {gbs:.1} GB/s of {dtype} weights = {:.2} of triad, {:.2} of read", gbs / bw, gbs / rd);
         }
     }
 }

@@ -1,5 +1,6 @@
-//! Shared helpers for the benchmarks: the median of repeated timings and the STREAM-triad
-//! bandwidth every memory-bound figure is reported against.
+//! Shared helpers for the benchmarks: the median of repeated timings, the STREAM-triad
+//! bandwidth every memory-bound figure is reported against, and the plain read bandwidth (the
+//! ceiling of a stage that only reads its weights, such as a decode step).
 
 use std::time::Instant;
 
@@ -40,4 +41,33 @@ pub fn triad(threads: usize, floats: usize) -> f64 {
     }
     std::hint::black_box(&a);
     3.0 * (n * 4) as f64 / best / 1e9
+}
+
+/// Read-only bandwidth: a wrapping u64 sum over `bytes` bytes split over `threads` threads, GB/s
+/// of bytes read, best of 5. A matrix-vector product only reads its weights, and on many
+/// machines a pure read stream runs faster than triad (which also writes, and allocates the
+/// written lines first), so this is the ceiling the decode figures are held against.
+pub fn read_bw(threads: usize, bytes: usize) -> f64 {
+    let v: Vec<u64> = (0..bytes / 8).map(|i| i as u64).collect();
+    let mut best = f64::MAX;
+    for _ in 0..5 {
+        let t0 = Instant::now();
+        std::thread::scope(|s| {
+            let chunk = v.len().div_ceil(threads.max(1)).max(1);
+            for c in v.chunks(chunk) {
+                s.spawn(move || {
+                    // four independent sums: the loop is load-bound, not add-latency-bound
+                    let mut a = [0u64; 4];
+                    for q in c.chunks_exact(4) {
+                        for (x, y) in a.iter_mut().zip(q) {
+                            *x = x.wrapping_add(*y);
+                        }
+                    }
+                    std::hint::black_box(a)
+                });
+            }
+        });
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    (v.len() * 8) as f64 / best / 1e9
 }

@@ -231,6 +231,14 @@ fn all_variants_edge_shapes() {
             {
                 assert!(names.contains(&"avx512vnni"), "{wt}: {names:?}");
             }
+            if wt == WType::Q8_0
+                && is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("fma")
+                && is_x86_feature_detected!("f16c")
+                && is_x86_feature_detected!("avxvnni")
+            {
+                assert!(names.contains(&"avxvnni"), "{wt}: {names:?}");
+            }
         }
         #[cfg(target_arch = "aarch64")]
         if wt == WType::Q8_0 && std::arch::is_aarch64_feature_detected!("dotprod") {

@@ -141,7 +141,7 @@ def median(xs):
 # ---- ftact (the step bench) -----------------------------------------------------------------------
 BENCH_LINE = re.compile(r"small: .*?, (\S+) weights, .*?\| vision ([\d.]+) \| prefill ([\d.]+) \| latents ([\d.]+) "
                         r"\| spatial ([\d.]+) \| action ([\d.]+) \| plan ([\d.]+) \| step ([\d.]+) ms")
-MACHINE_LINE = re.compile(r"STREAM triad ([\d.]+) GB/s; faer f32 matmul 256x2048x2048 ([\d.]+) GFLOP/s")
+MACHINE_LINE = re.compile(r"STREAM triad ([\d.]+) GB/s; faer f32 matmul 256x2048x2048 ([\d.]+) GFLOP/s(?:; read ([\d.]+) GB/s)?")
 LAT_LINE = re.compile(r"p50 ([\d.]+), p99 ([\d.]+), max ([\d.]+) ms")
 
 
@@ -168,6 +168,8 @@ def run_ftact(dtype, args):
     extra = {}
     if mm:
         extra["triad_gbs"], extra["faer_gflops"] = float(mm.group(1)), float(mm.group(2))
+        if mm.group(3):
+            extra["read_gbs"] = float(mm.group(3))
     if lm:
         extra["p50"], extra["p99"], extra["max"] = (float(x) for x in lm.groups())
     print("  " + out.strip().replace("\n", "\n  "), flush=True)
@@ -625,7 +627,7 @@ def main():
           f"{transformers.__version__}, diffusers {diffusers.__version__}, llama-cpp-python {llama_ver or '-'}")
     for d, e in ftact_extra.items():
         if e:
-            print(f"ftact {d}: bench machine line triad {e.get('triad_gbs')} GB/s, faer {e.get('faer_gflops')} "
+            print(f"ftact {d}: bench machine line triad {e.get('triad_gbs')} GB/s, read {e.get('read_gbs')} GB/s, faer {e.get('faer_gflops')} "
                   f"GFLOP/s; step p50 {e.get('p50')} p99 {e.get('p99')} max {e.get('max')} ms")
     print()
     print("ms per stage (ratio: system / " + (ftact_rows[0] if ftact_rows else "-") +

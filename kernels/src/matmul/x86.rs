@@ -9,7 +9,9 @@
 //! saturate) and the packed integer driver (`simd_packed_i8!`, the same sign trick) from
 //! `PACK_MIN_M_Q8` rows; `avx512` uses it too (AVX-512 has no `vpsignb`); `avx512vnni`
 //! (`x86/vnni.rs`: offset weights feeding `vpdpbusd` on ymm, AVX512-VNNI + VL) for few rows, the
-//! AVX2 packed integer driver for many.
+//! packed driver with `vpdpbusd` in place of the madd pair (`avx2::vnni512`) for many; `avxvnni`
+//! (AVX-VNNI without AVX-512: Alder Lake, Zen 5 client parts) the AVX2 few-row tiles and the
+//! packed driver with the VEX `vpdpbusd` (`avx2::avxvnni`).
 
 use super::Variant;
 use crate::WType;
@@ -23,6 +25,9 @@ pub(super) fn push_variants(wtype: WType, v: &mut Vec<Variant>) {
     let q8 = wtype == WType::Q8_0;
     if has_avx2() {
         v.push(Variant { name: "avx2", wtype, f: avx2::leaf(wtype), int8: q8.then_some(avx2::int8_leaf as super::MatmulFn) });
+    }
+    if q8 && has_avx2() && is_x86_feature_detected!("avxvnni") {
+        v.push(Variant { name: "avxvnni", wtype, f: avx2::leaf(wtype), int8: Some(avx2::avxvnni_int8_leaf) });
     }
     if has_avx2() && is_x86_feature_detected!("avx512f") {
         // AVX-512F without VNNI: the integer leaf is the AVX2 one (AVX-512 has no `vpsignb`).
@@ -322,6 +327,55 @@ mod avx2 {
     }
     simd_packed_i8!("avx2,fma,f16c");
 
+    /// The packed integer driver with `vpdpbusd` (u8 × s8 groups of 4 summed into int32, no
+    /// intermediate saturation) in place of `vpmaddubsw` + `vpmaddwd` + `vpaddd`: the same
+    /// panels (|w| beside w), the same sign trick and exact int32 block dots, so the result is
+    /// bit for bit the AVX2 driver's and the scalar reference's. `$feat` enables the VNNI flavour,
+    /// `$dot` is its ymm intrinsic: AVX512-VNNI + VL (EVEX) or AVX-VNNI (VEX, Alder Lake, Zen 5).
+    /// The tile stays the AVX2 one (4 × 2 vectors): it fits the 16 VEX registers, and no VNNI
+    /// machine was at hand to tune a larger one on.
+    macro_rules! vnni_packed {
+        ($m:ident, $feat:literal, $dot:ident) => {
+            pub(super) mod $m {
+                use super::*;
+                /// acc += Σ_t |w[4l+t]| · sign(w[4l+t])·x[t] per lane l, in one instruction.
+                #[target_feature(enable = $feat)]
+                #[inline]
+                fn idot4(acc: VI, xb: VI, w: VI, wa: VI) -> VI {
+                    $dot(acc, wa, _mm256_sign_epi8(xb, w))
+                }
+                simd_packed_i8!($feat);
+
+                /// The packed `vpdpbusd` driver (the many-row int8 path of the VNNI variants).
+                ///
+                /// # Safety
+                /// [`MatmulFn`] contract; a CPU with `$feat`.
+                #[target_feature(enable = $feat)]
+                pub(in super::super) unsafe fn packed_int8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+                    unsafe { packed_i8(x, m, k, w, n, y, ldy) }
+                }
+            }
+        };
+    }
+    vnni_packed!(vnni512, "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c", _mm256_dpbusd_epi32);
+    vnni_packed!(avxvnni, "avxvnni,avx2,fma,f16c", _mm256_dpbusd_avx_epi32);
+
+    /// The `avxvnni` variant's int8 leaf: the AVX2 integer dot tiles for few rows, the packed
+    /// `vpdpbusd` (VEX) driver from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
+    ///
+    /// # Safety
+    /// [`MatmulFn`] contract; AVX-VNNI + AVX2 + FMA + F16C CPU.
+    #[target_feature(enable = "avxvnni,avx2,fma,f16c")]
+    pub(super) unsafe fn avxvnni_int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+        unsafe {
+            if m >= super::super::PACK_MIN_M_Q8 {
+                avxvnni::packed_int8(x, m, k, w, n, y, ldy)
+            } else {
+                driver_i8(x, m, k, w, n, y, ldy)
+            }
+        }
+    }
+
     /// The int8-activation q8_0 leaf: the integer dot tiles for few rows, the packed integer
     /// driver from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
     ///
@@ -336,15 +390,6 @@ mod avx2 {
                 driver_i8(x, m, k, w, n, y, ldy)
             }
         }
-    }
-
-    /// The packed integer driver alone (the VNNI variant's many-row path).
-    ///
-    /// # Safety
-    /// [`MatmulFn`] contract; AVX2 + FMA + F16C CPU.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn packed_int8(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
-        unsafe { packed_i8(x, m, k, w, n, y, ldy) }
     }
 
     pub(super) fn leaf(w: WType) -> MatmulFn {

@@ -1,6 +1,7 @@
 //! `avx512vnni`: the int8-activation q8_0 leaf for AVX512-VNNI + VL CPUs (activations quantized
 //! to int8 per 32-block), for m < `PACK_MIN_M_Q8`, built to keep the decode matrix-vector
-//! product at the memory-bandwidth limit; more rows take the packed AVX2 integer driver.
+//! product at the memory-bandwidth limit; more rows take the packed integer driver with
+//! `vpdpbusd` (`avx2::vnni512`, the AVX2 panels and tile with the VNNI dot).
 //!
 //! Same arithmetic as the scalar reference `matmul_q8_0_i8` (the same quantizer, exact int32
 //! block dots, one f32 scale `d_w · d_x` per block; only the f32 summation order differs):
@@ -49,10 +50,10 @@ struct Scratch {
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
 pub(crate) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
     unsafe {
-        // Many rows: the packed AVX2 integer driver (bit for bit the scalar reference's, as
-        // on every other ISA; a `vpdpbusd` version of its tile is not written yet).
+        // Many rows: the packed driver with `vpdpbusd` on ymm (bit for bit the scalar
+        // reference's, as on every other ISA).
         if m >= super::super::PACK_MIN_M_Q8 {
-            return super::avx2::packed_int8(x, m, k, w, n, y, ldy);
+            return super::avx2::vnni512::packed_int8(x, m, k, w, n, y, ldy);
         }
         if k == 0 {
             return super::super::zero_y(m, n, y, ldy);
