@@ -9,6 +9,8 @@ use ftact_model::image::{Frame, PixelFormat};
 use ftact_model::tokenizer::TOKENIZER_JSON;
 use ftact_runtime::engine::{Backend, Engine, Observation, Options};
 
+use ftact_offline::scene::{Scene, Task};
+
 use crate::outln;
 use crate::png_io::{self, FrameLimit, Rgb};
 use crate::stdout::Fail;
@@ -19,28 +21,30 @@ fn limit(opts: &Options) -> FrameLimit {
     FrameLimit { width: opts.max_frame_width, height: opts.max_frame_height }
 }
 
-/// A 640×480 test scene (so the demo exercises the resize): a floor gradient, a table edge and
-/// three coloured blocks.
-fn scene() -> Rgb {
-    let (w, h) = (640usize, 480usize);
-    let mut data = vec![0u8; w * h * 3];
-    for y in 0..h {
-        for x in 0..w {
-            let o = (y * w + x) * 3;
-            let table = y > h / 2;
-            let base = if table { [150 + (x * 40 / w) as u8, 110, 70] } else { [200, 205 + (y * 40 / h) as u8, 215] };
-            data[o..o + 3].copy_from_slice(&base);
-        }
+/// The built-in frame: the scene of `seed` (offline/src/scene.rs) at 640×480, so the demo
+/// exercises the resize like a camera frame.
+fn scene_frame(sc: &Scene) -> Result<Rgb, Fail> {
+    let (width, height) = (640, 480);
+    let data = sc.render(width, height).ok_or_else(|| format!("scene {}: a {width}x{height} frame", sc.seed))?;
+    Ok(Rgb { width, height, data })
+}
+
+/// The scene's own task's instruction, or, when the model's tokenizer makes it longer than
+/// `prompt.max_instruction_tokens` (a truncated test vocabulary does), the first of the scene's
+/// next 64 task draws that fits; the first one if none does (the engine then says why).
+fn fitting_task(eng: &Engine, sc: &Scene, own: &Task) -> String {
+    let fits = |t: &str| eng.set_instruction(t).is_ok();
+    if fits(&own.instruction) {
+        return own.instruction.clone();
     }
-    for (cx, cy, c) in [(200usize, 320usize, [220u8, 30, 30]), (330, 360, [30, 160, 60]), (460, 310, [40, 70, 220])] {
-        for y in cy - 30..cy + 30 {
-            for x in cx - 30..cx + 30 {
-                let o = (y * w + x) * 3;
-                data[o..o + 3].copy_from_slice(&c);
-            }
-        }
-    }
-    Rgb { width: w, height: h, data }
+    (1..=64u64).filter_map(|i| sc.task(sc.seed.wrapping_add(i))).map(|t| t.instruction).find(|t| fits(t)).unwrap_or_else(|| own.instruction.clone())
+}
+
+/// A seed for a new scene when none is given: the clock's nanoseconds (printed, so that
+/// `--scene N` draws the same one again).
+fn new_scene_seed() -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    t.as_secs().wrapping_mul(1_000_000_007) ^ u64::from(t.subsec_nanos())
 }
 
 fn cache_dir() -> PathBuf {
@@ -72,7 +76,8 @@ fn summary(actions: &[f32], h: usize, a: usize) -> String {
     s
 }
 
-/// The demo's instruction when none is given and the model has a tokenizer.json.
+/// The demo's instruction for a frame of the user's (`--image`) when none is given and the model
+/// has a tokenizer.json; on the built-in scene the default is the scene's own task.
 pub const DEFAULT_INSTRUCTION: &str = "pick up the red block";
 
 /// An instruction as given on the command line.
@@ -123,6 +128,8 @@ pub struct DemoArgs {
     pub preset: String,
     pub model: Option<PathBuf>,
     pub image: Option<PathBuf>,
+    /// the built-in scene's seed (None: a new scene); unused with `image`
+    pub scene: Option<u64>,
     pub instruction: Option<Instruction>,
     pub steps: usize,
     pub threads: usize,
@@ -133,12 +140,20 @@ pub struct DemoArgs {
 }
 
 pub fn demo(d: DemoArgs) -> Result<(), Fail> {
-    let DemoArgs { preset, model, image, instruction, steps, threads, backend, exact_activations, out } = d;
+    let DemoArgs { preset, model, image, scene, instruction, steps, threads, backend, exact_activations, out } = d;
     let (preset, out) = (preset.as_str(), out.as_path());
     let opts = Options { plan_threads: threads, act_threads: threads, backend, exact_activations, ..Options::default() };
-    let img = match image {
-        Some(p) => png_io::read_rgb(&p, limit(&opts))?,
-        None => scene(),
+    let (img, sc) = match image {
+        Some(p) => (png_io::read_rgb(&p, limit(&opts))?, None),
+        None => {
+            let sc = Scene::generate(scene.unwrap_or_else(new_scene_seed));
+            (scene_frame(&sc)?, Some(sc))
+        }
+    };
+    // the scene's own task: the default instruction, and the ground truth of an instruction text
+    let own = match &sc {
+        Some(sc) => Some(sc.task(sc.seed).ok_or_else(|| format!("scene {}: no block could be placed", sc.seed))?),
+        None => None,
     };
     // a cache synthesized by an older ftact has no tokenizer.json
     let stale = if model.is_none() { " (a cache from an older ftact: remove it and the demo synthesizes it again, with the tokenizer)" } else { "" };
@@ -166,7 +181,10 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
     let fr = frames(&imgs);
     let instruction = match instruction {
         Some(i) => i,
-        None if eng.tokenizer().is_some() => Instruction::Text(DEFAULT_INSTRUCTION.into()),
+        None if eng.tokenizer().is_some() => Instruction::Text(match (&sc, &own) {
+            (Some(sc), Some(t)) => fitting_task(&eng, sc, t),
+            _ => DEFAULT_INSTRUCTION.into(),
+        }),
         None => {
             // illustrative ids: ordinary text ids, below the vocabulary and outside the vision ids
             let t = &c.tokens;
@@ -180,7 +198,20 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
         }
     };
     let ids = set_instruction(&eng, &instruction)?;
+    if let Some(sc) = &sc {
+        let names: Vec<&str> = (0..sc.blocks.len()).map(|b| sc.color_name(b)).collect();
+        outln!("scene {} (`--scene {}` draws it again): {} blocks ({})", sc.seed, sc.seed, names.len(), names.join(", "))?;
+    }
     print_instruction(&instruction, &ids)?;
+    // the task the instruction names on the built-in scene, if it names one of its blocks
+    let task: Option<Task> = match (&sc, &instruction) {
+        (Some(sc), Instruction::Text(t)) => sc.parse(t),
+        (Some(_), Instruction::Ids(_)) => None,
+        (None, _) => None,
+    };
+    if sc.is_some() && task.is_none() {
+        outln!("the instruction names no block of this scene: no ground truth to compare with")?;
+    }
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
     let state: Vec<f32> = (0..a).map(|i| (i as f32 * 0.7).sin() * 0.5).collect();
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
@@ -210,9 +241,21 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
         crate::stdout::print(&summary(&act, h, a))?;
     }
     let mut overlay = img;
+    if let (Some(sc), Some(task)) = (&sc, &task) {
+        if let Some(truth) = sc.waypoints(task) {
+            let pts: Vec<String> = truth.iter().map(|p| format!("({:.3}, {:.3})", p[0], p[1])).collect();
+            outln!("ground truth for {:?} on the {} block: {}", task.kind, sc.color_name(task.target), pts.join(" "))?;
+            // the mean distance of the single-arm waypoints to it, in frame units
+            let err = wp.chunks_exact(6).zip(&truth).map(|(w, t)| ((w[0] - t[0]).powi(2) + (w[1] - t[1]).powi(2)).sqrt()).sum::<f32>() / truth.len() as f32;
+            outln!("waypoint error: mean {err:.3} of the frame (0 is on the path; a random-weight model lands anywhere)")?;
+            let b = &sc.blocks[task.target];
+            png_io::draw_target(&mut overlay, sc.project([b.u, b.v]), b.size * 0.75, &truth);
+        }
+    }
     png_io::draw_waypoints(&mut overlay, &wp);
     png_io::write_rgb(out, &overlay)?;
-    outln!("wrote {} (waypoints drawn on the frame)", out.display())
+    let drawn = if task.is_some() { "waypoints, the target and its ground-truth path (white)" } else { "waypoints" };
+    outln!("wrote {} ({drawn} drawn on the frame)", out.display())
 }
 
 pub struct RunArgs {

@@ -1,5 +1,6 @@
 //! `ftact`: the command-line tool. `trace` runs one step and writes every named intermediate
-//! (DESIGN §3), `synth` writes a random model of a preset (with its tokenizer), `demo` and `run`
+//! (DESIGN §3), `synth` writes a random model of a preset (with its tokenizer), `scene` draws
+//! tabletop scenes with instructions and ground truth (offline/src/scene.rs), `demo` and `run`
 //! step the engine as a controller would (the instruction as text or ids), `tokenize` shows what
 //! a tokenizer.json makes of a text.
 //!
@@ -36,7 +37,7 @@ const USAGE: &str = "\
 ftact — on-robot inference for Fast-ThinkAct-style VLA policies
 
 usage (no command: `ftact demo` with its defaults):
-  ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png] [--instruction TEXT | --instruction-ids 1,2,3]
+  ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png | --scene N] [--instruction TEXT | --instruction-ids 1,2,3]
              [--steps N] [--threads N] [--out OUT.png] [--backend cpu|wgpu] [--exact-activations]
   ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT | --instruction-ids 1,2,3)
             --state 0.1,0.2,... [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
@@ -49,6 +50,7 @@ usage (no command: `ftact demo` with its defaults):
   ftact trace --model DIR --inputs IN.safetensors --out OUT.safetensors [--threads N] [--backend cpu|wgpu]
               [--exact-activations]
   ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16|f16|q8_0]
+  ftact scene --out DIR [--seed N] [--count N] [--width W] [--height H] [--horizon H] [--action-dim A]
   ftact help [COMMAND]          this text, or COMMAND's (also `ftact COMMAND --help`)
   ftact --version
 
@@ -58,16 +60,19 @@ const DEMO_USAGE: &str = "\
 ftact demo: steps a model on a frame and draws the waypoints on it. Without --model, the preset is
 synthesized once (random bf16 weights) into $FTACT_CACHE (else $XDG_CACHE_HOME/ftact, ~/.cache/ftact).
 
-usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png]
+usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png | --scene N]
                   [--instruction TEXT | --instruction-ids 1,2,3] [--steps N] [--threads N]
                   [--out OUT.png] [--backend cpu|wgpu] [--exact-activations]
 
   --preset P     tiny, small (default) or 3b
   --model DIR    a model directory instead of the preset
-  --image FILE   a PNG frame, at most 1920x1080 (default: a built-in 640x480 scene)
+  --image FILE   a PNG frame, at most 1920x1080 (default: a new 640x480 tabletop scene, its seed printed)
+  --scene N      draw the tabletop scene of seed N, 0..=18446744073709551615 (`ftact scene` writes them)
   --instruction TEXT
-                 the instruction, tokenized by the model's tokenizer.json (default \"pick up the red
-                 block\"; a model without tokenizer.json gets illustrative ids instead)
+                 the instruction, tokenized by the model's tokenizer.json (default: the scene's own
+                 task, or \"pick up the red block\" with --image; a model without tokenizer.json gets
+                 illustrative ids instead); on the scene, one that names a block of it is compared
+                 with its ground truth (printed, and drawn in white with the target framed)
   --instruction-ids IDS
                  the instruction as comma-separated token ids (i64), at most 65536 of them
   --steps N      steps to run, 1..=10000 (default 3)
@@ -140,6 +145,25 @@ usage: ftact synth --preset tiny|small|3b --out DIR [--seed N] [--dtype f32|bf16
   --seed N       0..=18446744073709551615 (default 0)
   --dtype T      f32 (default), bf16, f16 or q8_0
   -h, --help     this text
+
+";
+
+const SCENE_USAGE: &str = "\
+ftact scene: draws tabletop scenes, each with an instruction and its ground truth (the frames of
+`ftact demo`, the training data of tools/train/; offline/src/scene.rs says how they are made).
+
+usage: ftact scene --out DIR [--seed N] [--count N] [--width W] [--height H] [--horizon H] [--action-dim A]
+
+  --out DIR        a new (or empty) directory: scene-<seed>.png per scene and scenes.jsonl, one JSON
+                   object per line (seed, frame, instruction, kind, target, other, waypoints [5][2],
+                   gripper, blocks, actions [horizon][action_dim]); written beside it, then renamed
+  --seed N         the first scene's seed; scene i has seed N + i (default 0)
+  --count N        scenes, 1..=100000 (default 1)
+  --width W        frame width, 1..=4096 (default 640)
+  --height H       frame height, 1..=4096 (default 480)
+  --horizon H      action chunk rows, 1..=1024 (default 16, the small preset's)
+  --action-dim A   action chunk columns, 1..=1024 (default 14, the small preset's)
+  -h, --help       this text
 
 ";
 
@@ -220,6 +244,7 @@ const COMMANDS: &[(&str, &str, Runner)] = &[
     ("run", RUN_USAGE, cmd_run),
     ("trace", TRACE_USAGE, cmd_trace),
     ("synth", SYNTH_USAGE, cmd_synth),
+    ("scene", SCENE_USAGE, cmd_scene),
     ("import-rdt", IMPORT_USAGE, cmd_import_rdt),
     ("convert", CONVERT_USAGE, cmd_convert),
     ("inspect", INSPECT_USAGE, cmd_inspect),
@@ -526,11 +551,16 @@ fn instruction(f: &Flags) -> Result<Option<demo::Instruction>, Fail> {
 }
 
 fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
-    let valued = ["preset", "model", "image", "instruction", "instruction-ids", "steps", "threads", "out", "backend"];
+    let valued = ["preset", "model", "image", "scene", "instruction", "instruction-ids", "steps", "threads", "out", "backend"];
     let Some(f) = parse("demo", args, &valued, &[], &["exact-activations"], 0)? else { return Ok(()) };
     let preset = f.choice("preset", "preset", presets::NAMES, Some("small"))?.unwrap_or("small").to_string();
     let model = f.path("model");
     let image = f.path("image");
+    let scene = match f.text("scene")? {
+        Some(_) if image.is_some() => return Err(usage_err("demo", "give --image or --scene, not both")),
+        Some(_) => Some(f.int("scene", 0, u64::MAX, 0)?),
+        None => None,
+    };
     let instruction = instruction(&f)?;
     let steps = f.int("steps", 1, MAX_STEPS as u64, 3)?;
     let steps = usize::try_from(steps).map_err(|_| usage_err("demo", format!("--steps: {steps} does not fit this machine")))?;
@@ -542,7 +572,7 @@ fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
     }
     check_output_file(&out)?;
     let exact_activations = f.switch("exact-activations");
-    demo::demo(demo::DemoArgs { preset, model, image, instruction, steps, threads, backend, exact_activations, out })
+    demo::demo(demo::DemoArgs { preset, model, image, scene, instruction, steps, threads, backend, exact_activations, out })
 }
 
 fn cmd_run(args: Vec<OsString>) -> Result<(), Fail> {
@@ -632,6 +662,51 @@ fn cmd_synth(args: Vec<OsString>) -> Result<(), Fail> {
         }
         _ => synth(preset, &out, seed, WType::F32).map_err(Fail::Run),
     }
+}
+
+fn cmd_scene(args: Vec<OsString>) -> Result<(), Fail> {
+    let valued = ["out", "seed", "count", "width", "height", "horizon", "action-dim"];
+    let Some(f) = parse("scene", args, &valued, &[], &[], 0)? else { return Ok(()) };
+    let out = f.need_path("out")?;
+    let seed = f.int("seed", 0, u64::MAX, 0)?;
+    let count = f.int("count", 1, 100_000, 1)?;
+    // scene i has seed + i: the last seed must exist
+    if seed.checked_add(count - 1).is_none() {
+        return Err(usage_err("scene", format!("--seed {seed} with --count {count}: the last seed passes {}", u64::MAX)));
+    }
+    let side = ftact_offline::scene::MAX_SIDE as u64;
+    let (w, h) = (f.int("width", 1, side, 640)? as usize, f.int("height", 1, side, 480)? as usize);
+    let (hz, ad) = (f.int("horizon", 1, 1024, 16)? as usize, f.int("action-dim", 1, 1024, 14)? as usize);
+    // refused before anything is drawn: --out must be new or an empty directory (PartialDir)
+    match std::fs::symlink_metadata(&out) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Ok(m) if m.file_type().is_dir() && std::fs::read_dir(&out).map(|mut d| d.next().is_none()).unwrap_or(false) => {}
+        Ok(m) => {
+            return Err(Fail::Run(format!(
+                "{}: exists and is {}; --out must be a new or empty directory",
+                out.display(),
+                if m.is_dir() { "a directory that is not empty" } else { ftact_model::files::kind_name(m.file_type()) }
+            )))
+        }
+        Err(e) => return Err(Fail::Run(format!("{}: {e}", out.display()))),
+    }
+    let part = ftact_model::files::PartialDir::create(&out).map_err(|e| Fail::Run(e.to_string()))?;
+    let jsonl = part.path().join("scenes.jsonl");
+    let mut lines = ftact_model::files::PartialFile::create(&jsonl).map_err(|e| Fail::Run(e.to_string()))?;
+    for i in 0..count {
+        let s = seed + i;
+        let sc = ftact_offline::scene::Scene::generate(s);
+        let task = sc.task(s).ok_or_else(|| format!("scene {s}: no block could be placed"))?;
+        let name = format!("scene-{s}.png");
+        let data = sc.render(w, h).ok_or_else(|| format!("scene {s}: a {w}x{h} frame"))?;
+        png_io::write_rgb(&part.path().join(&name), &png_io::Rgb { width: w, height: h, data })?;
+        let line = ftact_offline::scene::json_line(&sc, &task, &name, hz, ad).ok_or_else(|| format!("scene {s}: the task has no path"))?;
+        use std::io::Write as _;
+        writeln!(lines.file(), "{line}").map_err(|e| format!("{}: {e}", jsonl.display()))?;
+    }
+    lines.commit().map_err(|e| Fail::Run(e.to_string()))?;
+    part.commit().map_err(|e| Fail::Run(e.to_string()))?;
+    outln!("wrote {count} scene(s) ({w}x{h}, seeds {seed}..={}) and scenes.jsonl to {}", seed + count - 1, out.display())
 }
 
 /// `synth --out`: absent (created) or a directory (written into); anything else is refused,

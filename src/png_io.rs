@@ -280,6 +280,31 @@ pub fn draw_waypoints(img: &mut Rgb, waypoints: &[f32]) {
     }
 }
 
+/// Marks a target: a white-and-black square frame of half-side `half` (frame-width units) about
+/// `centre` (normalised x, y), and the ground-truth path through `path` in white rings.
+pub fn draw_target(img: &mut Rgb, centre: [f32; 2], half: f32, path: &[[f32; 2]]) {
+    let (fw, fh) = (img.width as f32, img.height as f32);
+    let at = |p: [f32; 2]| ((p[0].clamp(-1.0, 2.0) * fw) as i64, (p[1].clamp(-1.0, 2.0) * fh) as i64);
+    let (cx, cy) = at(centre);
+    let r = (half.clamp(0.0, 1.0) * fw) as i64 + 4;
+    for (d, c) in [(0, [255u8, 255, 255]), (1, [0, 0, 0]), (2, [255, 255, 255])] {
+        let r = r + d;
+        line(img, (cx - r, cy - r), (cx + r, cy - r), c);
+        line(img, (cx + r, cy - r), (cx + r, cy + r), c);
+        line(img, (cx + r, cy + r), (cx - r, cy + r), c);
+        line(img, (cx - r, cy + r), (cx - r, cy - r), c);
+    }
+    let pts: Vec<(i64, i64)> = path.iter().map(|&p| at(p)).collect();
+    for p in pts.windows(2) {
+        line(img, p[0], p[1], [255, 255, 255]);
+    }
+    let rr = (img.width.min(img.height) / 80).max(2) as i64;
+    for &(x, y) in &pts {
+        disc(img, x, y, rr + 1, [255, 255, 255]);
+        disc(img, x, y, rr - 1, [0, 0, 0]);
+    }
+}
+
 fn put(img: &mut Rgb, x: i64, y: i64, c: [u8; 3]) {
     if x >= 0 && y >= 0 && (x as usize) < img.width && (y as usize) < img.height {
         let o = (y as usize * img.width + x as usize) * 3;

@@ -32,7 +32,11 @@ fn demo_runs_from_nothing() {
     assert!(o.status.success(), "{}\n{}", stdout, String::from_utf8_lossy(&o.stderr));
     for needle in [
         "synthesizing the `tiny` model",
-        "instruction: \"pick up the red block\"\ninstruction ids: [",
+        // a new scene each run; its own task is the instruction, compared with its ground truth
+        "draws it again): ",
+        "\"\ninstruction ids: [",
+        "ground truth for ",
+        "waypoint error: mean ",
         "waypoints",
         "action chunk [8 x 7]",
         "vision",
@@ -247,8 +251,9 @@ fn run_and_demo_take_instruction_text() {
             .output()
             .unwrap()
     };
-    // the demo's default instruction is text when the model has a tokenizer
-    let o = demo(&model, &[]);
+    // the demo's default instruction is text when the model has a tokenizer (on a frame of the
+    // user's, the fixed default; on the built-in scene, the scene's task)
+    let o = demo(&model, &["--image", frame.to_str().unwrap()]);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && out.contains(&format!("instruction: \"{text}\"\ninstruction ids: {ids:?}\n")), "{out}");
     let o = demo(&model, &["--instruction", "stack the blocks"]);
@@ -382,4 +387,89 @@ fn convert_copies_the_tokenizer_files_after_checking_them() {
     assert!(o.status.code() == Some(1) && e.contains("tokenizer.json") && e.contains("pre_tokenizer"), "{e}");
     assert!(!out.exists());
     assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".partial")));
+}
+
+/// `ftact scene` writes what the generator draws (the same bytes as `Scene::render`) and one JSON
+/// line per scene; `demo --scene N` compares the scene's own task with its ground truth; both
+/// refuse bad values before writing anything, and an output that is not new or empty.
+#[test]
+fn scene_writes_frames_and_ground_truth() {
+    use ftact_offline::scene::Scene;
+    let dir = scratch("scene-cli");
+    let out = dir.join("scenes");
+    let o = Command::new(ftact_bin())
+        .args(["scene", "--out", out.to_str().unwrap(), "--seed", "40", "--count", "3", "--width", "96", "--height", "72"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines = std::fs::read_to_string(out.join("scenes.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 3);
+    for (i, line) in lines.lines().enumerate() {
+        let seed = 40 + i as u64;
+        let j: serde_json::Value = serde_json::from_str(line).unwrap();
+        let sc = Scene::generate(seed);
+        let task = sc.task(seed).unwrap();
+        assert_eq!((j["seed"].as_u64(), j["instruction"].as_str()), (Some(seed), Some(task.instruction.as_str())));
+        assert_eq!(j["actions"].as_array().unwrap().len(), 16);
+        assert_eq!(j["actions"][0].as_array().unwrap().len(), 14);
+        let f = std::fs::File::open(out.join(format!("scene-{seed}.png"))).unwrap();
+        let mut r = png::Decoder::new(std::io::BufReader::new(f)).read_info().unwrap();
+        let mut buf = vec![0u8; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), (96, 72));
+        assert!(buf[..info.buffer_size()] == sc.render(96, 72).unwrap()[..], "scene {seed}: the PNG is not the generator's frame");
+    }
+    // an output that is there and not empty is refused, and left as it was
+    let o = Command::new(ftact_bin()).args(["scene", "--out", out.to_str().unwrap()]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && e.contains("new or empty directory"), "{e}");
+    assert_eq!(std::fs::read_to_string(out.join("scenes.jsonl")).unwrap(), lines);
+    let file = dir.join("a-file");
+    std::fs::write(&file, b"mine").unwrap();
+    let o = Command::new(ftact_bin()).args(["scene", "--out", file.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.code() == Some(1) && std::fs::read(&file).unwrap() == b"mine");
+    // values out of range: usage errors naming the flag, nothing written
+    let fresh = dir.join("fresh");
+    for (extra, needle) in [
+        (&["--count", "0"][..], "--count"),
+        (&["--count", "100001"][..], "--count"),
+        (&["--width", "4097"][..], "--width"),
+        (&["--height", "0"][..], "--height"),
+        (&["--horizon", "0"][..], "--horizon"),
+        (&["--action-dim", "1025"][..], "--action-dim"),
+        (&["--seed", "18446744073709551615", "--count", "2"][..], "the last seed"),
+    ] {
+        let o = Command::new(ftact_bin()).args(["scene", "--out", fresh.to_str().unwrap()]).args(extra).output().unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code() == Some(2) && e.contains(needle), "{extra:?}: {e}");
+        assert!(!fresh.exists());
+    }
+    // the demo on a given scene: the scene's task, its ground truth and the error
+    let cache = scratch("scene-demo-cache");
+    let png_out = cache.join("demo.png");
+    let demo = |extra: &[&str]| {
+        Command::new(ftact_bin())
+            .args(["demo", "--preset", "tiny", "--steps", "1", "--out", png_out.to_str().unwrap()])
+            .args(extra)
+            .env("FTACT_CACHE", &cache)
+            .output()
+            .unwrap()
+    };
+    let o = demo(&["--scene", "11"]);
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{s}{}", String::from_utf8_lossy(&o.stderr));
+    let sc = Scene::generate(11);
+    assert!(s.contains("scene 11 (`--scene 11` draws it again)") && s.contains("ground truth for") && s.contains("waypoint error: mean"), "{s}");
+    // an instruction that names a block of the scene is compared; one that names none is not
+    let named = format!("pick up the {} block", sc.color_name(0));
+    let o = demo(&["--scene", "11", "--instruction", &named]);
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && s.contains(&format!("ground truth for Pick on the {} block", sc.color_name(0))), "{s}");
+    let o = demo(&["--scene", "11", "--instruction", "wave"]);
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && s.contains("names no block of this scene") && !s.contains("ground truth for"), "{s}");
+    let o = demo(&["--scene", "11", "--image", png_out.to_str().unwrap()]);
+    assert!(o.status.code() == Some(2) && String::from_utf8_lossy(&o.stderr).contains("--image or --scene"));
+    let o = demo(&["--scene", "x"]);
+    assert!(o.status.code() == Some(2) && String::from_utf8_lossy(&o.stderr).contains("--scene"));
 }

@@ -5,6 +5,8 @@
 //!   (`ftact convert`), quantized or not;
 //! - [`import_rdt`]: an RDT action-model checkpoint into a model directory (`ftact import-rdt`);
 //! - [`synth`]: deterministic random weights for a configuration (`ftact synth`, the tests);
+//! - [`scene`]: tabletop scenes with instructions and ground truth (`ftact scene`, `ftact demo`,
+//!   the training data of `tools/train/`);
 //! - [`torch_zip`]: the reader of PyTorch zip checkpoints (a pickle VM that runs nothing);
 //! - [`st_write`]: the streaming safetensors writer they all write through (`ftact-store`'s
 //!   feature `writer`, re-exported here).
@@ -14,6 +16,7 @@
 
 pub mod convert;
 pub mod import_rdt;
+pub mod scene;
 pub mod synth;
 pub mod torch_zip;
 
