@@ -157,6 +157,7 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
     };
     // a cache synthesized by an older ftact has no tokenizer.json
     let stale = if model.is_none() { " (a cache from an older ftact: remove it and the demo synthesizes it again, with the tokenizer)" } else { "" };
+    let random = model.is_none();
     let dir = match model {
         Some(d) => d,
         None => {
@@ -213,7 +214,15 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
         outln!("the instruction names no block of this scene: no ground truth to compare with")?;
     }
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
-    let state: Vec<f32> = (0..a).map(|i| (i as f32 * 0.7).sin() * 0.5).collect();
+    // the robot state: on the scene, the gripper's start as the demo policy was trained with it
+    // (frame x, y, height 0, gripper open; the rest 0); on a frame of the user's, zeros
+    let mut state = vec![0f32; a];
+    if let Some(sc) = &sc {
+        let g = sc.project(sc.gripper);
+        for (s, v) in state.iter_mut().zip([g[0], g[1], 0.0, 1.0]) {
+            *s = v;
+        }
+    }
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
     let mut act = vec![0f32; h * a];
     outln!("frame {}x{} -> {}x{}; {} step(s)", img.width, img.height, c.ftact.image_width, c.ftact.image_height, steps)?;
@@ -247,7 +256,8 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
             outln!("ground truth for {:?} on the {} block: {}", task.kind, sc.color_name(task.target), pts.join(" "))?;
             // the mean distance of the single-arm waypoints to it, in frame units
             let err = wp.chunks_exact(6).zip(&truth).map(|(w, t)| ((w[0] - t[0]).powi(2) + (w[1] - t[1]).powi(2)).sqrt()).sum::<f32>() / truth.len() as f32;
-            outln!("waypoint error: mean {err:.3} of the frame (0 is on the path; a random-weight model lands anywhere)")?;
+            let note = if random { "; this preset's weights are random, so they land anywhere" } else { "" };
+            outln!("waypoint error: mean {err:.3} of the frame (0 is on the path{note})")?;
             let b = &sc.blocks[task.target];
             png_io::draw_target(&mut overlay, sc.project([b.u, b.v]), b.size * 0.75, &truth);
         }
@@ -262,7 +272,8 @@ pub struct RunArgs {
     pub model: PathBuf,
     pub images: Vec<PathBuf>,
     pub instruction: Instruction,
-    pub state: Vec<f32>,
+    /// the robot state, action_dim values (None: zeros)
+    pub state: Option<Vec<f32>>,
     pub seed: u64,
     pub overlay: Option<PathBuf>,
     pub json: bool,
@@ -285,7 +296,8 @@ pub fn run(r: RunArgs) -> Result<(), Fail> {
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
     let mut act = vec![0f32; h * a];
-    let obs = Observation { images: &fr, state: &r.state, action_mask: None, noise: None, seed: r.seed, ctrl_freq: None };
+    let state = r.state.clone().unwrap_or_else(|| vec![0.0; a]);
+    let obs = Observation { images: &fr, state: &state, action_mask: None, noise: None, seed: r.seed, ctrl_freq: None };
     let info = eng.step(&obs, &mut wp, &mut act)?;
     // the overlay first: a reader that closes stdout early still gets it
     if let (Some(p), Some(first)) = (&r.overlay, imgs.first()) {

@@ -40,7 +40,7 @@ usage (no command: `ftact demo` with its defaults):
   ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png | --scene N] [--instruction TEXT | --instruction-ids 1,2,3]
              [--steps N] [--threads N] [--out OUT.png] [--backend cpu|wgpu] [--exact-activations]
   ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT | --instruction-ids 1,2,3)
-            --state 0.1,0.2,... [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
+            [--state 0.1,0.2,...] [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
             [--exact-activations]
   ftact import-rdt --rdt DIR --into MODEL_DIR
   ftact convert --model IN --out OUT --weights f16|q8_0
@@ -100,7 +100,7 @@ usage: ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT
                          prompt.max_instruction_tokens tokens; `ftact tokenize` shows the ids)
   --instruction-ids IDS  the instruction as comma-separated token ids (i64), at most 65536 of them;
                          exactly one of --instruction and --instruction-ids
-  --state VALUES         comma-separated f32 values (finite), one per action dimension
+  --state VALUES         comma-separated f32 values (finite), one per action dimension (default: all zeros)
   --seed N               the initial noise's seed, 0..=18446744073709551615 (default 0)
   --overlay FILE         also write the first frame with the waypoints drawn; replaces only a regular file
   --json                 print one JSON object instead of text (instruction, instruction_ids, waypoints,
@@ -584,7 +584,11 @@ fn cmd_run(args: Vec<OsString>) -> Result<(), Fail> {
         return Err(usage_err("run", "--image is required (once per image block of the template)"));
     }
     let instruction = instruction(&f)?.ok_or_else(|| usage_err("run", "--instruction or --instruction-ids is required (one of them)"))?;
-    let state = f32_list("run", "state", f.text("state")?.unwrap_or(""))?;
+    // absent: zeros (Some(empty) stays an error of the engine's, naming action_dim)
+    let state = match f.text("state")? {
+        None => None,
+        Some(raw) => Some(f32_list("run", "state", raw)?),
+    };
     let seed = f.int("seed", 0, u64::MAX, 0)?;
     let overlay = f.path("overlay");
     let json = f.switch("json");

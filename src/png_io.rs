@@ -248,6 +248,10 @@ pub fn write_rgb(path: &Path, img: &Rgb) -> Result<(), String> {
         let mut enc = png::Encoder::new(&mut bw, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
+        // fast deflate: `ftact scene` writes thousands of frames, and the default level took
+        // about 130 ms for a 640×480 scene frame against 27 ms now (drawing included); the files
+        // are about twice as large (0.6 MB)
+        enc.set_compression(png::Compression::Fast);
         let mut wr = enc.write_header().map_err(|e| format!("{tmp}: {e}"))?;
         wr.write_image_data(&img.data).map_err(|e| format!("{tmp}: {e}"))?;
         wr.finish().map_err(|e| format!("{tmp}: {e}"))?;

@@ -473,3 +473,29 @@ fn scene_writes_frames_and_ground_truth() {
     let o = demo(&["--scene", "x"]);
     assert!(o.status.code() == Some(2) && String::from_utf8_lossy(&o.stderr).contains("--scene"));
 }
+
+/// `run` without `--state` steps with a zero state: the same output as giving the zeros.
+#[test]
+fn run_without_state_uses_zeros() {
+    let model = tiny_model("run-nostate", ftact_quant::WType::F32);
+    let dir = scratch("run-nostate-frame");
+    let frame = dir.join("frame.png");
+    let rgb: Vec<u8> = (0..64 * 48 * 3).map(|i| (i * 7 % 251) as u8).collect();
+    write_png(&frame, 64, 48, png::ColorType::Rgb, png::BitDepth::Eight, &rgb);
+    let run = |extra: &[&str]| {
+        let o = Command::new(ftact_bin())
+            .args(["run", "--model", model.to_str().unwrap(), "--image", frame.to_str().unwrap(), "--instruction-ids", "20,21", "--json"])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{extra:?}: {}", String::from_utf8_lossy(&o.stderr));
+        let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        (j["waypoints"].clone(), j["actions"].clone())
+    };
+    let zeros = ["0"; 7].join(",");
+    assert_eq!(run(&[]), run(&["--state", &zeros]));
+    assert_ne!(run(&[]).1, run(&["--state", "1,1,1,1,1,1,1"]).1);
+    // the help says so
+    let o = Command::new(ftact_bin()).args(["run", "--help"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("(default: all zeros)"));
+}

@@ -14,10 +14,12 @@
 //!   (3 waypoints), then 2 on past where the block should go; `next to`: to the block (2), then to
 //!   beside the other block (3);
 //! - an action chunk [horizon, action_dim] that follows the same path at constant speed:
-//!   channels 0, 1 the end effector's displacement per control step in the same normalised frame
-//!   units (so the channels of the whole chunk sum to the path), channel 2 the height change (down
-//!   before a grasp or a place, up after), channel 3 the gripper (1 open, 0 closed); any further
-//!   channels are 0, and a chunk with fewer channels keeps the first ones.
+//!   channels 0, 1 the end effector's velocity in frame units per chunk (its displacement per
+//!   control step times the horizon, so values are O(1) whatever the horizon, as a diffusion model
+//!   wants them, and the mean of a channel over the chunk is the path's extent), channel 2 the
+//!   height's velocity in the same units (down 0.1 before a grasp or a place, up after), channel 3
+//!   the gripper (1 open, 0 closed); any further channels are 0, and a chunk with fewer channels
+//!   keeps the first ones.
 //!
 //! Coordinates: everything is placed on the table plane, (u, v) in [0, 1]², u to the right and v
 //! towards the camera. The view maps it to the frame: row y = top + (1 − top)·v, column
@@ -361,7 +363,8 @@ impl Scene {
         for s in 0..horizon {
             let cur = at((s + 1) as f32 / horizon as f32);
             let row = &mut out[s * action_dim..(s + 1) * action_dim];
-            let vals = [cur.0[0] - prev.0[0], cur.0[1] - prev.0[1], cur.2 - prev.2, cur.1];
+            let hz = horizon as f32;
+            let vals = [(cur.0[0] - prev.0[0]) * hz, (cur.0[1] - prev.0[1]) * hz, (cur.2 - prev.2) * hz, cur.1];
             for (o, v) in row.iter_mut().zip(vals) {
                 *o = v;
             }

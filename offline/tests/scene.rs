@@ -73,7 +73,8 @@ fn scenes_are_what_their_ground_truth_says() {
         let act = sc.actions(&task, hz, ad).unwrap();
         assert_eq!(act.len(), hz * ad);
         let g = sc.project(sc.gripper);
-        let sum = |c: usize| (0..hz).map(|s| act[s * ad + c]).sum::<f32>();
+        // velocities in frame units per chunk: their mean over the chunk is the path's extent
+        let sum = |c: usize| (0..hz).map(|s| act[s * ad + c]).sum::<f32>() / hz as f32;
         assert!((sum(0) - (wp[4][0] - g[0])).abs() < 1e-4 && (sum(1) - (wp[4][1] - g[1])).abs() < 1e-4, "seed {seed}: {} {}", sum(0), sum(1));
         // the height: unchanged for a move, down by 0.1 at the end of the others (a grasp, a
         // push along the table, a place)
