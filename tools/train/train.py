@@ -257,10 +257,10 @@ def main():
     budget = args.minutes * 60.0
     log = open(args.log, "w") if args.log else None
     order = torch.randperm(len(train), generator=g)
-    run_wp, run_act = None, None
+    run_wp, run_act, run_pos = None, None, None
     while time.time() - t0 < budget:
         opt.zero_grad(set_to_none=True)
-        lw, la = 0.0, 0.0
+        lw, la, lp = 0.0, 0.0, 0.0
         for _ in range(args.accum):
             r = train[int(order[i % len(train)])]
             i += 1
@@ -273,9 +273,11 @@ def main():
             xt = ac[t].sqrt() * x0 + (1 - ac[t]).sqrt() * eps
             pred = gf.action_model(model.W(), ACTION, kv, state_of(r, g), mask, xt, float(t), ACTION["ctrl_freq"])
             l_act = F.mse_loss(pred, x0)
-            ((l_wp + l_act + model.aux_loss(r)) / args.accum).backward()
+            l_pos = model.aux_loss(r)
+            ((l_wp + l_act + l_pos) / args.accum).backward()
             lw += float(l_wp.detach()) / args.accum
             la += float(l_act.detach()) / args.accum
+            lp += float(l_pos.detach()) / args.accum
         frac = min(1.0, (time.time() - t0) / budget)
         for pg in opt.param_groups:
             pg["lr"] = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
@@ -284,13 +286,14 @@ def main():
         step += 1
         run_wp = lw if run_wp is None else 0.95 * run_wp + 0.05 * lw
         run_act = la if run_act is None else 0.95 * run_act + 0.05 * la
+        run_pos = lp if run_pos is None else 0.95 * run_pos + 0.05 * lp
         if step % 20 == 0:
             el = time.time() - t0
-            print(f"step {step} samples {i} {el / 60:.1f} min: waypoint L1 {run_wp:.4f} action MSE {run_act:.4f}",
-                  flush=True)
+            print(f"step {step} samples {i} {el / 60:.1f} min: waypoint L1 {run_wp:.4f} action MSE {run_act:.4f} "
+                  f"image-token position L1 {run_pos:.4f}", flush=True)
             if log:
                 log.write(json.dumps(dict(step=step, samples=i, minutes=el / 60, waypoint_l1=run_wp,
-                                          action_mse=run_act)) + "\n")
+                                          action_mse=run_act, position_l1=run_pos)) + "\n")
                 log.flush()
     # held-out waypoint error (mean distance of the single-arm waypoints to the ground truth, frame units)
     with torch.no_grad():
