@@ -127,6 +127,6 @@ fn instructions_name_blocks_of_the_scene_or_nothing() {
     let c = sc.color_name(0);
     let t = sc.parse(&format!("Please PICK UP the {} block", c.to_uppercase())).unwrap();
     assert_eq!((t.kind, t.target), (Kind::Pick, 0));
-    // a colour inside another word is not a colour ("redo", "bluest")
-    assert!(sc.parse(&format!("{c}dish")).is_none() || c.is_empty());
+    // a colour inside another word is not a colour ("reddish", "bluest")
+    assert!(sc.parse(&format!("pick up the {c}dish one")).is_none(), "{c}dish");
 }

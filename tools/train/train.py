@@ -153,7 +153,8 @@ class Policy(torch.nn.Module):
         return self.emb(torch.tensor([self.used[int(t)] for t in ids], dtype=torch.long))
 
     def plan(self, r, ids):
-        """The plan of DESIGN §1 for one record: waypoints [K, 6] and plan K/V [N, 2, kv_heads, K, hd]."""
+        """The plan of DESIGN §1 for one record: waypoints [K, 6], plan K/V [N, 2, kv_heads, K, hd] and the
+        image tokens [n_tok, d] (for the auxiliary position target)."""
         vm = self.vlm.model
         lm = vm.language_model
         ve = vm.visual(r["pixel_values"], grid_thw=r["grid"]).pooler_output
@@ -181,15 +182,14 @@ class Policy(torch.nn.Module):
         wp = torch.sigmoid(F.linear(h, W["plan.waypoint_head.fc2.weight"], W["plan.waypoint_head.fc2.bias"]))
         kv = [torch.stack([cache.layers[l].keys[0, :, -K:], cache.layers[l].values[0, :, -K:]])
               for l in range(ACTION["depth"])]
-        self.last_ve = ve
-        return wp, torch.stack(kv)
+        return wp, torch.stack(kv), ve
 
-    def aux_loss(self, r):
-        """L1 of the image tokens' predicted frame positions (merged-token centres, raster order)."""
+    def aux_loss(self, r, ve):
+        """L1 of the image tokens' (ve) predicted frame positions (merged-token centres, raster order)."""
         gh, gw = int(r["grid"][0, 1]) // 2, int(r["grid"][0, 2]) // 2
         ys, xs = torch.meshgrid((torch.arange(gh) + 0.5) / gh, (torch.arange(gw) + 0.5) / gw, indexing="ij")
         want = torch.stack([xs.reshape(-1), ys.reshape(-1)], 1)
-        return (self.aux_pos(self.last_ve) - want).abs().mean()
+        return (self.aux_pos(ve) - want).abs().mean()
 
 
 def tokenize(tok, text):
@@ -264,7 +264,7 @@ def main():
         for _ in range(args.accum):
             r = train[int(order[i % len(train)])]
             i += 1
-            wp, kv = model.plan(r, r["ids"])
+            wp, kv, ve = model.plan(r, r["ids"])
             truth = torch.tensor(r["waypoints"], dtype=torch.float32)
             l_wp = (wp - truth.repeat(1, 3)).abs().mean()
             x0 = torch.tensor(r["actions"], dtype=torch.float32)
@@ -273,7 +273,7 @@ def main():
             xt = ac[t].sqrt() * x0 + (1 - ac[t]).sqrt() * eps
             pred = gf.action_model(model.W(), ACTION, kv, state_of(r, g), mask, xt, float(t), ACTION["ctrl_freq"])
             l_act = F.mse_loss(pred, x0)
-            l_pos = model.aux_loss(r)
+            l_pos = model.aux_loss(r, ve)
             ((l_wp + l_act + l_pos) / args.accum).backward()
             lw += float(l_wp.detach()) / args.accum
             la += float(l_act.detach()) / args.accum
@@ -299,7 +299,7 @@ def main():
     with torch.no_grad():
         errs = []
         for r in held:
-            wp, _ = model.plan(r, r["ids"])
+            wp, _, _ = model.plan(r, r["ids"])
             truth = torch.tensor(r["waypoints"], dtype=torch.float32)
             errs.append(float((wp[:, :2] - truth).norm(dim=1).mean()))
     print(f"held-out waypoint error: mean {np.mean(errs):.4f}, median {np.median(errs):.4f} over {len(errs)} scenes",
@@ -319,7 +319,7 @@ def check_with_ftact(model, recs, data, out):
         j = json.loads(o.stdout)
         got = torch.tensor(j["waypoints"], dtype=torch.float32).reshape(-1, 6)
         with torch.no_grad():
-            want, _ = model.plan(r, r["ids"])
+            want, _, _ = model.plan(r, r["ids"])
         worst = max(worst, float((got - want).abs().max()))
         truth = torch.tensor(r["waypoints"], dtype=torch.float32)
         errs.append(float((got[:, :2] - truth).norm(dim=1).mean()))

@@ -565,6 +565,31 @@ pub(crate) use packed::simd_packed;
 pub(crate) use packed_i8::simd_packed_i8;
 pub(crate) use simd_matmul_q8;
 
+/// Generates, inside an ISA module, `$name`: the int8-activation q8_0 leaf (the [`MatmulFn`]
+/// contract) compiled with `$feat`, which runs `$few` (the integer dot tiles) below
+/// [`PACK_MIN_M_Q8`] rows and `$many` (a packed integer driver) from there. Every ISA's leaf is
+/// this dispatch; only the two drivers differ.
+macro_rules! int8_leaf {
+    ($name:ident, $feat:literal, $few:path, $many:path) => {
+        /// The int8-activation q8_0 leaf: the integer dot tiles for few rows, the packed driver
+        /// from [`PACK_MIN_M_Q8`]($crate::matmul::PACK_MIN_M_Q8) rows.
+        ///
+        /// # Safety
+        /// [`MatmulFn`]($crate::matmul::MatmulFn) contract; a CPU with the features of `$feat`.
+        #[target_feature(enable = $feat)]
+        pub(super) unsafe fn $name(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
+            unsafe {
+                if m >= $crate::matmul::PACK_MIN_M_Q8 {
+                    $many(x, m, k, w, n, y, ldy)
+                } else {
+                    $few(x, m, k, w, n, y, ldy)
+                }
+            }
+        }
+    };
+}
+pub(crate) use int8_leaf;
+
 /// Generates the integer-dot q8_0 tile and driver inside an ISA module from `zero`, `fma`,
 /// `hsum`, `mul`, `loadd` (f16 scale broadcast) of `simd_matmul!` plus `quantize_block` (bit for
 /// bit [`quantize_x_block`]), `prefetch`, `W8` / `loadw8` (one

@@ -135,21 +135,7 @@ mod dotprod {
     }
     super::super::simd_packed_i8!("neon,dotprod");
 
-    /// The int8-activation q8_0 leaf: the `sdot` tiles for few rows, the packed integer driver
-    /// from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
-    ///
-    /// # Safety
-    /// [`MatmulFn`](super::super::MatmulFn) contract; a CPU with NEON and dotprod.
-    #[target_feature(enable = "neon,dotprod")]
-    pub(super) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
-        unsafe {
-            if m >= super::super::PACK_MIN_M_Q8 {
-                packed_i8(x, m, k, w, n, y, ldy)
-            } else {
-                driver_i8(x, m, k, w, n, y, ldy)
-            }
-        }
-    }
+    super::super::int8_leaf!(int8_leaf, "neon,dotprod", driver_i8, packed_i8);
 }
 
 /// The packed int8-activation driver on `smmla` (FEAT_I8MM). The scheme and the arithmetic are
@@ -357,21 +343,8 @@ mod i8mm {
         }
     }
 
-    /// The int8-activation q8_0 leaf: `neon_dotprod`'s `sdot` tiles for few rows, the packed
-    /// `smmla` driver from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
-    ///
-    /// # Safety
-    /// [`MatmulFn`](super::super::MatmulFn) contract; a CPU with NEON, dotprod and i8mm.
-    #[target_feature(enable = "neon,dotprod,i8mm")]
-    pub(super) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
-        unsafe {
-            if m >= super::super::PACK_MIN_M_Q8 {
-                packed_mmla(x, m, k, w, n, y, ldy)
-            } else {
-                super::dotprod::driver_i8(x, m, k, w, n, y, ldy)
-            }
-        }
-    }
+    // `neon_dotprod`'s `sdot` tiles for few rows, the packed `smmla` driver for many.
+    super::super::int8_leaf!(int8_leaf, "neon,dotprod,i8mm", super::dotprod::driver_i8, packed_mmla);
 }
 
 type V = float32x4_t;

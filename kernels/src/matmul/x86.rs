@@ -360,37 +360,10 @@ mod avx2 {
     vnni_packed!(vnni512, "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c", _mm256_dpbusd_epi32);
     vnni_packed!(avxvnni, "avxvnni,avx2,fma,f16c", _mm256_dpbusd_avx_epi32);
 
-    /// The `avxvnni` variant's int8 leaf: the AVX2 integer dot tiles for few rows, the packed
-    /// `vpdpbusd` (VEX) driver from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
-    ///
-    /// # Safety
-    /// [`MatmulFn`] contract; AVX-VNNI + AVX2 + FMA + F16C CPU.
-    #[target_feature(enable = "avxvnni,avx2,fma,f16c")]
-    pub(super) unsafe fn avxvnni_int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
-        unsafe {
-            if m >= super::super::PACK_MIN_M_Q8 {
-                avxvnni::packed_int8(x, m, k, w, n, y, ldy)
-            } else {
-                driver_i8(x, m, k, w, n, y, ldy)
-            }
-        }
-    }
+    // The `avxvnni` variant's: the AVX2 dot tiles for few rows, the VEX `vpdpbusd` packed driver.
+    super::super::int8_leaf!(avxvnni_int8_leaf, "avxvnni,avx2,fma,f16c", driver_i8, avxvnni::packed_int8);
 
-    /// The int8-activation q8_0 leaf: the integer dot tiles for few rows, the packed integer
-    /// driver from [`PACK_MIN_M_Q8`](super::super::PACK_MIN_M_Q8) rows.
-    ///
-    /// # Safety
-    /// [`MatmulFn`] contract; AVX2 + FMA + F16C CPU.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn int8_leaf(x: *const f32, m: usize, k: usize, w: *const u8, n: usize, y: *mut f32, ldy: usize) {
-        unsafe {
-            if m >= super::super::PACK_MIN_M_Q8 {
-                packed_i8(x, m, k, w, n, y, ldy)
-            } else {
-                driver_i8(x, m, k, w, n, y, ldy)
-            }
-        }
-    }
+    super::super::int8_leaf!(int8_leaf, "avx2,fma,f16c", driver_i8, packed_i8);
 
     pub(super) fn leaf(w: WType) -> MatmulFn {
         match w {

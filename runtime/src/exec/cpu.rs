@@ -80,13 +80,13 @@ impl Arena {
     }
 }
 
-/// The cos / sin table of the Rope ops that share frequencies and positions (module header).
+/// What makes two Rope ops rotate by the same angles: frequencies, positions buffer and stride,
+/// M-RoPE sections, head_dim.
+type RopeKey = (RopeId, BufId, usize, [usize; 3], usize);
+
+/// The cos / sin table of the Rope ops that share a [`RopeKey`] (module header).
 struct RopeTab {
-    rope: RopeId,
-    pos: BufId,
-    pos_stride: usize,
-    sections: [usize; 3],
-    head_dim: usize,
+    key: RopeKey,
     run: u64,        // the stage run it was computed in (0: never)
     rows: usize,     // rows computed in that run
     table: Vec<f32>, // f32 [largest rows of its ops, 2, head_dim/2] (cos, then sin)
@@ -242,10 +242,11 @@ impl<'a> CpuExec<'a> {
         for op in g.stages.iter().flat_map(|st| &st.ops) {
             if let Op::Rope { rows, head_dim, pos, pos_stride, sections, rope, .. } = *op {
                 let need = rows.max * head_dim;
-                match ropes.iter_mut().find(|t| (t.rope, t.pos, t.pos_stride, t.sections, t.head_dim) == (rope, pos, pos_stride, sections, head_dim)) {
+                let key = (rope, pos, pos_stride, sections, head_dim);
+                match ropes.iter_mut().find(|t| t.key == key) {
                     Some(t) if t.table.len() < need => t.table.resize(need, 0.0),
                     Some(_) => {}
-                    None => ropes.push(RopeTab { rope, pos, pos_stride, sections, head_dim, run: 0, rows: 0, table: vec![0.0; need] }),
+                    None => ropes.push(RopeTab { key, run: 0, rows: 0, table: vec![0.0; need] }),
                 }
             }
         }
@@ -293,7 +294,7 @@ fn exec(g: &Graph, ctx: &Ctx, a: &Arena, sc: &mut Scratch, op: &Op, params: &[us
                 let m = rows.eval(params);
                 let key = (*rope, *pos, *pos_stride, *sections, *head_dim);
                 let xs = &mut a.w(x.buf)[x.off..];
-                match sc.ropes.iter_mut().find(|t| (t.rope, t.pos, t.pos_stride, t.sections, t.head_dim) == key) {
+                match sc.ropes.iter_mut().find(|t| t.key == key) {
                     Some(t) => {
                         if t.run != sc.run || t.rows < m {
                             let inv = &g.ropes[rope.0 as usize].inv_freq;
