@@ -177,7 +177,7 @@ fn attention_causal_gqa() {
             let got = ctx.read(&ob).unwrap();
             let mut want = vec![0.0f32; m * nh * hd];
             let mut scores = vec![0.0f32; pool.n_threads() * cap];
-            ops::attention(&pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scores, &mut want);
+            ops::attention(ops::attention_row, &pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scores, &mut want);
             let mut scale = vec![0.0f32; want.len()];
             for r in 0..m {
                 for h in 0..nh {

@@ -262,7 +262,7 @@ impl Kernels {
         out: &mut [f32],
     ) {
         if m < ATTN_MATMUL_MIN_M || n_heads == 0 {
-            return ops::attention_with(self.ew.attention_row, pool, q, m, n_heads, kv_heads, hd, k_cache, v_cache, cap, start, scratch, out);
+            return ops::attention(self.ew.attention_row, pool, q, m, n_heads, kv_heads, hd, k_cache, v_cache, cap, start, scratch, out);
         }
         let width = n_heads * hd;
         let l = start + m; // keys of the last row

@@ -615,29 +615,6 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
-/// Causal GQA attention of m query rows over one layer's KV cache, parallel over (head, row)
-/// on the pool (HF eager attention: softmax(q·kᵀ·scale) · v, scale = 1/√head_dim, f32).
-/// q: f32 [m, n_heads, head_dim] (already RoPE'd); k_cache, v_cache: f32 [kv_heads, cap, head_dim];
-/// query row r sits at cache position start + r and attends to positions 0..=start+r.
-/// Head h uses kv head h / (n_heads / kv_heads). scores: scratch f32 [pool.n_threads(), cap].
-/// out: f32 [m, n_heads * head_dim].
-pub fn attention(
-    pool: &ThreadPool,
-    q: &[f32],
-    m: usize,
-    n_heads: usize,
-    kv_heads: usize,
-    head_dim: usize,
-    k_cache: &[f32],
-    v_cache: &[f32],
-    cap: usize,
-    start: usize,
-    scores: &mut [f32],
-    out: &mut [f32],
-) {
-    attention_with(attention_row, pool, q, m, n_heads, kv_heads, head_dim, k_cache, v_cache, cap, start, scores, out)
-}
-
 /// One query row of [`attention`] over `s.len()` keys: s = q·kᵀ·scale (k, v: rows of `o.len()`
 /// floats), softmax, o = s·v.
 ///
@@ -714,8 +691,14 @@ pub fn attention_row(q: &[f32], k: &[f32], v: &[f32], scale: f32, s: &mut [f32],
 /// An [`attention_row`] (`Elementwise::attention_row`).
 pub type AttentionRowFn = fn(&[f32], &[f32], &[f32], f32, &mut [f32], &mut [f32]);
 
-/// [`attention`] with the per-row body `row` (an [`Elementwise`] table's).
-pub fn attention_with(
+/// Causal GQA attention of m query rows over one layer's KV cache, parallel over (head, row)
+/// on the pool (HF eager attention: softmax(q·kᵀ·scale) · v, scale = 1/√head_dim, f32).
+/// q: f32 [m, n_heads, head_dim] (already RoPE'd); k_cache, v_cache: f32 [kv_heads, cap, head_dim];
+/// query row r sits at cache position start + r and attends to positions 0..=start+r.
+/// Head h uses kv head h / (n_heads / kv_heads). scores: scratch f32 [pool.n_threads(), cap].
+/// out: f32 [m, n_heads * head_dim]. `row` is the per-row body: [`attention_row`], or an
+/// [`Elementwise`] table's build of it.
+pub fn attention(
     row: AttentionRowFn,
     pool: &ThreadPool,
     q: &[f32],

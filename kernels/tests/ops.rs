@@ -300,7 +300,7 @@ fn attention_matches_naive_gqa() {
                     let pool = ThreadPool::new(t);
                     let mut scores = vec![0.0f32; t * cap];
                     let mut out = vec![f32::NAN; m * nh * hd];
-                    ops::attention(&pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scores, &mut out);
+                    ops::attention(ops::attention_row, &pool, &q, m, nh, kvh, hd, &kc, &vc, cap, start, &mut scores, &mut out);
                     for i in 0..out.len() {
                         assert!(close(out[i], want[i], 1e-5, 1e-6), "nh={nh} kvh={kvh} hd={hd} m={m} start={start} t={t} [{i}] {} vs {}", out[i], want[i]);
                     }
