@@ -157,9 +157,20 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
     };
     // a cache synthesized by an older ftact has no tokenizer.json
     let stale = if model.is_none() { " (a cache from an older ftact: remove it and the demo synthesizes it again, with the tokenizer)" } else { "" };
-    let random = model.is_none();
+    let random = model.is_none() && preset != "demo";
     let dir = match model {
         Some(d) => d,
+        None if preset == "demo" => {
+            let base = cache_dir();
+            let d = base.join(crate::presets::DEMO.dir_name());
+            if !d.join("ftact.json").exists() {
+                outln!("writing the trained demo policy (q8_0, presets/demo) into {} — once", d.display())?;
+                std::fs::create_dir_all(&base).map_err(|e| format!("{}: {e}", base.display()))?;
+                crate::presets::DEMO.write(&d)?;
+            }
+            crate::check_input_dir("the demo cache", &d)?;
+            d
+        }
         None => {
             let d = cache_dir().join(format!("{preset}-bf16"));
             if !d.join("ftact.json").exists() {
@@ -258,6 +269,12 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
             let err = wp.chunks_exact(6).zip(&truth).map(|(w, t)| ((w[0] - t[0]).powi(2) + (w[1] - t[1]).powi(2)).sqrt()).sum::<f32>() / truth.len() as f32;
             let note = if random { "; this preset's weights are random, so they land anywhere" } else { "" };
             outln!("waypoint error: mean {err:.3} of the frame (0 is on the path{note})")?;
+            let last = &wp[wp.len() - 6..][..2];
+            if let Some(hit) = sc.on_target(task, [last[0], last[1]]) {
+                let end = truth[truth.len() - 1];
+                let px = ((last[0] - end[0]).powi(2) * 640f32.powi(2) + (last[1] - end[1]).powi(2) * 480f32.powi(2)).sqrt();
+                outln!("final waypoint: {px:.1} px from where the task ends, {} the target", if hit { "on" } else { "off" })?;
+            }
             let b = &sc.blocks[task.target];
             png_io::draw_target(&mut overlay, sc.project([b.u, b.v]), b.size * 0.75, &truth);
         }

@@ -10,6 +10,7 @@
 
 mod convert;
 mod demo;
+mod eval;
 mod inspect;
 mod png_io;
 mod presets;
@@ -37,11 +38,12 @@ const USAGE: &str = "\
 ftact — on-robot inference for Fast-ThinkAct-style VLA policies
 
 usage (no command: `ftact demo` with its defaults):
-  ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png | --scene N] [--instruction TEXT | --instruction-ids 1,2,3]
+  ftact demo [--preset demo|small|tiny|3b] [--model DIR] [--image FRAME.png | --scene N] [--instruction TEXT | --instruction-ids 1,2,3]
              [--steps N] [--threads N] [--out OUT.png] [--backend cpu|wgpu] [--exact-activations]
   ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT | --instruction-ids 1,2,3)
             [--state 0.1,0.2,...] [--seed N] [--overlay OUT.png] [--json] [--threads N] [--backend cpu|wgpu]
             [--exact-activations]
+  ftact eval --model DIR [--scenes N] [--seed S] [--json] [--threads N] [--backend cpu|wgpu] [--exact-activations]
   ftact import-rdt --rdt DIR --into MODEL_DIR
   ftact convert --model IN --out OUT --weights f16|q8_0
   ftact inspect DIR
@@ -57,14 +59,16 @@ usage (no command: `ftact demo` with its defaults):
 ";
 
 const DEMO_USAGE: &str = "\
-ftact demo: steps a model on a frame and draws the waypoints on it. Without --model, the preset is
-synthesized once (random bf16 weights) into $FTACT_CACHE (else $XDG_CACHE_HOME/ftact, ~/.cache/ftact).
+ftact demo: steps a model on a frame and draws the waypoints on it. Without --model, the trained demo
+policy (q8_0, embedded in the binary; presets/demo/README.md) is written once into $FTACT_CACHE (else
+$XDG_CACHE_HOME/ftact, ~/.cache/ftact); --preset small|tiny|3b synthesizes that preset there instead
+(random bf16 weights: the speed of the architecture, waypoints anywhere).
 
-usage: ftact demo [--preset small|tiny|3b] [--model DIR] [--image FRAME.png | --scene N]
+usage: ftact demo [--preset demo|small|tiny|3b] [--model DIR] [--image FRAME.png | --scene N]
                   [--instruction TEXT | --instruction-ids 1,2,3] [--steps N] [--threads N]
                   [--out OUT.png] [--backend cpu|wgpu] [--exact-activations]
 
-  --preset P     tiny, small (default) or 3b
+  --preset P     demo (default: the trained policy), or tiny, small or 3b (random weights)
   --model DIR    a model directory instead of the preset
   --image FILE   a PNG frame, at most 1920x1080 (default: a new 640x480 tabletop scene, its seed printed)
   --scene N      draw the tabletop scene of seed N, 0..=18446744073709551615 (`ftact scene` writes them)
@@ -113,6 +117,28 @@ usage: ftact run --model DIR --image FRAME.png [--image ...] (--instruction TEXT
 
 ";
 
+const EVAL_USAGE: &str = "\
+ftact eval: a model judged on generated tabletop scenes (offline/src/scene.rs): each 640x480 frame is
+stepped with the scene's own instruction and the gripper's start as the state (frame x, y, height 0,
+open), as `ftact demo` does, and compared with the scene's ground truth.
+usage: ftact eval --model DIR [--scenes N] [--seed S] [--json] [--threads N] [--backend cpu|wgpu]
+                  [--exact-activations]
+  --model DIR     the model directory (with tokenizer.json)
+  --scenes N      scenes, 1..=100000 (default 100)
+  --seed S        the first scene's seed; scene i has seed S + i, and its noise seed too (default 0;
+                  tools/train trains on seeds from 1000000 on)
+  --json          print one JSON object instead of text
+  --threads N     threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
+  --backend B     cpu (default) or wgpu
+  --exact-activations
+                  q8_0 models: f32 activations in every matmul (default: the model's
+                  quant.activations, int8 unless it says f32)
+  -h, --help      this text
+reported: success (the last single-arm waypoint on the target block's footprint, placed where the
+task ends: the block for pick and move, its new place for \"next to\", the pushing gripper's end for a
+push), the final-waypoint error to that point (pixels of the frame, fraction of its width), the
+mean |action - ground truth| over the chunk, success per task kind, and the mean step time.
+";
 const TRACE_USAGE: &str = "\
 ftact trace: one step from a safetensors file of inputs, writing every named intermediate (DESIGN §3).
 Exits 1 (after writing OUT, for debugging) when an output tensor holds NaN or Inf.
@@ -234,6 +260,8 @@ usage: ftact help [COMMAND]
 /// Most values in one comma-separated list (`--instruction-ids`, `--state`), checked before the
 /// list is allocated; real lists are tens of values.
 const MAX_LIST: usize = 65536;
+/// `demo --preset`: the trained demo policy, or a preset of random weights (`presets::NAMES`).
+const DEMO_PRESETS: &[&str] = &["demo", "tiny", "small", "3b"];
 /// `demo --steps` bound: a demo, not a soak.
 const MAX_STEPS: usize = 10_000;
 
@@ -245,6 +273,7 @@ const COMMANDS: &[(&str, &str, Runner)] = &[
     ("trace", TRACE_USAGE, cmd_trace),
     ("synth", SYNTH_USAGE, cmd_synth),
     ("scene", SCENE_USAGE, cmd_scene),
+    ("eval", EVAL_USAGE, cmd_eval),
     ("import-rdt", IMPORT_USAGE, cmd_import_rdt),
     ("convert", CONVERT_USAGE, cmd_convert),
     ("inspect", INSPECT_USAGE, cmd_inspect),
@@ -553,7 +582,7 @@ fn instruction(f: &Flags) -> Result<Option<demo::Instruction>, Fail> {
 fn cmd_demo(args: Vec<OsString>) -> Result<(), Fail> {
     let valued = ["preset", "model", "image", "scene", "instruction", "instruction-ids", "steps", "threads", "out", "backend"];
     let Some(f) = parse("demo", args, &valued, &[], &["exact-activations"], 0)? else { return Ok(()) };
-    let preset = f.choice("preset", "preset", presets::NAMES, Some("small"))?.unwrap_or("small").to_string();
+    let preset = f.choice("preset", "preset", DEMO_PRESETS, Some("demo"))?.unwrap_or("demo").to_string();
     let model = f.path("model");
     let image = f.path("image");
     let scene = match f.text("scene")? {
@@ -600,6 +629,21 @@ fn cmd_run(args: Vec<OsString>) -> Result<(), Fail> {
     }
     let exact_activations = f.switch("exact-activations");
     demo::run(demo::RunArgs { model, images, instruction, state, seed, overlay, json, threads, backend, exact_activations })
+}
+
+fn cmd_eval(args: Vec<OsString>) -> Result<(), Fail> {
+    let valued = ["model", "scenes", "seed", "threads", "backend"];
+    let Some(f) = parse("eval", args, &valued, &[], &["json", "exact-activations"], 0)? else { return Ok(()) };
+    let model = f.need_path("model")?;
+    let scenes = f.int("scenes", 1, 100_000, 100)?;
+    let seed = f.int("seed", 0, u64::MAX, 0)?;
+    if seed.checked_add(scenes - 1).is_none() {
+        return Err(usage_err("eval", format!("--seed {seed} with --scenes {scenes}: the last seed passes {}", u64::MAX)));
+    }
+    let (threads, backend) = (f.threads()?, f.backend()?);
+    check_input_dir("--model", &model)?;
+    let (json, exact_activations) = (f.switch("json"), f.switch("exact-activations"));
+    eval::eval(eval::EvalArgs { model, scenes, seed, threads, backend, exact_activations, json })
 }
 
 fn cmd_import_rdt(args: Vec<OsString>) -> Result<(), Fail> {

@@ -3,6 +3,11 @@
 //! `3b` share the full Qwen2 vocabulary (presets/qwen2-tokenizer, 151,665 ids), embedded gzipped
 //! (2.5 MB instead of 8.0 MB) here in the CLI and not in the library, which must not carry it;
 //! `tiny` has its own truncated one (512 ids).
+//!
+//! `demo` is not a preset of random weights but the trained demo policy (presets/demo/README.md,
+//! tools/train/): its q8_0 weights are embedded gzipped (the unused vocabulary rows are zero) and
+//! written once into the cache under a name of their content hash, so a newer binary with other
+//! weights never runs a stale copy.
 
 use std::io::Read;
 use std::path::Path;
@@ -44,6 +49,59 @@ pub const PRESETS: &[Preset] = &[
 const fn qwen2(name: &'static str, config_json: &'static str, ftact_json: &'static str) -> Preset {
     Preset { name, config_json, ftact_json, tokenizer_json: TokenizerJson::Gzip(QWEN2_TOKENIZER), tokenizer_config_json: QWEN2_TOKENIZER_CONFIG }
 }
+
+/// The trained demo policy (presets/demo): its config.json, ftact.json and gzipped q8_0
+/// model.safetensors; the tokenizer is the full Qwen2 one it was trained with.
+pub struct Trained {
+    pub config_json: &'static str,
+    pub ftact_json: &'static str,
+    weights_gz: &'static [u8],
+}
+
+pub const DEMO: Trained = Trained {
+    config_json: include_str!("../presets/demo/config.json"),
+    ftact_json: include_str!("../presets/demo/ftact.json"),
+    weights_gz: include_bytes!("../presets/demo/model.safetensors.gz"),
+};
+
+/// The largest model.safetensors the embedded gzip may inflate to (the file is 22.6 MB).
+const MAX_DEMO_WEIGHTS: u64 = 64 << 20;
+
+impl Trained {
+    /// The cache directory name: `demo-` and the FNV-1a 64 hash of the embedded files.
+    pub fn dir_name(&self) -> String {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for part in [self.config_json.as_bytes(), self.ftact_json.as_bytes(), self.weights_gz] {
+            for &b in part {
+                h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+        format!("demo-{h:016x}")
+    }
+
+    /// Writes the model directory `dest` (which must not exist): built beside it and renamed when
+    /// complete, so a reader never sees half of it.
+    pub fn write(&self, dest: &Path) -> Result<()> {
+        let part = files::PartialDir::create(dest)?;
+        let dir = part.path();
+        let weights = dir.join("model.safetensors");
+        let mut p = PartialFile::create(&weights)?;
+        let io = |e: std::io::Error| StoreError::io(&weights, e);
+        let n = std::io::copy(&mut flate2::read::GzDecoder::new(self.weights_gz).take(MAX_DEMO_WEIGHTS + 1), p.file()).map_err(io)?;
+        if n > MAX_DEMO_WEIGHTS {
+            return Err(StoreError::file(&weights, format!("the embedded weights inflate past {MAX_DEMO_WEIGHTS} bytes")).into());
+        }
+        p.commit()?;
+        files::write_atomic(&dir.join("config.json"), self.config_json.as_bytes())?;
+        QWEN2.write_tokenizer(dir)?;
+        // ftact.json last: the directory is a model once it is there
+        files::write_atomic(&dir.join("ftact.json"), self.ftact_json.as_bytes())?;
+        Ok(part.commit()?)
+    }
+}
+
+/// The tokenizer of `small`, `3b` and `demo`.
+const QWEN2: Preset = qwen2("qwen2", "", "");
 
 /// The names, for usage texts and refusals.
 pub const NAMES: &[&str] = &["tiny", "small", "3b"];

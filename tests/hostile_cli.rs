@@ -173,7 +173,7 @@ fn run_on(image: &Path) -> Out {
 
 // ---- usage: --help, --version, no command, exit codes
 
-const COMMANDS: &[&str] = &["demo", "run", "trace", "synth", "import-rdt", "convert", "inspect", "tokenize", "help"];
+const COMMANDS: &[&str] = &["demo", "run", "trace", "synth", "import-rdt", "convert", "inspect", "tokenize", "scene", "eval", "help"];
 
 #[test]
 fn help_for_every_subcommand() {
@@ -204,19 +204,18 @@ fn help_for_every_subcommand() {
         let o = ftact(&[v]);
         assert_eq!((o.code, o.stdout.as_str()), (0, concat!("ftact ", env!("CARGO_PKG_VERSION"), "\n")), "{v}");
     }
-    // no command: still the demo (the README's `cargo run --release`); here on a cache whose
-    // `small` model is the tiny one, run in a scratch directory that receives ftact-demo.png
+    // no command: still the demo (the README's `cargo run --release`): the trained demo policy,
+    // written from the binary into a fresh cache, run in a scratch directory that receives
+    // ftact-demo.png
     let cache = scratch("hostile-nocmd-cache");
-    let small = cache.join("small-bf16");
-    std::fs::create_dir(&small).unwrap();
-    for f in ["config.json", "ftact.json", "model.safetensors"] {
-        std::fs::copy(model().join(f), small.join(f)).unwrap();
-    }
     let cwd = scratch("hostile-nocmd-cwd");
     let o = Command::new(ftact_bin()).current_dir(&cwd).env("FTACT_CACHE", &cache).stdin(Stdio::null()).output().unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "no command: {}", String::from_utf8_lossy(&o.stderr));
-    assert!(stdout.contains("waypoints") && stdout.contains("3 step(s)") && !stdout.contains("synthesizing"), "{stdout}");
+    assert!(
+        stdout.contains("waypoints") && stdout.contains("3 step(s)") && stdout.contains("writing the trained demo policy") && !stdout.contains("synthesizing"),
+        "{stdout}"
+    );
     assert!(cwd.join("ftact-demo.png").is_file());
     expect(&ftact(&["help", "nope"]), 2, &["unknown command `nope`"], "help nope");
     expect(&ftact(&["nope"]), 2, &["unknown command `nope`", "demo, run"], "nope");
@@ -249,6 +248,9 @@ fn usage_errors_exit_2_and_name_the_flag() {
         (vec!["demo", "--instruction", "a", "--instruction-ids", "1"], vec!["not both"]),
         (vec!["tokenize"], vec!["tokenize needs DIR"]),
         (vec!["tokenize", m, "-x"], vec!["after `--`"]),
+        (vec!["eval", "--scenes", "3"], vec!["--model is required"]),
+        (vec!["eval", "--model", m, "--seed", "18446744073709551615", "--scenes", "2"], vec!["--seed 18446744073709551615 with --scenes 2", "passes"]),
+        (vec!["eval", "--model", m, "--json=1"], vec!["--json"]),
     ];
     for (args, needles) in &cases {
         expect(&ftact(args), 2, needles, &args.join(" "));
@@ -287,6 +289,9 @@ fn bad_numbers_for_every_numeric_flag() {
         (vec!["run", "--model", m, "--image", "x.png", "--instruction-ids", "1"], "--seed", "0..=18446744073709551615", vec![]),
         (vec!["trace", "--model", m, "--inputs", "i", "--out", "o"], "--threads", "0..=256", vec!["257", "18446744073709551615"]),
         (vec!["synth", "--preset", "tiny", "--out", "x"], "--seed", "0..=18446744073709551615", vec![]),
+        (vec!["eval", "--model", m], "--scenes", "1..=100000", vec!["0", "100001", "18446744073709551615"]),
+        (vec!["eval", "--model", m], "--seed", "0..=18446744073709551615", vec![]),
+        (vec!["eval", "--model", m], "--threads", "0..=256", vec!["257"]),
     ];
     for (base, flag, range, extra) in &flags {
         for v in common_bad.iter().chain(extra) {

@@ -318,6 +318,20 @@ impl Scene {
         Some(core::array::from_fn(|i| self.project(p[i].0)))
     }
 
+    /// Whether the frame point `p` (x, y normalised) lies on the target block's footprint placed
+    /// where `task` ends: the block's square (its side and angle) centred on the table point of
+    /// the last ground-truth waypoint (the block itself for pick and move, its new place for
+    /// "next to", the pushing gripper's end for a push). `ftact eval`'s success. None if the task
+    /// does not fit the scene.
+    pub fn on_target(&self, task: &Task, p: [f32; 2]) -> Option<bool> {
+        let end = self.path(task)?[WAYPOINTS - 1].0;
+        let b = self.blocks.get(task.target)?;
+        let placed = Block { u: end[0], v: end[1], ..*b };
+        let Some([u, v]) = self.unproject(p[0], p[1]) else { return Some(false) };
+        let (si, co) = b.angle.sin_cos();
+        Some(in_square(&placed, co, si, u, v, 1.0))
+    }
+
     /// The ground-truth action chunk of `task`: f32 [horizon, action_dim] (module header): the
     /// frame path gripper → waypoints walked at constant speed over the horizon.
     pub fn actions(&self, task: &Task, horizon: usize, action_dim: usize) -> Option<Vec<f32>> {

@@ -130,3 +130,24 @@ fn instructions_name_blocks_of_the_scene_or_nothing() {
     // a colour inside another word is not a colour ("reddish", "bluest")
     assert!(sc.parse(&format!("pick up the {c}dish one")).is_none(), "{c}dish");
 }
+
+#[test]
+fn on_target_is_the_block_footprint_where_the_task_ends() {
+    for seed in 0..SEEDS {
+        let sc = Scene::generate(seed);
+        let task = sc.task(seed).unwrap();
+        let end = sc.waypoints(&task).unwrap()[WAYPOINTS - 1];
+        let b = &sc.blocks[task.target];
+        // the end itself, and a point a third of the block's side from it, are on it
+        assert_eq!(sc.on_target(&task, end), Some(true), "seed {seed}");
+        let inside = [end[0] + b.size * 0.15 * (1.0 - sc.view.tilt), end[1]];
+        assert_eq!(sc.on_target(&task, inside), Some(true), "seed {seed}: {inside:?} beside {end:?}");
+        // a block's side away (in the frame's width units) is off it, in every direction
+        for (dx, dy) in [(1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
+            let far = [end[0] + dx * b.size * 1.2, end[1] + dy * b.size * 1.2];
+            assert_eq!(sc.on_target(&task, far), Some(false), "seed {seed}: {far:?} is {} from {end:?}", b.size * 1.2);
+        }
+        // above the table's far edge: off
+        assert_eq!(sc.on_target(&task, [0.5, -0.1]), Some(false));
+    }
+}

@@ -1281,6 +1281,20 @@ def verify_loadable(mdir, model, fx):
     assert m2.config.vision_config.window_size == fx["window"]
 
 
+def expected_tensors(expected):
+    """expected.safetensors' tensors: ids as I64, every float tensor as F32 and, but for pixel_values (exact f32
+    values), also as F64 under NAME.f64 (what the Rust comparisons read first)."""
+    exp = {}
+    for k, v in expected.items():
+        if v.dtype in (torch.long, torch.int64):
+            exp[k] = v.to(torch.int64).contiguous()
+        else:
+            exp[k] = v.to(torch.float32).contiguous()
+            if k != "pixel_values":
+                exp[k + ".f64"] = v.to(F64).contiguous()
+    return exp
+
+
 def gen_one(fx, root, log):
     g = torch.Generator().manual_seed(fx["seed"])
     model, extra = build_model(fx, g)
@@ -1333,14 +1347,7 @@ def gen_one(fx, root, log):
     np_save_file({"vision_embeds": ve32, "image_grid_thw": grid, "input_ids": input_ids.numpy(), "state": state,
                   "noise": noise, **am}, os.path.join(fdir, "trace_embeds.safetensors"))
 
-    exp = {}
-    for k, v in expected.items():
-        if v.dtype in (torch.long, torch.int64):
-            exp[k] = v.to(torch.int64).contiguous()
-        else:
-            exp[k] = v.to(torch.float32).contiguous()
-            if k != "pixel_values":  # pixel_values are exact f32 values; no .f64 copy
-                exp[k + ".f64"] = v.to(F64).contiguous()
+    exp = expected_tensors(expected)
     save_file(exp, os.path.join(fdir, "expected.safetensors"), metadata={"generator": (
         f"tools/reference/gen_fixtures.py (transformers {transformers.__version__}, torch {torch.__version__})")})
     save_file(qexp, os.path.join(fdir, "expected_quant.safetensors"), metadata={"generator": (
