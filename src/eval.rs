@@ -80,9 +80,9 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
         return Err(Fail::Run(format!("{}: the template has {} image blocks; eval draws one frame per scene (1 expected)", e.model.display(), c.n_images())));
     }
     let (h, a) = c.ftact.action.as_ref().map_or((0, 0), |a| (a.horizon, a.action_dim));
-    let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
-    let mut act = vec![0f32; h * a];
-    let mut state = vec![0f32; a];
+    let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6]; // f32 [K, 6]
+    let mut act = vec![0f32; h * a]; // f32 [horizon, action_dim]
+    let mut state = vec![0f32; a]; // f32 [action_dim]
     let kinds = [Kind::Pick, Kind::MoveTo, Kind::PushLeft, Kind::PushRight, Kind::NextTo];
     let mut per_kind = vec![Tally::default(); kinds.len()];
     let (mut err_px, mut err_w, mut act_err, mut ms) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());

@@ -93,15 +93,13 @@ impl Trained {
         }
         p.commit()?;
         files::write_atomic(&dir.join("config.json"), self.config_json.as_bytes())?;
-        QWEN2.write_tokenizer(dir)?;
+        // the tokenizer it was trained with: small's and 3b's
+        write_tokenizer(dir, &TokenizerJson::Gzip(QWEN2_TOKENIZER), QWEN2_TOKENIZER_CONFIG)?;
         // ftact.json last: the directory is a model once it is there
         files::write_atomic(&dir.join("ftact.json"), self.ftact_json.as_bytes())?;
         Ok(part.commit()?)
     }
 }
-
-/// The tokenizer of `small`, `3b` and `demo`.
-const QWEN2: Preset = qwen2("qwen2", "", "");
 
 /// The names, for usage texts and refusals.
 pub const NAMES: &[&str] = &["tiny", "small", "3b"];
@@ -111,21 +109,26 @@ pub fn find(name: &str) -> Option<&'static Preset> {
 }
 
 impl Preset {
-    /// Writes the preset's tokenizer.json and tokenizer_config.json into `dir`, each through an
-    /// exclusive temporary renamed when complete (never through a symlink or over a special file).
+    /// Writes the preset's tokenizer.json and tokenizer_config.json into `dir`.
     pub fn write_tokenizer(&self, dir: &Path) -> Result<()> {
-        let dest = dir.join(TOKENIZER_JSON);
-        match self.tokenizer_json {
-            TokenizerJson::Text(t) => files::write_atomic(&dest, t.as_bytes())?,
-            TokenizerJson::Gzip(gz) => {
-                let mut p = PartialFile::create(&dest)?;
-                let io = |e: std::io::Error| StoreError::io(&dest, e);
-                // inflated as it is written (bounded as any tokenizer.json ftact reads)
-                let mut json = flate2::read::GzDecoder::new(gz).take(files::MAX_JSON_BYTES);
-                std::io::copy(&mut json, p.file()).map_err(io)?;
-                p.commit()?;
-            }
-        }
-        Ok(files::write_atomic(&dir.join(TOKENIZER_CONFIG_JSON), self.tokenizer_config_json.as_bytes())?)
+        write_tokenizer(dir, &self.tokenizer_json, self.tokenizer_config_json)
     }
+}
+
+/// Writes tokenizer.json and tokenizer_config.json into `dir`, each through an exclusive temporary
+/// renamed when complete (never through a symlink or over a special file).
+fn write_tokenizer(dir: &Path, tokenizer_json: &TokenizerJson, tokenizer_config_json: &str) -> Result<()> {
+    let dest = dir.join(TOKENIZER_JSON);
+    match tokenizer_json {
+        TokenizerJson::Text(t) => files::write_atomic(&dest, t.as_bytes())?,
+        TokenizerJson::Gzip(gz) => {
+            let mut p = PartialFile::create(&dest)?;
+            let io = |e: std::io::Error| StoreError::io(&dest, e);
+            // inflated as it is written (bounded as any tokenizer.json ftact reads)
+            let mut json = flate2::read::GzDecoder::new(*gz).take(files::MAX_JSON_BYTES);
+            std::io::copy(&mut json, p.file()).map_err(io)?;
+            p.commit()?;
+        }
+    }
+    Ok(files::write_atomic(&dir.join(TOKENIZER_CONFIG_JSON), tokenizer_config_json.as_bytes())?)
 }
