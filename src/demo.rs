@@ -23,10 +23,34 @@ fn limit(opts: &Options) -> FrameLimit {
 
 /// The built-in frame: the scene of `seed` (offline/src/scene.rs) at 640×480, so the demo
 /// exercises the resize like a camera frame.
-fn scene_frame(sc: &Scene) -> Result<Rgb, Fail> {
-    let (width, height) = (640, 480);
+pub fn scene_frame(sc: &Scene) -> Result<Rgb, Fail> {
+    let (width, height) = (SCENE_WIDTH, SCENE_HEIGHT);
     let data = sc.render(width, height).ok_or_else(|| format!("scene {}: a {width}x{height} frame", sc.seed))?;
     Ok(Rgb { width, height, data })
+}
+
+/// The size the built-in scenes are drawn at (the demo's and `ftact eval`'s frames).
+pub const SCENE_WIDTH: usize = 640;
+pub const SCENE_HEIGHT: usize = 480;
+
+/// The robot state on a scene, as the demo policy was trained with it: the gripper's start
+/// (frame x, y), height 0, gripper open; further channels 0. `state`: f32 [action_dim].
+pub fn scene_state(sc: &Scene, state: &mut [f32]) {
+    let g = sc.project(sc.gripper);
+    state.fill(0.0);
+    for (s, v) in state.iter_mut().zip([g[0], g[1], 0.0, 1.0]) {
+        *s = v;
+    }
+}
+
+/// The last single-arm waypoint of `wp` (f32 [K, 6]) against where `task` ends (the last of
+/// `truth`): its distance in pixels of the scene frame, and whether it is on the target
+/// (`Scene::on_target`).
+pub fn final_waypoint(sc: &Scene, task: &Task, truth: &[[f32; 2]], wp: &[f32]) -> (f64, bool) {
+    let last = &wp[wp.len() - 6..][..2];
+    let end = truth[truth.len() - 1];
+    let (dx, dy) = (f64::from(last[0] - end[0]) * SCENE_WIDTH as f64, f64::from(last[1] - end[1]) * SCENE_HEIGHT as f64);
+    ((dx * dx + dy * dy).sqrt(), sc.on_target(task, [last[0], last[1]]).unwrap_or(false))
 }
 
 /// The scene's own task's instruction, or, when the model's tokenizer makes it longer than
@@ -229,10 +253,7 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
     // (frame x, y, height 0, gripper open; the rest 0); on a frame of the user's, zeros
     let mut state = vec![0f32; a];
     if let Some(sc) = &sc {
-        let g = sc.project(sc.gripper);
-        for (s, v) in state.iter_mut().zip([g[0], g[1], 0.0, 1.0]) {
-            *s = v;
-        }
+        scene_state(sc, &mut state);
     }
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6];
     let mut act = vec![0f32; h * a];
@@ -269,12 +290,8 @@ pub fn demo(d: DemoArgs) -> Result<(), Fail> {
             let err = wp.chunks_exact(6).zip(&truth).map(|(w, t)| ((w[0] - t[0]).powi(2) + (w[1] - t[1]).powi(2)).sqrt()).sum::<f32>() / truth.len() as f32;
             let note = if random { "; this preset's weights are random, so they land anywhere" } else { "" };
             outln!("waypoint error: mean {err:.3} of the frame (0 is on the path{note})")?;
-            let last = &wp[wp.len() - 6..][..2];
-            if let Some(hit) = sc.on_target(task, [last[0], last[1]]) {
-                let end = truth[truth.len() - 1];
-                let px = ((last[0] - end[0]).powi(2) * 640f32.powi(2) + (last[1] - end[1]).powi(2) * 480f32.powi(2)).sqrt();
-                outln!("final waypoint: {px:.1} px from where the task ends, {} the target", if hit { "on" } else { "off" })?;
-            }
+            let (px, hit) = final_waypoint(sc, task, &truth, &wp);
+            outln!("final waypoint: {px:.1} px from where the task ends, {} the target", if hit { "on" } else { "off" })?;
             let b = &sc.blocks[task.target];
             png_io::draw_target(&mut overlay, sc.project([b.u, b.v]), b.size * 0.75, &truth);
         }

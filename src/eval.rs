@@ -21,12 +21,9 @@ use ftact_model::image::{Frame, PixelFormat};
 use ftact_offline::scene::{Kind, Scene};
 use ftact_runtime::engine::{Backend, Engine, Observation, Options};
 
+use crate::demo::{final_waypoint, scene_frame, scene_state, SCENE_HEIGHT as HEIGHT, SCENE_WIDTH as WIDTH};
 use crate::outln;
 use crate::stdout::Fail;
-
-/// The frame the scenes are drawn at (the demo's).
-const WIDTH: usize = 640;
-const HEIGHT: usize = 480;
 
 pub struct EvalArgs {
     pub model: PathBuf,
@@ -92,23 +89,16 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
         let sc = Scene::generate(s);
         let task = sc.task(s).ok_or_else(|| format!("scene {s}: no block could be placed"))?;
         let truth = sc.waypoints(&task).ok_or_else(|| format!("scene {s}: the task has no path"))?;
-        let data = sc.render(WIDTH, HEIGHT).ok_or_else(|| format!("scene {s}: a {WIDTH}x{HEIGHT} frame"))?;
+        let img = scene_frame(&sc)?;
         eng.set_instruction(&task.instruction).map_err(|err| format!("scene {s}: instruction {:?}: {err}", task.instruction))?;
-        let g = sc.project(sc.gripper);
-        for (v, x) in state.iter_mut().zip([g[0], g[1], 0.0, 1.0]) {
-            *v = x;
-        }
-        let fr = [Frame { data: &data, width: WIDTH, height: HEIGHT, stride: 0, format: PixelFormat::Rgb8 }];
+        scene_state(&sc, &mut state);
+        let fr = [Frame { data: &img.data, width: img.width, height: img.height, stride: 0, format: PixelFormat::Rgb8 }];
         let obs = Observation { images: &fr, state: &state, action_mask: None, noise: None, seed: s, ctrl_freq: None };
         let info = eng.step(&obs, &mut wp, &mut act)?;
         ms.push(f64::from(info.plan_ms + info.act_ms));
-        let last = &wp[(c.ftact.plan.spatial_tokens - 1) * 6..][..2];
-        let end = truth[truth.len() - 1];
-        let (dx, dy) = (f64::from(last[0] - end[0]) * WIDTH as f64, f64::from(last[1] - end[1]) * HEIGHT as f64);
-        let d = (dx * dx + dy * dy).sqrt();
+        let (d, hit) = final_waypoint(&sc, &task, &truth, &wp);
         err_px.push(d);
         err_w.push(d / WIDTH as f64);
-        let hit = sc.on_target(&task, [last[0], last[1]]).unwrap_or(false);
         ok += usize::from(hit);
         let k = kinds.iter().position(|&k| k == task.kind).unwrap_or(0);
         per_kind[k].n += 1;
