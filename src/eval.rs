@@ -84,6 +84,7 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
     let mut per_kind = vec![Tally::default(); kinds.len()];
     let (mut err_px, mut err_w, mut act_err, mut ms) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut ok = 0usize;
+    let mut failed = Vec::new(); // (seed, kind, px, final waypoint, where the task ends) of each scene missed
     for i in 0..e.scenes {
         let s = e.seed.checked_add(i).ok_or_else(|| format!("--seed {} + {i} passes {}", e.seed, u64::MAX))?;
         let sc = Scene::generate(s);
@@ -100,6 +101,10 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
         err_px.push(d);
         err_w.push(d / WIDTH as f64);
         ok += usize::from(hit);
+        if !hit {
+            let last = &wp[wp.len() - 6..][..2];
+            failed.push((s, task.kind, d, [last[0], last[1]], truth[truth.len() - 1]));
+        }
         let k = kinds.iter().position(|&k| k == task.kind).unwrap_or(0);
         per_kind[k].n += 1;
         per_kind[k].ok += usize::from(hit);
@@ -132,6 +137,7 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
             "action_mae": if h > 0 { serde_json::json!(mean_act) } else { serde_json::Value::Null },
             "step_ms_mean": mean_ms,
             "kinds": kinds_j,
+            "failed": failed.iter().map(|&(s, k, d, p, t)| serde_json::json!({"seed": s, "kind": kind_name(k), "error_px": d, "final_waypoint": p, "task_end": t})).collect::<Vec<_>>(),
         });
         return outln!("{j}");
     }

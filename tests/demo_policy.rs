@@ -101,11 +101,19 @@ fn eval_finds_the_policy_doing_its_job() {
     let success = j["success"].as_f64().unwrap();
     let median = j["final_error_frac_width"]["median"].as_f64().unwrap();
     eprintln!("{j}");
-    // (the committed model: 92.5% and 1.6% here; 92.4% and 1.4% on the README's 500)
+    // (the committed model: 92.5% and 1.0% here; 93.2% and 1.3% on the README's 500)
     assert!(success >= 0.8, "success {success} on 40 scenes");
     assert!(median <= 0.03, "median final-waypoint error {median} of the width");
     assert!(j["action_mae"].as_f64().unwrap() < 0.2, "{j}");
     assert_eq!(j["scenes"], 40);
+    // the missed scenes are listed, each once, by seed, so that `ftact demo --scene S` shows them
+    let failed = j["failed"].as_array().unwrap();
+    assert_eq!(failed.len() as f64, ((1.0 - success) * 40.0).round(), "{j}");
+    let mut seeds: Vec<u64> = failed.iter().map(|f| f["seed"].as_u64().unwrap()).collect();
+    seeds.dedup();
+    assert_eq!(seeds.len(), failed.len(), "{j}");
+    assert!(seeds.iter().all(|s| (500..540).contains(s)), "{j}");
+    assert!(failed.iter().all(|f| f["error_px"].as_f64().unwrap() >= 0.0 && f["kind"].is_string()), "{j}");
 }
 
 #[test]

@@ -500,7 +500,8 @@ fn find_word(t: &str, w: &str) -> Option<usize> {
 
 /// One scene and task as a JSON object (one line of `ftact scene`'s `scenes.jsonl`): seed,
 /// frame file, instruction, kind, target and other colour, waypoints [5][2], the blocks' frame
-/// positions, and the actions [horizon][action_dim].
+/// positions and sizes (the side in units of the table's width, [`Block::size`]), and the
+/// actions [horizon][action_dim].
 pub fn json_line(scene: &Scene, task: &Task, frame: &str, horizon: usize, action_dim: usize) -> Option<String> {
     let wp = scene.waypoints(task)?;
     let act = scene.actions(task, horizon, action_dim)?;
@@ -529,7 +530,7 @@ pub fn json_line(scene: &Scene, task: &Task, frame: &str, horizon: usize, action
         .iter()
         .map(|b| {
             let p = scene.project([b.u, b.v]);
-            format!("{{\"color\":\"{}\",\"xy\":[{},{}]}}", COLORS[b.color].0, f(p[0]), f(p[1]))
+            format!("{{\"color\":\"{}\",\"xy\":[{},{}],\"size\":{}}}", COLORS[b.color].0, f(p[0]), f(p[1]), f(b.size))
         })
         .collect();
     let g = scene.project(scene.gripper);

@@ -99,6 +99,10 @@ fn scenes_are_what_their_ground_truth_says() {
         assert_eq!(v["actions"].as_array().unwrap().len(), hz);
         assert_eq!(v["actions"][0].as_array().unwrap().len(), ad);
         assert_eq!(v["blocks"].as_array().unwrap().len(), sc.blocks.len());
+        for (j, b) in v["blocks"].as_array().unwrap().iter().zip(&sc.blocks) {
+            assert_eq!(j["size"].as_f64().unwrap() as f32, b.size, "seed {seed}");
+            assert_eq!(j["color"], COLORS[b.color].0, "seed {seed}");
+        }
     }
     // every kind is drawn, none rarely
     assert!(kinds.iter().all(|&k| k as u64 > SEEDS / 20), "task kinds over {SEEDS} seeds: {kinds:?}");

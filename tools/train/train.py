@@ -12,7 +12,8 @@ waypoint head, the plan K/V of the spatial tokens in the first N decoder layers,
 with the DDPM loss of its sampler's schedule (prediction `sample`). Loss: L1 of the waypoints (all three arm
 column pairs are trained to the single-arm path, so the overlay's three paths agree) + the diffusion MSE +
 training-only read-outs that are not exported (Policy.aux, Policy.match, look_loss: what the image tokens
-show and where, which image token holds the named block, and where the spatial tokens look).
+show and where and how large the blocks are, which image token holds the named block, and where the spatial
+tokens look).
 
 Data: `ftact scene` (offline/src/scene.rs, the generator the demo draws from) writes the frames and their
 ground truth; frames are resized to the model resolution with PIL's bicubic (what ftact does, DESIGN §1.1)
@@ -53,6 +54,7 @@ gf.F64 = torch.float32  # the reference runs in float64; training runs its funct
 from tokenizers import Tokenizer  # noqa: E402
 from transformers import DynamicCache  # noqa: E402
 from transformers.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration  # noqa: E402
+from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import Qwen2_5_VisionPatchEmbed  # noqa: E402
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil  # noqa: E402
 
 # The real Qwen2 ids (../shared/reference/README.md)
@@ -81,6 +83,17 @@ MAX_INSTR = 32
 EMB_STD = 0.02  # the initial std of the embedding rows and the spatial tokens, as transformers' embed_tokens
 MATCH_LAYER = 2  # the decoder layer after which the image tokens are asked whether they hold the named block
 LOOK_LAYER = 2  # the decoder layer whose attention from the spatial tokens is pointed at the objects (look_loss)
+
+
+def _patch_embed(self, hidden_states):
+    """Qwen2_5_VisionPatchEmbed.forward as the matmul it is (a Conv3d whose kernel is its stride and covers the
+    whole patch, no bias): the same function of the same weights, but the Conv3d's backward on the CPU took 7% of
+    a training step and this takes a fraction of that."""
+    w = self.proj.weight  # [embed_dim, C, T, P, P]
+    return F.linear(hidden_states.reshape(-1, w[0].numel()).to(w.dtype), w.reshape(w.shape[0], -1))
+
+
+Qwen2_5_VisionPatchEmbed.forward = _patch_embed
 
 
 def ftact_bin():
@@ -179,7 +192,7 @@ class Policy(torch.nn.Module):
         # loss alone says only where the path goes, summed over the scene; runs with it alone (and with the
         # position read-out alone) stayed at the average path (tools/train/README.md). These dense targets make
         # the vision tower produce tokens that say what is where, which the decoder then only has to look up.
-        self.aux = torch.nn.Linear(d, 2 + 9 + 18)
+        self.aux = torch.nn.Linear(d, 2 + 9 + 18 + 8)
         # And, training only too, a read-out of the image tokens in the decoder after MATCH_LAYER layers (they come
         # after the instruction): does this token hold the block the instruction names, and the second block of
         # "next to"? That is the match the spatial tokens then attend to.
@@ -228,9 +241,11 @@ class Policy(torch.nn.Module):
                           for l in range(ACTION["depth"])], 1)
         return wp, kv, ve.reshape(B, -1, ve.shape[-1]), (mid, self_att)
 
-    def aux_loss(self, ve, rs):
+    def aux_loss(self, ve, rs, size_weight=1.0):
         """The image tokens' (ve [B, n_tok, d]) read-out against the scene: their own position (L1), which objects
-        have their centre in them (BCE over 8 colours + the gripper) and where (L1 of the offsets, where present)."""
+        have their centre in them (BCE over 8 colours + the gripper), where (L1 of the offsets, where present) and
+        how large the blocks are (L1 of the side, 0.07..0.13 of the table mapped to 0..1, where present): a push
+        ends and "next to" places by the blocks' sizes, so the image tokens must say them."""
         out = self.aux(ve)
         gh = gw = IMAGE // 28
         ys, xs = torch.meshgrid((torch.arange(gh) + 0.5) / gh, (torch.arange(gw) + 0.5) / gw, indexing="ij")
@@ -239,9 +254,12 @@ class Policy(torch.nn.Module):
         pres = torch.stack([r["aux_present"] for r in rs])  # [B, n_tok, 9]
         off = torch.stack([r["aux_offset"] for r in rs])  # [B, n_tok, 9, 2]
         l_pres = F.binary_cross_entropy_with_logits(out[..., 2:11], pres)
-        pred_off = torch.sigmoid(out[..., 11:]).reshape(off.shape)
+        pred_off = torch.sigmoid(out[..., 11:29]).reshape(off.shape)
         l_off = ((pred_off - off).abs().sum(-1) * pres).sum() / pres.sum().clamp_min(1.0)
-        return l_pos + l_pres + l_off
+        size = torch.stack([r["aux_size"] for r in rs])  # [B, n_tok, 8]
+        pred_size = torch.sigmoid(out[..., 29:37])
+        l_size = ((pred_size - size).abs() * pres[..., :8]).sum() / pres[..., :8].sum().clamp_min(1.0)
+        return l_pos + l_pres + l_off + size_weight * l_size
 
 
 def look_loss(att, rs):
@@ -270,22 +288,32 @@ def match_loss(model, mid, rs):
     return F.binary_cross_entropy_with_logits(model.match(mid), want)
 
 
+KINDS = ["pick", "move_to", "push_left", "push_right", "next_to"]  # scenes.jsonl's "kind"
 COLOR_NAMES = ["red", "green", "blue", "yellow", "orange", "purple", "white", "black"]  # offline/src/scene.rs COLORS
 
 
 def aux_targets(r):
-    """Per merged image token: presence [n_tok, 9] of each colour's block centre and the gripper's (index 8), and
-    the offsets [n_tok, 9, 2] of those centres inside the token (0..1)."""
+    """Per merged image token: presence [n_tok, 9] of each colour's block centre and the gripper's (index 8), the
+    offsets [n_tok, 9, 2] of those centres inside the token (0..1), and the sizes [n_tok, 8] of those blocks (the
+    side, offline/src/scene.rs's 0.07..0.13 of the table, mapped to 0..1)."""
     g = IMAGE // 28
     pres = torch.zeros(g * g, 9)
     off = torch.zeros(g * g, 9, 2)
+    size = torch.zeros(g * g, 8)
+    if any("size" not in b for b in r["blocks"]):
+        raise SystemExit(f"scene {r['seed']}: the blocks have no size; write the scenes with this checkout's "
+                         "`ftact scene`")
     objs = [(COLOR_NAMES.index(b["color"]), b["xy"]) for b in r["blocks"]] + [(8, r["gripper"])]
     for k, (x, y) in objs:
         cx, cy = min(max(x, 0.0), 0.999999) * g, min(max(y, 0.0), 0.999999) * g
         t = int(cy) * g + int(cx)
         pres[t, k] = 1.0
         off[t, k] = torch.tensor([cx - int(cx), cy - int(cy)])
-    return pres, off
+    for b in r["blocks"]:
+        x, y = b["xy"]
+        t = int(min(max(y, 0.0), 0.999999) * g) * g + int(min(max(x, 0.0), 0.999999) * g)
+        size[t, COLOR_NAMES.index(b["color"])] = (b["size"] - 0.07) / 0.06
+    return pres, off, size
 
 
 def tokenize(tok, text):
@@ -328,12 +356,22 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, default=32, help="samples per optimizer step (one prompt length)")
     ap.add_argument("--aux", type=float, default=1.0, help="weight of the image tokens' read-out loss")
+    ap.add_argument("--size-weight", type=float, default=1.0, help="weight of the blocks' size in the image tokens' "
+                    "read-out (0: the read-out of the first stage of the committed model, trained before it had one)")
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--warmup", type=int, default=50, help="steps of linear learning-rate warm-up")
     ap.add_argument("--kv-grad", type=float, default=0.1, help="scale of the action loss's gradient into the VLM")
     ap.add_argument("--log", help="write the loss curve here (JSON lines)")
     ap.add_argument("--init", help="start from this exported f32 directory (a second stage; the training-only "
                     "read-outs start afresh)")
     ap.add_argument("--check", type=int, default=20, help="held-out scenes run through ftact on the export")
+    ap.add_argument("--final-weight", type=float, default=1.0, help="weight of the last waypoint in the waypoint "
+                    "loss (the others 1, normalised to a mean of 1): where the task ends is what eval judges")
+    ap.add_argument("--head-warmup", type=int, default=0, help="steps at the start in which the training-only "
+                    "read-outs learn from detached features (with --init they start afresh, and their first "
+                    "gradients would otherwise push the trained image tokens around)")
+    ap.add_argument("--kind-weight", default="", help="how often a task kind is drawn relative to its share of the "
+                    "data, e.g. next_to=2,push_left=1.5 (others 1)")
     args = ap.parse_args()
     if os.path.exists(args.out):
         raise SystemExit(f"{args.out} exists; give a new directory")
@@ -348,7 +386,7 @@ def main():
     train, held = recs[:args.scenes], recs[args.scenes:args.scenes + args.eval_scenes]
     for r in recs:
         r["ids"] = prompt_ids(tokenize(tok, r["instruction"]), (IMAGE // 28) ** 2)
-        r["aux_present"], r["aux_offset"] = aux_targets(r)
+        r["aux_present"], r["aux_offset"], r["aux_size"] = aux_targets(r)
     used = sorted({t for r in recs for t in r["ids"]})  # IMAGE_PAD's row is replaced, and exported as 0
     print(f"{len(train)} training scenes, {len(held)} held out; {len(used)} distinct token ids", flush=True)
     model = Policy(used, g)
@@ -361,12 +399,23 @@ def main():
     mask = torch.ones(ACTION["action_dim"])
     # Batches of one prompt length: instructions of a task kind tokenize to a few lengths, so each length has
     # hundreds of scenes; a batch is drawn from one length with probability proportional to its count.
+    # --kind-weight draws some kinds more often: a scene's weight is its kind's, a length's the sum of its scenes'.
+    kind_w = {}
+    for kv_ in filter(None, args.kind_weight.split(",")):
+        k, _, v = kv_.partition("=")
+        if k not in KINDS or not v:
+            raise SystemExit(f"--kind-weight {kv_!r}: expected KIND=W with KIND one of {', '.join(KINDS)}")
+        kind_w[k] = float(v)
     buckets = {}
     for j, r in enumerate(train):
         buckets.setdefault(len(r["ids"]), []).append(j)
     lengths = sorted(buckets)
-    weights = torch.tensor([len(buckets[n]) for n in lengths], dtype=torch.float)
+    scene_w = {n: torch.tensor([kind_w.get(train[j]["kind"], 1.0) for j in buckets[n]]) for n in lengths}
+    weights = torch.tensor([float(scene_w[n].sum()) for n in lengths], dtype=torch.float)
     print("prompt lengths: " + ", ".join(f"{n}: {len(buckets[n])}" for n in lengths), flush=True)
+    wp_w = torch.ones(PLAN["K"])
+    wp_w[-1] = args.final_weight
+    wp_w = (wp_w / wp_w.mean()).view(1, -1, 1)  # [1, K, 1]
     act = torch.func.vmap(lambda kv, st, x, t: gf.action_model(model.W(), ACTION, kv, st, mask, x, t,
                                                              ACTION["ctrl_freq"]))
     t0, step, i = time.time(), 0, 0
@@ -377,12 +426,12 @@ def main():
         opt.zero_grad(set_to_none=True)
         n = lengths[int(torch.multinomial(weights, 1, generator=g))]
         pool = buckets[n]
-        pick = torch.randint(0, len(pool), (args.batch,), generator=g)
+        pick = torch.multinomial(scene_w[n], args.batch, replacement=True, generator=g)
         rs = [train[pool[int(k)]] for k in pick]
         i += len(rs)
         wp, kv, ve, (mid, att) = model.plan(rs)
         truth = torch.tensor([r["waypoints"] for r in rs], dtype=torch.float32)  # [B, K, 2]
-        l_wp = (wp - truth.repeat(1, 1, 3)).abs().mean()
+        l_wp = ((wp - truth.repeat(1, 1, 3)).abs() * wp_w).mean()
         x0 = torch.tensor([r["actions"] for r in rs], dtype=torch.float32)  # [B, H, A]
         t = torch.randint(0, ACTION["sampler"]["train_timesteps"], (len(rs),), generator=g)
         eps = torch.randn(x0.shape, generator=g)
@@ -394,11 +443,13 @@ def main():
         kv_a = kv * args.kv_grad + kv.detach() * (1.0 - args.kv_grad)
         pred = act(kv_a, states, xt, t.float())
         l_act = F.mse_loss(pred, x0)
-        l_pos = model.aux_loss(ve, rs) + match_loss(model, mid, rs) + 0.2 * look_loss(att, rs)
+        if step < args.head_warmup:
+            ve, mid = ve.detach(), mid.detach()
+        l_pos = model.aux_loss(ve, rs, args.size_weight) + match_loss(model, mid, rs) + 0.2 * look_loss(att, rs)
         (l_wp + l_act + args.aux * l_pos).backward()
         lw, la, lp = float(l_wp.detach()), float(l_act.detach()), float(l_pos.detach())
         frac = min(1.0, (time.time() - t0) / budget)
-        warm = min(1.0, step / 50.0)
+        warm = min(1.0, step / max(args.warmup, 1))
         for pg in opt.param_groups:
             pg["lr"] = args.lr * warm * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
         torch.nn.utils.clip_grad_norm_(params, 1.0)
