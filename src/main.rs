@@ -127,7 +127,8 @@ usage: ftact eval --model DIR [--scenes N] [--seed S] [--json] [--threads N] [--
   --scenes N      scenes, 1..=100000 (default 100)
   --seed S        the first scene's seed; scene i has seed S + i, and its noise seed too (default 0;
                   tools/train trains on seeds from 1000000 on)
-  --json          print one JSON object instead of text
+  --json          print one JSON object instead of text, with the missed scenes listed (`failed`:
+                  seed, kind, error in pixels, the final waypoint and where the task ends)
   --threads N     threads per pool, 0..=256 (0: planner one per core, act on the calling thread)
   --backend B     cpu (default) or wgpu
   --exact-activations

@@ -101,7 +101,7 @@ fn eval_finds_the_policy_doing_its_job() {
     let success = j["success"].as_f64().unwrap();
     let median = j["final_error_frac_width"]["median"].as_f64().unwrap();
     eprintln!("{j}");
-    // (the committed model: 92.5% and 1.0% here; 93.2% and 1.3% on the README's 500)
+    // (the committed model: 97.5% and 1.4% here; 94.2% and 1.3% on the README's 500)
     assert!(success >= 0.8, "success {success} on 40 scenes");
     assert!(median <= 0.03, "median final-waypoint error {median} of the width");
     assert!(j["action_mae"].as_f64().unwrap() < 0.2, "{j}");
@@ -110,10 +110,18 @@ fn eval_finds_the_policy_doing_its_job() {
     let failed = j["failed"].as_array().unwrap();
     assert_eq!(failed.len() as f64, ((1.0 - success) * 40.0).round(), "{j}");
     let mut seeds: Vec<u64> = failed.iter().map(|f| f["seed"].as_u64().unwrap()).collect();
+    seeds.sort_unstable();
     seeds.dedup();
     assert_eq!(seeds.len(), failed.len(), "{j}");
     assert!(seeds.iter().all(|s| (500..540).contains(s)), "{j}");
-    assert!(failed.iter().all(|f| f["error_px"].as_f64().unwrap() >= 0.0 && f["kind"].is_string()), "{j}");
+    for f in failed {
+        assert!(f["error_px"].as_f64().unwrap() >= 0.0 && f["kind"].is_string(), "{j}");
+        let (p, t) = (f["final_waypoint"].as_array().unwrap(), f["task_end"].as_array().unwrap());
+        assert!(p.len() == 2 && t.len() == 2, "{j}");
+        // the error is the distance of the two points in pixels of the 640x480 frame
+        let (dx, dy) = ((p[0].as_f64().unwrap() - t[0].as_f64().unwrap()) * 640.0, (p[1].as_f64().unwrap() - t[1].as_f64().unwrap()) * 480.0);
+        assert!(((dx * dx + dy * dy).sqrt() - f["error_px"].as_f64().unwrap()).abs() < 1e-3, "{j}");
+    }
 }
 
 #[test]
