@@ -43,14 +43,20 @@ pub fn scene_state(sc: &Scene, state: &mut [f32]) {
     }
 }
 
+/// The last single-arm waypoint (x, y) of `wp`: f32 [K, 6].
+pub fn last_waypoint(wp: &[f32]) -> [f32; 2] {
+    let last = &wp[wp.len() - 6..];
+    [last[0], last[1]]
+}
+
 /// The last single-arm waypoint of `wp` (f32 [K, 6]) against where `task` ends (the last of
 /// `truth`): its distance in pixels of the scene frame, and whether it is on the target
 /// (`Scene::on_target`).
 pub fn final_waypoint(sc: &Scene, task: &Task, truth: &[[f32; 2]], wp: &[f32]) -> (f64, bool) {
-    let last = &wp[wp.len() - 6..][..2];
+    let last = last_waypoint(wp);
     let end = truth[truth.len() - 1];
     let (dx, dy) = (f64::from(last[0] - end[0]) * SCENE_WIDTH as f64, f64::from(last[1] - end[1]) * SCENE_HEIGHT as f64);
-    ((dx * dx + dy * dy).sqrt(), sc.on_target(task, [last[0], last[1]]).unwrap_or(false))
+    ((dx * dx + dy * dy).sqrt(), sc.on_target(task, last).unwrap_or(false))
 }
 
 /// The scene's own task's instruction, or, when the model's tokenizer makes it longer than

@@ -21,7 +21,7 @@ use ftact_model::image::{Frame, PixelFormat};
 use ftact_offline::scene::{Kind, Scene};
 use ftact_runtime::engine::{Backend, Engine, Observation, Options};
 
-use crate::demo::{final_waypoint, scene_frame, scene_state, SCENE_HEIGHT as HEIGHT, SCENE_WIDTH as WIDTH};
+use crate::demo::{final_waypoint, last_waypoint, scene_frame, scene_state, SCENE_HEIGHT as HEIGHT, SCENE_WIDTH as WIDTH};
 use crate::outln;
 use crate::stdout::Fail;
 
@@ -41,16 +41,6 @@ pub struct EvalArgs {
 struct Tally {
     n: usize,
     ok: usize,
-}
-
-fn kind_name(k: Kind) -> &'static str {
-    match k {
-        Kind::Pick => "pick",
-        Kind::MoveTo => "move_to",
-        Kind::PushLeft => "push_left",
-        Kind::PushRight => "push_right",
-        Kind::NextTo => "next_to",
-    }
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -80,7 +70,7 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
     let mut wp = vec![0f32; c.ftact.plan.spatial_tokens * 6]; // f32 [K, 6]
     let mut act = vec![0f32; h * a]; // f32 [horizon, action_dim]
     let mut state = vec![0f32; a]; // f32 [action_dim]
-    let kinds = [Kind::Pick, Kind::MoveTo, Kind::PushLeft, Kind::PushRight, Kind::NextTo];
+    let kinds = Kind::ALL;
     let mut per_kind = vec![Tally::default(); kinds.len()];
     let (mut err_px, mut err_w, mut act_err, mut ms) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut ok = 0usize;
@@ -102,8 +92,7 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
         err_w.push(d / WIDTH as f64);
         ok += usize::from(hit);
         if !hit {
-            let last = &wp[wp.len() - 6..][..2];
-            failed.push((s, task.kind, d, [last[0], last[1]], truth[truth.len() - 1]));
+            failed.push((s, task.kind, d, last_waypoint(&wp), truth[truth.len() - 1]));
         }
         let k = kinds.iter().position(|&k| k == task.kind).unwrap_or(0);
         per_kind[k].n += 1;
@@ -123,7 +112,7 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
         let kinds_j: serde_json::Map<String, serde_json::Value> = kinds
             .iter()
             .zip(&per_kind)
-            .map(|(k, t)| (kind_name(*k).to_string(), serde_json::json!({"scenes": t.n, "success": if t.n > 0 { t.ok as f64 / t.n as f64 } else { f64::NAN }})))
+            .map(|(k, t)| (k.name().to_string(), serde_json::json!({"scenes": t.n, "success": if t.n > 0 { t.ok as f64 / t.n as f64 } else { f64::NAN }})))
             .collect();
         let j = serde_json::json!({
             "model": e.model.display().to_string(),
@@ -137,7 +126,7 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
             "action_mae": if h > 0 { serde_json::json!(mean_act) } else { serde_json::Value::Null },
             "step_ms_mean": mean_ms,
             "kinds": kinds_j,
-            "failed": failed.iter().map(|&(s, k, d, p, t)| serde_json::json!({"seed": s, "kind": kind_name(k), "error_px": d, "final_waypoint": p, "task_end": t})).collect::<Vec<_>>(),
+            "failed": failed.iter().map(|&(s, k, d, p, t)| serde_json::json!({"seed": s, "kind": k.name(), "error_px": d, "final_waypoint": p, "task_end": t})).collect::<Vec<_>>(),
         });
         return outln!("{j}");
     }
@@ -149,7 +138,7 @@ pub fn eval(e: EvalArgs) -> Result<(), Fail> {
     }
     for (k, t) in kinds.iter().zip(&per_kind) {
         if t.n > 0 {
-            outln!("  {:<10} {:>5} scenes, success {:5.1}%", kind_name(*k), t.n, 100.0 * t.ok as f64 / t.n as f64)?;
+            outln!("  {:<10} {:>5} scenes, success {:5.1}%", k.name(), t.n, 100.0 * t.ok as f64 / t.n as f64)?;
         }
     }
     outln!("step: mean {mean_ms:.1} ms")

@@ -101,6 +101,22 @@ pub enum Kind {
     NextTo,
 }
 
+impl Kind {
+    /// Every kind, in the order `Scene::task` draws them.
+    pub const ALL: [Kind; 5] = [Kind::Pick, Kind::MoveTo, Kind::PushLeft, Kind::PushRight, Kind::NextTo];
+
+    /// Its name in `scenes.jsonl` and `ftact eval`'s report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Pick => "pick",
+            Kind::MoveTo => "move_to",
+            Kind::PushLeft => "push_left",
+            Kind::PushRight => "push_right",
+            Kind::NextTo => "next_to",
+        }
+    }
+}
+
 /// A task on a scene: the kind, the block it names (index into `Scene::blocks`), the second
 /// block of `NextTo`, and its instruction text.
 #[derive(Clone, Debug, PartialEq)]
@@ -208,7 +224,7 @@ impl Scene {
             return None;
         }
         loop {
-            let kind = [Kind::Pick, Kind::MoveTo, Kind::PushLeft, Kind::PushRight, Kind::NextTo][r.below(5)];
+            let kind = Kind::ALL[r.below(Kind::ALL.len())];
             if kind == Kind::NextTo && self.blocks.len() < 2 {
                 continue;
             }
@@ -505,13 +521,7 @@ fn find_word(t: &str, w: &str) -> Option<usize> {
 pub fn json_line(scene: &Scene, task: &Task, frame: &str, horizon: usize, action_dim: usize) -> Option<String> {
     let wp = scene.waypoints(task)?;
     let act = scene.actions(task, horizon, action_dim)?;
-    let kind = match task.kind {
-        Kind::Pick => "pick",
-        Kind::MoveTo => "move_to",
-        Kind::PushLeft => "push_left",
-        Kind::PushRight => "push_right",
-        Kind::NextTo => "next_to",
-    };
+    let kind = task.kind.name();
     let mut s = String::new();
     let f = |v: f32| if v.is_finite() { format!("{v}") } else { "0".into() };
     let _ = write!(

@@ -303,16 +303,14 @@ def aux_targets(r):
     if any("size" not in b for b in r["blocks"]):
         raise SystemExit(f"scene {r['seed']}: the blocks have no size; write the scenes with this checkout's "
                          "`ftact scene`")
-    objs = [(COLOR_NAMES.index(b["color"]), b["xy"]) for b in r["blocks"]] + [(8, r["gripper"])]
-    for k, (x, y) in objs:
+    objs = [(COLOR_NAMES.index(b["color"]), b["xy"], b["size"]) for b in r["blocks"]] + [(8, r["gripper"], None)]
+    for k, (x, y), side in objs:
         cx, cy = min(max(x, 0.0), 0.999999) * g, min(max(y, 0.0), 0.999999) * g
         t = int(cy) * g + int(cx)
         pres[t, k] = 1.0
         off[t, k] = torch.tensor([cx - int(cx), cy - int(cy)])
-    for b in r["blocks"]:
-        x, y = b["xy"]
-        t = int(min(max(y, 0.0), 0.999999) * g) * g + int(min(max(x, 0.0), 0.999999) * g)
-        size[t, COLOR_NAMES.index(b["color"])] = (b["size"] - 0.07) / 0.06
+        if side is not None:
+            size[t, k] = (side - 0.07) / 0.06
     return pres, off, size
 
 
