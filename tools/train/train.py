@@ -370,9 +370,19 @@ def main():
                     "gradients would otherwise push the trained image tokens around)")
     ap.add_argument("--kind-weight", default="", help="how often a task kind is drawn relative to its share of the "
                     "data, e.g. next_to=2,push_left=1.5 (others 1)")
+    ap.add_argument("--weights-from", type=float, default=0.0, help="the minute of training from which "
+                    "--final-weight and --kind-weight apply (before it: 1 and the data's own shares); one run "
+                    "can then find the blocks on the plain mix first and weight the hard kinds after, without "
+                    "a second stage's restart")
+    ap.add_argument("--ema", type=float, default=0.0, help="export an exponential moving average of the weights "
+                    "with this decay (e.g. 0.998; 0: the last weights), warmed up as min(decay, (1+t)/(10+t))")
+    ap.add_argument("--raw-out", help="with --ema, also write the last (not averaged) weights here")
     args = ap.parse_args()
-    if os.path.exists(args.out):
-        raise SystemExit(f"{args.out} exists; give a new directory")
+    for d in filter(None, [args.out, args.raw_out]):
+        if os.path.exists(d):
+            raise SystemExit(f"{d} exists; give a new directory")
+    if args.raw_out and not args.ema:
+        raise SystemExit("--raw-out is for --ema runs")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     g = torch.Generator().manual_seed(args.seed)
@@ -408,12 +418,16 @@ def main():
     for j, r in enumerate(train):
         buckets.setdefault(len(r["ids"]), []).append(j)
     lengths = sorted(buckets)
-    scene_w = {n: torch.tensor([kind_w.get(train[j]["kind"], 1.0) for j in buckets[n]]) for n in lengths}
-    weights = torch.tensor([float(scene_w[n].sum()) for n in lengths], dtype=torch.float)
+    def mix(kw, final):
+        """(per length: f32 [scenes] draw weights; f32 [lengths] a length's weight; f32 [1, K, 1] waypoint weights)"""
+        sw = {n: torch.tensor([kw.get(train[j]["kind"], 1.0) for j in buckets[n]]) for n in lengths}
+        lw = torch.tensor([float(sw[n].sum()) for n in lengths], dtype=torch.float)
+        ww = torch.ones(PLAN["K"])
+        ww[-1] = final
+        return sw, lw, (ww / ww.mean()).view(1, -1, 1)
+    plain, weighted = mix({}, 1.0), mix(kind_w, args.final_weight)
     print("prompt lengths: " + ", ".join(f"{n}: {len(buckets[n])}" for n in lengths), flush=True)
-    wp_w = torch.ones(PLAN["K"])
-    wp_w[-1] = args.final_weight
-    wp_w = (wp_w / wp_w.mean()).view(1, -1, 1)  # [1, K, 1]
+    ema = [p.detach().clone() for p in params] if args.ema else None
     act = torch.func.vmap(lambda kv, st, x, t: gf.action_model(model.W(), ACTION, kv, st, mask, x, t,
                                                              ACTION["ctrl_freq"]))
     t0, step, i = time.time(), 0, 0
@@ -422,6 +436,7 @@ def main():
     run_wp, run_act, run_pos = None, None, None
     while time.time() - t0 < budget:
         opt.zero_grad(set_to_none=True)
+        scene_w, weights, wp_w = weighted if time.time() - t0 >= args.weights_from * 60.0 else plain
         n = lengths[int(torch.multinomial(weights, 1, generator=g))]
         pool = buckets[n]
         pick = torch.multinomial(scene_w[n], args.batch, replacement=True, generator=g)
@@ -452,6 +467,9 @@ def main():
             pg["lr"] = args.lr * warm * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
+        if ema is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - min(args.ema, (1 + step) / (10 + step)))
         step += 1
         run_wp = lw if run_wp is None else 0.95 * run_wp + 0.05 * lw
         run_act = la if run_act is None else 0.95 * run_act + 0.05 * la
@@ -464,6 +482,14 @@ def main():
                 log.write(json.dumps(dict(step=step, samples=i, minutes=el / 60, waypoint_l1=run_wp,
                                           action_mse=run_act, readout=run_pos)) + "\n")
                 log.flush()
+    if ema is not None:
+        if args.raw_out:
+            export(model, used, tok_raw, args.raw_out)
+            print(f"wrote {args.raw_out} (the last weights)", flush=True)
+        with torch.no_grad():
+            for p, e in zip(params, ema):
+                p.copy_(e)
+        print(f"the weights are now their moving average (decay {args.ema})", flush=True)
     # held-out waypoint error (mean distance of the single-arm waypoints to the ground truth, frame units)
     with torch.no_grad():
         errs = []
