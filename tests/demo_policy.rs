@@ -101,7 +101,7 @@ fn eval_finds_the_policy_doing_its_job() {
     let success = j["success"].as_f64().unwrap();
     let median = j["final_error_frac_width"]["median"].as_f64().unwrap();
     eprintln!("{j}");
-    // (the committed model: 95.0% and 0.95% here; 96.8% and 0.97% on the README's 500)
+    // (the committed model: 95.0% and 1.16% here; 96.4% and 0.94% on the README's 500)
     assert!(success >= 0.8, "success {success} on 40 scenes");
     assert!(median <= 0.03, "median final-waypoint error {median} of the width");
     assert!(j["action_mae"].as_f64().unwrap() < 0.2, "{j}");

@@ -381,6 +381,8 @@ def main():
     for d in filter(None, [args.out, args.raw_out]):
         if os.path.exists(d):
             raise SystemExit(f"{d} exists; give a new directory")
+    if not 0.0 <= args.ema < 1.0:
+        raise SystemExit(f"--ema {args.ema}: expected a decay in [0, 1)")
     if args.raw_out and not args.ema:
         raise SystemExit("--raw-out is for --ema runs")
     torch.set_num_threads(args.threads)
