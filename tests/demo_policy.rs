@@ -118,8 +118,9 @@ fn eval_finds_the_policy_doing_its_job() {
         assert!(f["error_px"].as_f64().unwrap() >= 0.0 && f["kind"].is_string(), "{j}");
         let (p, t) = (f["final_waypoint"].as_array().unwrap(), f["task_end"].as_array().unwrap());
         assert!(p.len() == 2 && t.len() == 2, "{j}");
-        // the error is the distance of the two points in pixels of the 640x480 frame
-        let (dx, dy) = ((p[0].as_f64().unwrap() - t[0].as_f64().unwrap()) * 640.0, (p[1].as_f64().unwrap() - t[1].as_f64().unwrap()) * 480.0);
+        // the error is the distance of the two points in pixels of the report's frame
+        let (w, h) = (j["frame"][0].as_f64().unwrap(), j["frame"][1].as_f64().unwrap());
+        let (dx, dy) = ((p[0].as_f64().unwrap() - t[0].as_f64().unwrap()) * w, (p[1].as_f64().unwrap() - t[1].as_f64().unwrap()) * h);
         assert!(((dx * dx + dy * dy).sqrt() - f["error_px"].as_f64().unwrap()).abs() < 1e-3, "{j}");
     }
 }

@@ -385,6 +385,8 @@ def main():
         raise SystemExit(f"--ema {args.ema}: expected a decay in [0, 1)")
     if args.raw_out and not args.ema:
         raise SystemExit("--raw-out is for --ema runs")
+    if args.raw_out and os.path.abspath(args.raw_out) == os.path.abspath(args.out):
+        raise SystemExit(f"--raw-out {args.raw_out} is --out; give another directory")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     g = torch.Generator().manual_seed(args.seed)
@@ -430,6 +432,7 @@ def main():
     plain, weighted = mix({}, 1.0), mix(kind_w, args.final_weight)
     print("prompt lengths: " + ", ".join(f"{n}: {len(buckets[n])}" for n in lengths), flush=True)
     ema = [p.detach().clone() for p in params] if args.ema else None
+    live = [p.detach() for p in params]  # views of the parameters' storage: they follow every opt.step()
     act = torch.func.vmap(lambda kv, st, x, t: gf.action_model(model.W(), ACTION, kv, st, mask, x, t,
                                                              ACTION["ctrl_freq"]))
     t0, step, i = time.time(), 0, 0
@@ -471,7 +474,7 @@ def main():
         opt.step()
         if ema is not None:
             with torch.no_grad():
-                torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - min(args.ema, (1 + step) / (10 + step)))
+                torch._foreach_lerp_(ema, live, 1.0 - min(args.ema, (1 + step) / (10 + step)))
         step += 1
         run_wp = lw if run_wp is None else 0.95 * run_wp + 0.05 * lw
         run_act = la if run_act is None else 0.95 * run_act + 0.05 * la
